@@ -1,0 +1,1 @@
+"""Putting the daemon on a Jetson: provisioning, certificates, access control."""

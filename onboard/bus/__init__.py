@@ -1,0 +1,1 @@
+"""Zenoh neighbour-state bus (imperative shell)."""

@@ -1,0 +1,1 @@
+"""Serial link to the STM32 motor board (imperative shell)."""
