@@ -14,7 +14,8 @@ YAML layout (every section but ``robots`` and ``shape`` is optional and has the 
     shape:
       slots: {0: [0, 0], 1: [-0.779, 0.45], ...}   # head-point slots in the leader's frame (x fwd, y left)
       edges: [[0, 1], [0, 2], [1, 3], [2, 3]]     # directed (j, i): i reads j
-    vehicle: {mass_kg: 11.8, inertia_kgm2: 0.153, half_track_m: 0.1, head_offset_m: 0.15, wheel_radius_m: 0.075}
+    vehicle: {mass_kg: 11.8, inertia_kgm2: 0.153, half_track_m: 0.1, head_offset_m: 0.15,
+              wheel_radius_m: 0.075}
     controller: {...}   # ControllerConfig
     funnel: {...}       # FunnelConfig
     leader: {...}       # LeaderConfig
@@ -32,16 +33,27 @@ Initial poses are centroid poses q_c = [x_c, y_c, θ] (eq. 1); the head point fo
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Literal
+import importlib.resources
+import math
+import re
+import types
+from collections.abc import Callable, Hashable
+from dataclasses import MISSING, dataclass, field, fields, is_dataclass
+from importlib.resources.abc import Traversable
+from pathlib import Path
+from typing import Any, Literal, NoReturn, TypeVar, Union, get_args, get_origin, get_type_hints
+
+import yaml
 
 from onboard.core.model import Pose, VehicleParams
 
 Role = Literal["leader", "follower"]
+_T = TypeVar("_T")
 
 
 class FleetConfigError(ValueError):
-    """A fleet file that does not describe a valid fleet. The message names the field path and what was expected."""
+    """A fleet file that does not describe a valid fleet. The message names the field path and what was
+    expected."""
 
 
 @dataclass(frozen=True)
@@ -68,7 +80,8 @@ class ControllerConfig:
     kind: ``ftppc`` (the paper's) or ``ft`` (comparison, eq. 47).
     mode: ``robust`` (default; DESIGN.md §4.8, §4.10) or ``paper`` (the law as printed plus DESIGN.md §4).
     frame: ``formation`` (DESIGN.md §4.1, default) or ``literal`` (eq. 5 read with the neighbour's own θ_j).
-    m_s, n_s, p_s, q_s: odd integers of the manifold (15). alpha, beta: α, β of ψ (15). k_xi: k_ξ; k_s: k_s (17).
+    m_s, n_s, p_s, q_s: odd integers of the manifold (15). alpha, beta: α, β of ψ (15).
+    k_xi: k_ξ; k_s: k_s (17).
     kappa1, kappa2: κ₁, κ₂ of (20); sigma: σ of (18); k_sat: k_sat of Lemma 3 (DESIGN.md §4.5).
     delta_hat0: δ̂(0). xi0_target: where Remark 5 puts ξ(0) when k_s must be enlarged (DESIGN.md §4.6).
     strict_initial: refuse instead of enlarging k_s. torque_limit_nm: per-wheel torque limit.
@@ -110,7 +123,10 @@ class FunnelConfig:
 
 @dataclass(frozen=True)
 class ProfileSegment:
-    """One piece of a piecewise leader profile: from t_start_s, v = v0 + dv·(t - t_start), ω = ω0 + dω·(t - t_start)."""
+    """One piece of a piecewise leader profile.
+
+    From t_start_s on: v = v_mps + dv_mps2·(t - t_start_s), ω = omega_radps + domega_radps2·(t - t_start_s).
+    """
 
     t_start_s: float
     v_mps: float
@@ -179,7 +195,13 @@ class RecordingConfig:
 
 @dataclass(frozen=True)
 class SensorsConfig:
-    """Sensor models of the virtual plant and the estimator's knowledge of them (issue: sensing)."""
+    """Sensor models of the virtual plant and the estimator's knowledge of them (issue: sensing).
+
+    See docs/sensing.md. wheel_slip: skid-steer turning slip s, the wheels' differential turns (1 + s) times
+    what the yaw rate needs (effective track 2l(1 + s)). accel_bias_mg: constant accelerometer offsets (x, y, z).
+    fusion: the estimator's heading source: ``kalman`` (default), ``complementary``, or the baselines
+    ``encoders`` / ``gyro``. calibration_s: the standstill gyro calibration before the start.
+    """
 
     encoder_counts_per_rev: int = 1440
     wheel_slip: float = 0.0
@@ -192,6 +214,9 @@ class SensorsConfig:
     dlpf: int = 3
     sample_hz: float = 1000.0
     seed: int = 0
+    accel_bias_mg: tuple[float, float, float] = (20.0, -15.0, 30.0)
+    fusion: Literal["kalman", "complementary", "encoders", "gyro"] = "kalman"
+    calibration_s: float = 2.0
 
 
 @dataclass(frozen=True)
@@ -248,4 +273,506 @@ class FleetConfig:
         return tuple(j for (j, i) in self.shape.edges if i == robot_id)
 
 
-# The loader (load_fleet, load_scenario, parse_fleet) is implemented below by the config work.
+# ----------------------------------------------------------------------------------------------------
+# The loader. Sections are parsed generically from the dataclass fields above (so a field added to a
+# dataclass with a default is accepted in the file at once, type-checked by its annotation); ranges and
+# cross-field rules follow.
+
+
+@dataclass(frozen=True)
+class _Check:
+    """A per-field range rule: ``ok(value)`` must hold; ``expect`` completes "expected ..."."""
+
+    ok: Callable[[Any], bool]
+    expect: str
+
+
+_POSITIVE = _Check(lambda x: x > 0, "a value > 0")
+_NON_NEGATIVE = _Check(lambda x: x >= 0, "a value >= 0")
+_UNIT_OPEN = _Check(lambda x: 0 < x < 1, "a value with 0 < value < 1")
+_UNIT_HALF_OPEN = _Check(lambda x: 0 <= x < 1, "a value with 0 <= value < 1")
+_ODD = _Check(lambda x: x > 0 and x % 2 == 1, "a positive odd integer")
+_NON_EMPTY = _Check(lambda x: len(x) > 0, "a non-empty string")
+
+
+def _one_of(*choices: int) -> _Check:
+    return _Check(lambda x: x in choices, "one of " + ", ".join(str(c) for c in choices))
+
+
+_VEHICLE_CHECKS = {
+    "mass_kg": _POSITIVE,
+    "inertia_kgm2": _POSITIVE,
+    "half_track_m": _POSITIVE,
+    "head_offset_m": _POSITIVE,  # h > 0: J (eq. 7) is singular at h = 0
+    "wheel_radius_m": _POSITIVE,
+}
+
+# Per-dataclass range rules, applied wherever the dataclass appears (VehicleParams: vehicle, plant.vehicle).
+_CHECKS: dict[type, dict[str, _Check]] = {
+    VehicleParams: _VEHICLE_CHECKS,
+    RobotConfig: {},
+    ControllerConfig: {
+        "m_s": _ODD,
+        "n_s": _ODD,
+        "p_s": _ODD,
+        "q_s": _ODD,
+        "alpha": _POSITIVE,
+        "beta": _POSITIVE,
+        "k_xi": _POSITIVE,
+        "k_s": _UNIT_OPEN,
+        "kappa1": _NON_NEGATIVE,
+        "kappa2": _NON_NEGATIVE,
+        "sigma": _POSITIVE,
+        "k_sat": _POSITIVE,
+        "delta_hat0": _NON_NEGATIVE,
+        "xi0_target": _UNIT_OPEN,
+        "torque_limit_nm": _POSITIVE,
+        "ft_alpha": _POSITIVE,
+        "ft_beta": _POSITIVE,
+    },
+    FunnelConfig: {
+        "rho0_m": _POSITIVE,
+        "rho_inf_m": _POSITIVE,
+        "k_rho_per_s": _POSITIVE,
+        "k_eta": _POSITIVE,
+    },
+    ProfileSegment: {"t_start_s": _NON_NEGATIVE},
+    LeaderConfig: {"k_v_per_s": _POSITIVE, "k_omega_per_s": _POSITIVE},
+    RatesConfig: {"control_hz": _POSITIVE, "telemetry_hz": _POSITIVE, "physics_hz": _POSITIVE},
+    SerialConfig: {"device": _NON_EMPTY, "baud": _POSITIVE, "watchdog_ms": _POSITIVE},
+    ZenohConfig: {"lease_ms": _POSITIVE},
+    FailsafeConfig: {
+        "neighbour_timeout_s": _POSITIVE,
+        "link_timeout_s": _POSITIVE,
+        "funnel_margin": _NON_NEGATIVE,
+        "start_delay_s": _NON_NEGATIVE,
+    },
+    RecordingConfig: {"directory": _NON_EMPTY},
+    SensorsConfig: {
+        "encoder_counts_per_rev": _POSITIVE,
+        "wheel_slip": _UNIT_HALF_OPEN,
+        "gyro_full_scale_dps": _one_of(250, 500, 1000, 2000),
+        "accel_full_scale_g": _one_of(2, 4, 8, 16),
+        "gyro_noise_dps_per_sqrt_hz": _NON_NEGATIVE,
+        "accel_noise_ug_per_sqrt_hz": _NON_NEGATIVE,
+        "gyro_bias_walk_dps_per_sqrt_s": _NON_NEGATIVE,
+        "dlpf": _one_of(0, 1, 2, 3, 4, 5, 6),
+        "sample_hz": _POSITIVE,
+        "seed": _NON_NEGATIVE,
+        "calibration_s": _POSITIVE,
+    },
+    PlantConfig: {"disturbance_nm": _NON_NEGATIVE, "disturbance_hz": _NON_NEGATIVE, "seed": _NON_NEGATIVE},
+    NetworkConfig: {
+        "delay_s": _NON_NEGATIVE,
+        "jitter_s": _NON_NEGATIVE,
+        "loss": _UNIT_HALF_OPEN,
+        "seed": _NON_NEGATIVE,
+    },
+    FleetConfig: {"duration_s": _POSITIVE},
+}
+
+# A fleet name is one Zenoh key chunk; the prefix is one or more chunks (no wildcards, no $, ?, #).
+_NAME_RE = re.compile(r"[A-Za-z0-9_][A-Za-z0-9_.-]*")
+_PREFIX_RE = re.compile(r"[A-Za-z0-9_.-]+(/[A-Za-z0-9_.-]+)*")
+_ENDPOINT_RE = re.compile(r"[a-z0-9]+/\S+")
+_MAX_ROBOT_ID = 65535
+_MIN_SLOT_DISTANCE_M = 1e-6
+
+
+def _fail(path: str, what: str) -> NoReturn:
+    raise FleetConfigError(f"{path}: {what}" if path else what)
+
+
+def _describe(value: object) -> str:
+    if value is None:
+        return "null"
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, (int, float)):
+        return repr(value)
+    if isinstance(value, str):
+        return repr(value) if len(value) <= 40 else repr(value[:37] + "...")
+    if isinstance(value, dict):
+        return "a mapping"
+    if isinstance(value, list):
+        return f"a list of {len(value)}"
+    return type(value).__name__
+
+
+def _join(path: str, key: str | int) -> str:
+    if isinstance(key, int):
+        return f"{path}[{key}]"
+    return f"{path}.{key}" if path else key
+
+
+def _parse_float(value: object, path: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        _fail(path, f"expected a number, got {_describe(value)}")
+    x = float(value)
+    if not math.isfinite(x):
+        _fail(path, f"expected a finite number, got {_describe(value)}")
+    return x
+
+
+def _parse_int(value: object, path: str) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        _fail(path, f"expected an integer, got {_describe(value)}")
+    return value
+
+
+def _parse_key(key: object, hint: object, path: str) -> Any:
+    """Mapping keys: YAML gives ints for ``0:``; accept decimal strings too (JSON-born data)."""
+    if hint is int and isinstance(key, str) and re.fullmatch(r"-?[0-9]+", key.strip()):
+        return int(key)
+    return _parse_value(hint, key, path)
+
+
+def _parse_value(hint: Any, value: object, path: str) -> Any:
+    origin = get_origin(hint)
+    args = get_args(hint)
+    if origin in (Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (inner,) = (a for a in args if a is not type(None))
+        return _parse_value(inner, value, path)
+    if origin is Literal:
+        if value not in args or isinstance(value, bool):
+            _fail(path, f"expected one of {', '.join(repr(a) for a in args)}, got {_describe(value)}")
+        return value
+    if origin is tuple:
+        if not isinstance(value, list):
+            _fail(path, f"expected a list, got {_describe(value)}")
+        if len(args) == 2 and args[1] is Ellipsis:
+            return tuple(_parse_value(args[0], v, _join(path, k)) for k, v in enumerate(value))
+        if len(value) != len(args):
+            noun = "numbers" if all(a is float for a in args) else "items"
+            _fail(path, f"expected {len(args)} {noun}, got {len(value)}")
+        return tuple(
+            _parse_value(a, v, _join(path, k)) for k, (a, v) in enumerate(zip(args, value, strict=True))
+        )
+    if origin is dict:
+        if not isinstance(value, dict):
+            _fail(path, f"expected a mapping, got {_describe(value)}")
+        out: dict[Any, Any] = {}
+        for k, v in value.items():
+            key = _parse_key(k, args[0], f"{path} key {k!r}")
+            if key in out:
+                _fail(_join(path, str(key)), "duplicate key")
+            out[key] = _parse_value(args[1], v, _join(path, str(key)))
+        return out
+    if hint is Pose:
+        x_m, y_m, yaw_rad = _parse_value(tuple[float, float, float], value, path)
+        return Pose(x_m, y_m, yaw_rad)
+    if is_dataclass(hint) and isinstance(hint, type):
+        return _parse_dataclass(hint, value, path)
+    if hint is float:
+        return _parse_float(value, path)
+    if hint is bool:
+        if not isinstance(value, bool):
+            _fail(path, f"expected true or false, got {_describe(value)}")
+        return value
+    if hint is int:
+        return _parse_int(value, path)
+    if hint is str:
+        if not isinstance(value, str):
+            _fail(path, f"expected a string, got {_describe(value)}")
+        return value
+    raise TypeError(f"{path}: the loader has no rule for the type {hint!r}")  # a schema bug, not a user error
+
+
+def _parse_dataclass(cls: type[_T], value: object, path: str) -> _T:
+    if not isinstance(value, dict):
+        _fail(path, f"expected a mapping, got {_describe(value)}")
+    hints = get_type_hints(cls)
+    names = [f.name for f in fields(cls)]  # type: ignore[arg-type]
+    for key in value:
+        if key not in names:
+            _fail(_join(path, str(key)), f"unknown key (expected one of {', '.join(names)})")
+    kwargs: dict[str, Any] = {}
+    for f in fields(cls):  # type: ignore[arg-type]
+        if f.name in value:
+            kwargs[f.name] = _parse_value(hints[f.name], value[f.name], _join(path, f.name))
+        elif f.default is MISSING and f.default_factory is MISSING:
+            _fail(_join(path, f.name), "required")
+    checks = _CHECKS.get(cls, {})
+    for name, check in checks.items():
+        if name in kwargs and kwargs[name] is not None and not check.ok(kwargs[name]):
+            _fail(_join(path, name), f"expected {check.expect}, got {_describe(kwargs[name])}")
+    return cls(**kwargs)
+
+
+def _check_controller(c: ControllerConfig) -> None:
+    m, n, p, q = c.m_s, c.n_s, c.p_s, c.q_s
+    if not p < q < 2 * p:
+        _fail("controller.q_s", f"expected p_s < q_s < 2·p_s (eq. 15), got p_s={p}, q_s={q}")
+    if not m > n:
+        _fail("controller.m_s", f"expected m_s > n_s (eq. 15), got m_s={m}, n_s={n}")
+    if not m * q - p * n > n * q:  # m/n - p/q > 1, in integers
+        _fail(
+            "controller.m_s",
+            f"expected m_s/n_s - p_s/q_s > 1 (eq. 15), got {m}/{n} - {p}/{q} = {m / n - p / q:.4g}",
+        )
+
+
+def _check_funnel(f: FunnelConfig) -> None:
+    if not f.rho_inf_m < f.rho0_m:
+        _fail(
+            "funnel.rho_inf_m",
+            f"expected 0 < rho_inf_m < rho0_m (eq. 10), got {f.rho_inf_m} with rho0_m={f.rho0_m}",
+        )
+
+
+def _check_leader(lead: LeaderConfig) -> None:
+    segs = lead.segments
+    if lead.profile == "piecewise":
+        if not segs:
+            _fail("leader.segments", "expected at least one segment for profile 'piecewise'")
+        if segs[0].t_start_s != 0.0:
+            _fail(
+                "leader.segments[0].t_start_s",
+                f"expected 0 (the first segment starts at t = 0), got {segs[0].t_start_s}",
+            )
+        for k in range(1, len(segs)):
+            prev, here = segs[k - 1].t_start_s, segs[k].t_start_s
+            if not here > prev:
+                _fail(
+                    f"leader.segments[{k}].t_start_s", f"expected > {prev} (the previous start), got {here}"
+                )
+    elif segs:
+        _fail("leader.segments", f"only used with profile 'piecewise' (profile is {lead.profile!r})")
+
+
+def _check_zenoh(z: ZenohConfig) -> None:
+    for key in ("connect", "listen", "router_listen"):
+        for k, endpoint in enumerate(getattr(z, key)):
+            if not _ENDPOINT_RE.fullmatch(endpoint):
+                _fail(
+                    f"zenoh.{key}[{k}]", f"expected an endpoint like 'tcp/127.0.0.1:7447', got {endpoint!r}"
+                )
+    if z.mode == "client" and not z.connect:
+        _fail("zenoh.connect", "expected at least one router endpoint in client mode")
+    if not _PREFIX_RE.fullmatch(z.key_prefix):
+        _fail(
+            "zenoh.key_prefix",
+            f"expected key chunks of letters, digits, '_', '-', '.' joined by '/', got {z.key_prefix!r}",
+        )
+    if (z.tls_certificate is None) != (z.tls_private_key is None):
+        _fail("zenoh.tls_private_key", "expected tls_certificate and tls_private_key together (or neither)")
+
+
+def _check_rates(cfg: FleetConfig) -> None:
+    r = cfg.rates
+    if r.physics_hz < r.control_hz:
+        _fail("rates.physics_hz", f"expected >= control_hz ({r.control_hz}), got {r.physics_hz}")
+    if r.physics_hz < r.telemetry_hz:
+        _fail("rates.physics_hz", f"expected >= telemetry_hz ({r.telemetry_hz}), got {r.physics_hz}")
+    period_ms = 1000.0 / r.control_hz
+    if cfg.serial.watchdog_ms <= period_ms:
+        _fail(
+            "serial.watchdog_ms",
+            f"expected more than one control period ({period_ms:g} ms), got {cfg.serial.watchdog_ms}",
+        )
+
+
+def _check_robots(robots: tuple[RobotConfig, ...]) -> int:
+    """Ids unique and in range, exactly one leader. Returns the leader's id."""
+    if not robots:
+        _fail("robots", "expected at least one robot (the leader)")
+    seen: dict[int, int] = {}
+    for k, r in enumerate(robots):
+        if not 0 <= r.id <= _MAX_ROBOT_ID:
+            _fail(f"robots[{k}].id", f"expected an integer in [0, {_MAX_ROBOT_ID}], got {r.id}")
+        if r.id in seen:
+            _fail(f"robots[{k}].id", f"duplicate id {r.id} (also robots[{seen[r.id]}])")
+        seen[r.id] = k
+    leaders = [k for k, r in enumerate(robots) if r.role == "leader"]
+    if len(leaders) != 1:
+        where = ", ".join(f"robots[{k}]" for k in leaders) or "none"
+        _fail("robots", f"expected exactly one robot with role 'leader', got {len(leaders)} ({where})")
+    return robots[leaders[0]].id
+
+
+def _check_shape(shape: ShapeConfig, ids: list[int], leader: int) -> None:
+    """Every robot has a slot, slots distinct; edges known, no self-loops or duplicates, a DAG rooted at the
+    leader."""
+    known = set(ids)
+    for rid in shape.slots:
+        if rid not in known:
+            _fail(f"shape.slots.{rid}", f"no robot with id {rid} (ids: {ids})")
+    for rid in ids:
+        if rid not in shape.slots:
+            _fail("shape.slots", f"robot {rid} has no slot")
+    slot_ids = sorted(shape.slots)
+    for a, ia in enumerate(slot_ids):
+        for ib in slot_ids[a + 1 :]:
+            (xa, ya), (xb, yb) = shape.slots[ia], shape.slots[ib]
+            if math.hypot(xa - xb, ya - yb) < _MIN_SLOT_DISTANCE_M:
+                _fail(f"shape.slots.{ib}", f"coincides with the slot of robot {ia} (slots must be distinct)")
+    seen: set[tuple[int, int]] = set()
+    for k, (j, i) in enumerate(shape.edges):
+        for end in (j, i):
+            if end not in known:
+                _fail(f"shape.edges[{k}]", f"no robot with id {end} (ids: {ids})")
+        if j == i:
+            _fail(f"shape.edges[{k}]", f"self-loop ({j}, {i})")
+        if (j, i) in seen:
+            _fail(f"shape.edges[{k}]", f"duplicate edge ({j}, {i})")
+        seen.add((j, i))
+        if i == leader:
+            _fail(f"shape.edges[{k}]", f"edge ({j}, {i}) into the leader (the leader reads nobody)")
+    in_nb: dict[int, list[int]] = {rid: [] for rid in ids}
+    out_nb: dict[int, list[int]] = {rid: [] for rid in ids}
+    for j, i in shape.edges:
+        in_nb[i].append(j)
+        out_nb[j].append(i)
+    for rid in ids:
+        if rid != leader and not in_nb[rid]:
+            _fail(
+                "shape.edges", f"follower {rid} has no in-neighbour (every follower needs an edge (j, {rid}))"
+            )
+    cycle = _find_cycle(ids, out_nb)
+    if cycle:
+        _fail("shape.edges", f"cycle {' -> '.join(str(c) for c in cycle)} (the graph must be acyclic)")
+    # Now every follower is reachable from the leader: walking in-edges backwards from any robot cannot
+    # revisit a robot (acyclic) and can only stop at one without in-neighbours, which is the leader.
+
+
+def _find_cycle(ids: list[int], out_nb: dict[int, list[int]]) -> list[int]:
+    """A directed cycle as a closed walk [a, b, ..., a], or [] if the graph is acyclic."""
+    state = dict.fromkeys(ids, 0)  # 0 new, 1 on the stack, 2 done
+    for root in ids:
+        if state[root]:
+            continue
+        path = [root]
+        iters = [iter(out_nb[root])]
+        state[root] = 1
+        while iters:
+            nxt = next(iters[-1], None)
+            if nxt is None:
+                state[path.pop()] = 2
+                iters.pop()
+            elif state[nxt] == 1:
+                return [*path[path.index(nxt) :], nxt]
+            elif state[nxt] == 0:
+                state[nxt] = 1
+                path.append(nxt)
+                iters.append(iter(out_nb[nxt]))
+    return []
+
+
+def parse_fleet(data: object, source: str = "<fleet>") -> FleetConfig:
+    """Validate parsed YAML (plain dicts, lists, scalars) into a :class:`FleetConfig`. Pure.
+
+    Raises :class:`FleetConfigError` with one message ``<source>: <field path>: <what was expected>``.
+    """
+    try:
+        if not isinstance(data, dict):
+            _fail(
+                "",
+                f"expected a mapping of sections (name, robots, shape, ...), got {_describe(data)}",
+            )
+        cfg = _parse_dataclass(FleetConfig, data, "")
+        if not _NAME_RE.fullmatch(cfg.name):
+            _fail("name", f"expected letters, digits, '_', '-', '.' (one Zenoh key chunk), got {cfg.name!r}")
+        leader = _check_robots(cfg.robots)
+        _check_shape(cfg.shape, [r.id for r in cfg.robots], leader)
+        _check_controller(cfg.controller)
+        _check_funnel(cfg.funnel)
+        _check_leader(cfg.leader)
+        _check_zenoh(cfg.zenoh)
+        _check_rates(cfg)
+    except FleetConfigError as e:
+        raise FleetConfigError(f"{source}: {e}") from None
+    return cfg
+
+
+class _Loader(yaml.SafeLoader):
+    """yaml.SafeLoader (no object construction) that rejects duplicate keys and reads ``1e-3`` as a float
+    (YAML 1.1, and so PyYAML, wants ``1.0e-3``)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        keys: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)
+            if isinstance(key, Hashable) and key in keys:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r}", key_node.start_mark
+                )
+            keys.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+_Loader.yaml_implicit_resolvers = {k: list(v) for k, v in yaml.SafeLoader.yaml_implicit_resolvers.items()}
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"^[-+]?(?:[0-9][0-9_]*)(?:\.[0-9_]*)?[eE][-+]?[0-9]+$"),
+    list("-+0123456789"),
+)
+
+
+def _parse_yaml(text: str, source: str) -> object:
+    try:
+        return yaml.load(text, Loader=_Loader)  # a SafeLoader subclass
+    except yaml.MarkedYAMLError as e:
+        mark = e.problem_mark or e.context_mark
+        where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark else source
+        what = " ".join(str(s) for s in (e.context, e.problem) if s)
+        raise FleetConfigError(f"{where}: YAML syntax error: {what}") from None
+    except yaml.YAMLError as e:
+        raise FleetConfigError(f"{source}: YAML error: {e}") from None
+
+
+def load_fleet(path: str | Path) -> FleetConfig:
+    """Read and validate a fleet file."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise FleetConfigError(
+            f"{p}: cannot read the fleet file: {getattr(e, 'strerror', None) or e}"
+        ) from None
+    return parse_fleet(_parse_yaml(text, str(p)), str(p))
+
+
+def _scenario_dir() -> Traversable:
+    return importlib.resources.files("onboard") / "scenarios"
+
+
+def scenario_names() -> list[str]:
+    """The scenarios shipped with the package (``onboard/scenarios/*.yaml``), sorted."""
+    return sorted(e.name[: -len(".yaml")] for e in _scenario_dir().iterdir() if e.name.endswith(".yaml"))
+
+
+def load_scenario(name_or_path: str) -> FleetConfig:
+    """A shipped scenario by name (e.g. ``paper-experiment``), else a fleet file path."""
+    if name_or_path in scenario_names():
+        res = _scenario_dir() / f"{name_or_path}.yaml"
+        source = f"scenario {name_or_path}"
+        return parse_fleet(_parse_yaml(res.read_text(encoding="utf-8"), source), source)
+    if Path(name_or_path).is_file():
+        return load_fleet(name_or_path)
+    raise FleetConfigError(
+        f"{name_or_path}: neither a shipped scenario ({', '.join(scenario_names())}) nor a fleet file"
+    )
+
+
+def fleet_to_data(cfg: FleetConfig) -> dict[str, Any]:
+    """The plain-data (YAML-ready) form of a fleet; ``parse_fleet(fleet_to_data(cfg)) == cfg``.
+
+    To write a modified copy of a fleet file (e.g. other endpoints): ``yaml.safe_dump(fleet_to_data(cfg))``.
+    """
+    out = _to_data(cfg)
+    assert isinstance(out, dict)
+    return out
+
+
+def _to_data(value: object) -> object:
+    if isinstance(value, Pose):
+        return [value.x_m, value.y_m, value.yaw_rad]
+    if is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _to_data(getattr(value, f.name)) for f in fields(value)}
+    if isinstance(value, tuple):
+        return [_to_data(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _to_data(v) for k, v in value.items()}
+    return value

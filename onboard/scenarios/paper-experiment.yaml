@@ -1,0 +1,80 @@
+# The paper's experiment (Liang et al., Section V; DESIGN.md §6): four 11.8 kg skid-steer robots, a rhombus of
+# side d = 0.9 m with interior angle π/3 at the leader, 70 s. Every key is described in docs/fleet-file.md.
+name: paper-experiment
+duration_s: 70
+
+# Initial centroid poses q_c = [x_c, y_c, θ] (m, m, rad), eq. (1); speeds v_c (m/s) and ω (rad/s).
+robots:
+  - {id: 0, role: leader,   initial_pose: [0.52, -0.3, 0.0],  initial_v_mps: 0.1, initial_omega_radps: 0.0}
+  - {id: 1, role: follower, initial_pose: [0.14, 0.45, 0.0],  initial_v_mps: 0.1, initial_omega_radps: 0.0}
+  - {id: 2, role: follower, initial_pose: [0.14, -0.95, 0.0], initial_v_mps: 0.1, initial_omega_radps: 0.0}
+  - {id: 3, role: follower, initial_pose: [-1.12, -0.1, 0.0], initial_v_mps: 0.1, initial_omega_radps: 0.0}
+
+# Head-point slots in the leader's frame (x forward, y left), m: 1 left-behind, 2 right-behind, 3 behind.
+# d cos(π/6) = 0.7794228634059949, d sin(π/6) = 0.45, 2 d cos(π/6) = 1.5588457268119897 (d = 0.9).
+# They give φ_L1 = -π/6, φ_L2 = +π/6, φ_13 = +π/6, φ_23 = -π/6 (DESIGN.md §4.2).
+shape:
+  slots:
+    0: [0.0, 0.0]
+    1: [-0.7794228634059949, 0.45]
+    2: [-0.7794228634059949, -0.45]
+    3: [-1.5588457268119897, 0.0]
+  edges: [[0, 1], [0, 2], [1, 3], [2, 3]]   # (j, i): i reads j
+
+vehicle: {mass_kg: 11.8, inertia_kgm2: 0.153, half_track_m: 0.1, head_offset_m: 0.15, wheel_radius_m: 0.075}
+
+controller:
+  kind: ftppc
+  mode: robust
+  frame: formation
+  m_s: 9
+  n_s: 5
+  p_s: 7
+  q_s: 9
+  alpha: 0.1
+  beta: 0.15
+  k_xi: 0.2
+  k_s: 0.8
+  kappa1: 0.1
+  kappa2: 0.05
+  sigma: 0.01
+  k_sat: 1.0
+  delta_hat0: 0.0
+  xi0_target: 0.9
+  strict_initial: false
+  # Per wheel, N·m: about the traction limit (μ ≈ 1: 11.8 kg · 9.81 / 4 wheels · r 0.075 m = 2.2 N·m).
+  torque_limit_nm: 2.0
+  ft_alpha: 0.07
+  ft_beta: 0.2
+
+# ρ(t) = (0.7 - 0.07) e^(-0.06 t) + 0.07, eq. (46); η ∈ [-k_η ρ, ρ].
+funnel: {rho0_m: 0.7, rho_inf_m: 0.07, k_rho_per_s: 0.06, k_eta: 1.2}
+
+# v_L = 0.1 m/s, ω_L(t) of eq. (45).
+leader: {profile: paper-experiment, v_mps: 0.1, k_v_per_s: 5.0, k_omega_per_s: 10.0}
+
+rates: {control_hz: 100, telemetry_hz: 200, physics_hz: 1000}
+serial: {device: /dev/stm32, baud: 1000000, watchdog_ms: 100}
+zenoh:
+  mode: client
+  connect: [tcp/127.0.0.1:7447]
+  listen: []
+  router_listen: [tcp/127.0.0.1:7447]
+  lease_ms: 1000
+  key_prefix: formation
+failsafe: {neighbour_timeout_s: 0.5, link_timeout_s: 0.2, funnel_margin: 0.05, start_delay_s: 2.0}
+recording: {enabled: false, directory: /var/lib/onboard/recordings}
+sensors:
+  encoder_counts_per_rev: 1440
+  wheel_slip: 0.0
+  gyro_full_scale_dps: 250
+  accel_full_scale_g: 2
+  gyro_noise_dps_per_sqrt_hz: 0.005
+  accel_noise_ug_per_sqrt_hz: 400.0
+  gyro_bias_dps: [0.5, -0.3, 0.8]
+  gyro_bias_walk_dps_per_sqrt_s: 0.0005
+  dlpf: 3
+  sample_hz: 1000
+  seed: 0
+plant: {disturbance_nm: 0.0, disturbance_hz: 0.5, seed: 0}
+network: {delay_s: 0.0, jitter_s: 0.0, loss: 0.0, seed: 0}
