@@ -1,0 +1,269 @@
+"""Framing (SPEC.md §3-4): header, CRC-16/CCITT-FALSE, COBS, 0x00 delimiters; the encoder and the decoder.
+
+Sans-I/O: :func:`encode` turns a message into the bytes to write; :class:`Decoder` takes whatever bytes the
+line delivered and returns the messages it could verify. The decoder never raises on input; what it drops is
+counted in :attr:`Decoder.counters`.
+"""
+
+from __future__ import annotations
+
+import binascii
+import dataclasses
+from dataclasses import dataclass
+
+from firmware_protocol.messages import BY_TYPE, PROTOCOL_VERSION, Hello, Message, ProtocolValueError
+
+HEADER_LEN = 5
+"""version u8, type u8, payload length u8, seq u16."""
+CRC_LEN = 2
+MAX_PAYLOAD = 64
+"""No payload is longer (the longest, Telemetry, has 38 bytes)."""
+MAX_RAW = HEADER_LEN + MAX_PAYLOAD + CRC_LEN
+"""71: longest frame before COBS."""
+MAX_ENCODED = MAX_RAW + 1
+"""72: longest COBS-encoded frame (one code byte per 254 raw bytes, MAX_RAW < 254)."""
+MIN_RAW = HEADER_LEN + CRC_LEN
+
+
+def crc16(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
+    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final XOR.
+
+    Check value: crc16(b"123456789") == 0x29B1."""
+    return binascii.crc_hqx(data, crc)
+
+
+def cobs_encode(data: bytes | bytearray) -> bytes:
+    """Consistent overhead byte stuffing; the result contains no 0x00."""
+    out = bytearray()
+    start = 0
+    n = len(data)
+    while True:
+        end = data.find(0, start, min(n, start + 254))
+        if end < 0:
+            end = min(n, start + 254)
+            block = data[start:end]
+            if len(block) == 254:
+                out.append(0xFF)
+                out += block
+                start = end
+                if start == n:
+                    # a full final block: standard COBS ends here without an extra code byte
+                    return bytes(out)
+                continue
+            out.append(len(block) + 1)
+            out += block
+            return bytes(out)
+        out.append(end - start + 1)
+        out += data[start:end]
+        start = end + 1
+
+
+def cobs_decode(data: bytes | bytearray) -> bytes | None:
+    """Inverse of :func:`cobs_encode`; None if ``data`` is not valid COBS (a 0x00, or truncated)."""
+    out = bytearray()
+    i = 0
+    n = len(data)
+    while i < n:
+        code = data[i]
+        if code == 0:
+            return None
+        end = i + code
+        if end > n:
+            return None
+        block = data[i + 1 : end]
+        if 0 in block:
+            return None
+        out += block
+        i = end
+        if code != 0xFF and i < n:
+            out.append(0)
+    return bytes(out)
+
+
+def encode_raw(type_id: int, payload: bytes, seq: int, version: int = PROTOCOL_VERSION) -> bytes:
+    """Frame arbitrary header values and payload (for tests and vectors: no checks beyond the byte ranges)."""
+    header = bytes((version, type_id, len(payload), seq & 0xFF, seq >> 8))
+    body = header + payload
+    crc = crc16(body)
+    return b"\x00" + cobs_encode(body + bytes((crc & 0xFF, crc >> 8))) + b"\x00"
+
+
+def encode(message: Message) -> bytes:
+    """The wire bytes of one message: ``0x00 COBS(header payload crc16_le) 0x00``; seq = ``message.seq``."""
+    if not isinstance(message, Message):
+        raise ProtocolValueError(f"not a protocol message: {message!r}")
+    return encode_raw(message.TYPE, message.pack_payload(), message.seq)
+
+
+class Encoder:
+    """Stamps consecutive sequence numbers (from ``first_seq``, wrapping at 2^16) and encodes."""
+
+    def __init__(self, first_seq: int = 0) -> None:
+        self.next_seq = first_seq & 0xFFFF
+        self.frames = 0
+        self.bytes = 0
+
+    def stamp(self, message: Message) -> Message:
+        """The message with the next sequence number (advances the counter)."""
+        stamped = dataclasses.replace(message, seq=self.next_seq)  # type: ignore[type-var]
+        self.next_seq = (self.next_seq + 1) & 0xFFFF
+        return stamped
+
+    def encode(self, message: Message) -> bytes:
+        frame = encode(self.stamp(message))
+        self.frames += 1
+        self.bytes += len(frame)
+        return frame
+
+
+@dataclass
+class DecoderCounters:
+    """What a decoder has seen (SPEC.md §9). Every dropped frame is counted under exactly one error counter.
+
+    bytes_in: all bytes fed. frames: verified messages. crc_errors: CRC mismatch.
+    framing_errors: invalid COBS.
+    length_errors: frame too short or too long, or a length byte that does not match the bytes received or the
+    type's fixed payload length. version_errors: header version differs (frames other than Hello).
+    unknown_type: type id not in this protocol version. bytes_dropped: bytes of dropped frames and of noise
+    (delimiters not counted). resyncs: dropped chunks, i.e. times the decoder threw bytes away and
+    waited for the next delimiter. seq_lost: frames missing according to the sender's sequence numbers.
+    """
+
+    bytes_in: int = 0
+    frames: int = 0
+    crc_errors: int = 0
+    framing_errors: int = 0
+    length_errors: int = 0
+    version_errors: int = 0
+    unknown_type: int = 0
+    bytes_dropped: int = 0
+    resyncs: int = 0
+    seq_lost: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dataclasses.asdict(self)
+
+
+class Decoder:
+    """Byte-stream decoder: ``feed(data) -> list[Message]``. Never raises on input; resynchronises at 0x00.
+
+    ``accept_versions``: header versions accepted for every type (Hello is accepted from any version, so a
+    mismatch can be reported).
+    """
+
+    def __init__(self, accept_versions: tuple[int, ...] = (PROTOCOL_VERSION,)) -> None:
+        self.counters = DecoderCounters()
+        self._accept = frozenset(accept_versions)
+        self._buf = bytearray()
+        self._overflow = False  # current chunk exceeded MAX_ENCODED: discard up to the next delimiter
+        self._last_seq: int | None = None
+
+    def reset(self) -> None:
+        """Forget a partial frame and the seq history (e.g. after reopening the device), keep counters."""
+        if self._buf or self._overflow:
+            self._drop(len(self._buf))
+        self._buf.clear()
+        self._overflow = False
+        self._last_seq = None
+
+    def feed(self, data: bytes | bytearray | memoryview) -> list[Message]:
+        c = self.counters
+        data = bytes(data)
+        c.bytes_in += len(data)
+        out: list[Message] = []
+        parts = data.split(b"\x00")
+        # every part but the last is terminated by a delimiter
+        last = parts.pop()
+        for part in parts:
+            if self._overflow:
+                c.bytes_dropped += len(part)
+                self._overflow = False
+                self._buf.clear()
+                continue
+            if self._buf:
+                self._buf += part
+                chunk = bytes(self._buf)
+                self._buf.clear()
+            else:
+                chunk = part
+            if not chunk:
+                continue  # idle delimiters
+            if len(chunk) > MAX_ENCODED:
+                c.length_errors += 1
+                self._drop(len(chunk))
+                continue
+            msg = self._decode_chunk(chunk)
+            if msg is not None:
+                out.append(msg)
+        if last:
+            if self._overflow:
+                c.bytes_dropped += len(last)
+            else:
+                self._buf += last
+                if len(self._buf) > MAX_ENCODED:
+                    c.length_errors += 1
+                    self._drop(len(self._buf))
+                    self._buf.clear()
+                    self._overflow = True
+        return out
+
+    def _drop(self, n: int) -> None:
+        self.counters.bytes_dropped += n
+        self.counters.resyncs += 1
+
+    def _decode_chunk(self, chunk: bytes) -> Message | None:
+        c = self.counters
+        raw = cobs_decode(chunk)
+        if raw is None:
+            c.framing_errors += 1
+            self._drop(len(chunk))
+            return None
+        if len(raw) < MIN_RAW or len(raw) > MAX_RAW:
+            c.length_errors += 1
+            self._drop(len(chunk))
+            return None
+        if not _crc_ok(raw):
+            c.crc_errors += 1
+            self._drop(len(chunk))
+            return None
+        version, type_id, length = raw[0], raw[1], raw[2]
+        if length != len(raw) - MIN_RAW:
+            c.length_errors += 1
+            self._drop(len(chunk))
+            return None
+        cls = BY_TYPE.get(type_id)
+        if version not in self._accept and cls is not Hello:
+            c.version_errors += 1
+            self._drop(len(chunk))
+            return None
+        if cls is None:
+            c.unknown_type += 1
+            self._drop(len(chunk))
+            return None
+        if length != cls.PAYLOAD_LEN:
+            c.length_errors += 1
+            self._drop(len(chunk))
+            return None
+        seq = raw[3] | (raw[4] << 8)
+        msg = cls.unpack_payload(raw[HEADER_LEN : HEADER_LEN + length], seq)
+        if self._last_seq is not None:
+            gap = (seq - self._last_seq - 1) & 0xFFFF
+            if gap < 0x8000:
+                c.seq_lost += gap
+            # else: the sender restarted or repeated a number: not a loss
+        self._last_seq = seq
+        c.frames += 1
+        return msg
+
+
+def _crc_ok(raw: bytes) -> bool:
+    return crc16(raw[:-2]) == (raw[-2] | (raw[-1] << 8))
+
+
+def decode_frame(frame: bytes) -> Message:
+    """Decode exactly one complete frame (for tests and tools); ValueError if it is not one."""
+    d = Decoder()
+    msgs = d.feed(frame + b"\x00")
+    if len(msgs) != 1:
+        raise ValueError(f"not exactly one valid frame: {d.counters.as_dict()}")
+    return msgs[0]

@@ -1,0 +1,270 @@
+"""The Python codec: round trips at edge values, splits, noise, bit errors, misuse (SPEC.md)."""
+
+from __future__ import annotations
+
+import itertools
+import json
+import random
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+import firmware_protocol as fp
+from firmware_protocol.golden import VECTOR_DIR, build_vectors, edge_messages
+
+EDGE = edge_messages()
+STREAM = b"".join(fp.encode(m) for m in EDGE)
+
+
+def test_crc_check_value() -> None:
+    assert fp.crc16(b"123456789") == 0x29B1
+    assert fp.crc16(b"") == 0xFFFF
+
+
+def test_cobs_round_trip_and_no_zero() -> None:
+    rng = random.Random(1)
+    for n in [*range(0, 600, 7), 253, 254, 255, 508]:
+        data = bytes(rng.choice((0, 0, 1, 0xFF, rng.randrange(256))) for _ in range(n))
+        enc = fp.cobs_encode(data)
+        assert 0 not in enc
+        assert fp.cobs_decode(enc) == data
+        assert len(enc) <= n + 1 + n // 254
+    assert fp.cobs_encode(b"") == b"\x01"
+    assert fp.cobs_encode(b"\x00") == b"\x01\x01"
+    assert fp.cobs_encode(b"\x11\x22\x00\x33") == b"\x03\x11\x22\x02\x33"
+    assert fp.cobs_decode(b"\x05\x01") is None
+
+
+def test_every_type_has_edge_vectors_and_distinct_ids() -> None:
+    assert {type(m) for m in EDGE} == set(fp.MESSAGE_TYPES)
+    assert len(fp.BY_TYPE) == len(fp.MESSAGE_TYPES)
+    for cls in fp.MESSAGE_TYPES:
+        assert cls.PAYLOAD_LEN <= fp.MAX_PAYLOAD
+
+
+@pytest.mark.parametrize("msg", EDGE, ids=lambda m: f"{type(m).__name__}-{m.seq}")
+def test_round_trip_edge(msg: fp.Message) -> None:
+    frame = fp.encode(msg)
+    assert frame[0] == 0 and frame[-1] == 0 and 0 not in frame[1:-1]
+    assert len(frame) == msg.PAYLOAD_LEN + 10
+    assert len(frame) <= fp.MAX_ENCODED + 2
+    assert fp.decode_frame(frame) == msg
+    assert fp.message_from_json(json.loads(json.dumps(msg.to_json()))) == msg
+
+
+def _check_stream(chunks: list[bytes]) -> None:
+    d = fp.Decoder()
+    out: list[fp.Message] = []
+    for c in chunks:
+        out += d.feed(c)
+    assert out == EDGE
+    assert d.counters.frames == len(EDGE)
+    assert d.counters.bytes_dropped == 0 and d.counters.resyncs == 0
+    assert d.counters.bytes_in == len(STREAM)
+
+
+def test_stream_whole_byte_at_a_time_and_random_splits() -> None:
+    _check_stream([STREAM])
+    _check_stream([STREAM[i : i + 1] for i in range(len(STREAM))])
+    rng = random.Random(7)
+    for _ in range(50):
+        cuts = sorted(rng.sample(range(1, len(STREAM)), rng.randrange(1, 40)))
+        _check_stream([STREAM[a:b] for a, b in itertools.pairwise([0, *cuts, len(STREAM)])])
+
+
+@given(st.lists(st.integers(1, len(STREAM) - 1), max_size=60))
+def test_hypothesis_splits(cuts: list[int]) -> None:
+    cuts = sorted(set(cuts))
+    _check_stream([STREAM[a:b] for a, b in itertools.pairwise([0, *cuts, len(STREAM)])])
+
+
+_noise_byte = st.one_of(
+    st.just(0),
+    st.just(1),
+    st.just(fp.PROTOCOL_VERSION),
+    st.sampled_from([0x10, 0x20, 0x01, 0x26, 0x09, 0xFF]),
+    st.integers(0, 255),
+)
+noise = st.lists(_noise_byte, max_size=400).map(bytes)
+
+
+@settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
+@given(noise, st.lists(st.integers(1, 399), max_size=10))
+def test_noise_never_raises(data: bytes, cuts: list[int]) -> None:
+    d = fp.Decoder()
+    cuts = sorted({c for c in cuts if c < len(data)})
+    for a, b in itertools.pairwise([0, *cuts, len(data)]):
+        for m in d.feed(data[a:b]):
+            assert isinstance(m, fp.Message)
+    c = d.counters
+    assert c.bytes_in == len(data)
+    assert c.bytes_dropped <= len(data)
+
+
+@settings(max_examples=400)
+@given(noise, st.sampled_from(EDGE))
+def test_valid_frame_after_any_garbage(garbage: bytes, msg: fp.Message) -> None:
+    d = fp.Decoder()
+    out = d.feed(garbage + fp.encode(msg))
+    assert out and out[-1] == msg
+    # and a partial frame kept over from the garbage never merges with it
+    out2 = d.feed(garbage[: len(garbage) // 2])
+    out2 += d.feed(fp.encode(msg))
+    assert out2 and out2[-1] == msg
+
+
+def _flip(frame: bytes, bits: tuple[int, ...]) -> bytes:
+    b = bytearray(frame)
+    for bit in bits:
+        b[bit // 8] ^= 1 << (bit % 8)
+    return bytes(b)
+
+
+def _assert_detected(frame: bytes, bits: tuple[int, ...], msg: fp.Message) -> None:
+    d = fp.Decoder()
+    out = d.feed(_flip(frame, bits))
+    assert out == [], f"undetected error at bits {bits}: {out}"
+
+
+BIT_TARGETS = [
+    EDGE[-1],
+    EDGE[-2],
+    next(m for m in EDGE if isinstance(m, fp.Arm)),
+    next(m for m in EDGE if isinstance(m, fp.McuStats) and m.seq == 0xFFFF),
+]
+
+
+@pytest.mark.parametrize("msg", BIT_TARGETS, ids=lambda m: type(m).__name__)
+def test_every_one_and_two_bit_error_detected(msg: fp.Message) -> None:
+    frame = fp.encode(msg)
+    nbits = len(frame) * 8
+    for bits in itertools.chain(
+        itertools.combinations(range(nbits), 1), itertools.combinations(range(nbits), 2)
+    ):
+        _assert_detected(frame, bits, msg)
+
+
+@settings(max_examples=3000)
+@given(st.sampled_from(EDGE), st.data())
+def test_three_bit_errors_detected(msg: fp.Message, data: st.DataObject) -> None:
+    frame = fp.encode(msg)
+    bits = tuple(data.draw(st.lists(st.integers(0, len(frame) * 8 - 1), min_size=3, max_size=3, unique=True)))
+    _assert_detected(frame, bits, msg)
+
+
+def test_three_bit_errors_in_payload_exhaustive_sample() -> None:
+    # all 3-bit patterns inside the first 12 bytes of a TorqueCommand frame (header, code bytes, torques)
+    msg = EDGE[-2]
+    frame = fp.encode(msg)
+    for bits in itertools.combinations(range(12 * 8), 3):
+        _assert_detected(frame, bits, msg)
+
+
+def test_counters_classify_drops() -> None:
+    vec = build_vectors()["streams.json"]["cases"]
+    for case in vec:
+        d = fp.Decoder()
+        out = d.feed(bytes.fromhex(case["stream_hex"]))
+        assert [m.to_json() for m in out] == case["messages"], case["name"]
+        assert d.counters.as_dict() == case["counters"], case["name"]
+    by = {c["name"]: c for c in vec}
+    assert by["bit_flip"]["counters"]["crc_errors"] == 1
+    assert by["bad_crc"]["counters"]["crc_errors"] == 1
+    assert by["cobs_invalid"]["counters"]["framing_errors"] == 1
+    assert by["oversize"]["counters"]["length_errors"] == 1
+    assert by["wrong_version"]["counters"]["version_errors"] == 1
+    assert by["unknown_type"]["counters"]["unknown_type"] == 1
+    assert by["length_mismatch_type"]["counters"]["length_errors"] == 1
+    assert by["length_byte_wrong"]["counters"]["length_errors"] == 1
+    assert by["seq_gap"]["counters"]["seq_lost"] == 2
+    assert by["hello_other_version"]["messages"][0]["protocol_version"] == 2
+    assert by["reserved_bits"]["messages"][0]["enable"] is False
+    assert len(by["lost_byte"]["messages"]) == 1 and len(by["two_frames"]["messages"]) == 2
+
+
+def test_committed_vectors_match_codec() -> None:
+    for name, content in build_vectors().items():
+        committed = json.loads((VECTOR_DIR / name).read_text())
+        assert committed == json.loads(json.dumps(content)), (
+            f"{name} is stale: python -m firmware_protocol vectors"
+        )
+    for v in json.loads((VECTOR_DIR / "messages.json").read_text())["vectors"]:
+        msg = fp.message_from_json(v["message"])
+        assert fp.encode(msg).hex() == v["frame_hex"]
+        assert fp.decode_frame(bytes.fromhex(v["frame_hex"])) == msg
+
+
+def test_misuse_raises_protocol_value_error() -> None:
+    bad = [
+        lambda: fp.TorqueCommand(torque_mnm=(0, 0, 0, 40000), enable=True),
+        lambda: fp.TorqueCommand(torque_mnm=(0, 0, 0), enable=True),  # type: ignore[arg-type]
+        lambda: fp.TorqueCommand(torque_mnm=(0, 0, 0, 0), enable=1),  # type: ignore[arg-type]
+        lambda: fp.TorqueCommand(torque_mnm=(0, 0, 0, 0.5), enable=True),  # type: ignore[arg-type]
+        lambda: fp.TorqueCommand.from_nm((0, 0, 0, float("nan")), True),
+        lambda: fp.TorqueCommand.from_nm((0, 0, 0, 33.0), True),
+        lambda: fp.Telemetry(-1, (0, 0, 0, 0), (0, 0, 0), (0, 0, 0), 0, 0, 0),
+        lambda: fp.Config(watchdog_ms=70000, torque_limit_mnm=0, telemetry_hz=1),
+        lambda: fp.Arm(seq=1 << 16),
+        lambda: fp.Ping(host_time_us=True),  # type: ignore[arg-type]
+        lambda: fp.encode("hello"),  # type: ignore[arg-type]
+        lambda: fp.message_from_json({"type": "Nope"}),
+        lambda: fp.message_from_json({"type": "Arm", "extra": 1}),
+        lambda: fp.message_from_json({"type": "Ping"}),
+        lambda: fp.message_from_json([1]),
+    ]
+    for f in bad:
+        with pytest.raises(fp.ProtocolValueError):
+            f()
+    assert issubclass(fp.ProtocolValueError, ValueError)
+
+
+def test_torque_scaling_and_config_in_spec() -> None:
+    t = fp.TorqueCommand.from_nm((1.2344, -0.0005, 32.767, -32.768), True)
+    assert t.torque_mnm == (1234, 0, 32767, -32768)
+    assert t.torques_nm == (1.234, 0.0, 32.767, -32.768)
+    assert fp.Config(100, 2000, 200).in_spec()
+    assert not fp.Config(5, 2000, 200).in_spec()
+    assert not fp.Config(100, 2000, 0).in_spec()
+    assert not fp.Config(100, 40000, 200).in_spec()
+
+
+def test_encoder_stamps_and_wraps() -> None:
+    enc = fp.Encoder(first_seq=0xFFFE)
+    d = fp.Decoder()
+    out = d.feed(b"".join(enc.encode(fp.Arm()) for _ in range(4)))
+    assert [m.seq for m in out] == [0xFFFE, 0xFFFF, 0, 1]
+    assert d.counters.seq_lost == 0
+    assert enc.frames == 4 and enc.bytes == 40
+
+
+def test_decoder_reset_drops_partial() -> None:
+    d = fp.Decoder()
+    frame = fp.encode(EDGE[-1])
+    assert d.feed(frame[:20]) == []
+    d.reset()
+    assert d.feed(frame[20:]) == []
+    assert d.feed(frame) == [EDGE[-1]]
+    assert d.counters.resyncs >= 1
+
+
+def test_schema_hash_is_crc32_of_schema_text() -> None:
+    import zlib
+
+    assert zlib.crc32(fp.schema_text().encode()) == fp.SCHEMA_HASH
+    assert "0x20 Telemetry mcu_time_us:I1 encoder_counts:i4" in fp.schema_text()
+
+
+def test_package_imports_no_io_modules() -> None:
+    code = (
+        "import sys, firmware_protocol, firmware_protocol.golden, firmware_protocol.__main__;"
+        "bad=[m for m in ('asyncio','serial','onboard','hil_mock') if m in sys.modules];"
+        "print(bad); sys.exit(1 if bad else 0)"
+    )
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent
+    )
+    assert r.returncode == 0, r.stdout + r.stderr
