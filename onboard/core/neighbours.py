@@ -1,0 +1,174 @@
+"""Latest-value cache of the in-neighbours' states, with age, sequence and validity (DESIGN.md §3, §5).
+
+Pure: the caller passes the clocks in. Two ages are tracked per neighbour:
+
+- the *sender age* ``now_unix_s - sent_unix_s``: the one-way delay plus how long the value has been held, from
+  the sender's wall time in the message (robots' clocks are disciplined by chrony);
+- the *reception age* ``now_mono_s - recv_mono_s``: how long ago this host received it, on its own monotonic
+  clock, so that a neighbour whose clock runs ahead still goes stale when it stops sending.
+
+A neighbour is *fresh* when it has a value, its liveliness token has not been withdrawn, and both ages are
+within the timeout. A sender age below ``-timeout`` means the two wall clocks disagree by more than the
+timeout: the value is not used (clock skew).
+
+Messages that fail decoding are rejected by the caller (onboard/wire.py) and counted here with :meth:`reject`;
+duplicates and messages older than the held one are counted and dropped by :meth:`accept`.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+
+from onboard.core.model import RobotState
+
+
+@dataclass(frozen=True)
+class NeighbourState:
+    """One robot's published state as carried on the bus (the decoded form of onboard/wire.py's layout).
+
+    status: the sender's state-machine state (onboard.core.statemachine.State, as an int).
+    """
+
+    robot_id: int
+    seq: int
+    sent_unix_ns: int
+    state: RobotState
+    status: int
+
+    @property
+    def sent_unix_s(self) -> float:
+        return self.sent_unix_ns * 1e-9
+
+
+@dataclass
+class _Entry:
+    robot_id: int
+    last: NeighbourState | None = None
+    recv_mono_s: float = 0.0
+    alive: bool | None = None  # None: no liveliness news yet
+    accepted: int = 0
+    old: int = 0  # duplicates or older than the held value
+    rejected: Counter[str] = field(default_factory=Counter)
+
+
+@dataclass(frozen=True)
+class NeighbourView:
+    """What the control tick gets for one in-neighbour."""
+
+    robot_id: int
+    state: RobotState
+    status: int
+    seq: int
+    age_s: float  # sender age (wall clocks)
+    recv_age_s: float  # reception age (this host's monotonic clock)
+
+
+class NeighbourCache:
+    """The latest valid state of each in-neighbour. Only the ids given at construction are kept."""
+
+    def __init__(self, ids: tuple[int, ...] | list[int], timeout_s: float) -> None:
+        if timeout_s <= 0:
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
+        self.timeout_s = float(timeout_s)
+        self._entries: dict[int, _Entry] = {i: _Entry(i) for i in ids}
+
+    @property
+    def ids(self) -> tuple[int, ...]:
+        return tuple(self._entries)
+
+    def __contains__(self, robot_id: object) -> bool:
+        return robot_id in self._entries
+
+    def accept(self, msg: NeighbourState, now_mono_s: float) -> bool:
+        """Store ``msg`` if it is newer than the held value. Returns whether it was stored.
+
+        Newer means a higher seq, or a later sender time (a restarted sender begins again at seq 0).
+        """
+        e = self._entries.get(msg.robot_id)
+        if e is None:
+            return False
+        last = e.last
+        if last is not None and msg.seq <= last.seq and msg.sent_unix_ns <= last.sent_unix_ns:
+            e.old += 1
+            return False
+        e.last = msg
+        e.recv_mono_s = now_mono_s
+        e.accepted += 1
+        return True
+
+    def reject(self, robot_id: int, reason: str) -> None:
+        """Count a message from ``robot_id`` that failed validation (reason: WireError.reason)."""
+        e = self._entries.get(robot_id)
+        if e is not None:
+            e.rejected[reason] += 1
+
+    def set_alive(self, robot_id: int, alive: bool) -> None:
+        """Liveliness news: a token appeared (True) or was withdrawn / its session's lease expired (False)."""
+        e = self._entries.get(robot_id)
+        if e is not None:
+            e.alive = alive
+
+    def view(self, robot_id: int, now_unix_s: float, now_mono_s: float) -> NeighbourView | None:
+        e = self._entries[robot_id]
+        if e.last is None:
+            return None
+        return NeighbourView(
+            robot_id=robot_id,
+            state=e.last.state,
+            status=e.last.status,
+            seq=e.last.seq,
+            age_s=now_unix_s - e.last.sent_unix_s,
+            recv_age_s=now_mono_s - e.recv_mono_s,
+        )
+
+    def problem(self, robot_id: int, now_unix_s: float, now_mono_s: float) -> str | None:
+        """Why ``robot_id`` is not fresh, or None when it is."""
+        e = self._entries[robot_id]
+        if e.alive is False:
+            return f"in-neighbour {robot_id} lost (liveliness token withdrawn)"
+        v = self.view(robot_id, now_unix_s, now_mono_s)
+        if v is None:
+            return f"in-neighbour {robot_id}: no valid state received yet"
+        if v.age_s > self.timeout_s:
+            return f"in-neighbour {robot_id} stale: age {v.age_s:.3f} s > {self.timeout_s:g} s"
+        if v.recv_age_s > self.timeout_s:
+            ago = v.recv_age_s
+            return f"in-neighbour {robot_id} stale: last received {ago:.3f} s ago > {self.timeout_s:g} s"
+        if v.age_s < -self.timeout_s:
+            return f"in-neighbour {robot_id}: clock skew, its state is {-v.age_s:.3f} s in the future"
+        return None
+
+    def first_problem(self, now_unix_s: float, now_mono_s: float) -> str | None:
+        """Why the first in-neighbour that is not fresh is not (a cause string); None when all are fresh."""
+        for i in self._entries:
+            p = self.problem(i, now_unix_s, now_mono_s)
+            if p is not None:
+                return p
+        return None
+
+    def fresh_views(self, now_unix_s: float, now_mono_s: float) -> dict[int, NeighbourView]:
+        """Views of all fresh in-neighbours."""
+        out: dict[int, NeighbourView] = {}
+        for i in self._entries:
+            if self.problem(i, now_unix_s, now_mono_s) is None:
+                v = self.view(i, now_unix_s, now_mono_s)
+                assert v is not None
+                out[i] = v
+        return out
+
+    def counters(self) -> dict[int, dict[str, object]]:
+        """Per neighbour: accepted, old, rejected (by reason), alive."""
+        return {
+            i: {
+                "accepted": e.accepted,
+                "old": e.old,
+                "rejected": dict(e.rejected),
+                "rejected_total": sum(e.rejected.values()),
+                "alive": e.alive,
+            }
+            for i, e in self._entries.items()
+        }
+
+    def rejected_total(self) -> int:
+        return sum(sum(e.rejected.values()) for e in self._entries.values())

@@ -1,0 +1,159 @@
+import pytest
+
+from onboard.core.model import WheelTorques
+from onboard.core.statemachine import State, StateMachine, Transition
+
+T = WheelTorques(0.5, 0.5, -0.5, -0.5)
+
+
+def ready_sm(log: list[Transition] | None = None) -> StateMachine:
+    sm = StateMachine(on_transition=None if log is None else log.append)
+    sm.booted(0.0)
+    sm.hello(True, "protocol 1", 1.0)
+    sm.calibrated("bias 0.01 rad/s", 2.0)
+    assert sm.state is State.READY
+    return sm
+
+
+def running_sm() -> StateMachine:
+    sm = ready_sm()
+    assert sm.start_command(10.0, now_unix_s=3.0)
+    sm.tick(10.0, None)
+    assert sm.state is State.RUNNING
+    return sm
+
+
+def test_happy_path_and_every_transition_has_a_cause() -> None:
+    log: list[Transition] = []
+    sm = ready_sm(log)
+    sm.start_command(10.0, 3.0)
+    assert sm.tick(9.99, None) is None and sm.state is State.READY
+    assert sm.t_s(9.5) == pytest.approx(-0.5)
+    tr = sm.tick(10.001, None)
+    assert tr is not None and tr.dst is State.RUNNING and "start time" in tr.cause
+    sm.stop_command("operator", 20.0)
+    assert sm.state is State.STOPPING
+    sm.halted("zero torque sent, disarmed", 20.1)
+    assert sm.state is State.STOPPED
+    assert [(t.src, t.dst) for t in log] == [
+        (State.BOOT, State.LINK),
+        (State.LINK, State.CALIBRATE),
+        (State.CALIBRATE, State.READY),
+        (State.READY, State.RUNNING),
+        (State.RUNNING, State.STOPPING),
+        (State.STOPPING, State.STOPPED),
+    ]
+    assert all(t.cause for t in log)
+    assert log == sm.history
+
+
+def test_waits_for_fresh_in_neighbours_at_start_time() -> None:
+    sm = ready_sm()
+    sm.start_command(10.0, 3.0)
+    assert sm.tick(10.5, "in-neighbour 0: no valid state received yet") is None
+    assert sm.state is State.READY
+    assert sm.tick(10.6, None) is not None and sm.state is State.RUNNING
+    assert sm.t_s(10.6) == pytest.approx(0.6)  # t = 0 stays the start command's time
+
+
+def test_version_mismatch_latches_stopped() -> None:
+    sm = StateMachine()
+    sm.booted(0.0)
+    sm.hello(False, "MCU protocol 2, ours 1", 1.0)
+    assert sm.state is State.STOPPED and "version mismatch" in (sm.stop_cause or "")
+    assert not sm.start_command(5.0, 2.0)
+    sm.tick(6.0, None)
+    assert sm.state is State.STOPPED
+
+
+@pytest.mark.parametrize(
+    "event",
+    [
+        lambda sm: sm.tick(11.0, "in-neighbour 0 stale: age 0.6 s > 0.5 s"),
+        lambda sm: sm.link_lost("no telemetry for 0.2 s", 11.0),
+        lambda sm: sm.estop("operator", 11.0),
+        lambda sm: sm.stop_command("operator", 11.0),
+        lambda sm: sm.fault("funnel breach", 11.0),
+        lambda sm: sm.shutdown("SIGTERM", 11.0),
+    ],
+)
+def test_running_stops_in_a_controlled_way(event) -> None:  # type: ignore[no-untyped-def]
+    sm = running_sm()
+    tr = event(sm)
+    assert tr is not None and tr.dst is State.STOPPING and tr.cause
+    assert sm.stop_cause == tr.cause
+    assert sm.gate(T) == WheelTorques.zero()
+    assert event(sm) is None  # a second cause does not re-enter
+    sm.halted("disarmed", 12.0)
+    assert sm.state is State.STOPPED
+
+
+def test_link_lost_before_running_goes_back_to_link() -> None:
+    sm = ready_sm()
+    sm.link_lost("device closed", 5.0)
+    assert sm.state is State.LINK
+    sm.hello(True, "protocol 1", 6.0)
+    assert sm.state is State.CALIBRATE
+
+
+def test_stop_cancels_a_pending_start_and_estop_latches() -> None:
+    sm = ready_sm()
+    sm.start_command(10.0, 3.0)
+    sm.stop_command("operator", 4.0)
+    assert sm.start_at_unix_s is None
+    sm.tick(11.0, None)
+    assert sm.state is State.READY
+    sm.estop("operator", 12.0)
+    assert sm.state is State.STOPPED
+    assert not sm.start_command(20.0, 13.0)
+
+
+def test_shutdown_from_any_state() -> None:
+    for n in range(4):
+        sm = StateMachine()
+        steps = [
+            lambda m: m.booted(0.0),
+            lambda m: m.hello(True, "", 0.0),
+            lambda m: m.calibrated("", 0.0),
+        ]
+        for step in steps[:n]:
+            step(sm)
+        sm.shutdown("SIGTERM", 1.0)
+        assert sm.state is State.STOPPING
+        sm.halted("done", 1.1)
+        assert sm.state is State.STOPPED
+
+
+def test_never_torque_outside_running() -> None:
+    sm = StateMachine()
+    seen: dict[State, WheelTorques] = {}
+
+    def probe() -> None:
+        seen[sm.state] = sm.gate(T)
+        assert sm.torque_allowed == (sm.state is State.RUNNING)
+
+    probe()
+    sm.booted(0.0)
+    probe()
+    sm.hello(True, "", 0.0)
+    probe()
+    sm.calibrated("", 0.0)
+    probe()
+    sm.start_command(1.0, 0.0)
+    sm.tick(0.5, None)
+    probe()
+    sm.tick(1.0, None)
+    probe()
+    sm.fault("x", 2.0)
+    probe()
+    sm.halted("y", 2.0)
+    probe()
+    assert set(seen) == set(State)
+    for state, tq in seen.items():
+        assert tq == (T if state is State.RUNNING else WheelTorques.zero()), state
+
+
+def test_start_is_refused_while_running() -> None:
+    sm = running_sm()
+    assert not sm.start_command(50.0, 12.0)
+    assert sm.start_at_unix_s == 10.0
