@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
+import re
+import typing
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -16,6 +19,8 @@ from onboard.core.config import (
     FleetConfig,
     FleetConfigError,
     ProfileSegment,
+    RobotConfig,
+    ShapeConfig,
     fleet_to_data,
     load_fleet,
     load_scenario,
@@ -477,3 +482,44 @@ def test_unknown_scenario() -> None:
 
 def test_error_is_a_value_error() -> None:
     assert issubclass(FleetConfigError, ValueError)
+
+
+# --- the user's reference, docs/fleet-file.md ------------------------------------------------------------
+
+DOC = Path(__file__).resolve().parent.parent / "docs" / "fleet-file.md"
+
+
+def _schema_keys(cls: type, prefix: str) -> list[str]:
+    out = []
+    for f in dataclasses.fields(cls):
+        out.append(f"{prefix}{f.name}")
+        hint = typing.get_type_hints(cls)[f.name]
+        if dataclasses.is_dataclass(hint) and f.name not in ("vehicle",):
+            out.extend(_schema_keys(typing.cast(type, hint), f"{f.name}."))
+    return out
+
+
+def test_doc_names_every_key() -> None:
+    text = DOC.read_text(encoding="utf-8")
+    keys = _schema_keys(FleetConfig, "") + [f"segments.{f.name}" for f in dataclasses.fields(ProfileSegment)]
+    keys += [f"robots.{f.name}" for f in dataclasses.fields(RobotConfig)]
+    keys += [f"shape.{f.name}" for f in dataclasses.fields(ShapeConfig)]
+    keys += [f"vehicle.{f.name}" for f in dataclasses.fields(VehicleParams)]
+    missing = [k for k in keys if f"`{k.rsplit('.', 1)[-1]}`" not in text]
+    assert not missing, f"docs/fleet-file.md does not describe: {missing}"
+
+
+def test_doc_examples_are_valid() -> None:
+    blocks = re.findall(r"```yaml\n(.*?)```", DOC.read_text(encoding="utf-8"), flags=re.S)
+    fleets = [yaml.safe_load(b) for b in blocks]
+    complete = [f for f in fleets if isinstance(f, dict) and "name" in f]
+    assert complete
+    for data in complete:
+        parse_fleet(data, "docs/fleet-file.md")
+    base = _base()
+    for part in fleets:
+        if isinstance(part, dict) and "name" not in part:
+            data = {**base, **part}
+            if "shape" in part:  # the rhombus needs four robots
+                data["robots"] = [*base["robots"], {"id": 3, "role": "follower", "initial_pose": [-2, 0, 0]}]
+            parse_fleet(data, "docs/fleet-file.md")
