@@ -1,0 +1,69 @@
+"""The Zenoh key expressions of one fleet (DESIGN.md §5; docs/daemon.md is the contract).
+
+Prefix ``<zenoh.key_prefix>/<fleet name>`` (default ``formation/<name>``):
+
+- ``<prefix>/robot/<id>/state``   binary state (onboard/wire.py), ~control rate
+- ``<prefix>/robot/<id>/alive``   liveliness token
+- ``<prefix>/robot/<id>/status``  JSON, ~2 Hz (state machine state, counters, ages, formation errors)
+- ``<prefix>/cmd/start``          JSON ``{"at_unix_s": float}``
+- ``<prefix>/cmd/stop``           JSON ``{}`` or ``{"reason": str}``
+- ``<prefix>/cmd/estop``          JSON ``{}`` or ``{"reason": str}``
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+_FORBIDDEN = set("*$?#/ ")
+COMMANDS = ("start", "stop", "estop")
+
+
+def _check_chunk(what: str, value: str) -> None:
+    if not value or any(c in _FORBIDDEN for c in value):
+        raise ValueError(
+            f"{what} {value!r} cannot be part of a Zenoh key (empty, or contains one of * $ ? # / space)"
+        )
+
+
+@dataclass(frozen=True)
+class Keys:
+    prefix: str  # "<key_prefix>/<fleet name>"
+
+    @staticmethod
+    def for_fleet(key_prefix: str, fleet_name: str) -> Keys:
+        for part in key_prefix.split("/"):
+            _check_chunk("zenoh.key_prefix part", part)
+        _check_chunk("fleet name", fleet_name)
+        return Keys(f"{key_prefix}/{fleet_name}")
+
+    def state(self, robot_id: int) -> str:
+        return f"{self.prefix}/robot/{robot_id}/state"
+
+    def alive(self, robot_id: int) -> str:
+        return f"{self.prefix}/robot/{robot_id}/alive"
+
+    def status(self, robot_id: int) -> str:
+        return f"{self.prefix}/robot/{robot_id}/status"
+
+    def cmd(self, name: str) -> str:
+        return f"{self.prefix}/cmd/{name}"
+
+    @property
+    def cmd_all(self) -> str:
+        return f"{self.prefix}/cmd/*"
+
+    @property
+    def status_all(self) -> str:
+        return f"{self.prefix}/robot/*/status"
+
+    @property
+    def alive_all(self) -> str:
+        return f"{self.prefix}/robot/*/alive"
+
+    def robot_id_of(self, key: str) -> int | None:
+        """The robot id in ``<prefix>/robot/<id>/...``, or None."""
+        head = f"{self.prefix}/robot/"
+        if not key.startswith(head):
+            return None
+        part = key[len(head) :].split("/", 1)[0]
+        return int(part) if part.isdigit() else None

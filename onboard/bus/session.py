@@ -1,0 +1,180 @@
+"""The robot's Zenoh session: state publisher, in-neighbour subscribers, liveliness, fleet commands.
+
+Rules (FACTS.md):
+- Zenoh callbacks run on a Zenoh-owned thread; a slow one stalls the whole session. Ours only copy the payload
+  and hand it to the asyncio loop with ``call_soon_threadsafe``; decoding and validation run on the loop.
+- ``zenoh.open`` of a client blocks until the router answers: it runs on a daemon thread, so the loop never
+  waits for it, and a process told to exit meanwhile is not held by it.
+- The session is always closed on the way out (a callback subscriber left declared hangs the interpreter).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import threading
+from collections.abc import Callable
+from typing import Any
+
+import zenoh
+
+from onboard.bus.keys import COMMANDS, Keys
+
+OnState = Callable[[int, bytes], None]  # (robot id from the key, payload)
+OnAlive = Callable[[int, bool], None]  # (robot id, alive)
+OnCommand = Callable[[str, bytes], None]  # (command name, payload)
+
+
+class Bus:
+    def __init__(
+        self,
+        config: Any,
+        keys: Keys,
+        robot_id: int,
+        in_neighbours: tuple[int, ...],
+        *,
+        on_state: OnState,
+        on_alive: OnAlive,
+        on_command: OnCommand,
+    ) -> None:
+        self._config = config
+        self.keys = keys
+        self.robot_id = robot_id
+        self.in_neighbours = tuple(in_neighbours)
+        self._on_state = on_state
+        self._on_alive = on_alive
+        self._on_command = on_command
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._session: Any = None
+        self._declared: list[Any] = []
+        self._state_pub: Any = None
+        self._status_pub: Any = None
+        self._lock = threading.Lock()
+        self._closed = False
+        self.published = 0
+        self.publish_errors = 0
+        self.received = 0
+
+    @property
+    def is_open(self) -> bool:
+        return self._session is not None and not self._closed
+
+    # -- callbacks (Zenoh thread): hand over, nothing else ---------------------------------------------------
+    def _post(self, fn: Callable[..., None], *args: object) -> None:
+        loop = self._loop
+        if loop is None or self._closed:
+            return
+        with contextlib.suppress(RuntimeError):  # the loop is closing
+            loop.call_soon_threadsafe(fn, *args)
+
+    def _state_cb(self, rid: int) -> Callable[[Any], None]:
+        def cb(sample: Any) -> None:
+            self._post(self._deliver_state, rid, sample.payload.to_bytes())
+
+        return cb
+
+    def _alive_cb(self, rid: int) -> Callable[[Any], None]:
+        def cb(sample: Any) -> None:
+            self._post(self._on_alive, rid, sample.kind == zenoh.SampleKind.PUT)
+
+        return cb
+
+    def _cmd_cb(self, sample: Any) -> None:
+        name = str(sample.key_expr).rsplit("/", 1)[-1]
+        self._post(self._on_command, name, sample.payload.to_bytes())
+
+    def _deliver_state(self, rid: int, payload: bytes) -> None:
+        self.received += 1
+        self._on_state(rid, payload)
+
+    # -- life cycle ------------------------------------------------------------------------------------------
+    def _declare(self, session: Any) -> None:
+        """Declare everything on a freshly opened session (runs on the opener thread)."""
+        k = self.keys
+        d = self._declared
+        self._state_pub = session.declare_publisher(
+            k.state(self.robot_id),
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
+        self._status_pub = session.declare_publisher(k.status(self.robot_id))
+        d += [self._state_pub, self._status_pub]
+        d.append(session.liveliness().declare_token(k.alive(self.robot_id)))
+        for j in self.in_neighbours:
+            d.append(session.declare_subscriber(k.state(j), self._state_cb(j)))
+            d.append(session.liveliness().declare_subscriber(k.alive(j), self._alive_cb(j), history=True))
+        for name in COMMANDS:
+            d.append(session.declare_subscriber(k.cmd(name), self._cmd_cb))
+
+    def _open_thread(self, fut: asyncio.Future[None]) -> None:
+        try:
+            session: Any = zenoh.open(self._config)
+        except Exception as e:  # reported to the awaiting task
+            self._post_result(fut, e)
+            return
+        with self._lock:
+            if self._closed:  # told to close while opening
+                session.close()
+                return
+            try:
+                self._declare(session)
+            except Exception as e:
+                session.close()
+                self._post_result(fut, e)
+                return
+            self._session = session
+        self._post_result(fut, None)
+
+    def _post_result(self, fut: asyncio.Future[None], err: BaseException | None) -> None:
+        def settle() -> None:
+            if fut.done():
+                return
+            if err is None:
+                fut.set_result(None)
+            else:
+                fut.set_exception(err)
+
+        if self._loop is not None:
+            with contextlib.suppress(RuntimeError):
+                self._loop.call_soon_threadsafe(settle)
+
+    async def open(self) -> None:
+        """Open the session without blocking the loop; returns once it is open and everything is declared."""
+        self._loop = asyncio.get_running_loop()
+        fut: asyncio.Future[None] = self._loop.create_future()
+        threading.Thread(target=self._open_thread, args=(fut,), name="zenoh-open", daemon=True).start()
+        await fut
+
+    def close(self) -> None:
+        """Undeclare everything and close the session. Idempotent; safe while open() is still running."""
+        with self._lock:
+            self._closed = True
+            session, self._session = self._session, None
+            declared, self._declared = self._declared, []
+        for obj in reversed(declared):
+            with contextlib.suppress(Exception):
+                obj.undeclare()
+        if session is not None:
+            with contextlib.suppress(Exception):
+                session.close()
+
+    # -- publishing (loop thread) ----------------------------------------------------------------------------
+    def publish_state(self, payload: bytes) -> None:
+        pub = self._state_pub
+        if pub is None or self._closed:
+            return
+        try:
+            pub.put(payload)
+            self.published += 1
+        except Exception:
+            self.publish_errors += 1
+
+    def publish_status(self, payload: bytes) -> None:
+        pub = self._status_pub
+        if pub is None or self._closed:
+            return
+        try:
+            pub.put(payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception:
+            self.publish_errors += 1

@@ -1,0 +1,177 @@
+"""``onboard``: the robot daemon's command line.
+
+    onboard --role leader|follower --id N [--config FLEET.yaml] [--serial DEV] [--baud B]
+            [--zenoh-config FILE] [--record FILE] [--log-format json|console]
+    onboard --check-config FLEET.yaml
+    onboard --version | --help
+
+Without ``--config`` the embedded ``paper-experiment`` fleet is used; without ``--serial`` the fleet file's
+``serial.device`` (default ``/dev/stm32``, the udev name of the motor board). Every command-line or fleet-file
+error is one line on stderr naming what is wrong, and exit code 2 (no traceback).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, NoReturn
+
+from onboard import __version__
+
+if TYPE_CHECKING:
+    from onboard.core.config import FleetConfig
+
+DEFAULT_SCENARIO = "paper-experiment"
+EXIT_CONFIG = 2
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse, but an error is a single line ``prog: error: ...`` and exit code 2 (no usage block)."""
+
+    def error(self, message: str) -> NoReturn:
+        print(f"{self.prog}: error: {message} (see --help)", file=sys.stderr)
+        sys.exit(EXIT_CONFIG)
+
+
+def config_error(prog: str, message: str) -> int:
+    print(f"{prog}: error: {' '.join(message.split())}", file=sys.stderr)
+    return EXIT_CONFIG
+
+
+def load_fleet_or_exit(path: str | None, *, prog: str = "onboard") -> FleetConfig:
+    """The fleet file at ``path`` (or the embedded default); on any error one line and exit 2."""
+    from onboard.core.config import FleetConfigError, load_fleet, load_scenario
+
+    try:
+        if path is None:
+            return load_scenario(DEFAULT_SCENARIO)
+        if not os.path.exists(path):
+            raise FleetConfigError(f"{path}: no such file")
+        return load_fleet(path)
+    except FleetConfigError as e:
+        sys.exit(config_error(prog, str(e)))
+    except OSError as e:
+        sys.exit(config_error(prog, f"{path}: {e.strerror or e}"))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = OneLineParser(
+        prog="onboard",
+        description="Onboard daemon of one robot of a leader-steered rigid formation (FT-PPC): serial link "
+        "to the motor board, Zenoh neighbour bus, fixed-rate control loop, safety state machine.",
+        epilog="Exit codes: 0 after a clean stop (SIGTERM/SIGINT), 2 for a command-line or fleet-file error, "
+        "1 for a failure at run time.",
+    )
+    p.add_argument(
+        "--role", choices=("leader", "follower"), help="this robot's role (must match the fleet file)"
+    )
+    p.add_argument("--id", type=int, metavar="N", help="this robot's id in the fleet file")
+    p.add_argument(
+        "--config",
+        metavar="FLEET.yaml",
+        help=f"fleet file (default: the embedded {DEFAULT_SCENARIO} fleet of the paper)",
+    )
+    p.add_argument(
+        "--serial", metavar="DEV", help="serial device of the motor board (default: serial.device)"
+    )
+    p.add_argument("--baud", type=int, metavar="B", help="baud rate (default: serial.baud)")
+    p.add_argument(
+        "--zenoh-config", metavar="FILE", help="a full Zenoh configuration file (JSON5) to use as is"
+    )
+    p.add_argument("--record", metavar="FILE", help="record every control tick to FILE (JSON lines)")
+    p.add_argument(
+        "--log-format", choices=("json", "console"), default="json", help="default: json (journald)"
+    )
+    p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="info")
+    p.add_argument(
+        "--check-config", metavar="FLEET.yaml", help="validate a fleet file, print a summary, exit"
+    )
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    return p
+
+
+def summary(cfg: FleetConfig, source: str) -> str:
+    lines = [
+        f"{source}: fleet {cfg.name!r} is valid",
+        f"  robots: {len(cfg.robots)}, leader {cfg.leader_id}, duration {cfg.duration_s:g} s",
+    ]
+    for r in cfg.robots:
+        nb = cfg.in_neighbours(r.id)
+        lines.append(
+            f"  robot {r.id}: {r.role}, in-neighbours {list(nb)}, initial pose "
+            f"({r.initial_pose.x_m:g}, {r.initial_pose.y_m:g}, {r.initial_pose.yaw_rad:g})"
+        )
+    z = cfg.zenoh
+    lines += [
+        f"  edges (j -> i): {[list(e) for e in cfg.shape.edges]}",
+        f"  controller: {cfg.controller.kind} ({cfg.controller.mode}), control {cfg.rates.control_hz:g} Hz, "
+        f"telemetry {cfg.rates.telemetry_hz:g} Hz",
+        f"  serial: {cfg.serial.device} at {cfg.serial.baud} baud, MCU watchdog {cfg.serial.watchdog_ms} ms",
+        f"  zenoh: {z.mode}, connect {list(z.connect)}, router listens on {list(z.router_listen)}, "
+        f"lease {z.lease_ms} ms, keys {z.key_prefix}/{cfg.name}/...",
+        f"  failsafe: neighbour timeout {cfg.failsafe.neighbour_timeout_s:g} s, "
+        f"link timeout {cfg.failsafe.link_timeout_s:g} s",
+    ]
+    return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = build_parser()
+    args = p.parse_args(argv)
+    if args.check_config is not None:
+        others = [f"--{n.replace('_', '-')}" for n in ("role", "id", "config", "serial", "baud", "record")]
+        used = [o for o in others if getattr(args, o[2:].replace("-", "_")) is not None]
+        if used:
+            return config_error("onboard", f"--check-config takes no other options (got {', '.join(used)})")
+        cfg = load_fleet_or_exit(args.check_config)
+        print(summary(cfg, args.check_config))
+        return 0
+    if args.role is None:
+        p.error("the following arguments are required: --role")
+    if args.id is None:
+        p.error("the following arguments are required: --id")
+    if args.baud is not None and args.baud <= 0:
+        p.error(f"argument --baud: expected a positive integer, got {args.baud}")
+    cfg = load_fleet_or_exit(args.config)
+    source = args.config or f"the embedded {DEFAULT_SCENARIO} fleet"
+    ids = [r.id for r in cfg.robots]
+    if args.id not in ids:
+        return config_error("onboard", f"--id {args.id}: no such robot in {source} (ids: {ids})")
+    role = cfg.robot(args.id).role
+    if role != args.role:
+        return config_error(
+            "onboard", f"--role {args.role} does not match {source}: robot {args.id} is the {role}"
+        )
+    if args.zenoh_config is not None:
+        try:
+            import zenoh
+
+            zenoh.Config.from_file(args.zenoh_config)
+        except Exception as e:
+            return config_error("onboard", f"--zenoh-config {args.zenoh_config}: {e}")
+    if args.record is not None:
+        parent = os.path.dirname(os.path.abspath(args.record))
+        if not os.path.isdir(parent):
+            return config_error("onboard", f"--record {args.record}: no such directory {parent}")
+        if not os.access(parent, os.W_OK):
+            return config_error("onboard", f"--record {args.record}: directory {parent} is not writable")
+
+    from onboard.daemon import DaemonOptions, run
+
+    opts = DaemonOptions(
+        fleet=cfg,
+        robot_id=args.id,
+        serial_device=args.serial or cfg.serial.device,
+        baud=args.baud or cfg.serial.baud,
+        zenoh_config_file=args.zenoh_config,
+        record_path=args.record,
+        log_format=args.log_format,
+        log_level=args.log_level,
+    )
+    return int(run(opts))
+
+
+if __name__ == "__main__":
+    sys.exit(main())

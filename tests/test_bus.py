@@ -1,0 +1,233 @@
+"""The Zenoh bus over a real router on 127.0.0.1 (random free port, multicast scouting off), two sessions."""
+
+import asyncio
+import json
+import socket
+import time
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+import zenoh
+
+from onboard import wire
+from onboard.bus.config import router_config, session_config
+from onboard.bus.keys import Keys
+from onboard.bus.session import Bus
+from onboard.core.config import ZenohConfig
+from onboard.core.model import RobotState
+from onboard.core.neighbours import NeighbourState
+
+pytestmark = pytest.mark.timeout(60)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+@pytest.fixture
+def router() -> Iterator[ZenohConfig]:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    z = ZenohConfig(connect=(ep,), router_listen=(ep,), lease_ms=1000)
+    s = zenoh.open(router_config(z))
+    try:
+        yield z
+    finally:
+        s.close()
+
+
+def test_keys() -> None:
+    k = Keys.for_fleet("formation", "paper-experiment")
+    assert k.state(2) == "formation/paper-experiment/robot/2/state"
+    assert k.alive(2) == "formation/paper-experiment/robot/2/alive"
+    assert k.status(2) == "formation/paper-experiment/robot/2/status"
+    assert k.cmd("start") == "formation/paper-experiment/cmd/start"
+    assert k.robot_id_of("formation/paper-experiment/robot/17/state") == 17
+    assert k.robot_id_of("other/x") is None
+    for bad in ("a/b", "a*", "", "x y"):
+        with pytest.raises(ValueError):
+            Keys.for_fleet("formation", bad)
+
+
+def test_session_config_defaults() -> None:
+    z = ZenohConfig()
+    c = session_config(z)
+    assert json.loads(c.get_json("mode")) == "client"
+    assert json.loads(c.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(c.get_json("transport/link/tx/lease")) == 1000
+    assert json.loads(c.get_json("connect/endpoints")) == ["tcp/127.0.0.1:7447"]
+    assert json.loads(session_config(z, mode="peer").get_json("mode")) == "peer"
+    r = router_config(z)
+    assert json.loads(r.get_json("mode")) == "router"
+    assert json.loads(r.get_json("scouting/delay")) == 0
+    assert json.loads(r.get_json("listen/endpoints")) == ["tcp/127.0.0.1:7447"]
+
+
+class Inbox:
+    def __init__(self) -> None:
+        self.states: list[tuple[int, bytes]] = []
+        self.alive: list[tuple[int, bool]] = []
+        self.cmds: list[tuple[str, bytes]] = []
+        self.threads: set[int] = set()
+
+    def bus(self, cfg: Any, keys: Keys, rid: int, nbs: tuple[int, ...]) -> Bus:
+        import threading
+
+        def on_state(j: int, p: bytes) -> None:
+            self.threads.add(threading.get_ident())
+            self.states.append((j, p))
+
+        return Bus(
+            cfg,
+            keys,
+            rid,
+            nbs,
+            on_state=on_state,
+            on_alive=lambda j, a: self.alive.append((j, a)),
+            on_command=lambda n, p: self.cmds.append((n, p)),
+        )
+
+
+async def until(cond: Any, timeout: float = 5.0) -> None:
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("timed out")
+        await asyncio.sleep(0.01)
+
+
+def state(rid: int, seq: int) -> bytes:
+    return wire.encode(NeighbourState(rid, seq, time.time_ns(), RobotState(1, 2, 0, 0.1, 0, 0, 0), 3))
+
+
+def test_two_sessions_through_the_router(router: ZenohConfig) -> None:
+    import threading
+
+    keys = Keys.for_fleet("formation", "t")
+
+    async def main() -> None:
+        loop_thread = threading.get_ident()
+        a_in, b_in = Inbox(), Inbox()
+        a = a_in.bus(session_config(router), keys, 0, ())
+        b = b_in.bus(session_config(router), keys, 1, (0,))  # 1 reads 0
+        c = Inbox().bus(session_config(router), keys, 2, ())  # an outsider robot 2
+        try:
+            await asyncio.gather(a.open(), b.open(), c.open())
+            await until(lambda: (0, True) in b_in.alive)  # liveliness of the in-neighbour
+            for seq in range(20):
+                a.publish_state(state(0, seq))
+                c.publish_state(state(2, seq))  # not an in-neighbour of 1: never delivered
+                b.publish_state(state(1, seq))  # 0 has no in-neighbours: never delivered to 0
+                await asyncio.sleep(0.005)
+            await until(lambda: len(b_in.states) >= 19)
+            assert {j for j, _ in b_in.states} == {0}
+            assert a_in.states == []
+            assert wire.decode(b_in.states[-1][1], expected_id=0).seq == 19
+            assert b_in.threads == {loop_thread}  # handed to the loop, not run on zenoh's thread
+            # a fleet command from an operator session
+            op = zenoh.open(session_config(router))
+            try:
+                op.put(keys.cmd("start"), json.dumps({"at_unix_s": 123.5}))
+                op.put(keys.cmd("estop"), b"{}")
+                await until(lambda: len(b_in.cmds) >= 2 and len(a_in.cmds) >= 2)
+            finally:
+                op.close()
+            assert b_in.cmds[0] == ("start", b'{"at_unix_s": 123.5}') and b_in.cmds[1][0] == "estop"
+            # the neighbour leaves: its liveliness token goes at once
+            a.close()
+            await until(lambda: (0, False) in b_in.alive)
+        finally:
+            for x in (a, b, c):
+                x.close()
+        assert not b.is_open
+
+    asyncio.run(main())
+
+
+def test_status_publisher(router: ZenohConfig) -> None:
+    keys = Keys.for_fleet("formation", "t")
+    got: list[bytes] = []
+
+    async def main() -> None:
+        a = Inbox().bus(session_config(router), keys, 4, ())
+        obs = zenoh.open(session_config(router))
+        sub = obs.declare_subscriber(keys.status_all, lambda s: got.append(s.payload.to_bytes()))
+        try:
+            await a.open()
+            await asyncio.sleep(0.2)
+            a.publish_status(json.dumps({"state": "READY"}).encode())
+            await until(lambda: bool(got))
+        finally:
+            sub.undeclare()
+            obs.close()
+            a.close()
+
+    asyncio.run(main())
+    assert json.loads(got[0]) == {"state": "READY"}
+
+
+def test_open_does_not_block_the_loop_and_close_while_opening() -> None:
+    """A client whose router is not there: open() waits, the loop keeps running, close() ends it."""
+    z = ZenohConfig(connect=(f"tcp/127.0.0.1:{free_port()}",))
+
+    async def main() -> int:
+        bus = Inbox().bus(session_config(z), Keys("f/x"), 0, ())
+        task = asyncio.ensure_future(bus.open())
+        ticks = 0
+        t0 = time.monotonic()
+        while time.monotonic() - t0 < 0.5:
+            await asyncio.sleep(0.01)
+            ticks += 1
+        assert not task.done()
+        bus.close()
+        task.cancel()
+        return ticks
+
+    assert asyncio.run(main()) > 20
+
+
+def test_frozen_neighbour_noticed_within_about_a_second(router: ZenohConfig) -> None:
+    """A session that stops answering (not closed) loses its liveliness token after the lease."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    keys = Keys.for_fleet("formation", "t")
+    code = (
+        "import zenoh, json, sys, time\n"
+        "c = zenoh.Config()\n"
+        f"c.insert_json5('mode', '\"client\"')\n"
+        f"c.insert_json5('connect/endpoints', json.dumps({list(router.connect)!r}))\n"
+        "c.insert_json5('scouting/multicast/enabled', 'false')\n"
+        "c.insert_json5('transport/link/tx/lease', '1000')\n"
+        "s = zenoh.open(c)\n"
+        f"t = s.liveliness().declare_token({keys.alive(0)!r})\n"
+        "print('up', flush=True)\n"
+        "time.sleep(60)\n"
+    )
+    p = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, text=True)
+
+    async def main() -> float:
+        inbox = Inbox()
+        b = inbox.bus(session_config(router), keys, 1, (0,))
+        try:
+            await b.open()
+            assert p.stdout is not None
+            await asyncio.get_running_loop().run_in_executor(None, p.stdout.readline)
+            await until(lambda: (0, True) in inbox.alive)
+            os.kill(p.pid, signal.SIGSTOP)  # frozen: the TCP connection stays open
+            t0 = time.monotonic()
+            await until(lambda: (0, False) in inbox.alive, timeout=5.0)
+            return time.monotonic() - t0
+        finally:
+            b.close()
+
+    try:
+        dt = asyncio.run(main())
+    finally:
+        p.kill()
+        p.wait()
+    assert dt < 1.5
