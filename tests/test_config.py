@@ -445,6 +445,26 @@ def test_yaml_syntax_error_names_file_and_line(tmp_path: Path) -> None:
     assert 3 <= line <= 4
 
 
+def test_error_names_the_line(tmp_path: Path) -> None:
+    path = tmp_path / "f.yaml"
+    text = yaml.safe_dump(_base(), default_flow_style=None, sort_keys=False)
+    lines = text.splitlines()
+    pose_line = next(k for k, ln in enumerate(lines, 1) if "[-1, -1, 0]" in ln)
+    path.write_text(text.replace("[-1, -1, 0]", "[-1, -1]") + "controller:\n  k_s: 0.5\n  alpah: 1\n")
+    with pytest.raises(FleetConfigError) as info:
+        load_fleet(path)
+    assert str(info.value) == f"{path}:{pose_line}: robots[2].initial_pose: expected 3 numbers, got 2"
+    path.write_text(text + "controller:\n  k_s: 0.5\n  alpah: 1\n")
+    with pytest.raises(FleetConfigError, match=rf"f\.yaml:{len(lines) + 3}: controller\.alpah: unknown key"):
+        load_fleet(path)
+    path.write_text(text + "funnel: {rho0_m: 0.7,\n  rho_inf_m: 0.9}\n")
+    with pytest.raises(FleetConfigError, match=rf"f\.yaml:{len(lines) + 2}: funnel\.rho_inf_m: expected 0 <"):
+        load_fleet(path)
+    path.write_text(text.replace("name: tri\n", ""))  # a missing key: no line to point at
+    with pytest.raises(FleetConfigError, match=r"f\.yaml: name: required"):
+        load_fleet(path)
+
+
 def test_duplicate_yaml_key(tmp_path: Path) -> None:
     path = tmp_path / "dup.yaml"
     path.write_text(yaml.safe_dump(_base()) + "controller:\n  k_s: 0.5\n  k_s: 0.6\n")

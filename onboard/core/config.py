@@ -379,8 +379,16 @@ _MAX_ROBOT_ID = 65535
 _MIN_SLOT_DISTANCE_M = 1e-6
 
 
+class _FieldError(Exception):
+    """Internal: a validation failure at a field path; parse_fleet turns it into a FleetConfigError."""
+
+    def __init__(self, path: str, what: str) -> None:
+        super().__init__(f"{path}: {what}" if path else what)
+        self.path = path
+
+
 def _fail(path: str, what: str) -> NoReturn:
-    raise FleetConfigError(f"{path}: {what}" if path else what)
+    raise _FieldError(path, what)
 
 
 def _describe(value: object) -> str:
@@ -455,7 +463,7 @@ def _parse_value(hint: Any, value: object, path: str) -> Any:
             _fail(path, f"expected a mapping, got {_describe(value)}")
         out: dict[Any, Any] = {}
         for k, v in value.items():
-            key = _parse_key(k, args[0], f"{path} key {k!r}")
+            key = _parse_key(k, args[0], _join(path, str(k)))
             if key in out:
                 _fail(_join(path, str(key)), "duplicate key")
             out[key] = _parse_value(args[1], v, _join(path, str(key)))
@@ -666,23 +674,27 @@ def parse_fleet(data: object, source: str = "<fleet>") -> FleetConfig:
     Raises :class:`FleetConfigError` with one message ``<source>: <field path>: <what was expected>``.
     """
     try:
-        if not isinstance(data, dict):
-            _fail(
-                "",
-                f"expected a mapping of sections (name, robots, shape, ...), got {_describe(data)}",
-            )
-        cfg = _parse_dataclass(FleetConfig, data, "")
-        if not _NAME_RE.fullmatch(cfg.name):
-            _fail("name", f"expected letters, digits, '_', '-', '.' (one Zenoh key chunk), got {cfg.name!r}")
-        leader = _check_robots(cfg.robots)
-        _check_shape(cfg.shape, [r.id for r in cfg.robots], leader)
-        _check_controller(cfg.controller)
-        _check_funnel(cfg.funnel)
-        _check_leader(cfg.leader)
-        _check_zenoh(cfg.zenoh)
-        _check_rates(cfg)
-    except FleetConfigError as e:
+        return _validate(data)
+    except _FieldError as e:
         raise FleetConfigError(f"{source}: {e}") from None
+
+
+def _validate(data: object) -> FleetConfig:
+    if not isinstance(data, dict):
+        _fail(
+            "",
+            f"expected a mapping of sections (name, robots, shape, ...), got {_describe(data)}",
+        )
+    cfg = _parse_dataclass(FleetConfig, data, "")
+    if not _NAME_RE.fullmatch(cfg.name):
+        _fail("name", f"expected letters, digits, '_', '-', '.' (one Zenoh key chunk), got {cfg.name!r}")
+    leader = _check_robots(cfg.robots)
+    _check_shape(cfg.shape, [r.id for r in cfg.robots], leader)
+    _check_controller(cfg.controller)
+    _check_funnel(cfg.funnel)
+    _check_leader(cfg.leader)
+    _check_zenoh(cfg.zenoh)
+    _check_rates(cfg)
     return cfg
 
 
@@ -731,7 +743,46 @@ def load_fleet(path: str | Path) -> FleetConfig:
         raise FleetConfigError(
             f"{p}: cannot read the fleet file: {getattr(e, 'strerror', None) or e}"
         ) from None
-    return parse_fleet(_parse_yaml(text, str(p)), str(p))
+    return _load_text(text, str(p))
+
+
+def _load_text(text: str, source: str) -> FleetConfig:
+    """YAML text to a fleet; errors as parse_fleet's, with the line of the offending field when it is found:
+    ``<source>:<line>: <field path>: <what was expected>``."""
+    data = _parse_yaml(text, source)
+    try:
+        return _validate(data)
+    except _FieldError as e:
+        line = _line_of(text, e.path)
+        where = f"{source}:{line}" if line else source
+        raise FleetConfigError(f"{where}: {e}") from None
+
+
+def _line_of(text: str, path: str) -> int | None:
+    """The 1-based line of the YAML node at a field path like ``robots[2].initial_pose`` (or of the deepest
+    node on the way there: a missing key is reported at its parent)."""
+    if not path:
+        return None
+    node: yaml.Node | None = yaml.compose(text, Loader=_Loader)
+    line = None
+    for token in re.findall(r"[^.\[\]]+|\[\d+\]", path):
+        if isinstance(node, yaml.SequenceNode) and token.startswith("["):
+            k = int(token[1:-1])
+            if k >= len(node.value):
+                break
+            node = node.value[k]
+            line = node.start_mark.line + 1
+        elif isinstance(node, yaml.MappingNode):
+            found = [
+                (kn, vn) for kn, vn in node.value if isinstance(kn, yaml.ScalarNode) and kn.value == token
+            ]
+            if not found:
+                break
+            key_node, node = found[0]
+            line = key_node.start_mark.line + 1
+        else:
+            break
+    return line
 
 
 def _scenario_dir() -> Traversable:
@@ -748,7 +799,7 @@ def load_scenario(name_or_path: str) -> FleetConfig:
     if name_or_path in scenario_names():
         res = _scenario_dir() / f"{name_or_path}.yaml"
         source = f"scenario {name_or_path}"
-        return parse_fleet(_parse_yaml(res.read_text(encoding="utf-8"), source), source)
+        return _load_text(res.read_text(encoding="utf-8"), source)
     if Path(name_or_path).is_file():
         return load_fleet(name_or_path)
     raise FleetConfigError(
