@@ -160,7 +160,7 @@ class Decoder:
 
     def reset(self) -> None:
         """Forget a partial frame and the seq history (e.g. after reopening the device), keep counters."""
-        if self._buf or self._overflow:
+        if self._buf:
             self._drop(len(self._buf))
         self._buf.clear()
         self._overflow = False
