@@ -350,7 +350,7 @@ _CHECKS: dict[type, dict[str, _Check]] = {
     RecordingConfig: {"directory": _NON_EMPTY},
     SensorsConfig: {
         "encoder_counts_per_rev": _POSITIVE,
-        "wheel_slip": _UNIT_HALF_OPEN,
+        "wheel_slip": _NON_NEGATIVE,
         "gyro_full_scale_dps": _one_of(250, 500, 1000, 2000),
         "accel_full_scale_g": _one_of(2, 4, 8, 16),
         "gyro_noise_dps_per_sqrt_hz": _NON_NEGATIVE,
