@@ -268,3 +268,39 @@ def test_package_imports_no_io_modules() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent
     )
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def _crc_min_undetected_weight(data_len: int) -> int:
+    """Smallest number of bit errors in a raw frame of data_len bytes + CRC that the CRC cannot detect.
+
+    By linearity, an error pattern e goes undetected iff crc16_init0(e_data) == e_crc; so with s(p) the syndrome
+    of a single error at bit p, weight w is undetected iff w syndromes XOR to zero."""
+    import binascii
+
+    syn = []
+    for p in range(data_len * 8):
+        e = bytearray(data_len)
+        e[p // 8] = 0x80 >> (p % 8)
+        syn.append(binascii.crc_hqx(bytes(e), 0))
+    syn += [1 << b for b in range(16)]
+    if 0 in syn:
+        return 1
+    if len(set(syn)) < len(syn):
+        return 2
+    single = set(syn)
+    pairs: set[int] = set()
+    weight4 = False
+    for i, j in itertools.combinations(range(len(syn)), 2):
+        x = syn[i] ^ syn[j]
+        if x in single:  # s_i ^ s_j == s_k with k distinct (x != s_i, s_j since no syndrome is 0)
+            return 3
+        weight4 = weight4 or x in pairs
+        pairs.add(x)
+    return 4 if weight4 else 5
+
+
+def test_crc_hamming_distance() -> None:
+    # header (5) + the shortest and the longest payload of this protocol, and MAX_PAYLOAD
+    longest = max(c.PAYLOAD_LEN for c in fp.MESSAGE_TYPES)
+    for data_len in (5, 5 + 9, 5 + longest, 5 + fp.MAX_PAYLOAD):
+        assert _crc_min_undetected_weight(data_len) == 4, data_len
