@@ -1,0 +1,347 @@
+"""The odometry estimator: calibration, fusion accuracy against bounds from the sensor specs, robustness."""
+
+from __future__ import annotations
+
+import math
+import random
+from collections.abc import Callable, Iterable
+from dataclasses import replace
+
+import pytest
+
+from hil_mock.sensors import SensorSample, SensorSuite, kinematic_states
+from onboard.core.config import SensorsConfig
+from onboard.core.estimator import (
+    CalibrationError,
+    CalibrationResult,
+    Calibrator,
+    EstimateOut,
+    Estimator,
+    EstimatorParams,
+)
+from onboard.core.model import Pose, VehicleParams
+
+VEH = VehicleParams()
+POSE0 = Pose(0.52, -0.3, 0.0)  # the experiment's leader
+RATE = 200.0
+T_CAL = 2.0
+D2R = math.pi / 180.0
+
+
+def omega_eq45(t: float) -> float:
+    """The experiment's leader turn rate, eq. (45)."""
+    if t < 5.0:
+        return 0.0
+    if t < 25.0:
+        return 0.00129 * math.pi * (t - 5.0)
+    if t < 45.0:
+        return 0.00129 * math.pi * (45.0 - t)
+    return 0.0
+
+
+DEFAULT = SensorsConfig()
+
+
+def params(cfg: SensorsConfig = DEFAULT, **kw: object) -> EstimatorParams:
+    return replace(
+        EstimatorParams(
+            wheel_radius_m=VEH.wheel_radius_m,
+            half_track_m=VEH.half_track_m,
+            head_offset_m=VEH.head_offset_m,
+            counts_per_rev=cfg.encoder_counts_per_rev,
+            gyro_noise_radps_per_sqrt_hz=cfg.gyro_noise_dps_per_sqrt_hz * D2R,
+            gyro_bias_walk_radps_per_sqrt_s=cfg.gyro_bias_walk_dps_per_sqrt_s * D2R,
+            fusion=cfg.fusion,
+        ),
+        **kw,
+    )
+
+
+def calibrate(suite: SensorSuite, par: EstimatorParams, seconds: float = T_CAL) -> CalibrationResult:
+    cal = Calibrator(par)
+    for st in kinematic_states(lambda t: 0.0, lambda t: 0.0, seconds, RATE, VEH, POSE0, substeps=1):
+        s = suite.sample(st.t_s, st)
+        cal.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+    return cal.result()
+
+
+def leader_stream(
+    suite: SensorSuite, duration_s: float = 70.0, omega: Callable[[float], float] = omega_eq45, v: float = 0.1
+):
+    """(true state, sensor sample) of the leader's motion, starting right after the calibration."""
+    for st in kinematic_states(lambda t: v, omega, duration_s, RATE, VEH, POSE0, substeps=2):
+        yield st, suite.sample(T_CAL + 1.0 / RATE + st.t_s, st)
+
+
+def feed(est: Estimator, s: SensorSample) -> EstimateOut:
+    return est.update(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+
+
+def run(
+    cfg: SensorsConfig,
+    seed: int,
+    fusion: str = "kalman",
+    duration_s: float = 70.0,
+    keep: Callable[[int], bool] = lambda k: True,
+    **suite_kw: object,
+):
+    """Errors of one run: final and worst |Δp_c| (m), final and worst |Δθ| (rad), the estimator."""
+    suite = SensorSuite(cfg, VEH, seed, **suite_kw)  # type: ignore[arg-type]
+    par = params(cfg, fusion=fusion)
+    est = Estimator(par, POSE0, calibrate(suite, par), initial_v_mps=0.1)
+    worst_p = worst_th = 0.0
+    for k, (st, s) in enumerate(leader_stream(suite, duration_s)):
+        if not keep(k):
+            continue
+        o = feed(est, s)
+        ep = math.hypot(o.pose.x_m - st.x_m, o.pose.y_m - st.y_m)
+        eth = abs(o.yaw_rad - st.yaw_rad)
+        worst_p, worst_th = max(worst_p, ep), max(worst_th, eth)
+    return ep, worst_p, eth, worst_th, est
+
+
+# ---------------------------------------------------------------------------------------------- the bound
+
+
+def heading_bound_rad(cfg: SensorsConfig, T: float, t_cal: float = T_CAL, omega_max: float = 0.081) -> float:
+    """3σ heading error of the gyro alone after T seconds, from the sensor's specification (docs/sensing.md).
+
+    Calibration residual ND/√(2 T_cal) times T; bias random walk W·T^1.5/√3; angle random walk ND·√(T/2);
+    the DLPF's lag ω_max·delay. The fused heading does at least as well (it starts from the same calibration).
+    """
+    nd = cfg.gyro_noise_dps_per_sqrt_hz * D2R
+    w = cfg.gyro_bias_walk_dps_per_sqrt_s * D2R
+    return (
+        3 * (nd / math.sqrt(2 * t_cal) * T + w * T**1.5 / math.sqrt(3) + nd * math.sqrt(T / 2))
+        + omega_max * 4.8e-3
+    )
+
+
+def position_bound_m(cfg: SensorsConfig, T: float, v: float = 0.1) -> float:
+    """A heading error growing to θ_b over T moves the centroid sideways by at most v·θ_b·T/2 (θ_b ∝ t or
+    faster), plus one encoder count of distance."""
+    count = 2 * math.pi * VEH.wheel_radius_m / cfg.encoder_counts_per_rev
+    return v * heading_bound_rad(cfg, T) * T / 2 + count
+
+
+def test_bound_is_what_the_docs_say() -> None:
+    cfg = SensorsConfig()
+    assert heading_bound_rad(cfg, 70.0) == pytest.approx(0.0196, abs=5e-4)
+    assert position_bound_m(cfg, 70.0) == pytest.approx(0.069, abs=2e-3)
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_drift_over_the_experiment_within_the_spec_bound(seed: int) -> None:
+    """70 s of the leader's motion (eq. 45), default sensors with 10% skid-steer slip."""
+    cfg = replace(SensorsConfig(), wheel_slip=0.1)
+    _, worst_p, _, worst_th, est = run(cfg, seed)
+    assert worst_th < heading_bound_rad(cfg, 70.0)
+    assert worst_p < position_bound_m(cfg, 70.0)
+    assert est.counters.rejected == 0 and est.counters.gaps == 0
+    assert est.last.slip == pytest.approx(0.1, abs=0.02)  # the slip fraction is learnt in the turn
+
+
+def test_fusion_beats_encoders_under_slip() -> None:
+    cfg = replace(SensorsConfig(), wheel_slip=0.1)
+    _, _, fused, _, _ = run(cfg, 4)
+    _, _, enc, _, _ = run(cfg, 4, fusion="encoders")
+    # Encoders alone take the 10% slip of the 1.62 rad turn for heading: ~0.16 rad.
+    assert enc > 0.1
+    assert fused < enc / 20
+
+
+def test_fusion_beats_gyro_on_drift() -> None:
+    """A gyro whose bias wanders 10x the spec (warm-up): the fusion re-learns it when driving straight."""
+    cfg = replace(SensorsConfig(), wheel_slip=0.1, gyro_bias_walk_dps_per_sqrt_s=0.005, sample_hz=500.0)
+    fused = [run(cfg, seed)[2] for seed in range(4)]
+    gyro = [run(cfg, seed, fusion="gyro")[2] for seed in range(4)]
+    rms = lambda xs: math.sqrt(sum(x * x for x in xs) / len(xs))  # noqa: E731
+    assert rms(fused) < 0.6 * rms(gyro)
+
+
+def test_outputs_v_omega_and_head_point() -> None:
+    cfg = SensorsConfig()
+    suite = SensorSuite(cfg, VEH, 5)
+    par = params(cfg)
+    est = Estimator(par, POSE0, calibrate(suite, par), initial_v_mps=0.1)
+    worst_v = worst_w = 0.0
+    for st, s in leader_stream(suite, 30.0):
+        o = feed(est, s)
+        if st.t_s > 0.5:
+            worst_v = max(worst_v, abs(o.v_mps - st.v_mps))
+            worst_w = max(worst_w, abs(o.omega_radps - st.omega_radps))
+    assert worst_v < 0.01  # 1 cm/s: encoder quantisation through a 50 ms complementary filter
+    assert worst_w < 0.005  # gyro noise at 42 Hz is 0.7 mrad/s; DLPF lag on the ramp 0.02 mrad/s
+    rs = o.state
+    assert rs.x_m == pytest.approx(o.pose.x_m + VEH.head_offset_m * math.cos(o.yaw_rad))
+    assert rs.y_m == pytest.approx(o.pose.y_m + VEH.head_offset_m * math.sin(o.yaw_rad))
+    assert (rs.yaw_rad, rs.v_mps, rs.omega_radps) == (o.yaw_rad, o.v_mps, o.omega_radps)
+    assert o.t_s == pytest.approx(30.0)
+
+
+# ---------------------------------------------------------------------------------------------- robustness
+
+
+def test_lost_frames_do_not_corrupt_odometry() -> None:
+    """30% of frames lost at random plus a 0.5 s blackout in the turn: same pose as with every frame."""
+    cfg = replace(SensorsConfig(), wheel_slip=0.1)
+    rnd = random.Random(1)
+    drop = {k for k in range(14_001) if rnd.random() < 0.3} | set(range(4000, 4100))
+    full = run(cfg, 6)
+    lossy = run(cfg, 6, keep=lambda k: k not in drop or k == 14_000)
+    a, b = full[4].last, lossy[4].last
+    assert math.hypot(a.pose.x_m - b.pose.x_m, a.pose.y_m - b.pose.y_m) < 0.003
+    assert abs(a.yaw_rad - b.yaw_rad) < 0.002
+    c = lossy[4].counters
+    assert c.gaps > 1000 and c.frames_lost == pytest.approx(len(drop), rel=0.01)
+    assert c.gyro_gap_fallbacks == 1 and c.rejected == 0
+    assert lossy[1] < position_bound_m(cfg, 70.0) and lossy[3] < heading_bound_rad(cfg, 70.0)
+
+
+def test_wraparound_of_clock_and_counters_changes_nothing() -> None:
+    cfg = replace(SensorsConfig(), wheel_slip=0.1)
+    plain = run(cfg, 7, duration_s=10.0)
+    wrapped = run(
+        cfg,
+        7,
+        duration_s=10.0,
+        mcu_time_start_us=2**32 - 5_000_000,  # wraps 3 s into the run
+        encoder_count_start=(2**31 - 2000, -(2**31) + 10, 2**31 - 1, 0),
+    )
+    a, b = plain[4].last, wrapped[4].last
+    assert (a.pose, a.v_mps, a.omega_radps, a.t_s) == (b.pose, b.v_mps, b.omega_radps, b.t_s)
+    assert wrapped[4].counters.time_wraps == 1
+    assert wrapped[4].counters.encoder_wraps >= 2
+    assert plain[4].counters.time_wraps == plain[4].counters.encoder_wraps == 0
+
+
+def _estimator() -> tuple[Estimator, SensorSuite, Iterable]:
+    cfg = SensorsConfig()
+    suite = SensorSuite(cfg, VEH, 8)
+    par = params(cfg)
+    est = Estimator(par, POSE0, calibrate(suite, par), initial_v_mps=0.1)
+    return est, suite, leader_stream(suite, 70.0)
+
+
+def test_invalid_inputs_are_rejected_and_counted() -> None:
+    est, _, stream = _estimator()
+    it = iter(stream)
+    for _ in range(100):
+        _, s = next(it)
+        good = feed(est, s)
+    _, s = next(it)
+    t, c, g, a = s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw
+    bad = [
+        ((t, c, (g[0], math.nan, g[2]), a), "nonfinite"),
+        ((t, c, g, (a[0], math.inf, a[2])), "nonfinite"),
+        ((float("nan"), c, g, a), "nonfinite"),
+        ((t, c, (g[0], g[1], 40_000), a), "range"),
+        ((t, (c[0], c[1], c[2], 2**31), g, a), "range"),
+        ((-1, c, g, a), "range"),
+        ((t, c, g, (1.5, a[1], a[2])), "range"),
+        ((t, c[:3], g, a), "range"),
+        ((t, c, ("x", g[1], g[2]), a), "range"),
+        ((t - 5000, c, g, a), "time"),  # the previous frame's time again
+        ((t, (c[0] + 100_000, c[1], c[2], c[3]), g, a), "implausible"),
+    ]
+    for args, reason in bad:
+        o = est.update(*args)  # type: ignore[arg-type]
+        assert not o.accepted and o.reject_reason == reason, (args, reason)
+        assert (o.pose, o.v_mps, o.omega_radps) == (good.pose, good.v_mps, good.omega_radps)
+    c2 = est.counters
+    assert (c2.rejected_nonfinite, c2.rejected_range, c2.rejected_time, c2.rejected_implausible) == (
+        3,
+        6,
+        1,
+        1,
+    )
+    o = feed(est, s)
+    assert o.accepted and o.frames == 100 + len(bad) + 1
+
+
+def test_counter_reset_resyncs_without_moving_the_estimate() -> None:
+    """An MCU reset (counts back near zero): rejected as implausible, then re-anchored after 3 frames."""
+    est, _, stream = _estimator()
+    it = iter(stream)
+    for _ in range(400):
+        _, s = next(it)
+        feed(est, s)
+    offs = None
+    for _ in range(300):
+        st, s = next(it)
+        if offs is None:
+            offs = s.encoder_counts
+        reset = tuple(ci - oi for ci, oi in zip(s.encoder_counts, offs, strict=True))
+        o = est.update(s.mcu_time_us, reset, s.gyro_raw, s.accel_raw)  # type: ignore[arg-type]
+    assert est.counters.resyncs == 1 and est.counters.rejected_implausible == 3
+    assert o.accepted
+    # Only the 3 rejected frames' motion is lost (15 ms at 0.1 m/s: 1.5 mm), on top of the usual drift.
+    assert math.hypot(o.pose.x_m - st.x_m, o.pose.y_m - st.y_m) < 0.01
+
+
+def test_gyro_saturation_falls_back_to_encoders() -> None:
+    est, _, stream = _estimator()
+    for k, (_, s) in enumerate(stream):
+        if k > 2000:
+            break
+        g = s.gyro_raw if not 1000 <= k < 1010 else (s.gyro_raw[0], s.gyro_raw[1], 32767)
+        o = est.update(s.mcu_time_us, s.encoder_counts, g, s.accel_raw)
+    assert est.counters.gyro_saturated == 10
+    assert abs(o.omega_radps) < 0.2
+
+
+# ---------------------------------------------------------------------------------------------- calibration
+
+
+def test_calibration_estimates_the_bias_at_standstill() -> None:
+    cfg = SensorsConfig()
+    for seed in range(3):
+        suite = SensorSuite(cfg, VEH, seed)
+        res = calibrate(suite, params(cfg))
+        nd = cfg.gyro_noise_dps_per_sqrt_hz * D2R
+        lsb = 1 / (131.0 / D2R)
+        for i in range(3):
+            assert (
+                abs(res.gyro_bias_radps[i] - suite.gyro_bias_radps[i]) < 4 * nd / math.sqrt(2 * T_CAL) + lsb
+            )
+        assert res.accel_bias_mps2[0] == pytest.approx(cfg.accel_bias_mg[0] * 1e-3 * 9.80665, abs=0.01)
+        assert res.duration_s == pytest.approx(T_CAL)
+
+
+def _calibrate_with(
+    v: Callable[[float], float], w: Callable[[float], float], **kw: object
+) -> CalibrationResult:
+    cfg = SensorsConfig()
+    suite = SensorSuite(cfg, VEH, 0)
+    cal = Calibrator(params(cfg))
+    for st in kinematic_states(v, w, T_CAL, RATE, VEH, POSE0, substeps=1):
+        s = suite.sample(st.t_s, replace(st, **kw) if kw else st)
+        cal.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+    return cal.result()
+
+
+def test_calibration_refuses_a_robot_that_moves() -> None:
+    with pytest.raises(CalibrationError, match="encoder"):
+        _calibrate_with(lambda t: 0.01 if t > 1.0 else 0.0, lambda t: 0.0)  # creeps 1 cm
+    with pytest.raises(CalibrationError, match="encoder"):
+        _calibrate_with(lambda t: 0.0, lambda t: 0.05 if t > 1.5 else 0.0)  # turns on the spot
+
+
+def test_calibration_refuses_rocking_and_short_records() -> None:
+    cfg = SensorsConfig()
+    suite = SensorSuite(cfg, VEH, 0)
+    cal = Calibrator(params(cfg))
+    for st in kinematic_states(lambda t: 0.0, lambda t: 0.0, T_CAL, RATE, VEH, POSE0, substeps=1):
+        # Wheels still, but the body rocks at 1 Hz with 3 °/s: someone is holding the robot.
+        rock = replace(st, omega_radps=3 * D2R * math.sin(2 * math.pi * st.t_s))
+        s = suite.sample(st.t_s, rock)
+        cal.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+    with pytest.raises(CalibrationError, match="gyro z std"):
+        cal.result()
+    short = Calibrator(params(cfg))
+    for k in range(10):
+        short.add(k * 5000, (0, 0, 0, 0), (0, 0, 0), (0, 0, 16384))
+    with pytest.raises(CalibrationError, match="needs"):
+        short.result()
+    assert not short.add(45_000, (0, 0, 0, 0), (math.nan, 0, 0), (0, 0, 16384))  # type: ignore[arg-type]
+    assert short.rejected == 1
