@@ -2,11 +2,11 @@
 
 Two layers:
 
-- :class:`Firmware` is the MCU's behaviour of firmware_protocol/SPEC.md, sans-I/O (the Python twin of the C
-  watchdog/arming module): Hello handshake, Config while disarmed, Arm/Disarm with Acks, TorqueCommand applied
-  only while armed and enabled (clipped to the torque limit), the command watchdog (no valid command within
-  the timeout while armed: zero torque, disarmed, FAULT_WATCHDOG latched, one FaultReport), Ping/Pong,
-  Telemetry at the configured rate and McuStats every second. Times are the MCU's µs clock, passed in.
+- The MCU's behaviour of firmware_protocol/SPEC.md §7 is :class:`firmware_protocol.mcu.McuStateMachine`, the
+  line-for-line Python mirror of the C module the real firmware runs: Hello handshake, Config while disarmed,
+  Arm/Disarm with Acks, TorqueCommand applied only while armed and enabled (clipped to the torque limit), the
+  command watchdog (no valid command within the timeout while armed: zero torque, disarmed, FAULT_WATCHDOG
+  latched, one FaultReport), Ping/Pong, Telemetry at the configured rate and McuStats every second.
 - :class:`MockStm32` is the board: a :class:`~hil_mock.pty_throttle.ThrottledPty` (the UART at its baud rate),
   the virtual :class:`~hil_mock.plant.Plant` stepped at the physics rate in batches on the monotonic clock
   (scaled by ``time_scale``), the :class:`~hil_mock.sensors.SensorSuite` sampled for each Telemetry frame, a
@@ -41,272 +41,23 @@ from dataclasses import dataclass, field
 from typing import IO, Any
 
 from firmware_protocol import (
-    ACK_OK,
-    ACK_OUT_OF_RANGE,
-    ACK_REFUSED_ARMED,
-    ACK_REFUSED_NO_HELLO,
-    ACK_REFUSED_VERSION,
     FAULT_NAMES,
-    FAULT_VERSION,
-    FAULT_WATCHDOG,
-    PROTOCOL_VERSION,
-    SCHEMA_HASH,
-    STATS_PERIOD_MS,
-    STATUS_ARMED,
-    STATUS_CMD_TIMEOUT,
-    STATUS_ENABLED,
-    STATUS_FAULT,
-    STATUS_HELLO_OK,
-    STATUS_TORQUE_LIMITED,
-    TELEMETRY_HZ_DEFAULT,
-    TORQUE_LIMIT_MNM_DEFAULT,
-    WATCHDOG_MS_DEFAULT,
-    Ack,
-    Arm,
-    Config,
     Decoder,
-    Disarm,
     Encoder,
-    FaultReport,
-    Hello,
-    McuStats,
     Message,
-    Ping,
-    Pong,
-    Telemetry,
     TorqueCommand,
 )
+from firmware_protocol.mcu import McuStateMachine
 from hil_mock.plant import Plant
 from hil_mock.pty_throttle import ThrottledPty
-from hil_mock.sensors import SensorSample, SensorSuite
+from hil_mock.sensors import SensorSuite
 from onboard.core.config import FleetConfig
 from onboard.core.model import WheelTorques
 
-__all__ = ["FIRMWARE_ID", "FaultSwitches", "Firmware", "MockStm32", "send_control"]
+__all__ = ["FIRMWARE_ID", "FaultSwitches", "MockStm32", "send_control"]
 
 FIRMWARE_ID = 0x4D4F434B  # "MOCK"
 _U32 = 0xFFFF_FFFF
-_U16_SAT = 0xFFFF
-
-
-def _elapsed_us(now_us: int, then_us: int) -> int:
-    """now - then on the wrapping 32-bit µs clock."""
-    return (now_us - then_us) & _U32
-
-
-# ------------------------------------------------------------------------------------------------------------
-# The firmware (sans-I/O)
-
-
-@dataclass
-class McuCounters:
-    """The MCU's own counters (McuStats, SPEC.md §9), kept as plain ints here."""
-
-    tx_frames: int = 0
-    watchdog_trips: int = 0
-    tx_overflows: int = 0
-    commands: int = 0
-    commands_applied: int = 0
-
-
-class Firmware:
-    """The MCU's protocol behaviour. Feed it decoded messages with :meth:`receive`, call :meth:`tick` often
-    (the main loop's tick), :meth:`telemetry` at the telemetry rate; both return the messages to send.
-
-    :attr:`torque_mnm` is what the motors get right now: the last command's torques while armed and enabled,
-    clipped to the configured limit; zero otherwise.
-    """
-
-    def __init__(self, now_us: int = 0, firmware_id: int = FIRMWARE_ID) -> None:
-        self.firmware_id = firmware_id
-        self.decoder = Decoder()
-        self.counters = McuCounters()
-        self.watchdog_ms = WATCHDOG_MS_DEFAULT
-        self.torque_limit_mnm = TORQUE_LIMIT_MNM_DEFAULT
-        self.telemetry_hz = TELEMETRY_HZ_DEFAULT
-        self.hello_ok = False
-        self.version_mismatch = False
-        self.armed = False
-        self.faults = 0
-        self.enabled = False
-        self.torque_limited = False
-        self.torque_mnm: tuple[int, int, int, int] = (0, 0, 0, 0)
-        self.last_cmd: TorqueCommand | None = None
-        self.last_cmd_seq = 0
-        self._last_cmd_us: int | None = None
-        self._armed_us = now_us
-        self._next_stats_us = now_us + STATS_PERIOD_MS * 1000
-        self._boot_us = now_us
-        self.events: list[tuple[int, str, dict[str, Any]]] = []  # (mcu µs, event, details) for the shell
-
-    # -- helpers -----------------------------------------------------------------------------------------
-    def _event(self, now_us: int, name: str, **details: Any) -> None:
-        self.events.append((now_us, name, details))
-
-    def _zero(self) -> None:
-        self.torque_mnm = (0, 0, 0, 0)
-        self.enabled = False
-        self.torque_limited = False
-
-    def _raise_fault(self, now_us: int, bit: int, detail: int) -> FaultReport:
-        self.faults |= bit
-        self._event(now_us, "fault", fault=FAULT_NAMES.get(bit, str(bit)), detail=detail)
-        return FaultReport(fault=bit, faults=self.faults, mcu_time_us=now_us & _U32, detail=min(detail, _U32))
-
-    @property
-    def status(self) -> int:
-        s = 0
-        if self.armed:
-            s |= STATUS_ARMED
-        if self.armed and self.enabled:
-            s |= STATUS_ENABLED
-        if self.hello_ok:
-            s |= STATUS_HELLO_OK
-        if self.faults:
-            s |= STATUS_FAULT
-        if self.torque_limited:
-            s |= STATUS_TORQUE_LIMITED
-        return s
-
-    # -- inputs ------------------------------------------------------------------------------------------
-    def receive(self, msg: Message, now_us: int) -> list[Message]:
-        """Act on one decoded message from the host; returns the replies."""
-        if isinstance(msg, TorqueCommand):
-            return self._on_command(msg, now_us)
-        if isinstance(msg, Hello):
-            ok = msg.protocol_version == PROTOCOL_VERSION and msg.schema_hash == SCHEMA_HASH
-            out: list[Message] = []
-            if ok:
-                self.hello_ok, self.version_mismatch = True, False
-                self.faults &= ~FAULT_VERSION
-                self._event(now_us, "hello", firmware_id=msg.firmware_id)
-            else:
-                self.hello_ok, self.version_mismatch = False, True
-                if self.armed:
-                    self.armed = False
-                    self._zero()
-                    self._event(now_us, "disarmed", cause="version")
-                out.append(self._raise_fault(now_us, FAULT_VERSION, msg.protocol_version))
-            out.insert(
-                0,
-                Hello(
-                    protocol_version=PROTOCOL_VERSION, firmware_id=self.firmware_id, schema_hash=SCHEMA_HASH
-                ),
-            )
-            return out
-        if isinstance(msg, Ping):
-            return [Pong(host_time_us=msg.host_time_us, mcu_rx_us=now_us & _U32, mcu_tx_us=now_us & _U32)]
-        if isinstance(msg, Config):
-            if self.armed:
-                status = ACK_REFUSED_ARMED
-            elif not msg.in_spec():
-                status = ACK_OUT_OF_RANGE
-            else:
-                status = ACK_OK
-                self.watchdog_ms = msg.watchdog_ms
-                self.torque_limit_mnm = msg.torque_limit_mnm
-                self.telemetry_hz = msg.telemetry_hz
-                self._event(
-                    now_us,
-                    "config",
-                    watchdog_ms=msg.watchdog_ms,
-                    torque_limit_mnm=msg.torque_limit_mnm,
-                    telemetry_hz=msg.telemetry_hz,
-                )
-            return [Ack(acked_type=Config.TYPE, acked_seq=msg.seq, status=status)]
-        if isinstance(msg, Arm):
-            if self.version_mismatch:
-                status = ACK_REFUSED_VERSION
-            elif not self.hello_ok:
-                status = ACK_REFUSED_NO_HELLO
-            else:
-                status = ACK_OK
-                if not self.armed:
-                    self._event(now_us, "armed", cleared_faults=self.faults)
-                self.faults = 0  # the latched faults' conditions are gone (the mock has no active faults)
-                self.armed = True
-                self._armed_us = now_us
-                self._last_cmd_us = None
-                self._zero()
-            return [Ack(acked_type=Arm.TYPE, acked_seq=msg.seq, status=status)]
-        if isinstance(msg, Disarm):
-            if self.armed:
-                self._event(now_us, "disarmed", cause="host")
-            self.armed = False
-            self._zero()
-            return [Ack(acked_type=Disarm.TYPE, acked_seq=msg.seq, status=ACK_OK)]
-        return []  # MCU-to-host types sent to the MCU: ignored
-
-    def _on_command(self, cmd: TorqueCommand, now_us: int) -> list[Message]:
-        self.counters.commands += 1
-        self.last_cmd = cmd
-        self.last_cmd_seq = cmd.seq
-        self._last_cmd_us = now_us
-        if self.armed and cmd.enable:
-            lim = self.torque_limit_mnm
-            clipped = tuple(max(-lim, min(lim, t)) for t in cmd.torque_mnm)
-            self.torque_limited = clipped != cmd.torque_mnm
-            self.torque_mnm = clipped  # type: ignore[assignment]
-            self.enabled = True
-            self.counters.commands_applied += 1
-        else:
-            self._zero()
-        return []
-
-    def tick(self, now_us: int) -> list[Message]:
-        """The firmware's periodic work: the command watchdog and the McuStats period."""
-        out: list[Message] = []
-        if self.armed:
-            ref = self._last_cmd_us if self._last_cmd_us is not None else self._armed_us
-            late = _elapsed_us(now_us, ref)
-            if late > self.watchdog_ms * 1000:
-                self.armed = False
-                self._zero()
-                self.counters.watchdog_trips += 1
-                self._event(now_us, "disarmed", cause="watchdog")
-                out.append(self._raise_fault(now_us, FAULT_WATCHDOG, late))
-        if _elapsed_us(now_us, self._next_stats_us) < 0x8000_0000:
-            self._next_stats_us = (now_us + STATS_PERIOD_MS * 1000) & _U32
-            out.append(self.stats())
-        return out
-
-    def stats(self) -> McuStats:
-        c = self.decoder.counters
-
-        def sat(n: int) -> int:
-            return min(n, _U16_SAT)
-
-        return McuStats(
-            rx_frames=c.frames & _U32,
-            crc_errors=sat(c.crc_errors),
-            framing_errors=sat(c.framing_errors),
-            length_errors=sat(c.length_errors),
-            version_errors=sat(c.version_errors),
-            unknown_type=sat(c.unknown_type),
-            seq_lost=sat(c.seq_lost),
-            tx_overflows=sat(self.counters.tx_overflows),
-            watchdog_trips=sat(self.counters.watchdog_trips),
-        )
-
-    def telemetry(self, sample: SensorSample) -> Telemetry:
-        """One Telemetry frame from a sensor sample (its MCU time is the sample's)."""
-        status = self.status
-        if self._timed_out(sample.mcu_time_us):
-            status |= STATUS_CMD_TIMEOUT
-        return Telemetry(
-            mcu_time_us=sample.mcu_time_us,
-            encoder_counts=sample.encoder_counts,
-            gyro_raw=sample.gyro_raw,
-            accel_raw=sample.accel_raw,
-            status=status,
-            faults=self.faults,
-            last_cmd_seq=self.last_cmd_seq,
-        )
-
-    def _timed_out(self, now_us: int) -> bool:
-        if self._last_cmd_us is None:
-            return True
-        return _elapsed_us(now_us, self._last_cmd_us) > self.watchdog_ms * 1000
 
 
 # ------------------------------------------------------------------------------------------------------------
@@ -369,7 +120,10 @@ class BoardCounters:
     bytes_dropped_rx: int = 0
     bytes_corrupted_rx: int = 0
     bytes_ignored_silent: int = 0
+    frames_tx: int = 0
     telemetry: int = 0
+    commands: int = 0
+    commands_applied: int = 0
     resets: int = 0
     physics_steps: int = 0
     loop_wakeups: int = 0
@@ -394,8 +148,17 @@ class MockOptions:
     schedule: tuple[tuple[float, dict[str, Any]], ...] = ()  # (seconds after start, control command)
 
 
+_FAULT_BITS = {name: bit for bit, name in FAULT_NAMES.items()}
+_SWITCH_KEYS = ("tx_drop", "tx_corrupt", "rx_drop", "rx_corrupt", "silent")
+_CONTROL_KEYS = (*_SWITCH_KEYS, "unplug", "plug", "reset", "fault", "clear_fault", "status", "stop")
+
+
 class MockStm32:
-    """One mock motor board (see the module docstring). ``run()`` blocks until :meth:`stop` or a signal."""
+    """One mock motor board (see the module docstring). ``run()`` blocks until :meth:`stop` or a signal.
+
+    The firmware's session logic is :class:`firmware_protocol.mcu.McuStateMachine`, the Python mirror of the C
+    module the real board runs (``c/fp_mcu.c``): this class only gives it a clock, a UART and a plant.
+    """
 
     def __init__(
         self, cfg: FleetConfig, opts: MockOptions, log: Callable[[dict[str, Any]], None] | None = None
@@ -416,6 +179,8 @@ class MockStm32:
         self.vehicle = cfg.plant.vehicle or cfg.vehicle
         self.faults = opts.faults
         self.counters = BoardCounters()
+        self.last_cmd: TorqueCommand | None = None
+        self.last_cmd_wall_s: float | None = None
         self._log = log or (lambda rec: None)
         self._rng = random.Random(f"stm32-faults:{opts.seed}:{opts.robot_id}")
         self.pty = ThrottledPty(opts.baud or cfg.serial.baud, opts.link, throttle=opts.throttle)
@@ -430,9 +195,10 @@ class MockStm32:
         self._stop = False
         self._replug_at: float | None = None
         self._schedule = sorted(opts.schedule, key=lambda s: s[0])
+        self._sel = selectors.DefaultSelector()
+        self._registered_fd: int | None = None
         self._boot(self._mono0)
         self._ctl_sock: socket.socket | None = None
-        self._sel = selectors.DefaultSelector()
         if opts.control:
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(opts.control)
@@ -442,32 +208,18 @@ class MockStm32:
             s.setblocking(False)
             self._ctl_sock = s
             self._sel.register(s, selectors.EVENT_READ, "ctl")
-        self._registered_fd: int | None = None
         self._watch_pty()
         if self._trace_file:
-            self._trace_file.write(
-                json.dumps(
-                    {
-                        "robot_id": self.robot_id,
-                        "head_offset_m": self.vehicle.head_offset_m,
-                        "physics_hz": cfg.rates.physics_hz,
-                        "trace_hz": cfg.rates.physics_hz / max(1, self._trace_every),
-                        "wall0_s": self._wall0,
-                        "time_scale": opts.time_scale,
-                        "fields": [
-                            "wall_s",
-                            "x_m",
-                            "y_m",
-                            "yaw_rad",
-                            "v_mps",
-                            "omega_radps",
-                            "tau_nm",
-                            "armed",
-                        ],
-                    }
-                )
-                + "\n"
-            )
+            header = {
+                "robot_id": self.robot_id,
+                "head_offset_m": self.vehicle.head_offset_m,
+                "physics_hz": cfg.rates.physics_hz,
+                "trace_hz": cfg.rates.physics_hz / max(1, self._trace_every),
+                "wall0_s": self._wall0,
+                "time_scale": opts.time_scale,
+                "fields": ["wall_s", "x_m", "y_m", "yaw_rad", "v_mps", "omega_radps", "tau_nm", "armed"],
+            }
+            self._trace_file.write(json.dumps(header) + "\n")
             self._trace_sample()
 
     # -- time ----------------------------------------------------------------------------------------------
@@ -477,21 +229,28 @@ class MockStm32:
     def _mcu_us(self, mono: float) -> int:
         return round((mono - self._boot_mono) * self.opts.time_scale * 1e6) & _U32
 
+    def _mono_at_us(self, mcu_us: int, mono: float) -> float:
+        """The monotonic time at which the MCU clock reads ``mcu_us`` (the next such time from ``mono``)."""
+        ahead = (mcu_us - self._mcu_us(mono)) & _U32
+        if ahead >= 0x8000_0000:
+            ahead = 0
+        return mono + ahead / 1e6 / self.opts.time_scale
+
+    def _wall(self, mono: float) -> float:
+        return self._wall0 + (mono - self._mono0)
+
     def _boot(self, mono: float) -> None:
+        """Power-on (or reset): a fresh MCU, clock at 0; the plant keeps its state, its wheels stop."""
         self._boot_mono = mono
-        self.fw = Firmware(now_us=0)
+        self.mcu = McuStateMachine(firmware_id=FIRMWARE_ID, now_us=0)
+        self.decoder = Decoder()
         self.encoder = Encoder()
-        self.sensors = SensorSuite(
-            self.cfg.sensors,
-            self.vehicle,
-            seed=self.opts.seed * 1000 + self.robot_id + 7919 * self.counters.resets,
-        )
-        self._next_telemetry = mono
+        seed = self.opts.seed * 1000 + self.robot_id + 7919 * self.counters.resets
+        self.sensors = SensorSuite(self.cfg.sensors, self.vehicle, seed=seed)
         self._applied_mnm: tuple[int, int, int, int] = (0, 0, 0, 0)
+        self._seen_armed = False
+        self._seen_faults = 0
         self.plant.set_torques(WheelTorques.zero())
-        self._emit(
-            [Hello(protocol_version=PROTOCOL_VERSION, firmware_id=FIRMWARE_ID, schema_hash=SCHEMA_HASH)]
-        )
 
     def stop(self) -> None:
         self._stop = True
@@ -499,13 +258,10 @@ class MockStm32:
     # -- physics ------------------------------------------------------------------------------------------
     def _advance(self, mono: float) -> None:
         """Step the plant up to ``mono`` at the physics rate with the torques held since the last change."""
-        target = int(self._sim_s(mono) / self._dt)
-        dt = self._dt
-        n = target - self._steps
+        n = int(self._sim_s(mono) / self._dt) - self._steps
         if n <= 0:
             return
-        plant = self.plant
-        every = self._trace_every
+        plant, dt, every = self.plant, self._dt, self._trace_every
         for _ in range(n):
             plant.advance(dt)
             self._steps += 1
@@ -522,11 +278,22 @@ class MockStm32:
         wall = self._wall0 + self._steps * self._dt / self.opts.time_scale
         self._trace_file.write(
             f"[{wall:.6f},{pose.x_m:.6f},{pose.y_m:.6f},{pose.yaw_rad:.6f},{p.v_mps:.6f},{p.omega_radps:.6f},"
-            f"[{tau.fl_nm:.4f},{tau.rl_nm:.4f},{tau.fr_nm:.4f},{tau.rr_nm:.4f}],{int(self.fw.armed)}]\n"
+            f"[{tau.fl_nm:.4f},{tau.rl_nm:.4f},{tau.fr_nm:.4f},{tau.rr_nm:.4f}],{int(self.mcu.armed)}]\n"
         )
 
     def _apply_torque(self, mono: float) -> None:
-        t = self.fw.torque_mnm
+        """Hand the MCU's output to the wheels (and log arming/fault transitions)."""
+        mcu = self.mcu
+        if mcu.armed != self._seen_armed:
+            self._seen_armed = mcu.armed
+            self._log({"event": "armed" if mcu.armed else "disarmed", "wall_s": self._wall(mono)})
+        if mcu.faults != self._seen_faults:
+            raised = mcu.faults & ~self._seen_faults
+            self._seen_faults = mcu.faults
+            if raised:
+                names = [n for b, n in FAULT_NAMES.items() if raised & b]
+                self._log({"event": "fault", "faults": names, "wall_s": self._wall(mono)})
+        t = mcu.torque_mnm
         if t == self._applied_mnm:
             return
         self._applied_mnm = t
@@ -534,17 +301,12 @@ class MockStm32:
         if self.counters.first_torque_wall_s is None and any(t):
             self.counters.first_torque_wall_s = self._wall(mono)
 
-    def _wall(self, mono: float) -> float:
-        return self._wall0 + (mono - self._mono0)
-
     # -- serial -------------------------------------------------------------------------------------------
     def _emit(self, msgs: list[Message]) -> None:
-        if not msgs:
-            return
-        if self.faults.silent or not self.pty.plugged:
+        if not msgs or self.faults.silent or not self.pty.plugged:
             return
         data = b"".join(self.encoder.encode(m) for m in msgs)
-        self.fw.counters.tx_frames += len(msgs)
+        self.counters.frames_tx += len(msgs)
         data, d, c = impair(data, self.faults.tx_drop, self.faults.tx_corrupt, self._rng)
         self.counters.bytes_dropped_tx += d
         self.counters.bytes_corrupted_tx += c
@@ -558,8 +320,13 @@ class MockStm32:
         self.counters.bytes_dropped_rx += d
         self.counters.bytes_corrupted_rx += c
         now_us = self._mcu_us(mono)
-        for msg in self.fw.decoder.feed(data):
-            self._emit(self.fw.receive(msg, now_us))
+        for msg in self.decoder.feed(data):
+            if isinstance(msg, TorqueCommand):
+                self.counters.commands += 1
+                self.last_cmd, self.last_cmd_wall_s = msg, self._wall(mono)
+            self._emit(self.mcu.on_message(msg, now_us))
+            if isinstance(msg, TorqueCommand) and self.mcu.enabled:
+                self.counters.commands_applied += 1
         self._apply_torque(mono)
 
     def _watch_pty(self) -> None:
@@ -578,28 +345,39 @@ class MockStm32:
         """Apply one control command (see docs/hil.md) and return the board's status."""
         if not isinstance(cmd, dict):
             raise ValueError("expected a JSON object")
-        mono = time.monotonic()
-        switches = {
-            k: v for k, v in cmd.items() if k in ("tx_drop", "tx_corrupt", "rx_drop", "rx_corrupt", "silent")
-        }
-        unknown = set(cmd) - set(switches) - {"unplug", "plug", "reset", "status", "stop"}
+        unknown = set(cmd) - set(_CONTROL_KEYS)
         if unknown:
             raise ValueError(f"unknown control key(s): {', '.join(sorted(unknown))}")
-        self.faults.update(switches)
+        for key in ("fault", "clear_fault"):
+            if key in cmd and cmd[key] not in _FAULT_BITS:
+                raise ValueError(f"{key}: expected one of {', '.join(_FAULT_BITS)}, got {cmd[key]!r}")
+        mono = time.monotonic()
+        self._advance(mono)
+        switches = {k: v for k, v in cmd.items() if k in _SWITCH_KEYS}
         if switches:
-            self._log({"event": "faults", **dataclasses.asdict(self.faults)})
+            self.faults.update(switches)
+            self._log({"event": "switches", **dataclasses.asdict(self.faults)})
+        if "fault" in cmd:  # a fault condition appears: latched, reported, and it keeps Arm refused
+            bit = _FAULT_BITS[cmd["fault"]]
+            self.mcu.active_faults |= bit
+            report = self.mcu.raise_fault(bit, 0, self._mcu_us(mono))
+            self._emit([report] if report else [])
+        if "clear_fault" in cmd:
+            self.mcu.active_faults &= ~_FAULT_BITS[cmd["clear_fault"]]
         if "unplug" in cmd:
             secs = cmd["unplug"]
             self.pty.unplug()
             self._watch_pty()
-            self._replug_at = None if secs in (None, True, 0) else mono + float(secs)
-            self._log({"event": "unplugged", "for_s": self._replug_at and float(secs)})
+            forever = secs is None or secs is True or secs == 0
+            self._replug_at = None if forever else mono + float(secs)
+            self._log({"event": "unplugged", "for_s": None if forever else float(secs)})
         if cmd.get("plug"):
             self._plug()
         if cmd.get("reset"):
             self.reset(mono)
         if cmd.get("stop"):
             self.stop()
+        self._apply_torque(mono)
         return self.status()
 
     def _plug(self) -> None:
@@ -614,32 +392,36 @@ class MockStm32:
         self._advance(mono)
         self.counters.resets += 1
         self._boot(mono)
-        self._log({"event": "reset"})
+        self._log({"event": "reset", "wall_s": self._wall(mono)})
 
     def status(self) -> dict[str, Any]:
-        fw = self.fw
-        last = fw.last_cmd
+        mcu, last = self.mcu, self.last_cmd
         return {
             "robot_id": self.robot_id,
             "device": self.pty.device if self.pty.plugged else None,
             "link": self.opts.link,
             "plugged": self.pty.plugged,
-            "armed": fw.armed,
-            "hello_ok": fw.hello_ok,
-            "faults": [n for b, n in FAULT_NAMES.items() if fw.faults & b],
+            "armed": mcu.armed,
+            "hello_ok": mcu.hello_ok,
+            "faults": [n for b, n in FAULT_NAMES.items() if mcu.faults & b],
             "config": {
-                "watchdog_ms": fw.watchdog_ms,
-                "torque_limit_mnm": fw.torque_limit_mnm,
-                "telemetry_hz": fw.telemetry_hz,
+                "watchdog_ms": mcu.watchdog_ms,
+                "torque_limit_mnm": mcu.torque_limit_mnm,
+                "telemetry_hz": mcu.telemetry_hz,
             },
-            "torque_mnm": list(fw.torque_mnm),
+            "torque_mnm": list(mcu.torque_mnm),
             "last_command": None
             if last is None
-            else {"seq": last.seq, "torque_mnm": list(last.torque_mnm), "enable": last.enable},
+            else {
+                "seq": last.seq,
+                "torque_mnm": list(last.torque_mnm),
+                "enable": last.enable,
+                "wall_s": self.last_cmd_wall_s,
+            },
+            "watchdog_trips": mcu.watchdog_trips,
             "switches": dataclasses.asdict(self.faults),
             "sim_s": self._steps * self._dt,
-            "mcu": dataclasses.asdict(fw.counters),
-            "decoder": fw.decoder.counters.as_dict(),
+            "decoder": self.decoder.counters.as_dict(),
             "board": dataclasses.asdict(self.counters),
             "pty": dataclasses.asdict(self.pty.counters),
         }
@@ -668,25 +450,13 @@ class MockStm32:
                 pass
 
     # -- the loop ---------------------------------------------------------------------------------------
-    def _drain_events(self, mono: float) -> None:
-        fw = self.fw
-        if fw.events:
-            boot_wall = self._wall(self._boot_mono)
-            for us, name, details in fw.events:
-                self._log(
-                    {
-                        "event": name,
-                        "mcu_s": us / 1e6,
-                        "wall_s": boot_wall + us / 1e6 / self.opts.time_scale,
-                        **details,
-                    }
-                )
-            fw.events.clear()
-
     def run_once(self, timeout_s: float = 0.05) -> None:
         """One pass of the loop: wait for input or the next deadline (at most ``timeout_s``), then act."""
         now = time.monotonic()
-        deadlines = [now + timeout_s, self._next_telemetry]
+        mcu = self.mcu
+        deadlines = [now + timeout_s, self._mono_at_us(mcu.next_telemetry_us, now)]
+        if mcu.armed and mcu.have_cmd:  # wake exactly when the watchdog would trip
+            deadlines.append(self._mono_at_us(mcu.last_cmd_us + mcu.watchdog_ms * 1000 + 1, now))
         d = self.pty.next_deadline(now)
         if d is not None:
             deadlines.append(d)
@@ -694,8 +464,7 @@ class MockStm32:
             deadlines.append(self._replug_at)
         if self._schedule:
             deadlines.append(self._mono0 + self._schedule[0][0] / self.opts.time_scale)
-        wait = max(0.0, min(deadlines) - now)
-        for key, _ in self._sel.select(wait):
+        for key, _ in self._sel.select(max(0.0, min(deadlines) - now)):
             if key.data == "pty":
                 if not self.pty.read_ready():
                     self.pty.unplug()
@@ -715,21 +484,20 @@ class MockStm32:
         if data:
             self._on_rx(data, mono)
         now_us = self._mcu_us(mono)
-        if not self.faults.silent:
-            self._emit(self.fw.tick(now_us))
-        else:
-            self.fw.tick(now_us)
-        self._apply_torque(mono)
-        if mono >= self._next_telemetry:
-            period = 1.0 / (self.fw.telemetry_hz * self.opts.time_scale)
-            sample = self.sensors.sample((mono - self._boot_mono) * self.opts.time_scale, self.plant.state)
-            self._emit([self.fw.telemetry(sample)])
+        tick = self.mcu.tick(now_us)
+        out: list[Message] = []
+        if tick.fault_report is not None:
+            out.append(tick.fault_report)
+        if tick.telemetry:
+            t_s = (mono - self._boot_mono) * self.opts.time_scale
+            s = self.sensors.sample(t_s, self.plant.state)
+            out.append(self.mcu.telemetry(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw))
             self.counters.telemetry += 1
-            self._next_telemetry += period
-            if self._next_telemetry < mono:  # fell behind (e.g. after a stall): no burst of stale frames
-                self._next_telemetry = mono + period
+        if tick.stats:
+            out.append(self.mcu.stats(self.decoder.counters))
+        self._emit(out)
+        self._apply_torque(mono)
         self.pty.pump(mono)
-        self._drain_events(mono)
 
     def run(self) -> None:
         try:
@@ -741,7 +509,6 @@ class MockStm32:
     def close(self) -> None:
         mono = time.monotonic()
         self._advance(mono)
-        self._drain_events(mono)
         if self._trace_file is not None:
             self._trace_sample()
             self._trace_file.close()

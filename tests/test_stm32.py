@@ -18,173 +18,35 @@ import serial
 
 from firmware_protocol import (
     ACK_OK,
-    ACK_OUT_OF_RANGE,
-    ACK_REFUSED_ARMED,
-    ACK_REFUSED_NO_HELLO,
-    ACK_REFUSED_VERSION,
-    FAULT_VERSION,
+    ACK_REFUSED_FAULT,
+    FAULT_OVERCURRENT,
     FAULT_WATCHDOG,
     PROTOCOL_VERSION,
     SCHEMA_HASH,
     STATUS_ARMED,
-    STATUS_CMD_TIMEOUT,
     STATUS_ENABLED,
-    STATUS_FAULT,
     STATUS_HELLO_OK,
-    STATUS_TORQUE_LIMITED,
     Ack,
     Arm,
     Config,
     Decoder,
-    Disarm,
     Encoder,
     FaultReport,
     Hello,
-    McuStats,
     Message,
-    Ping,
-    Pong,
     Telemetry,
     TorqueCommand,
 )
 from hil_mock.pty_throttle import ThrottledPty, TokenBucket
-from hil_mock.sensors import SensorSample
-from hil_mock.stm32 import FaultSwitches, Firmware, MockOptions, MockStm32, impair, send_control
+from hil_mock.stm32 import FaultSwitches, MockOptions, MockStm32, impair, send_control
 from onboard.core.config import load_scenario
+from onboard.core.model import WheelTorques
 
 HELLO = Hello(protocol_version=PROTOCOL_VERSION, firmware_id=0x1234, schema_hash=SCHEMA_HASH)
-SAMPLE = SensorSample(mcu_time_us=0, encoder_counts=(0, 0, 0, 0), gyro_raw=(0, 0, 0), accel_raw=(0, 0, 16384))
-
-
-def _acks(msgs: list[Message]) -> list[int]:
-    return [m.status for m in msgs if isinstance(m, Ack)]
-
-
-def _armed_fw(now_us: int = 0) -> Firmware:
-    fw = Firmware(now_us)
-    fw.receive(HELLO, now_us)
-    assert _acks(fw.receive(Arm(), now_us)) == [ACK_OK]
-    return fw
 
 
 # ----------------------------------------------------------------------------------------------------------
-# Firmware behaviour
-
-
-def test_hello_is_answered_with_the_mcu_identity() -> None:
-    fw = Firmware()
-    out = fw.receive(HELLO, 10)
-    assert len(out) == 1 and isinstance(out[0], Hello)
-    assert out[0].protocol_version == PROTOCOL_VERSION and out[0].schema_hash == SCHEMA_HASH
-    assert fw.hello_ok and fw.status & STATUS_HELLO_OK
-
-
-def test_arm_needs_a_matching_hello() -> None:
-    fw = Firmware()
-    assert _acks(fw.receive(Arm(), 0)) == [ACK_REFUSED_NO_HELLO]
-    out = fw.receive(Hello(protocol_version=PROTOCOL_VERSION, firmware_id=1, schema_hash=SCHEMA_HASH ^ 1), 0)
-    reports = [m for m in out if isinstance(m, FaultReport)]
-    assert len(reports) == 1 and reports[0].fault == FAULT_VERSION
-    assert _acks(fw.receive(Arm(), 0)) == [ACK_REFUSED_VERSION]
-    assert not fw.armed
-    fw.receive(HELLO, 0)
-    assert _acks(fw.receive(Arm(), 0)) == [ACK_OK]
-    assert fw.armed and fw.faults == 0
-
-
-def test_config_only_while_disarmed_and_in_range() -> None:
-    fw = Firmware()
-    fw.receive(HELLO, 0)
-    assert _acks(fw.receive(Config(watchdog_ms=5, torque_limit_mnm=1000, telemetry_hz=100), 0)) == [
-        ACK_OUT_OF_RANGE
-    ]
-    assert _acks(fw.receive(Config(watchdog_ms=50, torque_limit_mnm=1000, telemetry_hz=100), 0)) == [ACK_OK]
-    assert (fw.watchdog_ms, fw.torque_limit_mnm, fw.telemetry_hz) == (50, 1000, 100)
-    fw.receive(Arm(), 0)
-    assert _acks(fw.receive(Config(watchdog_ms=60, torque_limit_mnm=1000, telemetry_hz=100), 0)) == [
-        ACK_REFUSED_ARMED
-    ]
-    assert fw.watchdog_ms == 50
-
-
-def test_torque_only_while_armed_and_enabled_and_clipped_to_the_limit() -> None:
-    fw = Firmware()
-    fw.receive(HELLO, 0)
-    fw.receive(Config(watchdog_ms=100, torque_limit_mnm=1500, telemetry_hz=200), 0)
-    fw.receive(TorqueCommand(torque_mnm=(500, 500, 500, 500), enable=True, seq=7), 0)
-    assert fw.torque_mnm == (0, 0, 0, 0)  # disarmed: recorded, not applied
-    assert fw.last_cmd_seq == 7
-    fw.receive(Arm(), 1000)
-    fw.receive(TorqueCommand(torque_mnm=(500, -2000, 3000, 0), enable=True, seq=8), 2000)
-    assert fw.torque_mnm == (500, -1500, 1500, 0)
-    assert fw.status & (STATUS_ARMED | STATUS_ENABLED | STATUS_TORQUE_LIMITED) == (
-        STATUS_ARMED | STATUS_ENABLED | STATUS_TORQUE_LIMITED
-    )
-    fw.receive(TorqueCommand(torque_mnm=(500, 500, 500, 500), enable=False, seq=9), 3000)
-    assert fw.torque_mnm == (0, 0, 0, 0) and fw.armed
-    fw.receive(TorqueCommand(torque_mnm=(100, 100, 100, 100), enable=True, seq=10), 4000)
-    fw.receive(Disarm(), 5000)
-    assert fw.torque_mnm == (0, 0, 0, 0) and not fw.armed
-
-
-def test_watchdog_zeroes_torque_disarms_and_latches_once() -> None:
-    fw = _armed_fw(0)
-    t = 0
-    for _ in range(10):  # commands every 50 ms keep it alive
-        t += 50_000
-        fw.receive(TorqueCommand(torque_mnm=(300, 300, 300, 300), enable=True), t)
-        assert fw.tick(t + 1) == [] or all(isinstance(m, McuStats) for m in fw.tick(t + 1))
-    assert fw.armed and fw.torque_mnm == (300, 300, 300, 300)
-    out = fw.tick(t + 100_000)  # exactly the timeout: still fine
-    assert fw.armed
-    out = fw.tick(t + 100_001)
-    reports = [m for m in out if isinstance(m, FaultReport)]
-    assert len(reports) == 1 and reports[0].fault == FAULT_WATCHDOG and reports[0].detail == 100_001
-    assert not fw.armed and fw.torque_mnm == (0, 0, 0, 0) and fw.faults & FAULT_WATCHDOG
-    assert not [m for m in fw.tick(t + 200_000) if isinstance(m, FaultReport)]  # latched, reported once
-    # commands after the trip do nothing until re-armed
-    fw.receive(TorqueCommand(torque_mnm=(300, 300, 300, 300), enable=True), t + 210_000)
-    assert fw.torque_mnm == (0, 0, 0, 0)
-    tel = fw.telemetry(SAMPLE)
-    assert tel.status & STATUS_FAULT and tel.faults & FAULT_WATCHDOG and not tel.status & STATUS_ARMED
-    assert _acks(fw.receive(Arm(), t + 220_000)) == [ACK_OK]
-    assert fw.faults == 0
-
-
-def test_watchdog_runs_from_arming_when_no_command_follows() -> None:
-    fw = _armed_fw(1_000_000)
-    assert not [m for m in fw.tick(1_100_000) if isinstance(m, FaultReport)]
-    assert [m for m in fw.tick(1_100_001) if isinstance(m, FaultReport)]
-    assert not fw.armed
-
-
-def test_watchdog_across_the_clock_wrap() -> None:
-    start = 0xFFFF_FFFF - 30_000
-    fw = _armed_fw(start)
-    fw.receive(TorqueCommand(torque_mnm=(1, 1, 1, 1), enable=True), start + 10_000)
-    assert not [m for m in fw.tick((start + 90_000) & 0xFFFF_FFFF) if isinstance(m, FaultReport)]
-    assert fw.armed
-    assert [m for m in fw.tick((start + 120_000) & 0xFFFF_FFFF) if isinstance(m, FaultReport)]
-
-
-def test_ping_pong_and_stats_period() -> None:
-    fw = Firmware(0)
-    (pong,) = fw.receive(Ping(host_time_us=123456789), 4242)
-    assert isinstance(pong, Pong) and pong.host_time_us == 123456789 and pong.mcu_rx_us == 4242
-    assert not fw.tick(999_999)
-    stats = fw.tick(1_000_000)
-    assert len(stats) == 1 and isinstance(stats[0], McuStats)
-    assert not fw.tick(1_500_000)
-
-
-def test_telemetry_reports_timeout_and_last_seq() -> None:
-    fw = _armed_fw(0)
-    tel = fw.telemetry(SAMPLE)
-    assert tel.status & STATUS_CMD_TIMEOUT  # no command yet
-    fw.receive(TorqueCommand(torque_mnm=(0, 0, 0, 0), enable=True, seq=41), 10)
-    tel = fw.telemetry(SensorSample(20, (1, 2, 3, 4), (5, 6, 7), (8, 9, 10)))
-    assert not tel.status & STATUS_CMD_TIMEOUT and tel.last_cmd_seq == 41
-    assert tel.encoder_counts == (1, 2, 3, 4) and tel.gyro_raw == (5, 6, 7) and tel.mcu_time_us == 20
+# Fault switches (the MCU's session logic is firmware_protocol.mcu, tested with the C module it mirrors)
 
 
 def test_impair_statistics() -> None:
@@ -359,7 +221,11 @@ def _telemetry(msgs: list[Message]) -> list[Telemetry]:
 def test_board_drives_its_plant_and_reports_at_the_telemetry_rate(board: MockStm32, tmp_path: Path) -> None:
     host = Host(str(tmp_path / "tty"))
     try:
-        host.send(HELLO, Config(watchdog_ms=100, torque_limit_mnm=2000, telemetry_hz=200), Arm())
+        host.send(HELLO, TorqueCommand.from_nm((0.5, 0.5, 0.5, 0.5), True))
+        host.read(0.05)
+        assert board.plant.applied_torques == WheelTorques.zero()  # not armed: no torque
+        assert board.counters.commands == 1
+        host.send(Config(watchdog_ms=100, torque_limit_mnm=2000, telemetry_hz=200), Arm())
         first = host.read(0.05)
         assert [m.status for m in first if isinstance(m, Ack)] == [ACK_OK, ACK_OK]
         tel = []
@@ -418,15 +284,29 @@ def test_board_fault_switches_at_run_time(board: MockStm32, tmp_path: Path) -> N
         assert _telemetry(host.read(0.2)) == []
         host.send(HELLO)
         time.sleep(0.05)
-        assert not board.fw.hello_ok  # silent: nothing acted upon
+        assert not board.mcu.hello_ok  # silent: nothing acted upon
         send_control(sock, {"silent": False})
         host.send(HELLO)
         host.read(0.1)
-        assert board.fw.hello_ok
-        # reset: the handshake is forgotten and the MCU says hello again
+        assert board.mcu.hello_ok
+        # reset: the handshake is forgotten, the MCU clock restarts
+        before = _telemetry(host.read(0.05))[-1]
+        assert before.status & STATUS_HELLO_OK
         send_control(sock, {"reset": True})
+        after = _telemetry(host.read(0.1))
+        assert not board.mcu.hello_ok and not after[-1].status & STATUS_HELLO_OK
+        assert after[0].mcu_time_us < before.mcu_time_us
+        # a fault condition: latched, reported, Arm refused while it lasts
+        host.send(HELLO)
+        host.read(0.05)
+        send_control(sock, {"fault": "overcurrent"})
+        host.send(Arm())
         msgs = host.read(0.1)
-        assert not board.fw.hello_ok and any(isinstance(m, Hello) for m in msgs)
+        assert [m.status for m in msgs if isinstance(m, Ack)] == [ACK_REFUSED_FAULT]
+        assert [m.fault for m in msgs if isinstance(m, FaultReport)] == [FAULT_OVERCURRENT]
+        send_control(sock, {"clear_fault": "overcurrent"})
+        host.send(Arm())
+        assert [m.status for m in host.read(0.1) if isinstance(m, Ack)] == [ACK_OK]
         reply = send_control(sock, {"bogus": 1})
         assert not reply["ok"] and "bogus" in reply["error"]
         # unplug for 0.3 s: the host's reads fail, then the device is back under the same link
