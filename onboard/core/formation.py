@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 from typing import TYPE_CHECKING, Literal
 
@@ -65,6 +65,8 @@ class Formation:
     edges: tuple[Edge, ...]
     vehicle: VehicleParams = field(default_factory=VehicleParams)
     in_edges: Mapping[int, tuple[Edge, ...]] = field(default_factory=lambda: MappingProxyType({}))
+    topo_order: tuple[int, ...] = ()
+    """Leader first, every robot after all its in-neighbours: the order in which frames propagate."""
 
     @property
     def followers(self) -> tuple[int, ...]:
@@ -159,6 +161,7 @@ def build_formation(shape: ShapeConfig, leader_id: int, vehicle: VehicleParams |
         edges=tuple(edges),
         vehicle=vehicle if vehicle is not None else VehicleParams(),
         in_edges=MappingProxyType(in_edges),
+        topo_order=tuple(order),
     )
 
 
@@ -184,6 +187,23 @@ def formation_frame(
         first = neighbours[edges[0].j]
         return first.frame_yaw_rad, w / len(edges)
     return math.atan2(sy, sx), w / len(edges)
+
+
+def initial_states(cfg: FleetConfig, formation: Formation | None = None) -> dict[int, RobotState]:
+    """Every robot's state at t = 0 from the fleet file (head points from the centroid poses, DESIGN.md §6).
+
+    The formation frames are propagated along the graph (topological order): the leader's is its own
+    heading and yaw rate, each follower's the circular mean of its in-neighbours' (:func:`formation_frame`).
+    """
+    f = formation if formation is not None else Formation.from_config(cfg)
+    h = f.vehicle.head_offset_m
+    out: dict[int, RobotState] = {}
+    for k in f.topo_order:
+        r = cfg.robot(k)
+        s = RobotState.from_centroid(r.initial_pose, r.initial_v_mps, r.initial_omega_radps, h)
+        th_f, w_f = formation_frame(f, k, s, out)
+        out[k] = replace(s, frame_yaw_rad=th_f, frame_omega_radps=w_f)
+    return out
 
 
 def formation_frame_alpha(
