@@ -1,0 +1,151 @@
+"""One robot's control step, as the daemon runs it each tick (pure: time and states are parameters).
+
+The same decisions as the lockstep simulator's controllers (hil_mock/sim.py ``VelocityTrackerLeader`` and
+``CoreFollower``), so that a fleet run and a simulated run compute the same thing:
+
+- the leader follows :func:`onboard.core.leader.leader_reference` with the computed-torque velocity tracker
+  :func:`onboard.core.leader.leader_torques`, and publishes its commanded head-point acceleration
+  p̈ = R(θ) [v̇ - h ω², v ω + h ω̇] and ω̇ (feed-forward, DESIGN.md §4.10);
+- a follower takes its formation frame (θ_F, ω_F) from its in-neighbours (:func:`formation_frame`), then
+  :func:`formation_error` and the FT-PPC step (or the comparison law with ``controller.kind: ft``), and
+  publishes its commanded head-point acceleration and the frame's angular acceleration.
+
+:meth:`FollowerController.start` initialises the controller from the states at the fleet's t = 0 (Remark 5).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+
+from onboard.core.allocation import split_sides
+from onboard.core.config import FleetConfig
+from onboard.core.formation import Formation, formation_error, formation_frame, formation_frame_alpha
+from onboard.core.ftppc import FtppcParams, FtppcState, ftppc_step, init_ftppc
+from onboard.core.leader import leader_reference, leader_torques
+from onboard.core.model import RobotState, WheelTorques
+
+NAN = math.nan
+
+
+@dataclass(frozen=True)
+class StepOutput:
+    """One tick's decision. ``published``: the own state to publish (with θ_F, ω_F and the feed-forward
+    accelerations). Follower quantities per axis (x, y) are NaN for the leader; the leader's reference is NaN
+    for followers. ``margin``: the smallest normalised funnel margin of the controller's η (1 at η = 0, 0 on a
+    bound, negative outside)."""
+
+    torques: WheelTorques
+    published: RobotState
+    v_ref_mps: float = NAN
+    omega_ref_radps: float = NAN
+    eta: tuple[float, float] = (NAN, NAN)
+    s: tuple[float, float] = (NAN, NAN)
+    xi: tuple[float, float] = (NAN, NAN)
+    delta_hat: tuple[float, float] = (NAN, NAN)
+    u: tuple[float, float] = (NAN, NAN)
+    rho_m: float = NAN
+    margin: float = NAN
+    ok: bool = True
+
+
+class LeaderController:
+    def __init__(self, cfg: FleetConfig) -> None:
+        self.cfg = cfg
+
+    def step(self, t_s: float, own: RobotState) -> StepOutput:
+        cfg, p = self.cfg, self.cfg.vehicle
+        ref = leader_reference(cfg.leader, t_s)
+        tl, tr = leader_torques(
+            p, cfg.leader, ref, own.v_mps, own.omega_radps, cfg.controller.torque_limit_nm
+        )
+        a_v = (tl + tr) / (p.mass_kg * p.wheel_radius_m)
+        a_w = p.half_track_m * (tr - tl) / (p.inertia_kgm2 * p.wheel_radius_m)
+        c, s = math.cos(own.yaw_rad), math.sin(own.yaw_rad)
+        h, w = p.head_offset_m, own.omega_radps
+        along = a_v - h * w * w
+        across = own.v_mps * w + h * a_w
+        pub = replace(
+            own,
+            frame_yaw_rad=own.yaw_rad,
+            frame_omega_radps=own.omega_radps,
+            ax_mps2=c * along - s * across,
+            ay_mps2=s * along + c * across,
+            frame_alpha_radps2=a_w,
+        )
+        return StepOutput(split_sides(tl, tr), pub, v_ref_mps=ref.v_mps, omega_ref_radps=ref.omega_radps)
+
+    def idle(self, own: RobotState) -> RobotState:
+        """What to publish while not running: own state, frame = own heading, no acceleration."""
+        return replace(
+            own, frame_yaw_rad=own.yaw_rad, frame_omega_radps=own.omega_radps, ax_mps2=0.0, ay_mps2=0.0,
+            frame_alpha_radps2=0.0,
+        )  # fmt: skip
+
+
+class FollowerController:
+    def __init__(self, cfg: FleetConfig, formation: Formation, robot_id: int) -> None:
+        self.cfg = cfg
+        self.formation = formation
+        self.i = robot_id
+        self.params = FtppcParams.from_config(cfg)
+        self.frame = cfg.controller.frame
+        self.feedforward = cfg.controller.mode == "robust"
+        if cfg.controller.kind == "ft":
+            from onboard.core.ft import ft_step, init_ft
+
+            self._init, self._step = init_ft, ft_step
+        else:
+            self._init, self._step = init_ftppc, ftppc_step
+        self.state: FtppcState | None = None
+
+    def framed(self, own: RobotState, neighbours: Mapping[int, RobotState]) -> RobotState:
+        """``own`` with the formation frame taken from the in-neighbours (DESIGN.md §4.1)."""
+        th_f, w_f = formation_frame(self.formation, self.i, own, neighbours)
+        return replace(own, frame_yaw_rad=th_f, frame_omega_radps=w_f)
+
+    def idle(self, own: RobotState, neighbours: Mapping[int, RobotState]) -> RobotState:
+        """What to publish while not running (the frame still propagates along the graph)."""
+        if len(neighbours) < len(self.formation.in_edges[self.i]):
+            return replace(own, ax_mps2=0.0, ay_mps2=0.0, frame_alpha_radps2=0.0)
+        return replace(self.framed(own, neighbours), ax_mps2=0.0, ay_mps2=0.0, frame_alpha_radps2=0.0)
+
+    def start(self, t_s: float, own: RobotState, neighbours: Mapping[int, RobotState]) -> tuple[str, ...]:
+        """Initialise at t_s (Remark 5: k_s may be enlarged); returns the notes to log."""
+        own = self.framed(own, neighbours)
+        err = formation_error(
+            self.formation, self.i, own, neighbours, self.frame, feedforward=self.feedforward
+        )
+        self.state = self._init(self.params, t_s, err)
+        return self.state.notes
+
+    def step(
+        self, t_s: float, dt_s: float, own: RobotState, neighbours: Mapping[int, RobotState]
+    ) -> StepOutput:
+        if self.state is None:
+            self.start(t_s, own, neighbours)
+        assert self.state is not None
+        own = self.framed(own, neighbours)
+        err = formation_error(
+            self.formation, self.i, own, neighbours, self.frame, feedforward=self.feedforward
+        )
+        self.state, out = self._step(self.params, self.state, t_s, dt_s, err)
+        alpha_f = formation_frame_alpha(self.formation, self.i, 0.0, neighbours)
+        pub = replace(own, ax_mps2=out.ax_cmd, ay_mps2=out.ay_cmd, frame_alpha_radps2=alpha_f)
+        k_eta = self.params.k_eta
+        margin = NAN
+        if out.rho > 0:
+            margin = min(min(1.0 - e / out.rho, 1.0 + e / (k_eta * out.rho)) for e in (out.eta_x, out.eta_y))
+        return StepOutput(
+            torques=out.wheels,
+            published=pub,
+            eta=(out.eta_x, out.eta_y),
+            s=(out.s_x, out.s_y),
+            xi=(out.xi_x, out.xi_y),
+            delta_hat=(out.delta_hat_x, out.delta_hat_y),
+            u=(out.u_x, out.u_y),
+            rho_m=out.rho,
+            margin=margin,
+            ok=out.ok,
+        )

@@ -1,0 +1,840 @@
+"""The onboard daemon: one asyncio program per robot (DESIGN.md §3, §7; docs/daemon.md).
+
+Concurrent tasks in one task group: the serial link to the motor board (telemetry feeds the calibrator, then
+the estimator), the Zenoh session (opened off the loop), the fixed-rate control loop (state machine,
+controller, torque command, state publication, recording), the status publisher (~2 Hz) and the shutdown
+supervisor.
+
+The control tick, in order:
+
+1. health: the link (connected, telemetry younger than ``failsafe.link_timeout_s``), the in-neighbours (fresh
+   and valid: :class:`~onboard.core.neighbours.NeighbourCache`), the MCU (armed when it must be);
+2. the state machine's time-driven transitions (READY -> RUNNING at the start time; RUNNING -> STOPPING on a
+   stale neighbour);
+3. in RUNNING, the control step (:mod:`onboard.core.robot`); the scenario's duration, a non-finite output or
+   a funnel breach beyond ``failsafe.funnel_margin`` stop the robot;
+4. the torque command, zeroed by the state machine outside RUNNING (``enable`` only in RUNNING); arming is
+   reconciled (armed from the start command on, disarmed otherwise); STOPPING ends in STOPPED once zero torque
+   was sent and the MCU reports disarmed (or after ``STOP_CONFIRM_S``);
+5. the own state is published (status byte = state), the tick recorded.
+
+SIGTERM/SIGINT: controlled stop (zero torque, disarm), everything closed, exit 0 within a second.
+
+systemd hook: :class:`Notifier` (``ready()`` after calibration, ``status(text)``, ``watchdog()`` from every
+healthy tick, ``stopping()``); the default does nothing; :func:`run` uses ``onboard.sdnotify`` when present.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import signal
+import time
+from collections.abc import Callable, Coroutine
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+from firmware_protocol import (
+    ACK_NAMES,
+    ACK_OK,
+    FAULT_NAMES,
+    PROTOCOL_VERSION,
+    SCHEMA_HASH,
+    STATUS_ARMED,
+    STATUS_HELLO_OK,
+    Ack,
+    Arm,
+    Config,
+    Disarm,
+    FaultReport,
+    Hello,
+    McuStats,
+    Message,
+    Telemetry,
+    TorqueCommand,
+)
+from onboard import __version__, wire
+from onboard import logging as olog
+from onboard.bus.config import describe_zenoh_error, session_config
+from onboard.bus.keys import Keys
+from onboard.bus.session import Bus
+from onboard.core.config import FleetConfig
+from onboard.core.estimator import CalibrationError, Calibrator, Estimator, EstimatorParams
+from onboard.core.formation import Formation
+from onboard.core.model import RobotState, WheelTorques
+from onboard.core.neighbours import NeighbourCache, NeighbourState
+from onboard.core.robot import FollowerController, LeaderController, StepOutput
+from onboard.core.statemachine import State, StateMachine, Transition
+from onboard.loop import FixedRateLoop, LoopSnapshot
+from onboard.recording import Recorder, columns
+
+HELLO_PERIOD_S = 0.5
+ARM_RETRY_S = 0.25
+STOP_CONFIRM_S = 0.3
+SHUTDOWN_BUDGET_S = 0.6
+STATUS_PERIOD_S = 0.5
+STATS_PERIOD_S = 10.0
+HOST_FIRMWARE_ID = 0x484F5354  # "HOST"
+
+
+# ------------------------------------------------------------------------------------------- hooks
+
+
+class Notifier:
+    """systemd readiness hook (sd_notify); every method is a no-op here. onboard/sdnotify.py implements it."""
+
+    def ready(self, status: str | None = None) -> Any:
+        return None
+
+    def status(self, text: str) -> Any:
+        return None
+
+    def watchdog(self) -> Any:
+        return None
+
+    def stopping(self, status: str | None = None) -> Any:
+        return None
+
+
+class McuLink(Protocol):
+    """What the daemon needs of the serial link (onboard/link's SerialLink, adapted by serial_link())."""
+
+    @property
+    def connected(self) -> bool: ...
+
+    def counters(self) -> dict[str, Any]: ...
+
+    async def run(self) -> None: ...
+
+    def send(self, msg: Message) -> bool: ...
+
+    def close(self) -> None: ...
+
+
+LinkFactory = Callable[[str, int, Callable[[Message], None], Callable[[bool, str], None]], McuLink]
+"""(device, baud, on_message(msg), on_connection(connected, detail)) -> McuLink."""
+
+
+def serial_link(
+    device: str, baud: int, on_message: Callable[[Message], None], on_connection: Callable[[bool, str], None]
+) -> McuLink:
+    """The real link: onboard.link.SerialLink (pyserial/pty, reconnects by itself)."""
+    from onboard.link import SerialLink  # type: ignore[attr-defined]
+
+    return _SerialLinkAdapter(SerialLink, device, baud, on_message, on_connection)
+
+
+class _SerialLinkAdapter:
+    def __init__(
+        self,
+        cls: Any,
+        device: str,
+        baud: int,
+        on_message: Callable[[Message], None],
+        on_connection: Callable[[bool, str], None],
+    ) -> None:
+        self._link = cls(device, baud, on_message)
+        self._on_connection = on_connection
+
+    @property
+    def connected(self) -> bool:
+        return bool(getattr(self._link, "connected", False))
+
+    def counters(self) -> dict[str, Any]:
+        c = getattr(self._link, "counters", None)
+        if c is None:
+            return {}
+        if isinstance(c, dict):
+            return dict(c)
+        if hasattr(c, "__dataclass_fields__"):
+            return {k: getattr(c, k) for k in c.__dataclass_fields__}
+        return {k: v for k, v in vars(c).items() if not k.startswith("_")}
+
+    async def run(self) -> None:
+        await self._link.run()
+
+    def send(self, msg: Message) -> bool:
+        return bool(self._link.send(msg))
+
+    def close(self) -> None:
+        close = getattr(self._link, "close", None)
+        if close is not None:
+            res = close()
+            if asyncio.iscoroutine(res):
+                res.close()
+
+
+# ------------------------------------------------------------------------------------------- options
+
+
+@dataclass(frozen=True)
+class DaemonOptions:
+    fleet: FleetConfig
+    robot_id: int
+    serial_device: str
+    baud: int
+    zenoh_config_file: str | None = None
+    record_path: str | None = None
+    log_format: olog.LogFormat = "json"
+    log_level: str = "info"
+
+
+def _finite_torques(t: WheelTorques) -> bool:
+    return all(math.isfinite(x) for x in (t.fl_nm, t.rl_nm, t.fr_nm, t.rr_nm))
+
+
+class _TaskGroup:
+    """asyncio.TaskGroup where it exists (3.11+); a minimal equivalent for 3.10."""
+
+    def __init__(self) -> None:
+        self._tg: Any = asyncio.TaskGroup() if hasattr(asyncio, "TaskGroup") else None
+        self._tasks: list[asyncio.Task[Any]] = []
+
+    async def __aenter__(self) -> _TaskGroup:
+        if self._tg is not None:
+            await self._tg.__aenter__()
+        return self
+
+    def create_task(self, coro: Coroutine[Any, Any, Any], name: str) -> asyncio.Task[Any]:
+        if self._tg is not None:
+            t: asyncio.Task[Any] = self._tg.create_task(coro, name=name)
+        else:
+            t = asyncio.ensure_future(coro)
+        self._tasks.append(t)
+        return t
+
+    async def __aexit__(self, *exc: Any) -> bool | None:
+        if self._tg is not None:
+            return bool(await self._tg.__aexit__(*exc))
+        try:
+            done, _pending = await asyncio.wait(self._tasks, return_when=asyncio.FIRST_EXCEPTION)
+        finally:
+            for t in self._tasks:
+                t.cancel()
+            await asyncio.gather(*self._tasks, return_exceptions=True)
+        for t in done:
+            if not t.cancelled() and t.exception() is not None:
+                raise t.exception()  # type: ignore[misc]
+        return None
+
+
+# ------------------------------------------------------------------------------------------- the daemon
+
+
+class Daemon:
+    def __init__(
+        self,
+        opts: DaemonOptions,
+        *,
+        notifier: Notifier | None = None,
+        link_factory: LinkFactory | None = None,
+        zenoh_config: Any = None,
+        wall: Callable[[], float] = time.time,
+        mono: Callable[[], float] = time.monotonic,
+    ) -> None:
+        cfg = opts.fleet
+        self.opts = opts
+        self.cfg = cfg
+        self.rid = opts.robot_id
+        self.role = cfg.robot(self.rid).role
+        self.notifier = notifier or Notifier()
+        self._wall = wall
+        self._mono = mono
+        self.log = olog.get_logger(robot=self.rid, role=self.role)
+        self.formation = Formation.from_config(cfg)
+        self.in_neighbours = cfg.in_neighbours(self.rid)
+        self.keys = Keys.for_fleet(cfg.zenoh.key_prefix, cfg.name)
+        self.cache = NeighbourCache(self.in_neighbours, cfg.failsafe.neighbour_timeout_s)
+        self.sm = StateMachine(on_transition=self._on_transition)
+        self.est_params = EstimatorParams.from_config(cfg)
+        self.calibrator: Calibrator | None = None
+        self.estimator: Estimator | None = None
+        self._pose0 = cfg.robot(self.rid).initial_pose
+        self.leader: LeaderController | None = None
+        self.follower: FollowerController | None = None
+        if self.role == "leader":
+            self.leader = LeaderController(cfg)
+        else:
+            self.follower = FollowerController(cfg, self.formation, self.rid)
+        factory = link_factory or serial_link
+        self.link = factory(opts.serial_device, opts.baud, self._on_mcu_message, self._on_link_connection)
+        zcfg = zenoh_config
+        if zcfg is None:
+            zcfg = session_config(cfg.zenoh, file=opts.zenoh_config_file)
+        self.bus = Bus(
+            zcfg,
+            self.keys,
+            self.rid,
+            self.in_neighbours,
+            on_state=self._on_neighbour_state,
+            on_alive=self._on_neighbour_alive,
+            on_command=self._on_command,
+        )
+        self.loop = FixedRateLoop(
+            cfg.rates.control_hz,
+            self._tick,
+            clock=mono,
+            on_stats=self._on_loop_stats,
+            stats_every_s=STATS_PERIOD_S,
+        )
+        self.recorder: Recorder | None = None
+        self._record_names: list[str] = []
+        # MCU and link state
+        self._mcu_hello: Hello | None = None
+        self._mcu_status = 0
+        self._mcu_faults = 0
+        self._mcu_stats: McuStats | None = None
+        self._last_tlm_mono = -math.inf
+        self._telemetry_frames = 0
+        self._next_hello_mono = -math.inf
+        self._last_arm_mono = -math.inf
+        self._last_disarm_mono = -math.inf
+        self._stopping_since: float | None = None
+        self._link_problem: str | None = None
+        self._refused_arm = 0
+        # control and publication
+        self._seq = 0
+        self._last_out: StepOutput | None = None
+        self._was_running = False
+        self._last_problem: str | None = None
+        self._shutdown_cause: str | None = None
+        self._halted = asyncio.Event()
+        self._shutdown = asyncio.Event()
+        self.exit_code = 0
+        self.commands: list[str] = []
+
+    # ---------------------------------------------------------------------------------- logging
+
+    def _on_transition(self, tr: Transition) -> None:
+        self.log.info(
+            "transition", src=tr.src.name, dst=tr.dst.name, cause=tr.cause, at_unix_s=round(tr.at_unix_s, 6)
+        )
+        self.notifier.status(f"{tr.dst.name}: {tr.cause}")
+        if tr.dst is State.STOPPED:
+            self._halted.set()
+
+    def _on_loop_stats(self, snap: LoopSnapshot) -> None:
+        self.log.info("loop", state=self.sm.state.name, **snap.as_dict())
+
+    # ---------------------------------------------------------------------------------- inputs
+
+    def _on_link_connection(self, connected: bool, detail: str) -> None:
+        if connected:
+            self.log.info("serial link up", device=self.opts.serial_device, detail=detail)
+            self._next_hello_mono = -math.inf
+        else:
+            self.log.warning("serial link down", device=self.opts.serial_device, detail=detail)
+            self._mcu_status = 0
+            self._mcu_hello = None
+            self.sm.link_lost(f"serial device {self.opts.serial_device}: {detail}", self._wall())
+
+    def _on_mcu_message(self, msg: Message) -> None:
+        now = self._wall()
+        if isinstance(msg, Telemetry):
+            self._on_telemetry(msg)
+        elif isinstance(msg, Hello):
+            self._on_hello(msg, now)
+        elif isinstance(msg, Ack):
+            if msg.status != ACK_OK:
+                if msg.acked_type == Arm.TYPE:
+                    self._refused_arm += 1
+                self.log.warning(
+                    "mcu refused", acked_type=msg.acked_type, status=ACK_NAMES.get(msg.status, msg.status)
+                )
+        elif isinstance(msg, FaultReport):
+            names = self._fault_names(msg.faults)
+            self.log.warning("mcu fault", fault=FAULT_NAMES.get(msg.fault, msg.fault), faults=names)
+            self._mcu_faults = msg.faults
+            self.sm.fault(f"MCU fault {FAULT_NAMES.get(msg.fault, msg.fault)} (latched: {names})", now)
+        elif isinstance(msg, McuStats):
+            self._mcu_stats = msg
+
+    @staticmethod
+    def _fault_names(bits: int) -> str:
+        return ",".join(n for b, n in FAULT_NAMES.items() if bits & b) or "none"
+
+    def _on_hello(self, msg: Hello, now: float) -> None:
+        self._mcu_hello = msg
+        match = msg.protocol_version == PROTOCOL_VERSION and msg.schema_hash == SCHEMA_HASH
+        detail = (
+            f"MCU protocol {msg.protocol_version} schema {msg.schema_hash:08x} "
+            f"firmware {msg.firmware_id:08x}, host protocol {PROTOCOL_VERSION} schema {SCHEMA_HASH:08x}"
+        )
+        tr = self.sm.hello(match, detail, now)
+        if tr is not None and tr.dst is State.CALIBRATE:
+            c = self.cfg
+            self.link.send(
+                Config(
+                    watchdog_ms=int(c.serial.watchdog_ms),
+                    torque_limit_mnm=round(c.controller.torque_limit_nm * 1000),
+                    telemetry_hz=round(c.rates.telemetry_hz),
+                )
+            )
+            self.calibrator = Calibrator(self.est_params)
+
+    def _on_telemetry(self, t: Telemetry) -> None:
+        self._last_tlm_mono = self._mono()
+        self._telemetry_frames += 1
+        self._mcu_status = t.status
+        self._mcu_faults = t.faults
+        state = self.sm.state
+        if state in (State.CALIBRATE, State.READY, State.RUNNING) and not t.status & STATUS_HELLO_OK:
+            self._mcu_hello = None
+            self._next_hello_mono = -math.inf
+            self.sm.link_lost("the MCU forgot the handshake (reset?)", self._wall())
+            return
+        if state is State.CALIBRATE:
+            cal = self.calibrator
+            if cal is None:
+                return
+            cal.add(t.mcu_time_us, t.encoder_counts, t.gyro_raw, t.accel_raw)
+            if cal.duration_s >= self.est_params.calibration_s:
+                try:
+                    res = cal.result()
+                except CalibrationError as e:
+                    self.log.warning("calibration refused, again", reason=str(e))
+                    self.calibrator = Calibrator(self.est_params)
+                    return
+                pose = self._pose0
+                if self.estimator is not None:  # recalibration after a lost link: keep the pose
+                    pose = self.estimator.last.pose
+                self.estimator = Estimator(self.est_params, pose, res)
+                self.estimator.update(t.mcu_time_us, t.encoder_counts, t.gyro_raw, t.accel_raw)
+                detail = (
+                    f"gyro z bias {res.gyro_bias_radps[2]:.5f} rad/s over {res.duration_s:.2f} s "
+                    f"({res.n_samples} frames)"
+                )
+                self.sm.calibrated(detail, self._wall())
+                self.notifier.ready(f"READY: {detail}")
+        elif self.estimator is not None and state in (
+            State.READY,
+            State.RUNNING,
+            State.STOPPING,
+            State.STOPPED,
+        ):
+            self.estimator.update(t.mcu_time_us, t.encoder_counts, t.gyro_raw, t.accel_raw)
+
+    def _on_neighbour_state(self, rid: int, payload: bytes) -> None:
+        try:
+            msg = wire.decode(payload, expected_id=rid)
+        except wire.WireError as e:
+            self.cache.reject(rid, e.reason)
+            return
+        self.cache.accept(msg, self._mono())
+
+    def _on_neighbour_alive(self, rid: int, alive: bool) -> None:
+        self.cache.set_alive(rid, alive)
+        self.log.info("in-neighbour liveliness", neighbour=rid, alive=alive)
+
+    def _on_command(self, name: str, payload: bytes) -> None:
+        now = self._wall()
+        try:
+            body = json.loads(payload.decode("utf-8")) if payload.strip() else {}
+            if not isinstance(body, dict):
+                raise ValueError("expected a JSON object")
+        except (ValueError, UnicodeDecodeError) as e:
+            self.log.warning("bad fleet command", command=name, error=str(e))
+            return
+        reason = str(body.get("reason", "operator"))
+        self.commands.append(name)
+        if name == "start":
+            at = body.get("at_unix_s")
+            if isinstance(at, bool) or not isinstance(at, (int, float)) or not math.isfinite(at):
+                self.log.warning("bad fleet command", command=name, error="at_unix_s: expected a number")
+                return
+            ok = self.sm.start_command(float(at), now)
+            self.log.info(
+                "start command", at_unix_s=at, in_s=round(at - now, 3), accepted=ok, state=self.sm.state.name
+            )
+        elif name == "stop":
+            self.log.info("stop command", reason=reason, state=self.sm.state.name)
+            self.sm.stop_command(reason, now)
+        elif name == "estop":
+            self.log.warning("emergency stop command", reason=reason, state=self.sm.state.name)
+            self.sm.estop(reason, now)
+
+    # ---------------------------------------------------------------------------------- shutdown
+
+    def request_shutdown(self, cause: str) -> None:
+        if self._shutdown_cause is None:
+            self._shutdown_cause = cause
+            self.log.info("shutdown requested", cause=cause, state=self.sm.state.name)
+        self.sm.shutdown(cause, self._wall())
+        if self.sm.state is State.STOPPED:
+            self._halted.set()
+        self._shutdown.set()
+
+    # ---------------------------------------------------------------------------------- the tick
+
+    def _health(self, now: float, now_mono: float) -> None:
+        st = self.sm.state
+        if st in (State.CALIBRATE, State.READY, State.RUNNING):
+            age = now_mono - self._last_tlm_mono
+            timeout = self.cfg.failsafe.link_timeout_s
+            if not self.link.connected:
+                self.sm.link_lost("serial link down", now)
+            elif age > timeout:
+                self.sm.link_lost(f"no telemetry for {age:.3f} s > {timeout:g} s", now)
+
+    def _problem(self, now: float, now_mono: float, own: RobotState | None) -> str | None:
+        """Why the robot may not (keep) run(ning), or None."""
+        p = self.cache.first_problem(now, now_mono)
+        if p is not None:
+            return p
+        st = self.sm.state
+        armed = bool(self._mcu_status & STATUS_ARMED)
+        if st is State.READY:
+            if own is None:
+                return "no own state estimate yet"
+            if not armed:
+                return "MCU not armed yet"
+        elif st is State.RUNNING and not armed:
+            return f"MCU disarmed itself (faults: {self._fault_names(self._mcu_faults)})"
+        return None
+
+    def _neighbour_states(self, now: float, now_mono: float) -> dict[int, RobotState]:
+        return {j: v.state for j, v in self.cache.fresh_views(now, now_mono).items()}
+
+    def _tick(self, now_mono: float, dt: float, lateness: float) -> None:
+        now = self._wall()
+        sm = self.sm
+        self._health(now, now_mono)
+        if sm.state is State.LINK and self.link.connected and now_mono >= self._next_hello_mono:
+            self.link.send(Hello(PROTOCOL_VERSION, HOST_FIRMWARE_ID, SCHEMA_HASH))
+            self._next_hello_mono = now_mono + HELLO_PERIOD_S
+        own = self.estimator.last.state if self.estimator is not None else None
+        problem = self._problem(now, now_mono, own)
+        if sm.state is State.READY and sm.start_at_unix_s is not None and problem != self._last_problem:
+            if problem is not None:
+                self.log.info("waiting to start", problem=problem)
+            self._last_problem = problem
+        sm.tick(now, problem)
+        nbs = self._neighbour_states(now, now_mono)
+        t_s = sm.t_s(now)
+        out: StepOutput | None = None
+        if sm.state is State.RUNNING and own is not None and t_s is not None:
+            out = self._control(t_s, dt, own, nbs, now)
+        elif sm.state is not State.RUNNING:
+            self._was_running = False
+        torques = sm.gate(out.torques if out is not None else WheelTorques.zero())
+        if not _finite_torques(torques):
+            torques = WheelTorques.zero()
+        self._command(torques, now_mono, now)
+        self._publish(own, out, nbs, now)
+        self._record(now, t_s, own, out, torques, now_mono, lateness, dt)
+        self._last_out = out
+        if lateness < self.loop.period_s and sm.state is not State.STOPPED:
+            self.notifier.watchdog()
+
+    def _control(
+        self, t_s: float, dt: float, own: RobotState, nbs: dict[int, RobotState], now: float
+    ) -> StepOutput | None:
+        sm = self.sm
+        if not self._was_running:
+            self._was_running = True
+            if self.follower is not None:
+                notes = self.follower.start(t_s, own, nbs)
+                for n in notes:
+                    self.log.info("controller initial conditions", note=n)
+        if self.leader is not None:
+            out = self.leader.step(t_s, own)
+        else:
+            assert self.follower is not None
+            out = self.follower.step(t_s, dt, own, nbs)
+        margin = self.cfg.failsafe.funnel_margin
+        if t_s >= self.cfg.duration_s:
+            sm.fault(f"scenario duration {self.cfg.duration_s:g} s reached", now)
+        elif not out.ok or not _finite_torques(out.torques):
+            sm.fault("controller output not finite", now)
+        elif out.margin < -margin:
+            sm.fault(
+                f"funnel breach: η = ({out.eta[0]:.3f}, {out.eta[1]:.3f}) m, ρ = {out.rho_m:.3f} m, "
+                f"margin {out.margin:.3f} < -{margin:g}",
+                now,
+            )
+        return out if sm.state is State.RUNNING else None
+
+    def _command(self, torques: WheelTorques, now_mono: float, now: float) -> None:
+        sm = self.sm
+        link = self.link
+        if not link.connected or self._mcu_hello is None:
+            if sm.state is State.STOPPING:
+                sm.halted("link down: the MCU's watchdog zeroes the torque", now)
+            return
+        running = sm.state is State.RUNNING
+        link.send(
+            TorqueCommand.from_nm(
+                (torques.fl_nm, torques.rl_nm, torques.fr_nm, torques.rr_nm), enable=running
+            )
+        )
+        armed = bool(self._mcu_status & STATUS_ARMED)
+        want_armed = running or (sm.state is State.READY and sm.start_at_unix_s is not None)
+        if want_armed and not armed and now_mono - self._last_arm_mono >= ARM_RETRY_S:
+            link.send(Arm())
+            self._last_arm_mono = now_mono
+        elif not want_armed and armed and now_mono - self._last_disarm_mono >= ARM_RETRY_S:
+            link.send(Disarm())
+            self._last_disarm_mono = now_mono
+        if sm.state is State.STOPPING:
+            if self._stopping_since is None:
+                self._stopping_since = now_mono
+                link.send(Disarm())
+                self._last_disarm_mono = now_mono
+            if not armed:
+                sm.halted("zero torque sent, MCU disarmed", now)
+            elif now_mono - self._stopping_since > STOP_CONFIRM_S:
+                sm.halted(f"zero torque sent, disarm not confirmed within {STOP_CONFIRM_S:g} s", now)
+
+    def _publish(
+        self, own: RobotState | None, out: StepOutput | None, nbs: dict[int, RobotState], now: float
+    ) -> None:
+        if own is None:
+            return
+        if out is not None:
+            pub = out.published
+        elif self.leader is not None:
+            pub = self.leader.idle(own)
+        else:
+            assert self.follower is not None
+            pub = self.follower.idle(own, nbs)
+        self._seq = (self._seq + 1) & 0xFFFFFFFF
+        msg = NeighbourState(self.rid, self._seq, int(now * 1e9), pub, int(self.sm.state))
+        try:
+            payload = wire.encode(msg)
+        except Exception:  # a non-finite estimate is not published (receivers would reject it anyway)
+            return
+        self.bus.publish_state(payload)
+
+    def _record(
+        self,
+        now: float,
+        t_s: float | None,
+        own: RobotState | None,
+        out: StepOutput | None,
+        tq: WheelTorques,
+        now_mono: float,
+        lateness: float,
+        dt: float,
+    ) -> None:
+        rec = self.recorder
+        if rec is None:
+            return
+        nan = math.nan
+        s = own
+        vals: list[float | None] = [t_s, now, float(self.sm.state)]
+        if s is None:
+            vals += [None] * 6
+        else:
+            fy = out.published.frame_yaw_rad if out is not None else nan
+            vals += [s.x_m, s.y_m, s.yaw_rad, s.v_mps, s.omega_radps, fy]
+        vals += [tq.fl_nm, tq.rl_nm, tq.fr_nm, tq.rr_nm]
+        if self.leader is not None:
+            vals += [out.v_ref_mps, out.omega_ref_radps] if out is not None else [None, None]
+        elif out is not None:
+            vals += [*out.eta, *out.s, *out.xi, *out.delta_hat, *out.u, out.rho_m]
+        else:
+            vals += [None] * 11
+        for j in self.in_neighbours:
+            v = self.cache.view(j, now, now_mono)
+            vals.append(None if v is None else v.age_s)
+        vals += [lateness * 1e6, dt]
+        rec.record(vals)
+
+    # ---------------------------------------------------------------------------------- status
+
+    def status(self) -> dict[str, Any]:
+        now, now_mono = self._wall(), self._mono()
+        nbs: dict[str, Any] = {}
+        counters = self.cache.counters()
+        for j in self.in_neighbours:
+            v = self.cache.view(j, now, now_mono)
+            nbs[str(j)] = {
+                "age_ms": None if v is None else round(v.age_s * 1e3, 2),
+                "problem": self.cache.problem(j, now, now_mono),
+                **counters[j],
+            }
+        out = self._last_out
+        formation = None
+        if out is not None and self.follower is not None:
+            formation = {
+                "eta_x_m": out.eta[0],
+                "eta_y_m": out.eta[1],
+                "rho_m": out.rho_m,
+                "margin": out.margin,
+            }
+        est = self.estimator
+        return {
+            "robot": self.rid,
+            "role": self.role,
+            "fleet": self.cfg.name,
+            "version": __version__,
+            "unix_s": now,
+            "state": self.sm.state.name,
+            "stop_cause": self.sm.stop_cause,
+            "start_at_unix_s": self.sm.start_at_unix_s,
+            "t_s": self.sm.t_s(now),
+            "loop": self.loop.stats.snapshot().as_dict(),
+            "neighbours": nbs,
+            "formation": formation,
+            "link": {
+                "connected": self.link.connected,
+                "telemetry_age_ms": None
+                if math.isinf(self._last_tlm_mono)
+                else round((now_mono - self._last_tlm_mono) * 1e3, 2),
+                "telemetry_frames": self._telemetry_frames,
+                **self.link.counters(),
+            },
+            "mcu": {
+                "armed": bool(self._mcu_status & STATUS_ARMED),
+                "faults": self._fault_names(self._mcu_faults),
+                "firmware_id": None if self._mcu_hello is None else f"{self._mcu_hello.firmware_id:08x}",
+                "arm_refused": self._refused_arm,
+            },
+            "estimator": None
+            if est is None
+            else {
+                "rejected": est.counters.rejected,
+                "resyncs": est.counters.resyncs,
+                "frames": est.last.frames,
+            },
+            "bus": {
+                "open": self.bus.is_open,
+                "published": self.bus.published,
+                "received": self.bus.received,
+                "rejected": self.cache.rejected_total(),
+                "publish_errors": self.bus.publish_errors,
+            },
+        }
+
+    async def _status_task(self) -> None:
+        while True:
+            await asyncio.sleep(STATUS_PERIOD_S)
+            try:
+                st = self.status()
+                self.bus.publish_status(json.dumps(st, allow_nan=False, default=str).encode())
+            except ValueError:  # a NaN somewhere: publish without the formation block
+                st["formation"] = None
+                with contextlib.suppress(ValueError):
+                    self.bus.publish_status(json.dumps(st, allow_nan=False, default=str).encode())
+
+    async def _bus_task(self) -> None:
+        self.log.info("zenoh session opening", keys=self.keys.prefix, in_neighbours=list(self.in_neighbours))
+        try:
+            await self.bus.open()
+        except Exception as e:
+            self.log.error("zenoh session failed", error=describe_zenoh_error(e))
+            self.exit_code = 1
+            self.request_shutdown(f"zenoh session failed: {describe_zenoh_error(e)}")
+            return
+        self.log.info("zenoh session open")
+
+    async def _link_task(self) -> None:
+        await self.link.run()
+
+    async def _supervisor(self, tasks: list[asyncio.Task[Any]]) -> None:
+        await self._shutdown.wait()
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(self._halted.wait(), SHUTDOWN_BUDGET_S)
+        self.loop.stop()
+        for t in tasks:
+            t.cancel()
+
+    # ---------------------------------------------------------------------------------- run
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
+                loop.add_signal_handler(sig, self.request_shutdown, signal.Signals(sig).name)
+        if self.opts.record_path is not None:
+            self._record_names = columns(self.rid, self.role, self.in_neighbours)
+            self.recorder = Recorder(
+                self.opts.record_path,
+                self._record_names,
+                {
+                    "scenario": self.cfg.name,
+                    "robot_id": self.rid,
+                    "role": self.role,
+                    "in_neighbours": list(self.in_neighbours),
+                    "control_hz": self.cfg.rates.control_hz,
+                    "controller": self.cfg.controller.kind,
+                    "mode": self.cfg.controller.mode,
+                    "frame": self.cfg.controller.frame,
+                    "leader_id": self.cfg.leader_id,
+                    "version": __version__,
+                    "source": "onboard",
+                },
+            )
+        self.log.info(
+            "starting",
+            version=__version__,
+            fleet=self.cfg.name,
+            serial=self.opts.serial_device,
+            baud=self.opts.baud,
+            control_hz=self.cfg.rates.control_hz,
+            record=self.opts.record_path,
+        )
+        try:
+            async with _TaskGroup() as tg:
+                tasks = [
+                    tg.create_task(self._link_task(), "link"),
+                    tg.create_task(self._bus_task(), "bus"),
+                    tg.create_task(self.loop.run(), "control"),
+                    tg.create_task(self._status_task(), "status"),
+                ]
+                self.sm.booted(self._wall(), "shell up: serial link, Zenoh and control loop started")
+                tg.create_task(self._supervisor(tasks), "supervisor")
+        except Exception as e:
+            self.log.exception("daemon failed", error=str(e))
+            self.exit_code = 1
+        finally:
+            self._safe_off()
+            self.notifier.stopping(f"STOPPED: {self.sm.stop_cause or self._shutdown_cause}")
+            self.link.close()
+            self.bus.close()
+            if self.recorder is not None:
+                self.recorder.close()
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                with contextlib.suppress(Exception):
+                    loop.remove_signal_handler(sig)
+            self.log.info(
+                "stopped",
+                state=self.sm.state.name,
+                cause=self.sm.stop_cause or self._shutdown_cause,
+                exit_code=self.exit_code,
+                **self.loop.stats.snapshot().as_dict(),
+            )
+        return self.exit_code
+
+    def _safe_off(self) -> None:
+        """Last words to the MCU: zero torque, disarm (best effort)."""
+        if self.link.connected:
+            with contextlib.suppress(Exception):
+                self.link.send(TorqueCommand(torque_mnm=(0, 0, 0, 0), enable=False))
+                self.link.send(Disarm())
+        now = self._wall()
+        self.sm.shutdown(self._shutdown_cause or "exit", now)
+        self.sm.halted("exit: zero torque sent, disarm sent", now)
+
+
+def _notifier_from_environment() -> Notifier | None:
+    try:
+        from onboard import sdnotify
+    except ImportError:
+        return None
+    make = getattr(sdnotify, "from_environment", None)
+    n = make() if make is not None else None
+    return n  # type: ignore[no-any-return]
+
+
+def run(opts: DaemonOptions) -> int:
+    """Run the daemon until SIGTERM/SIGINT; the process exit code."""
+    olog.configure(opts.log_format, opts.log_level)
+
+    async def main() -> int:
+        d = Daemon(opts, notifier=_notifier_from_environment())
+        return await d.run()
+
+    return asyncio.run(main())

@@ -1,0 +1,309 @@
+"""The assembled daemon, in-process: a real Zenoh router on 127.0.0.1, the MCU played by the firmware's
+own session logic (firmware_protocol.mcu) behind an in-memory link, a robot standing still."""
+
+from __future__ import annotations
+
+import asyncio
+import dataclasses
+import json
+import random
+import socket
+import time
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import pytest
+import zenoh
+
+from firmware_protocol import Disarm, Message, TorqueCommand
+from firmware_protocol.mcu import McuStateMachine
+from onboard import logging as olog
+from onboard import wire
+from onboard.bus.config import router_config, session_config
+from onboard.bus.keys import Keys
+from onboard.core.config import FleetConfig, load_scenario
+from onboard.core.model import RobotState
+from onboard.core.neighbours import NeighbourState
+from onboard.core.statemachine import State
+from onboard.daemon import Daemon, DaemonOptions, Notifier
+
+pytestmark = pytest.mark.timeout(90)
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+class FakeMcu:
+    """An MCU at standstill behind an in-memory link: telemetry at 200 Hz from the firmware state machine."""
+
+    def __init__(
+        self, on_message: Callable[[Message], None], on_connection: Callable[[bool, str], None]
+    ) -> None:
+        self.on_message = on_message
+        self.on_connection = on_connection
+        self.mcu = McuStateMachine(firmware_id=0xF00D, now_us=0)
+        self.t0 = time.monotonic()
+        self.connected = True
+        self.sent: list[tuple[Message, bool]] = []  # (message, MCU armed after it)
+        self.daemon_state: Callable[[], State] = lambda: State.BOOT
+        self.enabled_in: set[State] = set()  # daemon states in which an enabled command arrived
+        self.rng = random.Random(1)
+        self._closed = False
+
+    def now_us(self) -> int:
+        return int((time.monotonic() - self.t0) * 1e6) & 0xFFFFFFFF
+
+    def counters(self) -> dict[str, Any]:
+        return {"frames_out": len(self.sent)}
+
+    def send(self, msg: Message) -> bool:
+        if not self.connected:
+            return False
+        if isinstance(msg, TorqueCommand) and (msg.enable or msg.torque_mnm != (0, 0, 0, 0)):
+            self.enabled_in.add(self.daemon_state())
+        replies = self.mcu.on_message(msg, self.now_us())
+        self.sent.append((msg, self.mcu.armed))
+        loop = asyncio.get_running_loop()
+        for r in replies:
+            loop.call_soon(self.on_message, r)
+        return True
+
+    async def run(self) -> None:
+        self.on_connection(True, "fake")
+        while not self._closed:
+            now = self.now_us()
+            tick = self.mcu.tick(now)
+            if tick.fault_report is not None:
+                self.on_message(tick.fault_report)
+            if tick.telemetry and self.connected:
+                g = tuple(self.rng.randint(-2, 2) + b for b in (40, -20, 60))
+                a = (self.rng.randint(-3, 3), self.rng.randint(-3, 3), 16384 + self.rng.randint(-3, 3))
+                self.on_message(self.mcu.telemetry(now, (0, 0, 0, 0), g, a))  # type: ignore[arg-type]
+            await asyncio.sleep(0.002)
+
+    def close(self) -> None:
+        self._closed = True
+
+    def commands(self) -> list[TorqueCommand]:
+        return [m for m, _ in self.sent if isinstance(m, TorqueCommand)]
+
+
+class RecordingNotifier(Notifier):
+    def __init__(self) -> None:
+        self.calls: list[str] = []
+
+    def ready(self, status: str | None = None) -> None:
+        self.calls.append("ready")
+
+    def watchdog(self) -> None:
+        if not self.calls or self.calls[-1] != "watchdog":
+            self.calls.append("watchdog")
+
+    def stopping(self, status: str | None = None) -> None:
+        self.calls.append("stopping")
+
+
+@pytest.fixture(scope="module")
+def router_ep() -> Iterator[str]:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    from onboard.core.config import ZenohConfig
+
+    s = zenoh.open(router_config(ZenohConfig(router_listen=(ep,))))
+    try:
+        yield ep
+    finally:
+        s.close()
+
+
+def fleet(ep: str, name: str, **failsafe: float) -> FleetConfig:
+    cfg = load_scenario("paper-experiment")
+    sensors = dataclasses.replace(cfg.sensors, calibration_s=0.5)
+    fs = dataclasses.replace(cfg.failsafe, **failsafe)
+    return dataclasses.replace(
+        cfg, name=name, sensors=sensors, failsafe=fs, zenoh=dataclasses.replace(cfg.zenoh, connect=(ep,))
+    )
+
+
+def make(cfg: FleetConfig, rid: int, tmp_path: Any = None) -> tuple[Daemon, list[FakeMcu], RecordingNotifier]:
+    olog.configure("json", "warning")
+    mcus: list[FakeMcu] = []
+
+    def factory(dev: str, baud: int, on_msg: Any, on_conn: Any) -> FakeMcu:
+        m = FakeMcu(on_msg, on_conn)
+        mcus.append(m)
+        return m
+
+    record = None if tmp_path is None else str(tmp_path / f"rec{rid}.jsonl")
+    opts = DaemonOptions(fleet=cfg, robot_id=rid, serial_device="fake", baud=1, record_path=record)
+    n = RecordingNotifier()
+    d = Daemon(opts, notifier=n, link_factory=factory)
+    for m in mcus:
+        m.daemon_state = lambda: d.sm.state
+    return d, mcus, n
+
+
+async def until(cond: Callable[[], bool], timeout: float = 10.0) -> None:
+    t0 = time.monotonic()
+    while not cond():
+        if time.monotonic() - t0 > timeout:
+            raise AssertionError("timed out")
+        await asyncio.sleep(0.01)
+
+
+def test_leader_boot_to_running_and_sigterm(router_ep: str, tmp_path: Any) -> None:
+    cfg = fleet(router_ep, "dl")
+    keys = Keys.for_fleet("formation", "dl")
+    d, mcus, notifier = make(cfg, 0, tmp_path)
+    seen: list[State] = []
+
+    async def main() -> tuple[int, float]:
+        task = asyncio.ensure_future(d.run())
+        op = zenoh.open(session_config(cfg.zenoh))
+        states: list[bytes] = []
+        sub = op.declare_subscriber(keys.state(0), lambda s: states.append(s.payload.to_bytes()))
+        status: list[bytes] = []
+        sub2 = op.declare_subscriber(keys.status(0), lambda s: status.append(s.payload.to_bytes()))
+        try:
+            await until(lambda: d.sm.state is State.READY)
+            seen.extend(t.dst for t in d.sm.history)
+            await until(lambda: bool(states) and bool(status))
+            n_before = len(mcus[0].commands())
+            assert all(c.torque_mnm == (0, 0, 0, 0) and not c.enable for c in mcus[0].commands())
+            at = time.time() + 0.5
+            op.put(keys.cmd("start"), json.dumps({"at_unix_s": at}))
+            await until(lambda: d.sm.state is State.RUNNING)
+            assert time.time() >= at
+            await asyncio.sleep(0.3)
+            cmds = mcus[0].commands()[n_before:]
+            assert any(c.enable and c.torque_mnm != (0, 0, 0, 0) for c in cmds)  # the leader accelerates
+            st = wire.decode(states[-1], expected_id=0)
+            assert st.status == int(State.RUNNING)
+            js = json.loads(status[-1])
+            assert js["robot"] == 0 and js["state"] in ("READY", "RUNNING")
+            t0 = time.monotonic()
+            d.request_shutdown("SIGTERM")
+            rc = await asyncio.wait_for(task, 5)
+            return rc, time.monotonic() - t0
+        finally:
+            sub.undeclare()
+            sub2.undeclare()
+            op.close()
+
+    rc, took = asyncio.run(main())
+    assert rc == 0 and took < 1.0
+    assert seen == [State.LINK, State.CALIBRATE, State.READY]
+    assert d.sm.state is State.STOPPED
+    m = mcus[0]
+    last_cmd = m.commands()[-1]
+    assert last_cmd.torque_mnm == (0, 0, 0, 0) and not last_cmd.enable
+    assert isinstance(m.sent[-1][0], Disarm) and not m.mcu.armed
+    assert m.enabled_in == {State.RUNNING}  # never torque outside RUNNING
+    assert notifier.calls[0] == "watchdog" and "ready" in notifier.calls and notifier.calls[-1] == "stopping"
+    rows = [json.loads(x) for x in (tmp_path / "rec0.jsonl").read_text().splitlines()]
+    assert rows[0]["meta"]["robot_id"] == 0
+    running = [r for r in rows[1:] if r["0.state"] == int(State.RUNNING)]
+    assert running and all(r["t_s"] >= 0 for r in running)
+    assert all(r["0.tau_fl_nm"] == 0 for r in rows[1:] if r["0.state"] != int(State.RUNNING))
+    assert any(r["0.tau_fl_nm"] != 0 for r in running) and running[0]["ref.v_mps"] == pytest.approx(0.1)
+
+
+def neighbour_state(rid: int, seq: int, x: float, y: float, status: State = State.RUNNING) -> bytes:
+    s = RobotState(x, y, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return wire.encode(NeighbourState(rid, seq, time.time_ns(), s, int(status)))
+
+
+def test_follower_waits_for_fresh_neighbour_and_stops_when_it_goes_stale(router_ep: str) -> None:
+    cfg = fleet(router_ep, "df", neighbour_timeout_s=0.3)
+    keys = Keys.for_fleet("formation", "df")
+    d, mcus, _ = make(cfg, 1)  # robot 1 reads robot 0
+
+    async def main() -> None:
+        task = asyncio.ensure_future(d.run())
+        nb = zenoh.open(session_config(cfg.zenoh))
+        try:
+            await until(lambda: d.sm.state is State.READY)
+            nb.put(keys.cmd("start"), json.dumps({"at_unix_s": time.time() + 0.2}))
+            await asyncio.sleep(0.6)
+            assert d.sm.state is State.READY  # start time passed, but no neighbour state yet
+            assert all(not c.enable for c in mcus[0].commands())
+            # robot 0 appears; also garbage on its key and a state claiming another id
+            nb.put(keys.state(0), b"garbage")
+            nb.put(keys.state(0), neighbour_state(2, 1, 0.67, -0.3))
+            seq = 0
+            while d.sm.state is not State.RUNNING:
+                seq += 1
+                nb.put(keys.state(0), neighbour_state(0, seq, 0.67, -0.3))
+                await asyncio.sleep(0.01)
+                assert seq < 500
+            for _ in range(20):
+                seq += 1
+                nb.put(keys.state(0), neighbour_state(0, seq, 0.67, -0.3))
+                await asyncio.sleep(0.01)
+            assert d.sm.state is State.RUNNING
+            t_last = time.monotonic()
+            await until(lambda: d.sm.state is State.STOPPED, timeout=3)
+            took = time.monotonic() - t_last
+            assert 0.25 < took < 0.8, took
+            assert "stale" in (d.sm.stop_cause or "")
+            rej = d.cache.counters()[0]["rejected"]
+            assert rej == {"length": 1, "id_mismatch": 1}
+            d.request_shutdown("SIGTERM")
+            assert await asyncio.wait_for(task, 5) == 0
+        finally:
+            nb.close()
+
+    asyncio.run(main())
+    assert mcus[0].enabled_in <= {State.RUNNING}
+    cmds = mcus[0].commands()
+    assert cmds[-1].torque_mnm == (0, 0, 0, 0) and not cmds[-1].enable
+    assert not mcus[0].mcu.armed
+
+
+def test_estop_before_start_latches_and_never_arms(router_ep: str) -> None:
+    cfg = fleet(router_ep, "de")
+    keys = Keys.for_fleet("formation", "de")
+    d, mcus, _ = make(cfg, 0)
+
+    async def main() -> None:
+        task = asyncio.ensure_future(d.run())
+        op = zenoh.open(session_config(cfg.zenoh))
+        try:
+            await until(lambda: d.sm.state is State.READY)
+            await until(lambda: d.bus.is_open)
+            await asyncio.sleep(0.3)  # the command subscriber is declared with the session
+            op.put(keys.cmd("estop"), json.dumps({"reason": "test"}))
+            await until(lambda: d.sm.state is State.STOPPED)
+            op.put(keys.cmd("start"), json.dumps({"at_unix_s": time.time()}))
+            await asyncio.sleep(0.3)
+            assert d.sm.state is State.STOPPED
+            d.request_shutdown("SIGINT")
+            assert await asyncio.wait_for(task, 5) == 0
+        finally:
+            op.close()
+
+    asyncio.run(main())
+    assert "emergency stop: test" in (d.sm.stop_cause or "")
+    assert all(not c.enable for c in mcus[0].commands())
+    assert not any(armed for _, armed in mcus[0].sent)
+    assert mcus[0].enabled_in == set()
+
+
+def test_lost_link_while_running_stops(router_ep: str) -> None:
+    cfg = fleet(router_ep, "dk")
+    d, mcus, _ = make(cfg, 0)
+
+    async def main() -> None:
+        task = asyncio.ensure_future(d.run())
+        await until(lambda: d.sm.state is State.READY)
+        d.sm.start_command(time.time(), time.time())
+        await until(lambda: d.sm.state is State.RUNNING)
+        mcus[0].connected = False  # telemetry stops, sends fail
+        await until(lambda: d.sm.state is State.STOPPED, timeout=2)
+        d.request_shutdown("SIGTERM")
+        assert await asyncio.wait_for(task, 5) == 0
+
+    asyncio.run(main())
+    assert "link lost" in (d.sm.stop_cause or "")
