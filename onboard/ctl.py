@@ -1,0 +1,299 @@
+"""``onboard-ctl``: the operator's command on the ground station, over the fleet's Zenoh router.
+
+    onboard-ctl [--config FLEET.yaml] [--zenoh-config FILE] [--connect ENDPOINT] status [--wait S] [--json]
+    onboard-ctl ... start [--at TIME | --in SECONDS]
+    onboard-ctl ... stop [--reason TEXT]
+    onboard-ctl ... estop [--reason TEXT]
+
+``status`` lists every robot of the fleet: alive (its liveliness token), its state machine state, how old its
+last status is, its neighbours' ages and its formation errors (from ``<prefix>/robot/<id>/status``, ~2 Hz);
+exit code 0 when every robot is alive, 1 otherwise. ``start`` publishes ``{"at_unix_s": t}`` on
+``<prefix>/cmd/start``: every robot's t = 0 is that wall time (``--at`` a Unix time or an ISO 8601 time,
+``--in`` seconds from now; default ``failsafe.start_delay_s`` from now). ``stop`` and ``estop`` publish
+``{"reason": ...}``. On the secured fleet, ``--zenoh-config`` is the operator's mutual-TLS client
+configuration (``onboard-deploy`` renders it); only the operator's certificate may publish fleet commands.
+
+Errors of the command line, the fleet file or the Zenoh configuration: one line, exit code 2. The router
+cannot be reached: one line, exit code 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import json
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from onboard import __version__
+from onboard.cli import OneLineParser, config_error, load_fleet_or_exit
+
+CONNECT_TIMEOUT_MS = 5000
+
+
+@dataclass
+class RobotView:
+    """What the operator knows about one robot after listening for a while."""
+
+    id: int
+    role: str
+    alive: bool = False
+    status: dict[str, Any] | None = None
+    received_mono: float | None = None
+    raw: bytes | None = None  # the last status payload, decoded off the Zenoh thread
+
+
+def parse_at(text: str, now: float) -> float:
+    """``--at``: a Unix time in seconds, or an ISO 8601 date-time (naive: local time; ``Z`` or an offset)."""
+    try:
+        return float(text)
+    except ValueError:
+        pass
+    try:
+        t = dt.datetime.fromisoformat(text.replace("Z", "+00:00"))
+    except ValueError:
+        try:  # a time of day only: today (local), e.g. 14:30:00
+            tod = dt.time.fromisoformat(text)
+        except ValueError:
+            raise ValueError(f"--at {text!r}: expected Unix seconds or an ISO 8601 time") from None
+        t = dt.datetime.combine(dt.datetime.fromtimestamp(now).date(), tod)
+    return t.timestamp() if t.tzinfo else t.astimezone().timestamp()
+
+
+def _fmt_age(seconds: float | None) -> str:
+    if seconds is None:
+        return "-"
+    return f"{seconds * 1e3:.0f} ms" if seconds < 10 else f"{seconds:.0f} s"
+
+
+def _numbers(value: object) -> str:
+    """A compact rendering of a status field: a number, or a mapping / list of numbers."""
+    if isinstance(value, dict):
+        return " ".join(f"{k}:{_numbers(v)}" for k, v in value.items())
+    if isinstance(value, (list, tuple)):
+        return "[" + " ".join(_numbers(v) for v in value) + "]"
+    if isinstance(value, float):
+        return f"{value:.3g}"
+    return str(value)
+
+
+def _pick(status: dict[str, Any], *names: str) -> Any:
+    for n in names:
+        if n in status:
+            return status[n]
+    return None
+
+
+def status_age(view: RobotView, now_wall: float, now_mono: float) -> float | None:
+    """Age of the robot's last status: from its own wall time when it carries one (clocks are disciplined by
+    chrony), else since it was received here."""
+    if view.status is None:
+        return None
+    sent = _pick(view.status, "wall_time_s", "t_unix_s", "time_unix_s", "unix_s", "wall_s")
+    if isinstance(sent, (int, float)):
+        return max(0.0, now_wall - float(sent))
+    return None if view.received_mono is None else now_mono - view.received_mono
+
+
+def status_table(views: Sequence[RobotView], now_wall: float, now_mono: float) -> str:
+    rows = [("robot", "role", "alive", "state", "status age", "neighbour ages", "formation error")]
+    for v in views:
+        s = v.status or {}
+        ages = _pick(s, "neighbour_ages_ms", "neighbour_age_ms", "ages_ms", "ages", "neighbour_ages")
+        err = _pick(s, "formation_errors", "formation_error", "eta", "errors")
+        rows.append(
+            (
+                str(v.id),
+                v.role,
+                "yes" if v.alive else "NO",
+                str(_pick(s, "state") or "-"),
+                _fmt_age(status_age(v, now_wall, now_mono)),
+                "-" if ages is None else _numbers(ages),
+                "-" if err is None else _numbers(err),
+            )
+        )
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = OneLineParser(prog="onboard-ctl", description="Operate the formation fleet over its Zenoh router.")
+    p.add_argument(
+        "--config", metavar="FLEET.yaml", help="fleet file (default: the embedded paper-experiment)"
+    )
+    p.add_argument("--zenoh-config", metavar="FILE", help="the operator's Zenoh client configuration (JSON5)")
+    p.add_argument(
+        "--connect",
+        action="append",
+        metavar="ENDPOINT",
+        help="router endpoint, e.g. tls/edge.example.net:7447 (repeatable; default: the fleet file's)",
+    )
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
+    s = sub.add_parser("status", help="robots alive, their state, ages, formation errors")
+    s.add_argument("--wait", type=float, default=1.5, metavar="S", help="listen for S seconds (default 1.5)")
+    s.add_argument("--json", action="store_true", help="one JSON document instead of the table")
+    s = sub.add_parser("start", help="start the formation at a given wall time")
+    g = s.add_mutually_exclusive_group()
+    g.add_argument("--at", metavar="TIME", help="Unix seconds or ISO 8601 (e.g. 2026-05-01T14:30:00Z)")
+    g.add_argument("--in", dest="in_s", type=float, metavar="SECONDS", help="seconds from now")
+    for name, what in (
+        ("stop", "controlled stop of every robot"),
+        ("estop", "emergency stop of every robot"),
+    ):
+        s = sub.add_parser(name, help=what)
+        s.add_argument("--reason", default="operator", help="logged by every robot (default: operator)")
+    return p
+
+
+def _open(fleet: Any, args: argparse.Namespace) -> Any:
+    import zenoh
+
+    from onboard.bus.config import session_config
+
+    cfg = session_config(fleet.zenoh, mode="client", connect=args.connect, file=args.zenoh_config)
+    if args.zenoh_config and args.connect:
+        cfg.insert_json5("connect/endpoints", json.dumps(args.connect))
+    cfg.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+    return zenoh.open(cfg)
+
+
+def _alive_ids(session: Any, keys: Any, timeout_s: float) -> set[int]:
+    alive: set[int] = set()
+    for reply in session.liveliness().get(keys.alive_all, timeout=timeout_s):
+        ok = getattr(reply, "ok", None)
+        if ok is not None:
+            rid = keys.robot_id_of(str(ok.key_expr))
+            if rid is not None:
+                alive.add(rid)
+    return alive
+
+
+def collect(session: Any, fleet: Any, keys: Any, wait_s: float) -> list[RobotView]:
+    """Listen to the robots' status and liveliness for ``wait_s`` seconds."""
+    import zenoh
+
+    views = {r.id: RobotView(r.id, r.role) for r in fleet.robots}
+    lock = threading.Lock()
+
+    def on_status(sample: Any) -> None:  # Zenoh thread: store and return
+        rid = keys.robot_id_of(str(sample.key_expr))
+        if rid in views:
+            with lock:
+                views[rid].raw = sample.payload.to_bytes()
+                views[rid].received_mono = time.monotonic()
+
+    def on_alive(sample: Any) -> None:
+        rid = keys.robot_id_of(str(sample.key_expr))
+        if rid in views:
+            with lock:
+                views[rid].alive = sample.kind == zenoh.SampleKind.PUT
+
+    sub = session.declare_subscriber(keys.status_all, on_status)
+    lsub = session.liveliness().declare_subscriber(keys.alive_all, on_alive)
+    try:
+        for rid in _alive_ids(session, keys, min(wait_s, 1.0)):
+            if rid in views:
+                with lock:
+                    views[rid].alive = True
+        time.sleep(max(0.0, wait_s))
+    finally:
+        sub.undeclare()
+        lsub.undeclare()
+    with lock:
+        out = list(views.values())
+    for v in out:
+        if v.raw is not None:
+            try:
+                decoded = json.loads(v.raw)
+                v.status = decoded if isinstance(decoded, dict) else {"value": decoded}
+            except (ValueError, UnicodeDecodeError):
+                v.status = {"state": "?", "error": "status is not JSON"}
+    return out
+
+
+def _publish(session: Any, key: str, payload: dict[str, Any]) -> None:
+    import zenoh
+
+    session.put(
+        key,
+        json.dumps(payload),
+        encoding=zenoh.Encoding.APPLICATION_JSON,
+        congestion_control=zenoh.CongestionControl.BLOCK,
+        priority=zenoh.Priority.REAL_TIME,
+    )
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    fleet = load_fleet_or_exit(args.config, prog="onboard-ctl")
+    from onboard.bus.keys import Keys
+
+    keys = Keys.for_fleet(fleet.zenoh.key_prefix, fleet.name)
+    at: float | None = None
+    if args.command == "start":
+        now = time.time()
+        try:
+            at = (
+                parse_at(args.at, now)
+                if args.at
+                else now + (fleet.failsafe.start_delay_s if args.in_s is None else args.in_s)
+            )
+        except ValueError as e:
+            return config_error("onboard-ctl", str(e))
+        if at < now:
+            return config_error("onboard-ctl", f"start time {at:.3f} is {now - at:.1f} s in the past")
+    try:
+        session = _open(fleet, args)
+    except Exception as e:  # zenoh.ZError: a bad key/file, or no router within the timeout
+        text = " ".join(str(e).split())
+        if "connect" in text.lower() or "timeout" in text.lower():
+            print(f"onboard-ctl: error: cannot reach the router: {text}", file=sys.stderr)
+            return 1
+        return config_error("onboard-ctl", f"zenoh configuration: {text}")
+    try:
+        if args.command == "status":
+            views = collect(session, fleet, keys, args.wait)
+            now_wall, now_mono = time.time(), time.monotonic()
+            if args.json:
+                doc = {
+                    "fleet": fleet.name,
+                    "robots": [
+                        {
+                            "id": v.id,
+                            "role": v.role,
+                            "alive": v.alive,
+                            "status_age_s": status_age(v, now_wall, now_mono),
+                            "status": v.status,
+                        }
+                        for v in views
+                    ],
+                }
+                print(json.dumps(doc, sort_keys=True))
+            else:
+                print(status_table(views, now_wall, now_mono))
+            return 0 if all(v.alive for v in views) else 1
+        alive = _alive_ids(session, keys, 1.0)
+        missing = sorted({r.id for r in fleet.robots} - alive)
+        if args.command == "start":
+            assert at is not None
+            _publish(session, keys.cmd("start"), {"at_unix_s": at})
+            when = dt.datetime.fromtimestamp(at, dt.timezone.utc).isoformat(timespec="milliseconds")
+            print(f"start sent: at {when} (in {at - time.time():.1f} s), {len(alive)} robot(s) alive")
+        else:
+            _publish(session, keys.cmd(args.command), {"reason": args.reason})
+            print(f"{args.command} sent ({args.reason}), {len(alive)} robot(s) alive")
+        if missing:
+            print(f"onboard-ctl: warning: not alive: robot(s) {missing}", file=sys.stderr)
+        time.sleep(0.2)  # let the put leave before the session closes
+        return 0
+    finally:
+        session.close()
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,168 @@
+"""sd_notify against a fake NOTIFY_SOCKET (a datagram socket this test binds, path or abstract namespace)."""
+
+from __future__ import annotations
+
+import itertools
+import os
+import socket
+import threading
+import time
+import uuid
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from onboard.sdnotify import SdNotifier, from_environment, parse_watchdog_usec, socket_address
+
+
+class FakeSystemd:
+    """The service manager's end: receives datagrams and timestamps them."""
+
+    def __init__(self, address: str | bytes) -> None:
+        self.sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
+        self.sock.bind(address)
+        self.sock.settimeout(0.05)
+        self.messages: list[tuple[float, str]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            try:
+                data = self.sock.recv(4096)
+            except TimeoutError:
+                continue
+            self.messages.append((time.monotonic(), data.decode()))
+
+    def wait_for(self, text: str, timeout: float = 2.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if any(text in m for _, m in self.messages):
+                return True
+            time.sleep(0.005)
+        return False
+
+    def times(self, text: str) -> list[float]:
+        return [t for t, m in self.messages if text in m.split("\n")]
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join()
+        self.sock.close()
+
+
+@pytest.fixture
+def fake(tmp_path: Path) -> Iterator[tuple[FakeSystemd, str]]:
+    path = str(tmp_path / "notify.sock")
+    f = FakeSystemd(path)
+    yield f, path
+    f.close()
+
+
+def test_parse_watchdog_usec() -> None:
+    assert parse_watchdog_usec({"WATCHDOG_USEC": "2000000"}) == 2_000_000
+    assert parse_watchdog_usec({"WATCHDOG_USEC": "2000000", "WATCHDOG_PID": str(os.getpid())}) == 2_000_000
+    assert parse_watchdog_usec({"WATCHDOG_USEC": "2000000", "WATCHDOG_PID": "1"}, pid=2) is None
+    for bad in ("", "0", "-5", "abc", "1.5"):
+        assert parse_watchdog_usec({"WATCHDOG_USEC": bad}) is None
+    assert parse_watchdog_usec({}) is None
+
+
+def test_socket_address_forms() -> None:
+    assert socket_address("/run/systemd/notify") == "/run/systemd/notify"
+    assert socket_address("@/org/freedesktop/systemd1/notify/42") == b"\0/org/freedesktop/systemd1/notify/42"
+    assert socket_address("") is None
+    assert socket_address("vsock:2:1234") is None
+
+
+def test_ready_status_stopping_reach_the_socket(fake: tuple[FakeSystemd, str]) -> None:
+    f, path = fake
+    n = SdNotifier({"NOTIFY_SOCKET": path})
+    assert n.enabled
+    assert n.status("CALIBRATE: gyro\nat standstill")
+    assert n.ready("READY")
+    assert n.stopping()
+    assert f.wait_for("STOPPING=1")
+    texts = [m for _, m in f.messages]
+    assert texts == ["STATUS=CALIBRATE: gyro at standstill", "READY=1\nSTATUS=READY", "STOPPING=1"]
+    n.close()
+
+
+def test_abstract_namespace_socket() -> None:
+    name = f"@onboard-test-{uuid.uuid4().hex}"
+    f = FakeSystemd(b"\0" + name[1:].encode())
+    try:
+        n = SdNotifier({"NOTIFY_SOCKET": name})
+        assert n.ready()
+        assert f.wait_for("READY=1")
+        n.close()
+    finally:
+        f.close()
+
+
+def test_without_notify_socket_everything_is_a_quiet_no_op(tmp_path: Path) -> None:
+    n = SdNotifier({})
+    assert not n.enabled
+    assert not n.ready() and not n.status("x") and not n.watchdog() and not n.stopping()
+    gone = SdNotifier({"NOTIFY_SOCKET": str(tmp_path / "nobody-listens"), "WATCHDOG_USEC": "1000"})
+    assert gone.enabled
+    assert not gone.ready()  # ENOENT: counted, never raised
+    assert gone.errors == 1
+
+
+def test_from_environment(monkeypatch: pytest.MonkeyPatch, fake: tuple[FakeSystemd, str]) -> None:
+    _, path = fake
+    monkeypatch.delenv("NOTIFY_SOCKET", raising=False)
+    assert from_environment() is None
+    monkeypatch.setenv("NOTIFY_SOCKET", path)
+    n = from_environment()
+    assert n is not None and n.enabled
+    n.close()
+
+
+def test_watchdog_pings_every_half_period_with_an_injected_clock(fake: tuple[FakeSystemd, str]) -> None:
+    f, path = fake
+    now = [0.0]
+    n = SdNotifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "200000"}, clock=lambda: now[0])
+    assert n.watchdog_interval_s == pytest.approx(0.1)
+    sent = 0
+    for _ in range(100):  # a 100 Hz loop for 1 s calls it every tick
+        sent += n.watchdog()
+        now[0] += 0.01
+    assert sent == 10
+    assert f.wait_for("WATCHDOG=1")
+    n.close()
+
+
+def test_no_watchdog_pings_without_watchdog_usec(fake: tuple[FakeSystemd, str]) -> None:
+    _, path = fake
+    n = SdNotifier({"NOTIFY_SOCKET": path})
+    assert n.watchdog_interval_s is None
+    assert not n.watchdog()
+    n.close()
+
+
+def test_pings_stop_while_the_loop_stalls(fake: tuple[FakeSystemd, str]) -> None:
+    """A loop that pings from its healthy ticks: while it is stuck, systemd sees no ping for longer than
+    WATCHDOG_USEC (and would kill it); when it recovers, pings resume."""
+    f, path = fake
+    n = SdNotifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "100000"})  # 0.1 s: ping every 50 ms
+    start = time.monotonic()
+    stall = (start + 0.3, start + 0.6)
+    while time.monotonic() < start + 0.9:
+        t = time.monotonic()
+        if stall[0] <= t < stall[1]:
+            time.sleep(stall[1] - t)  # the control loop is stuck in something
+            continue
+        n.watchdog()
+        time.sleep(0.01)
+    time.sleep(0.05)
+    pings = f.times("WATCHDOG=1")
+    n.close()
+    gaps = [b - a for a, b in itertools.pairwise(pings)]
+    assert len(pings) >= 8
+    assert max(gaps) > 0.1 * 2.5  # the stall: no ping for ~0.3 s, over the 0.1 s watchdog
+    healthy = [g for a, g in zip(pings, gaps, strict=False) if not stall[0] - 0.06 <= a <= stall[1]]
+    assert max(healthy) < 0.1  # healthy ticks keep every gap within WATCHDOG_USEC
