@@ -118,6 +118,12 @@ class Network(Generic[M]):
             seed=int(values["seed"]),
         )
 
+    def prime(self, sender: int, message: M, t_s: float = 0.0) -> None:
+        """Give every out-neighbour of ``sender`` an initial value (seq 0) without traffic or statistics:
+        what every robot knows of the others before the start (e.g. the initial states)."""
+        for dst in self._out.get(sender, ()):
+            self._latest[(sender, dst)] = Delivered(message, 0, t_s, t_s)
+
     def send(self, t_s: float, sender: int, message: M) -> int:
         """Publish ``message`` from ``sender`` at t_s to all its out-neighbours; returns its seq number."""
         seq = self._seq.get(sender, 0) + 1

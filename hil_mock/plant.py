@@ -210,32 +210,65 @@ class Plant:
 
     def advance(self, h: float) -> None:
         """Integrate one physics sub-step of h seconds (h ≤ max_step_s) with the held torques."""
-        if self.disturbance.amplitude_nm:
-            dl, dr = self.disturbance(self.t_s + 0.5 * h)
-            av = self._kv * (self._sum_lr + dl + dr)
-            aw = self._kw * (self._diff_rl + dr - dl)
-        else:
-            av, aw = self._av, self._aw
-        v0, w0, th0 = self._v, self._w, self._th
+        self.advance_n(1, h)
+
+    def advance_n(self, n: int, h: float, record: bool = False) -> tuple[list[float], ...]:
+        """Integrate n physics sub-steps of h seconds each with the held torques (the simulator's inner loop).
+
+        With ``record``, returns the head point and heading after every sub-step as four lists
+        (x_m, y_m, cos θ, sin θ); otherwise empty lists.
+        """
+        if h > self.max_step_s * (1.0 + 1e-9):
+            raise ValueError(f"sub-step {h} s exceeds the physics step {self.max_step_s} s")
+        x, y, th, v, w = self._x, self._y, self._th, self._v, self._w
+        c0, s0 = self._cos, self._sin
+        phi_l, phi_r = self._phi_l, self._phi_r
+        av, aw = self._av, self._aw
         hh = 0.5 * h
-        vm = v0 + av * hh
-        v1 = v0 + av * h
-        thm = th0 + (w0 + 0.25 * aw * h) * hh
-        th1 = th0 + (w0 + 0.5 * aw * h) * h
-        cm, sm = math.cos(thm), math.sin(thm)
-        c1, s1 = math.cos(th1), math.sin(th1)
-        k = h / 6.0
-        self._x += k * (v0 * self._cos + 4.0 * vm * cm + v1 * c1)
-        self._y += k * (v0 * self._sin + 4.0 * vm * sm + v1 * s1)
-        w1 = w0 + aw * h
-        # ∫v dt and ∫ω dt are exact for linear v, ω.
-        dv = vm * h * self._inv_r
-        dw = (w0 + aw * hh) * h * self._l_over_r
-        self._phi_l += dv - dw
-        self._phi_r += dv + dw
-        self._v, self._w, self._th = v1, w1, th1
-        self._cos, self._sin = c1, s1
-        self.t_s += h
+        k6 = h / 6.0
+        inv_r_h = self._inv_r * h
+        l_r_h = self._l_over_r * h
+        head = self.params.head_offset_m
+        dist = self.disturbance if self.disturbance.amplitude_nm else None
+        t = self.t_s
+        xs: list[float] = []
+        ys: list[float] = []
+        cs: list[float] = []
+        ss: list[float] = []
+        cos, sin = math.cos, math.sin
+        for _ in range(n):
+            if dist is not None:
+                dl, dr = dist(t + hh)
+                av = self._kv * (self._sum_lr + dl + dr)
+                aw = self._kw * (self._diff_rl + dr - dl)
+            vm = v + av * hh
+            v1 = v + av * h
+            wm = w + aw * hh
+            thm = th + (w + 0.25 * aw * h) * hh  # θ(t + h/2) = θ + ω h/2 + ω̇ h²/8
+            th = th + wm * h  # θ(t + h) = θ + ω h + ω̇ h²/2
+            cm, sm = cos(thm), sin(thm)
+            c1, s1 = cos(th), sin(th)
+            x += k6 * (v * c0 + 4.0 * vm * cm + v1 * c1)
+            y += k6 * (v * s0 + 4.0 * vm * sm + v1 * s1)
+            # ∫v dt and ∫ω dt are exact for linear v, ω.
+            dv = vm * inv_r_h
+            dw = wm * l_r_h
+            phi_l += dv - dw
+            phi_r += dv + dw
+            v = v1
+            w = w + aw * h
+            c0, s0 = c1, s1
+            t += h
+            if record:
+                xs.append(x + head * c1)
+                ys.append(y + head * s1)
+                cs.append(c1)
+                ss.append(s1)
+        self._x, self._y, self._th, self._v, self._w = x, y, th, v, w
+        self._cos, self._sin = c0, s0
+        self._phi_l, self._phi_r = phi_l, phi_r
+        self.t_s = t
+        return xs, ys, cs, ss
 
     def step(self, dt_s: float, wheel_torques: WheelTorques) -> PlantState:
         """Hold ``wheel_torques`` (saturated) for dt_s; integrate in equal sub-steps of at most max_step_s."""
@@ -244,9 +277,7 @@ class Plant:
         self.set_torques(wheel_torques)
         n = max(1, math.ceil(dt_s / self.max_step_s - 1e-9)) if dt_s > 0.0 else 0
         if n:
-            h = dt_s / n
-            for _ in range(n):
-                self.advance(h)
+            self.advance_n(n, dt_s / n)
         return self.state
 
     # ------------------------------------------------------------------ true-state accessors

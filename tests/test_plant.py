@@ -84,19 +84,36 @@ def test_integrator_is_accurate_with_changing_speed_and_turn() -> None:
 
 def test_step_splits_into_substeps_of_at_most_max_step() -> None:
     plant = Plant(P, Pose(0.0, 0.0, 0.0))
-    calls: list[float] = []
-    original = plant.advance
+    calls: list[tuple[int, float]] = []
+    original = plant.advance_n
 
-    def spy(h: float) -> None:
-        calls.append(h)
-        original(h)
+    def spy(n: int, h: float, record: bool = False) -> tuple[list[float], ...]:
+        calls.append((n, h))
+        return original(n, h, record)
 
-    plant.advance = spy  # type: ignore[method-assign]
+    plant.advance_n = spy  # type: ignore[method-assign]
     plant.step(0.0105, equal(0.0))
-    assert len(calls) == 11 and max(calls) <= 1e-3 and sum(calls) == pytest.approx(0.0105)
+    assert calls == [(11, pytest.approx(0.0105 / 11))]
     assert plant.t_s == pytest.approx(0.0105)
     with pytest.raises(ValueError):
         Plant(P, Pose(0, 0, 0), max_step_s=2e-3)
+    with pytest.raises(ValueError):
+        plant.advance_n(1, 2e-3)
+
+
+def test_recorded_substeps_match_the_snapshots() -> None:
+    a = Plant(P, Pose(0.0, 0.0, 0.2), v0_mps=0.3, omega0_radps=0.1)
+    b = Plant(P, Pose(0.0, 0.0, 0.2), v0_mps=0.3, omega0_radps=0.1)
+    torques = WheelTorques(0.01, 0.01, 0.03, 0.03)
+    a.set_torques(torques)
+    xs, ys, cs, ss = a.advance_n(10, 1e-3, record=True)
+    for k in range(10):
+        b.step(1e-3, torques)
+        assert (xs[k], ys[k]) == pytest.approx(b.head_xy(), abs=1e-12)
+        assert cs[k] == pytest.approx(math.cos(b.pose.yaw_rad)) and ss[k] == pytest.approx(
+            math.sin(b.pose.yaw_rad)
+        )
+    assert a.state == b.state
 
 
 def test_energy_balance_work_equals_kinetic_energy() -> None:

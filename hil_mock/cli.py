@@ -1,0 +1,47 @@
+"""``hil-mock``: the hardware-in-the-loop mock's command line.
+
+Every subcommand lives in its own module with a ``register(subparsers)`` function that adds its parser and
+sets ``func`` (called with the parsed arguments, returning the exit code). Adding a subcommand is two lines
+here: the import and one entry in ``SUBCOMMANDS``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable, Sequence
+
+from hil_mock import plot_cli, sim_cli
+
+Register = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
+
+SUBCOMMANDS: tuple[Register, ...] = (
+    sim_cli.register,
+    plot_cli.register,
+)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="hil-mock",
+        description="Hardware-in-the-loop mock of the formation fleet: simulator, mock STM32, fleet runner.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for register in SUBCOMMANDS:
+        register(sub)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    func: Callable[[argparse.Namespace], int] = args.func
+    try:
+        return func(args)
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

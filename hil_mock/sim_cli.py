@@ -1,0 +1,104 @@
+"""``hil-mock sim``: run a scenario in the fast lockstep simulator, print a table, write the JSON report,
+optionally the trace (JSON lines) and the plots."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from onboard.core.config import FleetConfigError, load_scenario
+
+if TYPE_CHECKING:
+    from hil_mock.sim import SimOptions
+
+
+def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "sim",
+        help="run a scenario in the fast lockstep simulator",
+        description="Run a scenario (every robot's controller at the control rate, the plants at the physics "
+        "rate, the neighbour exchange with optional delay and loss, true states) and report the paper's "
+        "claims: funnel held, shape converged, leader in front.",
+    )
+    p.add_argument(
+        "--scenario", required=True, metavar="NAME|FILE", help="a shipped scenario or a fleet file"
+    )
+    p.add_argument("--rate", type=float, metavar="HZ", help="control rate (default: the fleet file's)")
+    p.add_argument(
+        "--physics-hz", type=float, metavar="HZ", help="physics rate, >= 1000 (default: the file's)"
+    )
+    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the file's)")
+    p.add_argument("--controller", choices=("ftppc", "ft"), help="FT-PPC (paper) or the comparison law (47)")
+    p.add_argument("--delay", type=float, metavar="S", help="neighbour-exchange delay")
+    p.add_argument("--jitter", type=float, metavar="S", help="extra uniform random delay in [0, S)")
+    p.add_argument("--loss", type=float, metavar="P", help="neighbour-message loss probability in [0, 1)")
+    p.add_argument("--seed", type=int, metavar="N", help="seed of the network impairment and the disturbance")
+    p.add_argument("--disturbance", type=float, metavar="NM", help="bounded disturbance per side, N·m")
+    p.add_argument("--json", type=Path, metavar="OUT", help="write the JSON report here")
+    p.add_argument("--trace", type=Path, metavar="OUT", help="write the per-tick trace (JSON lines) here")
+    p.add_argument("--plot", type=Path, metavar="DIR", help="write PNG plots into DIR (needs matplotlib)")
+    p.add_argument(
+        "--check", action="store_true", help="exit 1 unless the funnel held and the leader stayed in front"
+    )
+    p.add_argument("--quiet", action="store_true", help="no table on stdout")
+    p.set_defaults(func=run)
+
+
+def options_from_args(args: argparse.Namespace) -> SimOptions:
+    from hil_mock.sim import SimOptions
+
+    return SimOptions(
+        rate_hz=args.rate,
+        physics_hz=args.physics_hz,
+        duration_s=args.duration,
+        controller=args.controller,
+        delay_s=args.delay,
+        jitter_s=args.jitter,
+        loss=args.loss,
+        seed=args.seed,
+        disturbance_nm=args.disturbance,
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil_mock.report import format_table
+    from hil_mock.sim import run_sim
+
+    if args.plot is not None:
+        from hil_mock.plot import require_matplotlib
+
+        try:
+            require_matplotlib()
+        except RuntimeError as e:
+            print(f"hil-mock sim: {e}", file=sys.stderr)
+            return 2
+    try:
+        cfg = load_scenario(args.scenario)
+        result = run_sim(cfg, options_from_args(args))
+    except FleetConfigError as e:
+        print(f"hil-mock sim: {e}", file=sys.stderr)
+        return 2
+    except ValueError as e:  # an option out of range (rates, loss, ...)
+        print(f"hil-mock sim: {e}", file=sys.stderr)
+        return 2
+    report = result.report
+    if not args.quiet:
+        print(format_table(report))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    if args.trace is not None:
+        args.trace.parent.mkdir(parents=True, exist_ok=True)
+        result.trace.write_jsonl(args.trace)
+    if args.plot is not None:
+        from hil_mock.plot import plot_trace
+
+        written = plot_trace(result.cfg, result.trace, args.plot)
+        if not args.quiet:
+            print(f"plots: {', '.join(str(p) for p in written)}")
+    if args.check and not (report["funnel_held"] and report["leader_in_front"]):
+        return 1
+    return 0

@@ -1,0 +1,148 @@
+"""The lockstep simulator: the paper's claims on both scenarios, ZOH, the true-η check, impairment, seeds."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import pytest
+
+from hil_mock.report import Trace
+from hil_mock.sim import SimOptions, Simulator, run_sim, topological_order
+from onboard.core.config import load_scenario
+from onboard.core.formation import build_formation, formation_error
+from onboard.core.model import VehicleParams
+
+EXPERIMENT = load_scenario("paper-experiment")
+
+
+def assert_paper_claims(report: dict, side_m: float) -> None:
+    assert report["funnel_held"], report["axes"]
+    assert report["funnel_checked_at"] == "physics steps"
+    for key, axis in report["axes"].items():
+        assert axis["min_funnel_margin"] > 0.0, key
+        assert axis["settling_time_s"] is not None, key
+        assert axis["max_abs_eta_last10s_m"] < 0.01 * side_m, key
+    for key, edge in report["edges"].items():
+        assert edge["final_error_m"] < 0.01 * side_m, key
+        assert edge["max_error_rotation_m"] is not None, key
+        assert edge["max_error_rotation_m"] < 0.02 * side_m, key  # "well under 2% of the side"
+    assert report["turning_samples"] > 0
+    assert report["leader_in_front"]
+    assert report["leader_front_margin_m"] > 0.0
+    assert 0.0 < report["max_wheel_torque_nm"] <= report["torque_limit_nm"]
+    for angle in report["angles"].values():
+        assert angle["final_error_deg"] < 1.0
+
+
+def test_paper_experiment_shows_the_papers_claims() -> None:
+    result = run_sim(EXPERIMENT)
+    r = result.report
+    assert r["sim_s"] == pytest.approx(70.0)
+    assert set(r["axes"]) == {"1x", "1y", "2x", "2y", "3x", "3y"}
+    assert set(r["edges"]) == {"0-1", "0-2", "1-3", "2-3", "0-3", "1-2"}
+    assert_paper_claims(r, 0.9)
+    # the rotation window is a real part of the turn (eq. 45 turns from 5 s to 45 s)
+    assert r["turning_samples"] > 2000
+    assert r["edges"]["0-1"]["max_error_rotation_m"] < 0.01
+
+
+@pytest.mark.slow
+def test_paper_simulation_470s_shows_the_papers_claims() -> None:
+    cfg = load_scenario("paper-simulation")
+    result = run_sim(cfg)
+    r = result.report
+    assert r["sim_s"] == pytest.approx(470.0)
+    assert_paper_claims(r, 10.0)
+    # the leader turns by about 2π in total (eq. 43): the formation turned with it and stayed behind it
+    yaw = result.trace[f"{cfg.leader_id}.yaw_rad"]
+    assert yaw[len(yaw) - 1] - yaw[0] == pytest.approx(2 * math.pi, abs=0.1)
+
+
+def test_true_eta_matches_the_controllers_eta_without_delay() -> None:
+    sim = Simulator(EXPERIMENT, SimOptions(duration_s=3.0))
+    formation = build_formation(EXPERIMENT.shape, EXPERIMENT.leader_id, EXPERIMENT.vehicle)
+    for _ in range(150):
+        sim.tick()
+        true = sim.true_eta()
+        for i in sim.followers:
+            nbs = {j: sim.published[j] for j in formation.in_neighbours(i)}
+            err = formation_error(formation, i, sim.published[i], nbs)
+            assert true[i] == pytest.approx((err.eta_x, err.eta_y), abs=1e-12)
+            k = len(sim.trace) - 1
+            assert sim.trace[f"{i}.eta_x_m"][k] == pytest.approx(err.eta_x, abs=1e-12)
+        sim.advance_physics()
+
+
+def test_zero_order_hold_and_physics_substeps() -> None:
+    sim = Simulator(EXPERIMENT, SimOptions(duration_s=0.1, rate_hz=50.0))
+    assert sim.n_sub == 20 and sim.h_s == pytest.approx(1e-3)
+    sim.tick()
+    plant = sim.plants[1]
+    held = plant.applied_torques
+    sim.advance_physics()
+    assert plant.applied_torques == held  # nothing changes the torques between ticks
+    assert plant.t_s == pytest.approx(0.02)
+    with pytest.raises(ValueError):
+        Simulator(EXPERIMENT, SimOptions(rate_hz=100.0, physics_hz=500.0))
+
+
+def test_topological_order_puts_neighbours_first() -> None:
+    f = build_formation(EXPERIMENT.shape, EXPERIMENT.leader_id)
+    order = topological_order(f)
+    assert order[0] == EXPERIMENT.leader_id
+    for i in order:
+        assert all(order.index(j) < order.index(i) for j in f.in_neighbours(i))
+
+
+def test_runs_are_seeded_and_impairment_changes_the_run() -> None:
+    opts = SimOptions(duration_s=8.0, delay_s=0.03, jitter_s=0.02, loss=0.2, seed=4)
+    a = run_sim(EXPERIMENT, opts)
+    b = run_sim(EXPERIMENT, opts)
+    c = run_sim(EXPERIMENT, replace(opts, seed=5))
+    ideal = run_sim(EXPERIMENT, SimOptions(duration_s=8.0))
+    col = "3.x_m"
+    assert list(a.trace[col]) == list(b.trace[col])
+    assert list(a.trace[col]) != list(c.trace[col])
+    assert list(a.trace[col]) != list(ideal.trace[col])
+    assert a.report["network"] == {"delay_s": 0.03, "jitter_s": 0.02, "loss": 0.2, "seed": 4}
+    stats = Simulator(EXPERIMENT, opts).network.stats
+    assert set(stats) == set(EXPERIMENT.shape.edges)
+
+
+def test_funnel_holds_with_delay_loss_and_model_mismatch() -> None:
+    heavy = VehicleParams(mass_kg=13.0, inertia_kgm2=0.18)
+    opts = SimOptions(
+        duration_s=30.0, delay_s=0.02, loss=0.05, seed=1, plant_vehicle=heavy, disturbance_nm=0.05
+    )
+    r = run_sim(EXPERIMENT, opts).report
+    assert r["funnel_held"]
+    assert r["leader_in_front"]
+    assert all(a["max_abs_eta_last10s_m"] < 0.02 for a in r["axes"].values())
+
+
+def test_funnel_breach_is_detected_at_physics_steps() -> None:
+    # A funnel far too tight for the initial errors: the check must say so.
+    tight = replace(
+        EXPERIMENT, funnel=replace(EXPERIMENT.funnel, rho0_m=0.5, rho_inf_m=0.001, k_rho_per_s=2.0)
+    )
+    r = run_sim(tight, SimOptions(duration_s=3.0)).report
+    assert r["funnel_held"] is False
+    assert r["min_funnel_margin"] < 0.0
+
+
+def test_comparison_controller_runs() -> None:
+    r = run_sim(EXPERIMENT, SimOptions(duration_s=20.0, controller="ft")).report
+    assert r["controller"] == "ft"
+    assert r["leader_in_front"]
+
+
+def test_trace_round_trips_through_json_lines(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    result = run_sim(EXPERIMENT, SimOptions(duration_s=2.0))
+    path = tmp_path / "trace.jsonl"
+    result.trace.write_jsonl(path)
+    back = Trace.read_jsonl(path)
+    assert len(back) == len(result.trace) == 201
+    assert back.meta["scenario"] == "paper-experiment"
+    for name in ("t_s", "0.x_m", "3.eta_y_m", "1.tau_fl_nm", "2.margin_x"):
+        assert list(back[name]) == pytest.approx(list(result.trace[name]))
