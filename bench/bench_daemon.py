@@ -1,0 +1,117 @@
+"""Benchmarks of the daemon's pieces (prints numbers; not a test).
+
+    .venv/bin/python bench/bench_daemon.py [--seconds S]
+
+1. wire codec: encode and decode+validate rates of the 100-byte state message;
+2. one follower control step (robot 3 of paper-experiment: frame, η, FT-PPC, allocation) and one leader step;
+3. the fixed-rate loop at 100 Hz on the real clock with an idle tick: lateness p50/p99/max, overruns;
+4. neighbour state through a real router on 127.0.0.1 (client -> router -> client), 100 Hz for S seconds:
+   one-way delay from the sender's wall time (same host, same clock) p50/p99/max and losses.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import socket
+import statistics
+import time
+
+import zenoh
+
+from onboard import wire
+from onboard.bus.config import router_config, session_config
+from onboard.core.config import ZenohConfig, load_scenario
+from onboard.core.formation import Formation, initial_states
+from onboard.core.neighbours import NeighbourState
+from onboard.core.robot import FollowerController, LeaderController
+from onboard.loop import FixedRateLoop
+
+
+def rate(fn, n: int) -> float:  # type: ignore[no-untyped-def]
+    t0 = time.perf_counter()
+    for _ in range(n):
+        fn()
+    return n / (time.perf_counter() - t0)
+
+
+def pct(xs: list[float], q: float) -> float:
+    s = sorted(xs)
+    return s[min(len(s) - 1, round(q * (len(s) - 1)))]
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--seconds", type=float, default=5.0)
+    args = ap.parse_args()
+    cfg = load_scenario("paper-experiment")
+    f = Formation.from_config(cfg)
+    s0 = initial_states(cfg, f)
+    msg = NeighbourState(1, 7, time.time_ns(), s0[1], 4)
+    b = wire.encode(msg)
+    print(
+        f"wire: {len(b)} bytes; encode {rate(lambda: wire.encode(msg), 100_000):,.0f}/s; "
+        f"decode+validate {rate(lambda: wire.decode(b, expected_id=1), 100_000):,.0f}/s"
+    )
+
+    fol = FollowerController(cfg, f, 3)
+    nbs = {1: s0[1], 2: s0[2]}
+    fol.start(0.0, s0[3], nbs)
+    k = [0]
+
+    def fstep() -> None:
+        k[0] += 1
+        fol.step(k[0] * 0.01, 0.01, s0[3], nbs)
+
+    lead = LeaderController(cfg)
+    n = 20_000
+    print(
+        f"control step: follower {1e6 / rate(fstep, n):.1f} µs, leader "
+        f"{1e6 / rate(lambda: lead.step(1.0, s0[0]), n):.1f} µs"
+    )
+
+    lp = FixedRateLoop(100.0, lambda now, dt, late: None)
+    asyncio.run(lp.run(max_ticks=int(args.seconds * 100)))
+    snap = lp.stats.snapshot()
+    print(
+        f"loop 100 Hz, {snap.ticks} ticks: {snap.loop_hz:.2f} Hz, lateness p50 {snap.lateness_p50_us:.0f} µs, "
+        f"p99 {snap.lateness_p99_us:.0f} µs, max {snap.lateness_max_us:.0f} µs, overruns {snap.overruns}"
+    )
+
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        port = sk.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+    z = ZenohConfig(connect=(ep,), router_listen=(ep,))
+    router = zenoh.open(router_config(z))
+    a, c = zenoh.open(session_config(z)), zenoh.open(session_config(z))
+    delays: list[float] = []
+    seqs: set[int] = set()
+
+    def on(sample: zenoh.Sample) -> None:
+        m = wire.decode(sample.payload.to_bytes(), expected_id=1)
+        delays.append(time.time_ns() - m.sent_unix_ns)
+        seqs.add(m.seq)
+
+    sub = c.declare_subscriber("b/x/robot/1/state", on)
+    pub = a.declare_publisher("b/x/robot/1/state", priority=zenoh.Priority.REAL_TIME, express=True)
+    time.sleep(0.3)
+    total = int(args.seconds * 100)
+    t_next = time.monotonic()
+    for i in range(total):
+        pub.put(wire.encode(NeighbourState(1, i, time.time_ns(), s0[1], 4)))
+        t_next += 0.01
+        time.sleep(max(0.0, t_next - time.monotonic()))
+    time.sleep(0.2)
+    sub.undeclare()
+    for s in (a, c, router):
+        s.close()
+    us = [d / 1e3 for d in delays]
+    print(
+        f"zenoh client->router->client, {total} states at 100 Hz: received {len(seqs)}, one-way p50 "
+        f"{statistics.median(us):.0f} µs, p99 {pct(us, 0.99):.0f} µs, max {max(us):.0f} µs"
+    )
+
+
+if __name__ == "__main__":
+    main()
