@@ -29,18 +29,19 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Callable, Iterator
-from dataclasses import dataclass
-from typing import Protocol
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass, replace
+from typing import Any, Protocol
 
 import numpy as np
 
-from hil_mock.plant import PlantState
-from onboard.core.config import SensorsConfig
+from hil_mock.plant import Plant, PlantState
+from onboard.core.config import FleetConfig, SensorsConfig
+from onboard.core.estimator import Calibrator, Estimator, EstimatorParams
 from onboard.core.imu import GRAVITY_MPS2, ImuScale, dlpf_setting
-from onboard.core.model import Pose, VehicleParams, WheelTorques
+from onboard.core.model import Pose, RobotState, VehicleParams, WheelTorques
 
-__all__ = ["SensorSample", "SensorSuite", "TrueState", "kinematic_states"]
+__all__ = ["FleetSensing", "SensorSample", "SensorSuite", "TrueState", "kinematic_states"]
 
 _UINT32 = 1 << 32
 _INT32_HALF = 1 << 31
@@ -287,3 +288,101 @@ def kinematic_states(
             th += h * wm
             phl += h * (vm * inv_r - wm * l_r)
             phr += h * (vm * inv_r + wm * l_r)
+
+
+class FleetSensing:
+    """Closes the simulator's loop on estimates (``hil-mock sim --sensors``): per robot a SensorSuite on its
+    plant, a standstill calibration of ``cfg.sensors.calibration_s`` before t = 0, and an Estimator fed at
+    ``cfg.rates.telemetry_hz`` (at the first physics step at or after each telemetry instant).
+
+    The MCU clock runs from the start of the calibration. The estimator starts from the robot's initial pose
+    and speed (the fleet file's), with the nominal vehicle; the plants keep their true parameters. Errors of
+    the head point and the heading against the truth are tracked at every telemetry frame (:meth:`report`).
+    """
+
+    def __init__(self, cfg: FleetConfig, plants: Mapping[int, Plant]) -> None:
+        self.cfg = cfg
+        self.params = EstimatorParams.from_config(cfg)
+        self.period_s = 1.0 / cfg.rates.telemetry_hz
+        self.t_cal_s = cfg.sensors.calibration_s
+        self.suites: dict[int, SensorSuite] = {}
+        self.estimators: dict[int, Estimator] = {}
+        self._err: dict[int, list[float]] = {}  # final |Δp|, worst |Δp|, final |Δθ|, worst |Δθ|
+        h = cfg.vehicle.head_offset_m
+        self._h = h
+        n_cal = max(1, round(self.t_cal_s / self.period_s))
+        for k, plant in plants.items():
+            suite = SensorSuite(cfg.sensors, plant.params, seed=cfg.plant.seed * 1000 + k)
+            still = replace(plant.state, v_mps=0.0, omega_radps=0.0, accel_long_mps2=0.0, accel_lat_mps2=0.0)
+            cal = Calibrator(self.params)
+            for j in range(n_cal):
+                s = suite.sample(j * self.period_s, still)
+                cal.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+            self.suites[k] = suite
+            est = Estimator(self.params, plant.pose, cal.result(), initial_v_mps=plant.v_mps)
+            self.estimators[k] = est
+            self._err[k] = [0.0, 0.0, 0.0, 0.0]
+            self._sample(k, plant, 0.0)
+        self._next_k = 1  # next telemetry instant: k · period after t = 0
+
+    def _sample(self, k: int, plant: Plant, t_s: float) -> None:
+        s = self.suites[k].sample(self.t_cal_s + t_s, plant.state)
+        o = self.estimators[k].update(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+        hx, hy = plant.head_xy()
+        ep = math.hypot(o.x_m - hx, o.y_m - hy)
+        eth = abs(math.remainder(o.yaw_rad - plant.pose.yaw_rad, 2.0 * math.pi))
+        e = self._err[k]
+        e[0], e[2] = ep, eth
+        e[1], e[3] = max(e[1], ep), max(e[3], eth)
+
+    def own_state(self, robot_id: int) -> RobotState:
+        """The robot's estimate (head point; formation frame = own heading, the simulator sets its own)."""
+        return self.estimators[robot_id].last.state
+
+    def advance_n(
+        self, plants: Mapping[int, Plant], n: int, h: float, t0_s: float
+    ) -> dict[int, tuple[list[float], ...]]:
+        """Plant.advance_n(n, h, record=True) for every plant, split at the telemetry instants in
+        (t0, t0 + n h] where the sensors are sampled and the estimators updated; returns the concatenated
+        records."""
+        out: dict[int, tuple[list[float], ...]] = {k: ([], [], [], []) for k in plants}
+        done = 0
+        while done < n:
+            t_next = self._next_k * self.period_s
+            steps = max(1, min(n - done, math.ceil((t_next - t0_s) / h - done - 1e-9)))
+            for k, p in plants.items():
+                rec = p.advance_n(steps, h, record=True)
+                for acc, part in zip(out[k], rec, strict=True):
+                    acc.extend(part)
+            done += steps
+            t = t0_s + done * h
+            if t >= t_next - 1e-9:
+                for k, p in plants.items():
+                    self._sample(k, p, t)
+                self._next_k += 1
+        return out
+
+    def report(self) -> dict[str, Any]:
+        """Estimator errors against the truth (head point, heading), final and worst, and its counters."""
+        robots: dict[str, Any] = {}
+        for k, est in self.estimators.items():
+            e = self._err[k]
+            c = est.counters
+            robots[str(k)] = {
+                "final_position_error_m": e[0],
+                "worst_position_error_m": e[1],
+                "final_heading_error_rad": e[2],
+                "worst_heading_error_rad": e[3],
+                "gyro_bias_radps": est.last.gyro_bias_radps,
+                "slip": est.last.slip,
+                "rejected": c.rejected,
+                "gaps": c.gaps,
+            }
+        return {
+            "fusion": self.params.fusion,
+            "telemetry_hz": self.cfg.rates.telemetry_hz,
+            "calibration_s": self.t_cal_s,
+            "worst_position_error_m": max(r["worst_position_error_m"] for r in robots.values()),
+            "worst_heading_error_rad": max(r["worst_heading_error_rad"] for r in robots.values()),
+            "robots": robots,
+        }

@@ -241,3 +241,25 @@ def test_invalid_configuration_is_refused() -> None:
     ):
         with pytest.raises(ValueError):
             SensorSuite(replace(SensorsConfig(), **bad), VEH, 0)  # type: ignore[arg-type]
+
+
+def test_fleet_sensing_feeds_estimators_at_the_telemetry_rate() -> None:
+    """The simulator's --sensors hook: records as Plant.advance_n gives them, one frame per 5 ms."""
+    from hil_mock.sensors import FleetSensing
+    from onboard.core.config import load_scenario
+
+    cfg = load_scenario("paper-experiment")
+    plants = {r.id: Plant.from_config(cfg, r.id) for r in cfg.robots}
+    sensing = FleetSensing(cfg, plants)
+    for p in plants.values():
+        p.set_torques(WheelTorques(0.02, 0.02, 0.03, 0.03))
+    for tick in range(300):  # 3 s of 10 ms ticks at 1 ms physics
+        recs = sensing.advance_n(plants, 10, 1e-3, tick * 0.01)
+        assert all(len(r[0]) == 10 for r in recs.values())
+    est = sensing.estimators[0]
+    assert est.last.frames == 1 + 600 and est.last.t_s == pytest.approx(3.0)
+    truth = plants[0].robot_state()
+    own = sensing.own_state(0)
+    assert math.hypot(own.x_m - truth.x_m, own.y_m - truth.y_m) < 0.005
+    rep = sensing.report()
+    assert rep["worst_heading_error_rad"] < 0.005 and rep["robots"]["0"]["rejected"] == 0

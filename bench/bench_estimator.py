@@ -1,0 +1,185 @@
+"""Estimator benchmark: update cost per telemetry frame, and the accuracy of each heading fusion.
+
+    .venv/bin/python bench/bench_estimator.py             # cost, µs per frame, vs a bare baseline
+    .venv/bin/python bench/bench_estimator.py --accuracy  # errors after the experiment's 70 s leader motion
+
+Cost: the same 14 000 recorded frames (70 s at 200 Hz) through each estimator; the baseline is the least an
+odometry can do per frame (modular deltas, mean and difference of the wheels, one cos/sin), in plain Python,
+timed in the same run. Accuracy: seeds 0-4, default sensors, skid-steer slip 0 and 0.1, and a gyro whose
+bias wanders 10x the datasheet's (warm-up); final and worst errors of heading and centroid position.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import statistics
+import sys
+import time
+from dataclasses import replace
+
+from hil_mock.sensors import SensorSample, SensorSuite, kinematic_states
+from onboard.core.config import SensorsConfig
+from onboard.core.estimator import Calibrator, Estimator, EstimatorParams
+from onboard.core.model import Pose, VehicleParams
+
+VEH = VehicleParams()
+POSE0 = Pose(0.52, -0.3, 0.0)
+RATE = 200.0
+
+
+def omega_eq45(t: float) -> float:
+    if t < 5.0:
+        return 0.0
+    if t < 25.0:
+        return 0.00129 * math.pi * (t - 5.0)
+    if t < 45.0:
+        return 0.00129 * math.pi * (45.0 - t)
+    return 0.0
+
+
+def params(cfg: SensorsConfig, fusion: str) -> EstimatorParams:
+    return EstimatorParams(
+        wheel_radius_m=VEH.wheel_radius_m,
+        half_track_m=VEH.half_track_m,
+        head_offset_m=VEH.head_offset_m,
+        counts_per_rev=cfg.encoder_counts_per_rev,
+        gyro_noise_radps_per_sqrt_hz=math.radians(cfg.gyro_noise_dps_per_sqrt_hz),
+        gyro_bias_walk_radps_per_sqrt_s=math.radians(cfg.gyro_bias_walk_dps_per_sqrt_s),
+        fusion=fusion,  # type: ignore[arg-type]
+    )
+
+
+def record(cfg: SensorsConfig, seed: int, duration_s: float = 70.0):
+    """Calibration frames (2 s standstill), then (truth, frame) pairs of the leader's motion."""
+    suite = SensorSuite(cfg, VEH, seed)
+    cal = [
+        suite.sample(st.t_s, st)
+        for st in kinematic_states(lambda t: 0.0, lambda t: 0.0, 2.0, RATE, VEH, POSE0, substeps=1)
+    ]
+    run = [
+        (st, suite.sample(2.0 + 1.0 / RATE + st.t_s, st))
+        for st in kinematic_states(lambda t: 0.1, omega_eq45, duration_s, RATE, VEH, POSE0, substeps=2)
+    ]
+    return cal, run
+
+
+def calibrated(cfg: SensorsConfig, fusion: str, cal: list[SensorSample]) -> Estimator:
+    par = params(cfg, fusion)
+    c = Calibrator(par)
+    for s in cal:
+        c.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+    return Estimator(par, POSE0, c.result(), initial_v_mps=0.1)
+
+
+class BareOdometry:
+    """Baseline: encoder dead reckoning with no validation, no fusion, no speed filter."""
+
+    def __init__(self) -> None:
+        self.x = self.y = self.th = 0.0
+        self.t: int | None = None
+        self.c: tuple[int, ...] = ()
+        k = 2 * math.pi * VEH.wheel_radius_m / 1440
+        self.kd, self.kth = k / 4, k / (4 * VEH.half_track_m)
+
+    def update(self, t: int, c: tuple[int, ...], g: tuple[int, ...], a: tuple[int, ...]) -> None:
+        if self.t is None:
+            self.t, self.c = t, c
+            return
+        d = [((ci - cl + (1 << 31)) % (1 << 32)) - (1 << 31) for ci, cl in zip(c, self.c, strict=True)]
+        self.t, self.c = t, c
+        ds = (d[0] + d[1] + d[2] + d[3]) * self.kd
+        dth = (d[2] + d[3] - d[0] - d[1]) * self.kth
+        thm = self.th + 0.5 * dth
+        self.x += ds * math.cos(thm)
+        self.y += ds * math.sin(thm)
+        self.th += dth
+
+
+def bench_cost(repeats: int) -> None:
+    cfg = replace(SensorsConfig(), wheel_slip=0.1)
+    cal, run = record(cfg, 0)
+    frames = [(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw) for _, s in run]
+    n = len(frames)
+    print(
+        f"estimator update cost, {n} frames (70 s at 200 Hz), best of {repeats}; "
+        f"Python {sys.version.split()[0]}"
+    )
+    print(f"{'what':34s} {'µs/frame':>9s} {'x baseline':>10s} {'core at 200 Hz':>15s}")
+    rows: list[tuple[str, float]] = []
+
+    def timed(name: str, make) -> None:
+        best = math.inf
+        for _ in range(repeats):
+            obj = make()
+            up = obj.update
+            t0 = time.perf_counter()
+            for f in frames:
+                up(*f)
+            best = min(best, time.perf_counter() - t0)
+        rows.append((name, best / n * 1e6))
+
+    timed("baseline: bare encoder odometry", BareOdometry)
+    for fusion in ("encoders", "gyro", "complementary", "kalman"):
+        timed(f"Estimator fusion={fusion}", lambda fusion=fusion: calibrated(cfg, fusion, cal))
+    base = rows[0][1]
+    for name, us in rows:
+        print(f"{name:34s} {us:9.2f} {us / base:10.1f} {us * 200 / 1e4:14.2f}%")
+    c = Calibrator(params(cfg, "kalman"))
+    t0 = time.perf_counter()
+    for s in cal:
+        c.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+    print(f"{'Calibrator.add':34s} {(time.perf_counter() - t0) / len(cal) * 1e6:9.2f}")
+
+
+def bench_accuracy(seeds: int) -> None:
+    cases = [
+        ("no slip", replace(SensorsConfig(), wheel_slip=0.0)),
+        ("slip 0.1", replace(SensorsConfig(), wheel_slip=0.1)),
+        (
+            "slip 0.1, bias walk x10",
+            replace(SensorsConfig(), wheel_slip=0.1, gyro_bias_walk_dps_per_sqrt_s=0.005),
+        ),
+    ]
+    print(
+        f"accuracy after the experiment's 70 s leader motion (eq. 45), seeds 0-{seeds - 1}: "
+        "mean (max) over seeds"
+    )
+    print(
+        f"{'case':25s} {'fusion':14s} {'final |Δθ| mrad':>18s} {'worst |Δθ| mrad':>18s} "
+        f"{'final |Δp| mm':>16s}"
+    )
+    for label, cfg in cases:
+        recs = [record(cfg, seed) for seed in range(seeds)]
+        for fusion in ("kalman", "complementary", "gyro", "encoders"):
+            fin_th, worst_th, fin_p = [], [], []
+            for cal, run in recs:
+                est = calibrated(cfg, fusion, cal)
+                w = 0.0
+                for st, s in run:
+                    o = est.update(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+                    w = max(w, abs(o.yaw_rad - st.yaw_rad))
+                fin_th.append(abs(o.yaw_rad - st.yaw_rad) * 1e3)
+                worst_th.append(w * 1e3)
+                fin_p.append(math.hypot(o.pose.x_m - st.x_m, o.pose.y_m - st.y_m) * 1e3)
+
+            def fmt(xs: list[float]) -> str:
+                return f"{statistics.fmean(xs):7.2f} ({max(xs):7.2f})"
+
+            print(f"{label:25s} {fusion:14s} {fmt(fin_th):>18s} {fmt(worst_th):>18s} {fmt(fin_p):>16s}")
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--accuracy", action="store_true", help="fusion accuracy table instead of the cost")
+    ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--seeds", type=int, default=5)
+    a = ap.parse_args()
+    if a.accuracy:
+        bench_accuracy(a.seeds)
+    else:
+        bench_cost(a.repeats)
+
+
+if __name__ == "__main__":
+    main()
