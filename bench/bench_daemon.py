@@ -74,8 +74,9 @@ def main() -> None:
     asyncio.run(lp.run(max_ticks=int(args.seconds * 100)))
     snap = lp.stats.snapshot()
     print(
-        f"loop 100 Hz, {snap.ticks} ticks: {snap.loop_hz:.2f} Hz, lateness p50 {snap.lateness_p50_us:.0f} µs, "
-        f"p99 {snap.lateness_p99_us:.0f} µs, max {snap.lateness_max_us:.0f} µs, overruns {snap.overruns}"
+        f"loop 100 Hz, {snap.ticks} ticks: {snap.loop_hz:.2f} Hz, "
+        f"lateness p50 {snap.lateness_p50_us:.0f} µs, p99 {snap.lateness_p99_us:.0f} µs, "
+        f"max {snap.lateness_max_us:.0f} µs, overruns {snap.overruns}"
     )
 
     with socket.socket() as sk:
