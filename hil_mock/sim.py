@@ -5,9 +5,9 @@ One control tick at t_k = k / control_hz, robots in topological order (leader fi
 
 1. the network hands over everything that has arrived by t_k;
 2. each robot takes its own state (the plant's true head-point state: :meth:`Simulator.own_state`, the hook
-   where sensing replaces it by an estimate) and its in-neighbours' latest received states, computes its
-   formation frame (θ_F, ω_F) and its wheel torques, and publishes its state with θ_F, ω_F and the
-   feed-forward accelerations;
+   where sensing replaces it by an estimate) and its in-neighbours' latest received states, and runs the
+   daemon's own per-robot step (:mod:`onboard.core.robot`: formation frame, η, FT-PPC or FT, torques; the
+   leader's velocity tracker), then publishes its state with θ_F, ω_F and the feed-forward accelerations;
 3. one row of the trace is recorded (:mod:`hil_mock.report` documents the columns);
 4. every plant integrates to t_{k+1} with its torques held, in physics steps of 1/physics_hz (≤ 1 ms); after
    every physics step the true formation error of every follower is checked against its funnel.
@@ -30,23 +30,14 @@ from typing import Any, Literal, Protocol, TypeVar
 from hil_mock.network import Network
 from hil_mock.plant import Plant
 from hil_mock.report import AXES, WHEELS, Trace, build_report
-from onboard.core.allocation import split_sides
 from onboard.core.config import FleetConfig, fleet_to_data
-from onboard.core.formation import (
-    Formation,
-    build_formation,
-    formation_error,
-    formation_frame,
-    formation_frame_alpha,
-)
-from onboard.core.ftppc import FtppcParams, ftppc_step, init_ftppc
-from onboard.core.leader import leader_reference, leader_torques
-from onboard.core.model import RobotState, VehicleParams, WheelTorques
+from onboard.core.formation import Formation, build_formation
+from onboard.core.ftppc import FtppcState
+from onboard.core.model import RobotState, VehicleParams
+from onboard.core.robot import FollowerController, LeaderController, StepOutput
 
 __all__ = [
     "ControllerKind",
-    "FollowerOutput",
-    "LeaderOutput",
     "SimOptions",
     "SimResult",
     "Simulator",
@@ -79,42 +70,18 @@ class SimOptions:
     record_every: int = 1
 
 
-@dataclass(frozen=True)
-class LeaderOutput:
-    """The leader's decision at one tick: wheel torques, the reference it tracks, its commanded ω̇."""
-
-    torques: WheelTorques
-    v_ref_mps: float
-    omega_ref_radps: float
-    alpha_cmd_radps2: float = 0.0
-    ax_mps2: float = 0.0
-    ay_mps2: float = 0.0
+class LeaderCtl(Protocol):
+    def step(self, t_s: float, own: RobotState) -> StepOutput: ...
 
 
-@dataclass(frozen=True)
-class FollowerOutput:
-    """A follower's decision at one tick: torques plus what the trace records (per axis x, y)."""
+class FollowerCtl(Protocol):
+    state: FtppcState | None
 
-    torques: WheelTorques
-    eta: tuple[float, float] = (math.nan, math.nan)
-    s: tuple[float, float] = (math.nan, math.nan)
-    xi: tuple[float, float] = (math.nan, math.nan)
-    delta_hat: tuple[float, float] = (math.nan, math.nan)
-    u: tuple[float, float] = (math.nan, math.nan)
-    ax_mps2: float = 0.0
-    ay_mps2: float = 0.0
+    def start(self, t_s: float, own: RobotState, neighbours: Mapping[int, RobotState]) -> tuple[str, ...]: ...
 
-
-class LeaderController(Protocol):
-    def step(self, t_s: float, own: RobotState) -> LeaderOutput: ...
-
-
-class FollowerController(Protocol):
-    def step(self, t_s: float, own: RobotState, neighbours: Mapping[int, RobotState]) -> FollowerOutput: ...
-
-    def axis_k_s(self) -> dict[str, float]:
-        """k_s per axis ("x", "y") as used (Remark 5 may enlarge it)."""
-        ...
+    def step(
+        self, t_s: float, dt_s: float, own: RobotState, neighbours: Mapping[int, RobotState]
+    ) -> StepOutput: ...
 
 
 @dataclass
@@ -185,9 +152,9 @@ def topological_order(formation: Formation) -> list[int]:
     return order
 
 
-# Controller factories: (cfg, formation, robot_id, initial states of everyone) -> controller.
-LeaderFactory = Callable[[FleetConfig, Formation, int], LeaderController]
-FollowerFactory = Callable[[FleetConfig, Formation, int, Mapping[int, RobotState]], FollowerController]
+# Controller factories (default: the daemon's own per-robot step, onboard.core.robot).
+LeaderFactory = Callable[[FleetConfig, int], LeaderCtl]
+FollowerFactory = Callable[[FleetConfig, Formation, int], FollowerCtl]
 
 
 class Simulator:
@@ -227,10 +194,14 @@ class Simulator:
             self.published[k] = replace(s, frame_yaw_rad=lead0.yaw_rad, frame_omega_radps=lead0.omega_radps)
         for k in self.order:
             self.network.prime(k, self.published[k], 0.0)
-        lf = leader_factory or default_leader_factory
-        ff = follower_factory or default_follower_factory
-        self.leader_ctl = lf(cfg, self.formation, self.leader_id)
-        self.follower_ctl = {i: ff(cfg, self.formation, i, self.published) for i in self.followers}
+        lf: LeaderFactory = leader_factory or (lambda c, _i: LeaderController(c))
+        ff: FollowerFactory = follower_factory or FollowerController
+        self.leader_ctl = lf(cfg, self.leader_id)
+        self.follower_ctl = {i: ff(cfg, self.formation, i) for i in self.followers}
+        self.notes: dict[int, tuple[str, ...]] = {}
+        for i, ctl in self.follower_ctl.items():
+            nbs = {j: self.published[j] for j in self._in_nbs[i]}
+            self.notes[i] = ctl.start(0.0, self.published[i], nbs)
         self.t_s = 0.0
         self.k = 0
         self._init_trace()
@@ -267,8 +238,12 @@ class Simulator:
                     "seed": cfg.network.seed,
                 },
                 "k_s": {
-                    f"{i}{a}": ks for i, ctl in self.follower_ctl.items() for a, ks in ctl.axis_k_s().items()
+                    f"{i}{a}": ks
+                    for i, ctl in self.follower_ctl.items()
+                    if ctl.state is not None
+                    for a, ks in (("x", ctl.state.k_s_x), ("y", ctl.state.k_s_y))
                 },
+                "notes": {str(i): list(n) for i, n in self.notes.items() if n},
             },
         )
 
@@ -317,38 +292,24 @@ class Simulator:
         lead_own = self.own_state(lid)
         lout = self.leader_ctl.step(t, lead_own)
         self.plants[lid].set_torques(lout.torques)
-        pub = _published(
-            lead_own,
-            lead_own.yaw_rad,
-            lead_own.omega_radps,
-            lout.ax_mps2,
-            lout.ay_mps2,
-            lout.alpha_cmd_radps2,
-        )
-        self.published[lid] = pub
-        net.send(t, lid, pub)
-        fouts: dict[int, FollowerOutput] = {}
-        formation = self.formation
+        self.published[lid] = lout.published
+        net.send(t, lid, lout.published)
+        fouts: dict[int, StepOutput] = {}
         for i in self.followers:
             nbs: dict[int, RobotState] = {}
             for j in self._in_nbs[i]:
                 got = net.latest(i, j)
                 assert got is not None  # primed at construction
                 nbs[j] = got.message
-            own = self.own_state(i)
-            th_f, w_f = formation_frame(formation, i, own, nbs)
-            own = _published(own, th_f, w_f)
-            out = self.follower_ctl[i].step(t, own, nbs)
+            out = self.follower_ctl[i].step(t, self.dt_s, self.own_state(i), nbs)
             fouts[i] = out
             self.plants[i].set_torques(out.torques)
-            alpha_f = formation_frame_alpha(formation, i, 0.0, nbs)
-            pub = _published(own, th_f, w_f, out.ax_mps2, out.ay_mps2, alpha_f)
-            self.published[i] = pub
-            net.send(t, i, pub)
+            self.published[i] = out.published
+            net.send(t, i, out.published)
         if self.k % self.options.record_every == 0:
             self._record(lout, fouts)
 
-    def _record(self, lout: LeaderOutput, fouts: Mapping[int, FollowerOutput]) -> None:
+    def _record(self, lout: StepOutput, fouts: Mapping[int, StepOutput]) -> None:
         if self.k == 0:
             # the margin at t = 0 itself
             self._check_funnel(self.t_s)
@@ -441,110 +402,6 @@ class Simulator:
         return result
 
 
-def _published(
-    s: RobotState,
-    frame_yaw: float,
-    frame_omega: float,
-    ax: float = 0.0,
-    ay: float = 0.0,
-    frame_alpha: float = 0.0,
-) -> RobotState:
-    """``s`` with the formation frame and feed-forward fields set (a plain constructor call: this runs
-    several times per tick, and dataclasses.replace costs several times more)."""
-    return RobotState(
-        s.x_m, s.y_m, s.yaw_rad, s.v_mps, s.omega_radps, frame_yaw, frame_omega, ax, ay, frame_alpha
-    )
-
-
 def run_sim(cfg: FleetConfig, options: SimOptions | None = None) -> SimResult:
     """Run a scenario in the lockstep simulator and build its report."""
     return Simulator(cfg, options).run()
-
-
-# ------------------------------------------------------------------------------------------------ controllers
-
-
-def default_leader_factory(cfg: FleetConfig, formation: Formation, robot_id: int) -> LeaderController:
-    return VelocityTrackerLeader(cfg)
-
-
-def default_follower_factory(
-    cfg: FleetConfig, formation: Formation, robot_id: int, initial: Mapping[int, RobotState]
-) -> FollowerController:
-    return CoreFollower(cfg, formation, robot_id, initial)
-
-
-class CoreFollower:
-    """A follower running the onboard core: :func:`formation_error` then the FT-PPC step (or, with
-    ``controller.kind: ft``, the comparison law of :mod:`onboard.core.ft`). Feed-forward of the
-    neighbours' published accelerations (DESIGN.md §4.10) is on in ``mode: robust``, off in ``paper``."""
-
-    def __init__(
-        self, cfg: FleetConfig, formation: Formation, robot_id: int, initial: Mapping[int, RobotState]
-    ) -> None:
-        self.formation = formation
-        self.i = robot_id
-        self.params = FtppcParams.from_config(cfg)
-        self.frame = cfg.controller.frame
-        self.feedforward = cfg.controller.mode == "robust"
-        self.dt_s = 1.0 / cfg.rates.control_hz
-        if cfg.controller.kind == "ft":
-            from onboard.core.ft import ft_step
-
-            self._step = ft_step
-        else:
-            self._step = ftppc_step
-        own = initial[robot_id]
-        err = formation_error(formation, robot_id, own, initial, self.frame, feedforward=self.feedforward)
-        self.state = init_ftppc(self.params, 0.0, err)
-        self.notes = self.state.notes
-
-    def axis_k_s(self) -> dict[str, float]:
-        return {"x": self.state.k_s_x, "y": self.state.k_s_y}
-
-    def step(self, t_s: float, own: RobotState, neighbours: Mapping[int, RobotState]) -> FollowerOutput:
-        err = formation_error(
-            self.formation, self.i, own, neighbours, self.frame, feedforward=self.feedforward
-        )
-        self.state, out = self._step(self.params, self.state, t_s, self.dt_s, err)
-        return FollowerOutput(
-            torques=out.wheels,
-            eta=(out.eta_x, out.eta_y),
-            s=(out.s_x, out.s_y),
-            xi=(out.xi_x, out.xi_y),
-            delta_hat=(out.delta_hat_x, out.delta_hat_y),
-            u=(out.u_x, out.u_y),
-            ax_mps2=out.ax_cmd,
-            ay_mps2=out.ay_cmd,
-        )
-
-
-class VelocityTrackerLeader:
-    """The leader: :func:`onboard.core.leader.leader_reference` and the computed-torque velocity tracker
-    :func:`onboard.core.leader.leader_torques`; publishes its commanded head-point acceleration
-    p̈ = R(θ) [v̇ - h ω², v ω + h ω̇] and ω̇ (from the saturated torques, on the nominal model)."""
-
-    def __init__(self, cfg: FleetConfig) -> None:
-        self.cfg = cfg
-        self.p = cfg.vehicle
-
-    def step(self, t_s: float, own: RobotState) -> LeaderOutput:
-        cfg, p = self.cfg, self.p
-        ref = leader_reference(cfg.leader, t_s)
-        tl, tr = leader_torques(
-            p, cfg.leader, ref, own.v_mps, own.omega_radps, cfg.controller.torque_limit_nm
-        )
-        a_v = (tl + tr) / (p.mass_kg * p.wheel_radius_m)
-        a_w = p.half_track_m * (tr - tl) / (p.inertia_kgm2 * p.wheel_radius_m)
-        c, s = math.cos(own.yaw_rad), math.sin(own.yaw_rad)
-        h, w = p.head_offset_m, own.omega_radps
-        along = a_v - h * w * w
-        across = own.v_mps * w + h * a_w
-        return LeaderOutput(
-            split_sides(tl, tr),
-            ref.v_mps,
-            ref.omega_radps,
-            alpha_cmd_radps2=a_w,
-            ax_mps2=c * along - s * across,
-            ay_mps2=s * along + c * across,
-        )
