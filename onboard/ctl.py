@@ -70,31 +70,37 @@ def _fmt_age(seconds: float | None) -> str:
     return f"{seconds * 1e3:.0f} ms" if seconds < 10 else f"{seconds:.0f} s"
 
 
-def _numbers(value: object) -> str:
-    """A compact rendering of a status field: a number, or a mapping / list of numbers."""
-    if isinstance(value, dict):
-        return " ".join(f"{k}:{_numbers(v)}" for k, v in value.items())
-    if isinstance(value, (list, tuple)):
-        return "[" + " ".join(_numbers(v) for v in value) + "]"
-    if isinstance(value, float):
-        return f"{value:.3g}"
-    return str(value)
+def _neighbour_ages(status: dict[str, Any]) -> str:
+    """``j:age`` per in-neighbour, from the daemon's ``neighbours`` block (docs/daemon.md)."""
+    nbs = status.get("neighbours")
+    if not isinstance(nbs, dict) or not nbs:
+        return "-"
+    out = []
+    for j, nb in nbs.items():
+        age = nb.get("age_ms") if isinstance(nb, dict) else None
+        out.append(f"{j}:{age:.0f}ms" if isinstance(age, (int, float)) else f"{j}:-")
+    return " ".join(out)
 
 
-def _pick(status: dict[str, Any], *names: str) -> Any:
-    for n in names:
-        if n in status:
-            return status[n]
-    return None
+def _formation_error(status: dict[str, Any]) -> str:
+    """η (the follower's formation error, m), the funnel ρ and the margin, from the ``formation`` block."""
+    f = status.get("formation")
+    if not isinstance(f, dict):
+        return "-"
+    try:
+        eta = f"eta ({f['eta_x_m']:+.3f}, {f['eta_y_m']:+.3f}) m"
+        return f"{eta}, rho {f['rho_m']:.3f} m, margin {f['margin']:.2f}"
+    except (KeyError, TypeError, ValueError):
+        return "?"
 
 
 def status_age(view: RobotView, now_wall: float, now_mono: float) -> float | None:
-    """Age of the robot's last status: from its own wall time when it carries one (clocks are disciplined by
-    chrony), else since it was received here."""
+    """Age of the robot's last status: from its own wall time ``unix_s`` (clocks are disciplined by chrony),
+    else since it was received here."""
     if view.status is None:
         return None
-    sent = _pick(view.status, "wall_time_s", "t_unix_s", "time_unix_s", "unix_s", "wall_s")
-    if isinstance(sent, (int, float)):
+    sent = view.status.get("unix_s")
+    if isinstance(sent, (int, float)) and not isinstance(sent, bool):
         return max(0.0, now_wall - float(sent))
     return None if view.received_mono is None else now_mono - view.received_mono
 
@@ -103,17 +109,18 @@ def status_table(views: Sequence[RobotView], now_wall: float, now_mono: float) -
     rows = [("robot", "role", "alive", "state", "status age", "neighbour ages", "formation error")]
     for v in views:
         s = v.status or {}
-        ages = _pick(s, "neighbour_ages_ms", "neighbour_age_ms", "ages_ms", "ages", "neighbour_ages")
-        err = _pick(s, "formation_errors", "formation_error", "eta", "errors")
+        state = str(s.get("state") or "-")
+        if s.get("stop_cause") and state in ("STOPPING", "STOPPED"):
+            state += f" ({s['stop_cause']})"
         rows.append(
             (
                 str(v.id),
                 v.role,
                 "yes" if v.alive else "NO",
-                str(_pick(s, "state") or "-"),
+                state,
                 _fmt_age(status_age(v, now_wall, now_mono)),
-                "-" if ages is None else _numbers(ages),
-                "-" if err is None else _numbers(err),
+                _neighbour_ages(s),
+                _formation_error(s),
             )
         )
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]

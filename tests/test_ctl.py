@@ -43,31 +43,39 @@ def test_parse_at() -> None:
 
 
 def test_status_table_and_ages() -> None:
+    """The columns come from the daemon's status JSON (docs/daemon.md)."""
     views = [
-        RobotView(
-            0,
-            "leader",
-            alive=True,
-            status={"state": "RUNNING", "wall_time_s": 100.0, "formation_errors": {"1": 0.0123}},
-        ),
+        RobotView(0, "leader", alive=True, status={"state": "RUNNING", "unix_s": 100.0, "neighbours": {}}),
         RobotView(
             1,
             "follower",
             alive=True,
-            status={"state": "READY", "neighbour_ages_ms": {"0": 11.5}},
+            status={
+                "state": "RUNNING",
+                "unix_s": 99.9,
+                "neighbours": {"0": {"age_ms": 11.5, "problem": None}},
+                "formation": {"eta_x_m": 0.0123, "eta_y_m": -0.004, "rho_m": 0.6, "margin": 0.8},
+            },
+        ),
+        RobotView(
+            3,
+            "follower",
+            alive=True,
+            status={"state": "STOPPED", "stop_cause": "estop: operator"},
             received_mono=49.5,
         ),
         RobotView(2, "follower"),
     ]
     assert status_age(views[0], 100.25, 50.0) == pytest.approx(0.25)
-    assert status_age(views[1], 100.25, 50.0) == pytest.approx(0.5)
-    assert status_age(views[2], 100.25, 50.0) is None
+    assert status_age(views[2], 100.25, 50.0) == pytest.approx(0.5)
+    assert status_age(views[3], 100.25, 50.0) is None
     table = status_table(views, 100.25, 50.0).splitlines()
     assert table[0].split()[:4] == ["robot", "role", "alive", "state"]
-    assert table[1].split()[:6] == ["0", "leader", "yes", "RUNNING", "250", "ms"]
-    assert "1:0.0123" in table[1]
-    assert "0:11.5" in table[2]
-    assert table[3].split() == ["2", "follower", "NO", "-", "-", "-", "-"]
+    assert table[1].split() == ["0", "leader", "yes", "RUNNING", "250", "ms", "-", "-"]
+    assert table[2].split()[:7] == ["1", "follower", "yes", "RUNNING", "350", "ms", "0:12ms"]
+    assert "eta (+0.012, -0.004) m, rho 0.600 m, margin 0.80" in table[2]
+    assert "STOPPED (estop: operator)" in table[3]
+    assert table[4].split() == ["2", "follower", "NO", "-", "-", "-", "-"]
 
 
 def test_bad_arguments_are_one_line_exit_2() -> None:

@@ -166,3 +166,76 @@ def test_pings_stop_while_the_loop_stalls(fake: tuple[FakeSystemd, str]) -> None
     assert max(gaps) > 0.1 * 2.5  # the stall: no ping for ~0.3 s, over the 0.1 s watchdog
     healthy = [g for a, g in zip(pings, gaps, strict=False) if not stall[0] - 0.06 <= a <= stall[1]]
     assert max(healthy) < 0.1  # healthy ticks keep every gap within WATCHDOG_USEC
+
+
+def test_the_daemon_under_a_fake_systemd(tmp_path: Path) -> None:
+    """The real daemon (in-process, its MCU played by the firmware's own logic as in tests/test_daemon.py)
+    with this notifier: STATUS follows the states, READY=1 only once linked and calibrated, WATCHDOG=1 pings
+    from the healthy loop that stop while the loop is stuck, STOPPING=1 on the way out."""
+    import asyncio
+    import socket as so
+
+    pytest.importorskip("zenoh")
+    import zenoh
+    from test_daemon import FakeMcu, fleet  # the daemon's own test doubles
+
+    from onboard import logging as olog
+    from onboard.bus.config import router_config
+    from onboard.core.config import ZenohConfig
+    from onboard.core.statemachine import State
+    from onboard.daemon import Daemon, DaemonOptions
+
+    with so.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        ep = f"tcp/127.0.0.1:{s.getsockname()[1]}"
+    router = zenoh.open(router_config(ZenohConfig(router_listen=(ep,))))
+    path = str(tmp_path / "notify.sock")
+    systemd = FakeSystemd(path)
+    watchdog_s = 0.4
+    notifier = SdNotifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": str(int(watchdog_s * 1e6))})
+    olog.configure("json", "warning")
+
+    def factory(dev: str, baud: int, on_msg: object, on_conn: object) -> FakeMcu:
+        return FakeMcu(on_msg, on_conn)  # type: ignore[arg-type]
+
+    opts = DaemonOptions(fleet=fleet(ep, "sdn"), robot_id=0, serial_device="fake", baud=1)
+    d = Daemon(opts, notifier=notifier, link_factory=factory)
+    stall: list[float] = []
+
+    async def main() -> int:
+        task = asyncio.ensure_future(d.run())
+        t0 = time.monotonic()
+        while d.sm.state is not State.READY:
+            assert time.monotonic() - t0 < 20, d.sm.state
+            await asyncio.sleep(0.01)
+        assert systemd.wait_for("READY=1")
+        await asyncio.sleep(1.0)
+        stall.append(time.monotonic())
+        time.sleep(1.5)  # the event loop, and so the control loop, is stuck
+        stall.append(time.monotonic())
+        await asyncio.sleep(1.0)
+        d.request_shutdown("SIGTERM")
+        return await asyncio.wait_for(task, 5)
+
+    try:
+        assert asyncio.run(main()) == 0
+        assert systemd.wait_for("STOPPING=1")
+    finally:
+        notifier.close()
+        systemd.close()
+        router.close()
+    msgs = [m for _, m in systemd.messages]
+    statuses = [m for m in msgs if m.startswith("STATUS=")]
+    ready = next(i for i, m in enumerate(msgs) if m.startswith("READY=1"))
+    assert any(m.startswith("STATUS=LINK") for m in msgs[:ready])
+    assert any(m.startswith("STATUS=CALIBRATE") for m in msgs[:ready])
+    assert "STATUS=READY" in msgs[ready]
+    assert sum(m.startswith("READY=1") for m in msgs) == 1
+    assert msgs[-1].startswith("STOPPING=1") or any(m.startswith("STOPPING=1") for m in msgs[-3:])
+    assert statuses
+    pings = systemd.times("WATCHDOG=1")
+    gaps = list(itertools.pairwise(pings))
+    during = [b - a for a, b in gaps if a <= stall[1] and b >= stall[0]]
+    assert during and max(during) > watchdog_s * 3  # no ping while stuck: systemd would have killed it
+    healthy = [b - a for a, b in gaps if b < stall[0] or a > stall[1] + 0.1]
+    assert len(healthy) > 5 and max(healthy) < watchdog_s  # otherwise every ping within the period

@@ -281,7 +281,7 @@ def test_onboard_ctl_status_over_mutual_tls(
     def publish_status() -> None:
         while not stop.is_set():
             for r in FLEET.robots:
-                status = {"state": "READY", "wall_time_s": time.time(), "neighbour_ages_ms": {"0": 12.0}}
+                status = {"state": "READY", "unix_s": time.time(), "neighbours": {"0": {"age_ms": 12.0}}}
                 sessions[robot_cn(r.id)].put(KEYS.status(r.id), json.dumps(status))
             stop.wait(0.2)
 
