@@ -273,7 +273,7 @@ def test_package_imports_no_io_modules() -> None:
 def _crc_min_undetected_weight(data_len: int) -> int:
     """Smallest number of bit errors in a raw frame of data_len bytes + CRC that the CRC cannot detect.
 
-    By linearity, an error pattern e goes undetected iff crc16_init0(e_data) == e_crc; so with s(p) the syndrome
+    By linearity, an error pattern e is undetected iff crc16_init0(e_data) == e_crc; so with s(p) the syndrome
     of a single error at bit p, weight w is undetected iff w syndromes XOR to zero."""
     import binascii
 
