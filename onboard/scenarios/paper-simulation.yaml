@@ -74,8 +74,11 @@ sensors:
   accel_noise_ug_per_sqrt_hz: 400.0
   gyro_bias_dps: [0.5, -0.3, 0.8]
   gyro_bias_walk_dps_per_sqrt_s: 0.0005
+  accel_bias_mg: [20.0, -15.0, 30.0]
   dlpf: 3
   sample_hz: 1000
+  fusion: kalman
+  calibration_s: 2.0
   seed: 0
 plant: {disturbance_nm: 0.0, disturbance_hz: 0.5, seed: 0}
 network: {delay_s: 0.0, jitter_s: 0.0, loss: 0.0, seed: 0}
