@@ -340,3 +340,84 @@ def test_load_inventory_reports_yaml_errors(tmp_path: Path) -> None:
     p.write_text("robots: [unclosed\n")
     with pytest.raises(InventoryError, match="YAML error"):
         load_inventory(p, FLEET)
+
+
+STUB = """#!/bin/sh
+echo "$(basename "$0") $*" >> "$STUB_LOG"
+case "$(basename "$0") $1" in
+  "systemctl is-enabled"|"systemctl is-active") exit 1 ;;
+  "id -nG") echo "onboard dialout" ;;
+esac
+exit 0
+"""
+UV_STUB = """#!/bin/sh
+echo "uv $*" >> "$STUB_LOG"
+if [ "$1" = venv ]; then
+  mkdir -p "$4/bin" && printf '#!/bin/sh\\n' > "$4/bin/python" && chmod +x "$4/bin/python"
+fi
+exit 0
+"""
+
+
+def test_bootstrap_installs_a_rendered_tree_and_a_second_run_changes_nothing(
+    tmp_path: Path, pki: Pki
+) -> None:
+    """bootstrap.sh for real, into DESTDIR, with the system's tools (systemctl, udevadm, useradd, uv, ...)
+    replaced by stubs that log their calls."""
+    stage_root = tmp_path / "stage"
+    apply(stage_root, render(FLEET, inventory(), Sources(FLEET_FILE.read_bytes(), pki)))
+    stage = stage_root / "robot-1"
+    (stage / "dist").mkdir()
+    (stage / "dist" / "uv").write_text(UV_STUB)
+    (stage / "dist" / "uv").chmod(0o755)
+    (stage / "dist" / "formation_onboard-0.1.0-py3-none-any.whl").write_bytes(b"wheel v1")
+    stubs = tmp_path / "stubs"
+    stubs.mkdir()
+    for tool in ("systemctl", "udevadm", "useradd", "groupadd", "usermod", "getent", "id", "chgrp", "chown",
+                 "chronyd", "apt-get", "curl"):  # fmt: skip
+        (stubs / tool).write_text(STUB)
+        (stubs / tool).chmod(0o755)
+    dest, log = tmp_path / "dest", tmp_path / "calls.log"
+    env = {**os.environ, "PATH": f"{stubs}:{os.environ['PATH']}", "DESTDIR": str(dest), "STUB_LOG": str(log)}
+
+    def run() -> tuple[str, list[str]]:
+        log.write_text("")
+        out = subprocess.run(
+            ["sh", str(stage / "opt/onboard/deploy/bootstrap.sh"), str(stage)],
+            capture_output=True, text=True, env=env, timeout=60,
+        )  # fmt: skip
+        assert out.returncode == 0, out.stdout + out.stderr
+        return out.stdout, log.read_text().splitlines()
+
+    stdout, calls = run()
+    for line in (stage / "opt/onboard/deploy/manifest.tsv").read_text().splitlines()[1:]:
+        kind, mode, _group, path, *target = line.split()
+        if kind == "link":
+            assert os.readlink(dest / path.lstrip("/")) == target[0]
+        else:
+            assert (dest / path.lstrip("/")).read_bytes() == (stage / path.lstrip("/")).read_bytes()
+            assert stat.S_IMODE((dest / path.lstrip("/")).stat().st_mode) == int(mode, 8)
+    assert "chgrp onboard " + str(dest / "etc/onboard/certs/robot.key") in calls
+    assert (dest / "opt/onboard/venv/bin/python").exists()
+    assert any(c.startswith("uv pip install --python") and c.endswith(".whl") for c in calls)
+    for expected in (
+        "uv python install 3.11",
+        "udevadm control --reload-rules",
+        "systemctl restart chrony",
+        "systemctl daemon-reload",
+        "systemctl enable onboard-timesync.service onboard@1.service",
+        "systemctl restart --no-block onboard-timesync.service onboard@1.service",
+    ):
+        assert expected in calls, (expected, calls)
+
+    stdout, calls = run()
+    assert "nothing changed" in stdout
+    assert "systemctl start --no-block onboard-timesync.service onboard@1.service" in calls
+    for c in calls:
+        assert not c.startswith(("uv ", "udevadm", "systemctl restart", "systemctl daemon-reload")), c
+
+    (stage / "etc/chrony/chrony.conf").write_text("server elsewhere iburst\n")
+    stdout, calls = run()
+    assert "installed /etc/chrony/chrony.conf" in stdout
+    assert "systemctl restart chrony" in calls and "systemctl daemon-reload" not in calls
+    assert not any(c.startswith(("udevadm", "uv ")) for c in calls)

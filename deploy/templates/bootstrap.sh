@@ -3,10 +3,12 @@
 #   sh STAGE/opt/onboard/deploy/bootstrap.sh STAGE
 # STAGE holds the host's files at their absolute paths, opt/onboard/deploy/{manifest.tsv,host.env} and the
 # project's wheel in STAGE/dist/. Idempotent: a second run with the same tree changes nothing and restarts
-# nothing. POSIX sh (runs on a stock JetPack 4 / Ubuntu 18.04).
+# nothing. POSIX sh (runs on a stock JetPack 4 / Ubuntu 18.04). DESTDIR (default empty) prefixes every path
+# written, for tests.
 set -eu
 
 STAGE=${1:?usage: bootstrap.sh STAGE_DIR}
+D=${DESTDIR:-}
 say() { echo "onboard-bootstrap: $*"; }
 
 HOST_ENV=$(find "$STAGE" -path '*/deploy/host.env' | head -n 1)
@@ -24,7 +26,7 @@ if ! id -u onboard >/dev/null 2>&1; then
 fi
 id -nG onboard | tr ' ' '\n' | grep -qx dialout || usermod -aG dialout onboard
 
-# 2. chrony (the fleet's clock discipline; replaces systemd-timesyncd) and rsync.
+# 2. chrony (the fleet's clock discipline; replaces systemd-timesyncd).
 if ! command -v chronyd >/dev/null 2>&1; then
   say "installing chrony"
   apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chrony
@@ -33,19 +35,21 @@ fi
 # 3. The files of the manifest, each only if it differs.
 changed_udev=0 changed_chrony=0 changed_systemd=0 changed_any=0
 while read -r kind mode group path target; do
+  dst="$D$path"
   case "$kind" in
     file)
       src="$STAGE$path"
-      if [ -f "$path" ] && cmp -s "$src" "$path"; then
-        chmod "$mode" "$path"; chgrp "$group" "$path"
+      if [ -f "$dst" ] && cmp -s "$src" "$dst"; then
+        chmod "$mode" "$dst"; chgrp "$group" "$dst"
         continue
       fi
-      install -D -m "$mode" -o root -g "$group" "$src" "$path"
+      install -D -m "$mode" "$src" "$dst"
+      chgrp "$group" "$dst"
       say "installed $path" ;;
     link)
-      [ "$(readlink "$path" 2>/dev/null || true)" = "$target" ] && continue
-      mkdir -p "$(dirname "$path")"
-      ln -sfn "$target" "$path"
+      [ "$(readlink "$dst" 2>/dev/null || true)" = "$target" ] && continue
+      mkdir -p "$(dirname "$dst")"
+      ln -sfn "$target" "$dst"
       say "linked $path -> $target" ;;
     *) continue ;;
   esac
@@ -58,34 +62,38 @@ while read -r kind mode group path target; do
 done < "$MANIFEST"
 
 # 4. A modern Python (uv-managed; JetPack 4 ships 3.6) and the project in its own virtual environment.
-UV="$PREFIX/bin/uv"
+UV="$D$PREFIX/bin/uv"
 if [ ! -x "$UV" ]; then
   if [ -x "$STAGE/dist/uv" ]; then
     install -D -m 0755 "$STAGE/dist/uv" "$UV"
   else
     say "installing uv into $PREFIX/bin"
-    curl -LsSf https://astral.sh/uv/install.sh | env UV_INSTALL_DIR="$PREFIX/bin" UV_NO_MODIFY_PATH=1 sh
+    curl -LsSf https://astral.sh/uv/install.sh | env UV_INSTALL_DIR="$D$PREFIX/bin" UV_NO_MODIFY_PATH=1 sh
   fi
 fi
-export UV_PYTHON_INSTALL_DIR="$PREFIX/python" UV_CACHE_DIR=/var/cache/onboard-uv
-if [ ! -x "$PREFIX/venv/bin/python" ]; then
+export UV_PYTHON_INSTALL_DIR="$D$PREFIX/python" UV_CACHE_DIR="$D/var/cache/onboard-uv"
+VENV="$D$PREFIX/venv"
+if [ ! -x "$VENV/bin/python" ]; then
   "$UV" python install "$PYTHON_VERSION"
-  "$UV" venv --python "$PYTHON_VERSION" "$PREFIX/venv"
+  "$UV" venv --python "$PYTHON_VERSION" "$VENV"
   changed_any=1
 fi
-WHEEL=$(ls "$STAGE"/dist/formation_onboard-*.whl 2>/dev/null | tail -n 1 || true)
+WHEEL=$(find "$STAGE/dist" -maxdepth 1 -name 'formation_onboard-*.whl' 2>/dev/null | sort | tail -n 1)
 if [ -n "$WHEEL" ]; then
   sum=$(sha256sum "$WHEEL" | cut -d' ' -f1)
-  if [ "$(cat "$PREFIX/deploy/wheel.sha256" 2>/dev/null || true)" != "$sum" ]; then
-    "$UV" pip install --python "$PREFIX/venv/bin/python" --reinstall-package formation-onboard "$WHEEL"
-    echo "$sum" > "$PREFIX/deploy/wheel.sha256"
+  if [ "$(cat "$D$PREFIX/deploy/wheel.sha256" 2>/dev/null || true)" != "$sum" ]; then
+    "$UV" pip install --python "$VENV/bin/python" --reinstall-package formation-onboard "$WHEEL"
+    echo "$sum" > "$D$PREFIX/deploy/wheel.sha256"
     say "installed $(basename "$WHEEL")"
     changed_any=1
   fi
 fi
-install -d -o onboard -g onboard -m 0750 /var/lib/onboard /var/lib/onboard/recordings
+for dir in /var/lib/onboard /var/lib/onboard/recordings; do
+  [ -d "$D$dir" ] || install -d -m 0750 "$D$dir"
+  chown onboard:onboard "$D$dir"
+done
 
-# 5. Reload what changed.
+# 5. Reload what changed; enable the units; (re)start them.
 for u in $DISABLE_UNITS; do
   if systemctl is-enabled --quiet "$u" 2>/dev/null || systemctl is-active --quiet "$u" 2>/dev/null; then
     systemctl disable --now "$u" && say "disabled $u"
@@ -98,12 +106,15 @@ fi
 if [ "$changed_chrony" = 1 ]; then
   systemctl restart chrony 2>/dev/null || systemctl restart chronyd
 fi
-[ "$changed_systemd" = 1 ] && systemctl daemon-reload
+if [ "$changed_systemd" = 1 ]; then
+  systemctl daemon-reload
+fi
 # shellcheck disable=SC2086
 systemctl enable $UNITS >/dev/null 2>&1
 if [ "$changed_any" = 1 ]; then
   # shellcheck disable=SC2086
-  systemctl restart --no-block $UNITS && say "restarted $UNITS"
+  systemctl restart --no-block $UNITS
+  say "restarted $UNITS"
 else
   # shellcheck disable=SC2086
   systemctl start --no-block $UNITS
