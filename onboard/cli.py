@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, NoReturn
 
@@ -80,7 +81,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--zenoh-config", metavar="FILE", help="a full Zenoh configuration file (JSON5) to use as is"
     )
-    p.add_argument("--record", metavar="FILE", help="record every control tick to FILE (JSON lines)")
+    p.add_argument(
+        "--record",
+        metavar="FILE",
+        help="record every control tick to FILE (JSON lines; default: none, or a file in "
+        "recording.directory when the fleet file's recording.enabled is true)",
+    )
     p.add_argument(
         "--log-format", choices=("json", "console"), default="json", help="default: json (journald)"
     )
@@ -151,6 +157,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             zenoh.Config.from_file(args.zenoh_config)
         except Exception as e:
             return config_error("onboard", f"--zenoh-config {args.zenoh_config}: {e}")
+    if args.record is None and cfg.recording.enabled:
+        stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+        args.record = os.path.join(cfg.recording.directory, f"{cfg.name}-robot{args.id}-{stamp}.jsonl")
     if args.record is not None:
         parent = os.path.dirname(os.path.abspath(args.record))
         if not os.path.isdir(parent):

@@ -445,9 +445,8 @@ class Daemon:
                 self.log.warning("bad fleet command", command=name, error="at_unix_s: expected a number")
                 return
             ok = self.sm.start_command(float(at), now)
-            self.log.info(
-                "start command", at_unix_s=at, in_s=round(at - now, 3), accepted=ok, state=self.sm.state.name
-            )
+            log = self.log.info if at >= now else self.log.warning  # a start in the past: t > 0 at once
+            log("start command", at_unix_s=at, in_s=round(at - now, 3), accepted=ok, state=self.sm.state.name)
         elif name == "stop":
             self.log.info("stop command", reason=reason, state=self.sm.state.name)
             self.sm.stop_command(reason, now)
@@ -483,6 +482,9 @@ class Daemon:
         p = self.cache.first_problem(now, now_mono)
         if p is not None:
             return p
+        for j, v in self.cache.fresh_views(now, now_mono).items():
+            if v.status in (State.STOPPING, State.STOPPED):
+                return f"in-neighbour {j} is {State(v.status).name}"
         st = self.sm.state
         armed = bool(self._mcu_status & STATUS_ARMED)
         if st is State.READY:

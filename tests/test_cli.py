@@ -130,6 +130,14 @@ def test_broken_yaml(tmp_path: Path, text: str) -> None:
     assert_one_line_error(r, "fleet.yaml")
 
 
+def test_recording_directory_from_the_fleet_file_must_exist(tmp_path: Path) -> None:
+    def rec(d: dict) -> None:  # type: ignore[type-arg]
+        d["recording"] = {"enabled": True, "directory": str(tmp_path / "missing")}
+
+    f = fleet_file(tmp_path, rec)
+    assert_one_line_error(run("--role", "leader", "--id", "0", "--config", f), "no such directory")
+
+
 def test_check_config_summary(tmp_path: Path) -> None:
     f = fleet_file(tmp_path)
     r = run("--check-config", f)

@@ -307,3 +307,34 @@ def test_lost_link_while_running_stops(router_ep: str) -> None:
 
     asyncio.run(main())
     assert "link lost" in (d.sm.stop_cause or "")
+
+
+def test_follower_stops_when_its_in_neighbour_stops(router_ep: str) -> None:
+    cfg = fleet(router_ep, "dc")
+    keys = Keys.for_fleet("formation", "dc")
+    d, mcus, _ = make(cfg, 2)  # robot 2 reads robot 0
+    assert len(mcus) == 1
+
+    async def main() -> None:
+        task = asyncio.ensure_future(d.run())
+        nb = zenoh.open(session_config(cfg.zenoh))
+        try:
+            await until(lambda: d.sm.state is State.READY)
+            d.sm.start_command(time.time(), time.time())
+            seq = 0
+            status = State.READY
+            while d.sm.state is not State.STOPPED:
+                seq += 1
+                if d.sm.state is State.RUNNING and seq > 50:
+                    status = State.STOPPED
+                nb.put(keys.state(0), neighbour_state(0, seq, 0.67, -0.3, status))
+                await asyncio.sleep(0.01)
+                assert seq < 1000
+            d.request_shutdown("SIGTERM")
+            assert await asyncio.wait_for(task, 5) == 0
+        finally:
+            nb.close()
+
+    asyncio.run(main())
+    assert d.sm.stop_cause == "in-neighbour 0 is STOPPED"
+    assert any(t.dst is State.RUNNING for t in d.sm.history)
