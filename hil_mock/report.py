@@ -61,42 +61,60 @@ NAN = float("nan")
 
 
 class Trace:
-    """Columns of floats (``array('d')``) with one row per control tick, plus metadata."""
+    """Columns of floats (``array('d')``) with one row per control tick, plus metadata.
+
+    :meth:`append_values` (the simulator's per-tick path) only extends one flat buffer; the columns are
+    filled from it when next read.
+    """
 
     def __init__(self, columns: Iterable[str], meta: Mapping[str, Any] | None = None) -> None:
         self.meta: dict[str, Any] = dict(meta or {})
         self.names: list[str] = list(dict.fromkeys(columns))
-        self.columns: dict[str, array[float]] = {n: array("d") for n in self.names}
-        self._ordered = [self.columns[n] for n in self.names]
+        self._columns: dict[str, array[float]] = {n: array("d") for n in self.names}
+        self._pending: array[float] = array("d")
+
+    @property
+    def columns(self) -> dict[str, array[float]]:
+        if self._pending:
+            n = len(self.names)
+            flat = self._pending
+            for c, name in enumerate(self.names):
+                self._columns[name].extend(flat[c::n])
+            self._pending = array("d")
+        return self._columns
 
     def __len__(self) -> int:
-        return len(self.columns["t_s"]) if "t_s" in self.columns else 0
+        if not self.names:
+            return 0
+        return len(self._columns[self.names[0]]) + len(self._pending) // len(self.names)
 
     def __contains__(self, name: object) -> bool:
-        return name in self.columns
+        return name in self._columns
 
     def __getitem__(self, name: str) -> array[float]:
         return self.columns[name]
 
     def append_values(self, values: list[float]) -> None:
         """Append one row given in column order (the fast path)."""
-        for col, val in zip(self._ordered, values, strict=True):
-            col.append(val)
+        if len(values) != len(self.names):
+            raise ValueError(f"expected {len(self.names)} values, got {len(values)}")
+        self._pending.extend(values)
 
     def append(self, row: Mapping[str, float | None]) -> None:
         """Append one row by name; missing or None values are NaN; unknown names add a column."""
+        cols = self.columns
         n = len(self)
         for name in row:
-            if name not in self.columns:
+            if name not in cols:
                 self.names.append(name)
-                self.columns[name] = array("d", [NAN] * n)
-                self._ordered.append(self.columns[name])
-        for name, col in self.columns.items():
+                cols[name] = array("d", [NAN] * n)
+        for name, col in cols.items():
             val = row.get(name)
             col.append(NAN if val is None else float(val))
 
     def row(self, k: int) -> dict[str, float]:
-        return {n: self.columns[n][k] for n in self.names}
+        cols = self.columns
+        return {n: cols[n][k] for n in self.names}
 
     def rows(self) -> Iterator[dict[str, float]]:
         for k in range(len(self)):
