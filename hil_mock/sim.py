@@ -30,6 +30,7 @@ from typing import Any, Literal, Protocol, TypeVar
 from hil_mock.network import Network
 from hil_mock.plant import Plant
 from hil_mock.report import AXES, WHEELS, Trace, build_report
+from hil_mock.sensors import FleetSensing
 from onboard.core.config import FleetConfig, fleet_to_data
 from onboard.core.formation import Formation, build_formation
 from onboard.core.ftppc import FtppcState
@@ -55,6 +56,8 @@ class SimOptions:
     duration_s: simulated time; controller: ``ftppc`` or ``ft``; delay_s, jitter_s, loss, seed: the
     neighbour exchange (network section); plant_vehicle: the plants' true parameters (model mismatch);
     disturbance_nm: the plants' bounded disturbance; record_every: record one trace row every N ticks.
+    sensors: each robot controls on (and publishes) its own estimate from the sensor models, with telemetry
+    at the fleet file's rate (hil_mock.sensors.FleetSensing); the report adds ``estimator``.
     """
 
     rate_hz: float | None = None
@@ -68,6 +71,7 @@ class SimOptions:
     plant_vehicle: VehicleParams | None = None
     disturbance_nm: float | None = None
     record_every: int = 1
+    sensors: bool = False
 
 
 class LeaderCtl(Protocol):
@@ -184,6 +188,7 @@ class Simulator:
         self.plants: dict[int, Plant] = {r.id: Plant.from_config(cfg, r.id) for r in cfg.robots}
         for p in self.plants.values():
             p.max_step_s = self.h_s
+        self.sensing = FleetSensing(cfg, self.plants) if self.options.sensors else None
         self.network: Network[RobotState] = Network.from_config(cfg.shape.edges, cfg.network)
         self.frame = cfg.controller.frame
         # Initial published states: every robot knows the others' initial states (formation frame = leader's).
@@ -280,7 +285,10 @@ class Simulator:
     # -------------------------------------------------------------------------------- the loop
 
     def own_state(self, robot_id: int) -> RobotState:
-        """What robot ``robot_id`` knows of itself at this tick: the true head-point state (sensing hook)."""
+        """What robot ``robot_id`` knows of itself at this tick: the true head-point state, or with
+        ``sensors`` its estimate."""
+        if self.sensing is not None:
+            return self.sensing.own_state(robot_id)
         return self.plants[robot_id].robot_state()
 
     def tick(self) -> None:
@@ -342,7 +350,10 @@ class Simulator:
     def advance_physics(self) -> None:
         """Integrate every plant over one control period, checking the funnel after every physics step."""
         n, h = self.n_sub, self.h_s
-        rec = {k: p.advance_n(n, h, record=True) for k, p in self.plants.items()}
+        if self.sensing is None:
+            rec = {k: p.advance_n(n, h, record=True) for k, p in self.plants.items()}
+        else:  # the same records, split at the telemetry instants where the estimators are fed
+            rec = self.sensing.advance_n(self.plants, n, h, self.t_s)
         f = self.cfg.funnel
         # ρ(t + h) - ρ∞ = (ρ(t) - ρ∞) e^(-k h): one exp per control period
         decay = math.exp(-f.k_rho_per_s * h)
@@ -399,6 +410,8 @@ class Simulator:
         )
         result = SimResult(self.cfg, self.options, self.trace, sim_s, wall)
         result.report = build_report(self.cfg, self.trace)
+        if self.sensing is not None:
+            result.report["estimator"] = self.sensing.report()
         return result
 
 

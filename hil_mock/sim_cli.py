@@ -37,6 +37,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--loss", type=float, metavar="P", help="neighbour-message loss probability in [0, 1)")
     p.add_argument("--seed", type=int, metavar="N", help="seed of the network impairment and the disturbance")
     p.add_argument("--disturbance", type=float, metavar="NM", help="bounded disturbance per side, N·m")
+    p.add_argument(
+        "--sensors", action="store_true", help="control on estimates from encoder + MPU6050 models (sensing)"
+    )
     p.add_argument("--json", type=Path, metavar="OUT", help="write the JSON report here")
     p.add_argument("--trace", type=Path, metavar="OUT", help="write the per-tick trace (JSON lines) here")
     p.add_argument("--plot", type=Path, metavar="DIR", help="write PNG plots into DIR (needs matplotlib)")
@@ -60,6 +63,7 @@ def options_from_args(args: argparse.Namespace) -> SimOptions:
         loss=args.loss,
         seed=args.seed,
         disturbance_nm=args.disturbance,
+        sensors=args.sensors,
     )
 
 
