@@ -11,13 +11,15 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from hil_mock import plot_cli, sim_cli
+from hil_mock import fleet_cli, plot_cli, sim_cli, stm32_cli
 
 Register = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
 
 SUBCOMMANDS: tuple[Register, ...] = (
     sim_cli.register,
     plot_cli.register,
+    stm32_cli.register,
+    fleet_cli.register,
 )
 
 

@@ -1,0 +1,208 @@
+"""``hil-mock fleet``: the whole fleet as real processes (router, one mock STM32 and one daemon per robot), in
+real time, and the JSON report of ``hil-mock sim`` from the plants' true states plus per-robot runtime
+figures.
+
+    hil-mock fleet --scenario paper-experiment --json out/fleet.json --plot out/
+
+SIGTERM or SIGINT ends the run early and cleanly (every daemon gets SIGTERM as from systemd, then the mocks
+and the router); the report then covers the run so far. Exit codes: 0 the run completed and every process
+exited cleanly; 1 a process did not exit cleanly, or with ``--check`` the funnel or the leader's place was
+lost; 2 a usage or fleet-file error; 3 the fleet could not be brought up; 128+N after signal N.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from onboard.core.config import FleetConfigError, load_scenario
+
+
+def _kill_spec(text: str) -> tuple[int, float]:
+    rid, sep, at = text.partition("@")
+    try:
+        if not sep:
+            raise ValueError
+        return int(rid), float(at)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected ID@SECONDS (e.g. 1@20), got {text!r}") from None
+
+
+def register(sub: Any) -> None:
+    p = sub.add_parser(
+        "fleet",
+        help="run the fleet as real processes against mock STM32s, in real time",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--scenario", required=True, metavar="NAME|FILE", help="a shipped scenario or a fleet file"
+    )
+    p.add_argument(
+        "--duration", type=float, metavar="S", help="seconds after the start (default: the file's)"
+    )
+    p.add_argument("--json", type=Path, metavar="OUT", help="write the JSON report here")
+    p.add_argument("--plot", type=Path, metavar="DIR", help="write PNG plots into DIR (needs matplotlib)")
+    p.add_argument(
+        "--record",
+        type=Path,
+        metavar="DIR",
+        help="keep every daemon's per-tick recording and every plant's true state in DIR",
+    )
+    p.add_argument("--trace", type=Path, metavar="OUT", help="write the true-state fleet trace (JSON lines)")
+    p.add_argument(
+        "--run-dir",
+        type=Path,
+        metavar="DIR",
+        help="put the run's files (fleet copy, logs, sockets) in DIR and keep them",
+    )
+    p.add_argument(
+        "--kill",
+        type=_kill_spec,
+        action="append",
+        default=[],
+        metavar="ID@S",
+        help="SIGKILL robot ID's daemon S seconds after the start (repeatable)",
+    )
+    p.add_argument(
+        "--ready-timeout",
+        type=float,
+        default=60.0,
+        metavar="S",
+        help="give up if the daemons are not READY after S seconds (default 60)",
+    )
+    p.add_argument(
+        "--check",
+        action="store_true",
+        help="exit 1 unless the funnel held, the leader stayed in front and no loop overran",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress line and no table")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil_mock.fleet import FleetError, FleetOptions, run_fleet
+    from hil_mock.report import format_table
+
+    if args.plot is not None:
+        from hil_mock.plot import require_matplotlib
+
+        try:
+            require_matplotlib()
+        except RuntimeError as e:
+            print(f"hil-mock fleet: {e}", file=sys.stderr)
+            return 2
+    try:
+        cfg = load_scenario(args.scenario)
+        for rid, _ in args.kill:
+            cfg.robot(rid)
+    except FleetConfigError as e:
+        print(f"hil-mock fleet: {e}", file=sys.stderr)
+        return 2
+    if args.duration is not None and not args.duration > 0:
+        print("hil-mock fleet: --duration must be > 0", file=sys.stderr)
+        return 2
+
+    stop = threading.Event()
+    caught: list[int] = []
+
+    def on_signal(signum: int, _frame: object) -> None:
+        caught.append(signum)
+        stop.set()
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGTERM, signal.SIGINT)}
+    tty = sys.stderr.isatty()
+
+    def progress(line: str) -> None:
+        if tty:
+            sys.stderr.write("\r\x1b[K" + line)
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+
+    opts = FleetOptions(
+        duration_s=args.duration,
+        run_dir=args.run_dir,
+        record_dir=args.record,
+        keep=args.run_dir is not None,
+        ready_timeout_s=args.ready_timeout,
+        kill=tuple(args.kill),
+        progress=None if args.quiet else progress,
+        stop_event=stop,
+    )
+    try:
+        result = run_fleet(cfg, opts)
+    except FleetError as e:
+        if tty and not args.quiet:
+            sys.stderr.write("\n")
+        print(f"hil-mock fleet: {e}", file=sys.stderr)
+        return 128 + caught[0] if caught else 3
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    if tty and not args.quiet:
+        sys.stderr.write("\n")
+    report = result.report
+    if caught:
+        report["stopped_by"] = signal.Signals(caught[0]).name
+    if not args.quiet:
+        print(format_table(report))
+        print(_robots_table(report))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+    if args.trace is not None:
+        args.trace.parent.mkdir(parents=True, exist_ok=True)
+        result.trace.write_jsonl(args.trace)
+    if args.plot is not None:
+        from hil_mock.plot import plot_trace
+
+        written = plot_trace(cfg, result.trace, args.plot)
+        if not args.quiet:
+            print(f"plots: {', '.join(str(p) for p in written)}")
+    if caught:
+        return 128 + caught[0]
+    if result.exit_code:
+        return result.exit_code
+    if args.check and not (
+        report["funnel_held"] and report["leader_in_front"] and not report["overruns_total"]
+    ):
+        return 1
+    return 0
+
+
+def _robots_table(report: dict[str, Any]) -> str:
+    cols = [
+        ("loop_hz", "loop Hz", ".1f"),
+        ("lateness_p50_us", "late p50 µs", ".0f"),
+        ("lateness_p99_us", "p99 µs", ".0f"),
+        ("lateness_max_us", "max µs", ".0f"),
+        ("overruns", "overruns", "d"),
+        ("neighbour_age_p50_ms", "age p50 ms", ".2f"),
+        ("neighbour_age_p99_ms", "p99 ms", ".2f"),
+        ("crc_errors", "crc", "d"),
+        ("resyncs", "resync", "d"),
+        ("cpu_percent", "cpu %", ".1f"),
+        ("rss_mb", "rss MB", ".0f"),
+    ]
+    lines = ["robot " + " ".join(f"{h:>11}" for _, h, _ in cols)]
+    for rid, r in report.get("robots", {}).items():
+        cells = []
+        for key, _, spec in cols:
+            v = r.get(key)
+            try:
+                cells.append(f"{v:>11{spec}}" if v is not None else f"{'-':>11}")
+            except (TypeError, ValueError):
+                cells.append(f"{v!s:>11}")
+        lines.append(f"{rid:>5} " + " ".join(cells))
+    procs = report.get("processes", {})
+    lines.append(
+        f"cpu total {report.get('cpu_percent_total')}% of {report.get('cpu_cores')} cores; "
+        + ", ".join(f"{n} {p['cpu_percent']:.1f}%" for n, p in procs.items() if not n.startswith("daemon"))
+    )
+    return "\n".join(lines)
