@@ -110,7 +110,7 @@ class McuLink(Protocol):
 
     def send(self, msg: Message) -> bool: ...
 
-    def close(self) -> None: ...
+    async def close(self) -> None: ...
 
 
 LinkFactory = Callable[[str, int, Callable[[Message], None], Callable[[bool, str], None]], McuLink]
@@ -120,50 +120,31 @@ LinkFactory = Callable[[str, int, Callable[[Message], None], Callable[[bool, str
 def serial_link(
     device: str, baud: int, on_message: Callable[[Message], None], on_connection: Callable[[bool, str], None]
 ) -> McuLink:
-    """The real link: onboard.link.SerialLink (pyserial/pty, reconnects by itself)."""
-    from onboard.link import SerialLink  # type: ignore[attr-defined]
+    """The real link: onboard.link.SerialLink (a tty or a pseudo-terminal; reopens by itself)."""
+    from onboard.link import SerialLink
 
-    return _SerialLinkAdapter(SerialLink, device, baud, on_message, on_connection)
+    return _SerialLinkAdapter(SerialLink(device, baud, on_message, on_state=on_connection))
 
 
 class _SerialLinkAdapter:
-    def __init__(
-        self,
-        cls: Any,
-        device: str,
-        baud: int,
-        on_message: Callable[[Message], None],
-        on_connection: Callable[[bool, str], None],
-    ) -> None:
-        self._link = cls(device, baud, on_message)
-        self._on_connection = on_connection
+    def __init__(self, link: Any) -> None:
+        self._link = link
 
     @property
     def connected(self) -> bool:
-        return bool(getattr(self._link, "connected", False))
+        return bool(self._link.connected)
 
     def counters(self) -> dict[str, Any]:
-        c = getattr(self._link, "counters", None)
-        if c is None:
-            return {}
-        if isinstance(c, dict):
-            return dict(c)
-        if hasattr(c, "__dataclass_fields__"):
-            return {k: getattr(c, k) for k in c.__dataclass_fields__}
-        return {k: v for k, v in vars(c).items() if not k.startswith("_")}
+        return dict(self._link.counters.as_dict())
 
     async def run(self) -> None:
         await self._link.run()
 
     def send(self, msg: Message) -> bool:
-        return bool(self._link.send(msg))
+        return self._link.send(msg) is not None
 
-    def close(self) -> None:
-        close = getattr(self._link, "close", None)
-        if close is not None:
-            res = close()
-            if asyncio.iscoroutine(res):
-                res.close()
+    async def close(self) -> None:
+        await self._link.close()
 
 
 # ------------------------------------------------------------------------------------------- options
@@ -794,7 +775,8 @@ class Daemon:
         finally:
             self._safe_off()
             self.notifier.stopping(f"STOPPED: {self.sm.stop_cause or self._shutdown_cause}")
-            self.link.close()
+            with contextlib.suppress(Exception):
+                await asyncio.wait_for(self.link.close(), 0.2)
             self.bus.close()
             if self.recorder is not None:
                 self.recorder.close()

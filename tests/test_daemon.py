@@ -84,7 +84,7 @@ class FakeMcu:
                 self.on_message(self.mcu.telemetry(now, (0, 0, 0, 0), g, a))  # type: ignore[arg-type]
             await asyncio.sleep(0.002)
 
-    def close(self) -> None:
+    async def close(self) -> None:
         self._closed = True
 
     def commands(self) -> list[TorqueCommand]:
@@ -338,3 +338,107 @@ def test_follower_stops_when_its_in_neighbour_stops(router_ep: str) -> None:
     asyncio.run(main())
     assert d.sm.stop_cause == "in-neighbour 0 is STOPPED"
     assert any(t.dst is State.RUNNING for t in d.sm.history)
+
+
+def test_onboard_process_against_the_mock_stm32(tmp_path: Any) -> None:
+    """`onboard-router`, `hil-mock stm32` and `onboard` as real processes: boot to READY, start, run, SIGTERM:
+    exit 0 within a second, the last command the board received is zero torque, the board is disarmed."""
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    import yaml
+
+    from onboard.core.config import fleet_to_data
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    data = fleet_to_data(load_scenario("paper-experiment"))
+    data["name"] = "proc"
+    data["zenoh"]["connect"] = [ep]
+    data["zenoh"]["router_listen"] = [ep]
+    data["sensors"]["calibration_s"] = 0.5
+    fleet_path = tmp_path / "fleet.yaml"
+    fleet_path.write_text(yaml.safe_dump(data))
+    py = sys.executable
+    procs: list[subprocess.Popen[str]] = []
+
+    def spawn(args: list[str], **kw: Any) -> subprocess.Popen[str]:
+        p = subprocess.Popen([py, "-m", *args], text=True, **kw)
+        procs.append(p)
+        return p
+
+    try:
+        router = spawn(["onboard.router", "--config", str(fleet_path)], stdout=subprocess.PIPE)
+        assert router.stdout is not None and "router up" in router.stdout.readline()
+        summary = tmp_path / "mock.json"
+        mock = spawn(
+            [
+                "hil_mock.stm32_cli",
+                "stm32",
+                "--config",
+                str(fleet_path),
+                "--id",
+                "0",
+                "--summary",
+                str(summary),
+            ],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.DEVNULL,
+        )
+        assert mock.stdout is not None
+        dev = mock.stdout.readline().strip()
+        log_path = tmp_path / "onboard.log"
+        with open(log_path, "w") as log:
+            d = spawn(
+                ["onboard.cli", "--role", "leader", "--id", "0", "--config", str(fleet_path), "--serial", dev,
+                 "--record", str(tmp_path / "rec.jsonl")],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+            )  # fmt: skip
+
+        def events() -> list[dict[str, Any]]:
+            return [json.loads(x) for x in log_path.read_text().splitlines() if x.startswith("{")]
+
+        def wait_for(pred: Callable[[list[dict[str, Any]]], bool], timeout: float = 15.0) -> None:
+            t0 = time.monotonic()
+            while not pred(events()):
+                assert d.poll() is None, log_path.read_text()
+                assert time.monotonic() - t0 < timeout, log_path.read_text()
+                time.sleep(0.05)
+
+        def reached(state: str) -> Callable[[list[dict[str, Any]]], bool]:
+            return lambda ev: any(e.get("event") == "transition" and e.get("dst") == state for e in ev)
+
+        wait_for(reached("READY"))
+        wait_for(lambda ev: any(e.get("event") == "zenoh session open" for e in ev))
+        cfg = load_scenario(str(fleet_path))
+        op = zenoh.open(session_config(cfg.zenoh))
+        try:
+            op.put(
+                Keys.for_fleet("formation", "proc").cmd("start"), json.dumps({"at_unix_s": time.time() + 0.3})
+            )
+            wait_for(reached("RUNNING"))
+        finally:
+            op.close()
+        time.sleep(1.0)
+        t0 = time.monotonic()
+        d.send_signal(signal.SIGTERM)
+        rc = d.wait(5)
+        took = time.monotonic() - t0
+        mock.send_signal(signal.SIGTERM)
+        mock.wait(5)
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+    assert rc == 0 and took < 1.0, (rc, took)
+    ev = events()
+    assert [e["dst"] for e in ev if e.get("event") == "transition"] == [
+        "LINK", "CALIBRATE", "READY", "RUNNING", "STOPPING", "STOPPED"]  # fmt: skip
+    assert all(e.get("cause") for e in ev if e.get("event") == "transition")
+    st = json.loads(summary.read_text())
+    assert st["last_command"]["torque_mnm"] == [0, 0, 0, 0] and st["last_command"]["enable"] is False
+    assert st["armed"] is False and st["faults"] == []
+    assert os.path.getsize(tmp_path / "rec.jsonl") > 0
