@@ -641,7 +641,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     verb = "would " if args.dry_run else ""
     for c in changes:
         print(f"{verb}{c.action} {c.path}")
-    print(f"{root}: {len(changes)} file(s) {verb or ''}changed" + (" (dry run)" if args.dry_run else ""))
+    print(f"{root}: {len(changes)} file(s) " + ("would change (dry run)" if args.dry_run else "changed"))
     if args.command == "render":
         return 0
 
