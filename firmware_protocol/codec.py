@@ -105,7 +105,7 @@ class Encoder:
 
     def stamp(self, message: Message) -> Message:
         """The message with the next sequence number (advances the counter)."""
-        stamped = dataclasses.replace(message, seq=self.next_seq)  # type: ignore[type-var]
+        stamped = message.with_seq(self.next_seq)
         self.next_seq = (self.next_seq + 1) & 0xFFFF
         return stamped
 

@@ -107,7 +107,23 @@ class Message:
             else:
                 kwargs[f.name] = values[i]
                 i += 1
-        return cls(seq=seq, **kwargs)  # type: ignore[call-arg]
+        kwargs["seq"] = seq
+        return cls._trusted(kwargs)
+
+    @classmethod
+    def _trusted(cls, values: dict[str, Any]) -> Message:
+        """Build without the range checks of ``__post_init__`` (values known to fit: decoded or copied)."""
+        obj = object.__new__(cls)
+        for name, value in values.items():
+            object.__setattr__(obj, name, value)
+        return obj
+
+    def with_seq(self, seq: int) -> Message:
+        """A copy with another sequence number (checked)."""
+        _check_int("seq", seq, "H", type(self).__name__)
+        values = {f.name: getattr(self, f.name) for f in self.SCHEMA}
+        values["seq"] = seq
+        return type(self)._trusted(values)
 
     def to_json(self) -> dict[str, Any]:
         """``{"type": name, "seq": n, field: value, ...}``; tuples become lists."""

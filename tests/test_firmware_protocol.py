@@ -260,7 +260,8 @@ def test_schema_hash_is_crc32_of_schema_text() -> None:
 
 def test_package_imports_no_io_modules() -> None:
     code = (
-        "import sys, firmware_protocol, firmware_protocol.golden, firmware_protocol.__main__;"
+        "import sys, firmware_protocol, firmware_protocol.golden, firmware_protocol.mcu;"
+        "import firmware_protocol.__main__;"
         "bad=[m for m in ('asyncio','serial','onboard','hil_mock') if m in sys.modules];"
         "print(bad); sys.exit(1 if bad else 0)"
     )
