@@ -391,3 +391,90 @@ def test_discrete_closed_loop_stays_in_the_funnel_with_a_disturbance(
         ]
     assert abs(x[0]) < 0.25 * p.rho_inf_m and abs(x[1]) < 0.25 * p.rho_inf_m
     assert s.xi_clips == 0
+
+
+# --- the whole fleet on the exact vehicle dynamics ------------------------------------------------------
+
+
+def _fleet_run(scenario: str, rate_hz: float, frame: str, mode: str) -> dict[str, object]:
+    """Followers under the controller at rate_hz (zero-order hold), the vehicle dynamics (eq. 1, 3) by RK4 at
+    500 Hz, the leader following its reference (v_L, ω_L) exactly; neighbour states one tick old."""
+    from test_formation import Body, rk4, state
+
+    from onboard.core.formation import formation_frame
+    from onboard.core.leader import leader_reference
+
+    cfg = load_scenario(scenario)
+    cfg = replace(cfg, controller=replace(cfg.controller, frame=frame, mode=mode))  # type: ignore[arg-type]
+    f = Formation.from_config(cfg)
+    p = FtppcParams.from_config(cfg)
+    veh = cfg.vehicle
+    pub = initial_states(cfg, f)
+    bodies = {}
+    for k, s in pub.items():
+        c = s.centroid(veh.head_offset_m)
+        bodies[k] = Body(
+            c.x_m, c.y_m, c.yaw_rad, s.v_mps, s.omega_radps, s.frame_yaw_rad, s.frame_omega_radps
+        )
+    states = {i: FtppcState.fresh(p) for i in f.followers}
+    dt = 1.0 / rate_hz
+    sub = round(500 / rate_hz)
+    breaches = clips = sats = 0
+    behind_margin = math.inf  # min over time of how far every follower is behind the leader (its frame)
+    for n in range(int(cfg.duration_s * rate_hz)):
+        t = n * dt
+        ref = leader_reference(cfg.leader, t)
+        bodies[f.leader_id] = replace(bodies[f.leader_id], v=ref.v_mps, w=ref.omega_radps)
+        cur = {}
+        for k in f.topo_order:
+            s = state(bodies[k], veh)
+            th_f, w_f = formation_frame(f, k, s, pub)
+            cur[k] = replace(s, frame_yaw_rad=th_f, frame_omega_radps=w_f)
+        lead = cur[f.leader_id]
+        for i in f.followers:
+            states[i], o = ftppc_step(p, states[i], t, dt, formation_error(f, i, cur[i], pub, p.frame))
+            breaches += not (-p.k_eta * o.rho < o.eta_x < o.rho and -p.k_eta * o.rho < o.eta_y < o.rho)
+            clips += o.xi_clipped
+            sats += o.saturated
+            bodies[i] = replace(bodies[i], tau_l=o.tau_l, tau_r=o.tau_r)
+            ahead = math.cos(lead.yaw_rad) * (lead.x_m - cur[i].x_m) + math.sin(lead.yaw_rad) * (
+                lead.y_m - cur[i].y_m
+            )
+            behind_margin = min(behind_margin, ahead)
+        pub = cur
+        bodies = {k: rk4(b, veh, dt, sub) for k, b in bodies.items()}
+    ratios = {
+        (e.j, e.i): math.hypot(pub[e.i].x_m - pub[e.j].x_m, pub[e.i].y_m - pub[e.j].y_m) / e.d_m
+        for e in f.edges
+    }
+    return {
+        "breaches": breaches,
+        "clips": clips,
+        "sats": sats,
+        "ratios": ratios,
+        "behind_margin": behind_margin,
+        "turn_deg": math.degrees(pub[f.leader_id].yaw_rad),
+        "xi_clips": sum(s.xi_clips for s in states.values()),
+    }
+
+
+@pytest.mark.parametrize("mode", ["paper", "robust"])
+def test_paper_experiment_fleet_keeps_funnels_and_shape(mode: str) -> None:
+    r = _fleet_run("paper-experiment", 100.0, "formation", mode)
+    assert r["breaches"] == 0 and r["clips"] == 0 and r["sats"] == 0
+    assert all(abs(q - 1.0) < 0.005 for q in r["ratios"].values()), r["ratios"]  # type: ignore[attr-defined]
+    assert r["behind_margin"] > 0.3  # the leader stays in front (Definition 2)
+    assert r["turn_deg"] == pytest.approx(400 * 0.00129 * 180, abs=0.5)  # the whole 92.9° turn was made
+
+
+@pytest.mark.slow
+def test_paper_simulation_fleet_formation_frame_vs_literal() -> None:
+    """470 s of the paper's simulation at 50 Hz: the formation frame holds the rhombus, eq. (5) read
+    literally (a rigid turn looks like a deformation to it) ends visibly deformed and hits the barrier."""
+    ff = _fleet_run("paper-simulation", 50.0, "formation", "paper")
+    assert ff["breaches"] == 0 and ff["clips"] == 0 and ff["sats"] == 0
+    assert all(abs(q - 1.0) < 0.005 for q in ff["ratios"].values()), ff["ratios"]  # type: ignore[attr-defined]
+    assert ff["behind_margin"] > 2.0  # follower 2 starts 3 m behind the leader
+    lit = _fleet_run("paper-simulation", 50.0, "literal", "paper")
+    assert max(abs(q - 1.0) for q in lit["ratios"].values()) > 0.05, lit["ratios"]  # type: ignore[attr-defined]
+    assert lit["clips"] > 0

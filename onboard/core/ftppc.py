@@ -47,7 +47,7 @@ instead.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
 from onboard.core.allocation import saturate, split_sides
@@ -415,11 +415,15 @@ def finish_step(
     ok = math.isfinite(tl_raw) and math.isfinite(tr_raw) and math.isfinite(zx) and math.isfinite(zy)
     tl, tr, saturated = saturate(tl_raw, tr_raw, params.torque_limit_nm)
     if ok:
-        new_state = replace(
-            state,
+        new_state = FtppcState(
             delta_hat_x=_adapt(params, state.delta_hat_x, zx, dt_s, saturated),
             delta_hat_y=_adapt(params, state.delta_hat_y, zy, dt_s, saturated),
+            k_s_x=state.k_s_x,
+            k_s_y=state.k_s_y,
+            initialised=state.initialised,
+            t0_s=state.t0_s,
             xi_clips=state.xi_clips + (1 if (cx or cy) else 0),
+            notes=state.notes,
         )
     else:
         new_state = state
