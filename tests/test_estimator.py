@@ -126,8 +126,8 @@ def position_bound_m(cfg: SensorsConfig, T: float, v: float = 0.1) -> float:
 
 def test_bound_is_what_the_docs_say() -> None:
     cfg = SensorsConfig()
-    assert heading_bound_rad(cfg, 70.0) == pytest.approx(0.0196, abs=5e-4)
-    assert position_bound_m(cfg, 70.0) == pytest.approx(0.069, abs=2e-3)
+    assert heading_bound_rad(cfg, 70.0) == pytest.approx(0.0200, abs=2e-4)
+    assert position_bound_m(cfg, 70.0) == pytest.approx(0.070, abs=1e-3)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
@@ -345,3 +345,40 @@ def test_calibration_refuses_rocking_and_short_records() -> None:
         short.result()
     assert not short.add(45_000, (0, 0, 0, 0), (math.nan, 0, 0), (0, 0, 16384))  # type: ignore[arg-type]
     assert short.rejected == 1
+
+
+def test_speed_filter_rejects_an_accelerometer_offset() -> None:
+    """Driving onto a 1° slope after calibrating on the level: g·sin 1° = 0.17 m/s² more on x. The filter's
+    integral term learns it; without it v̂ would be off by 0.17 m/s² · τ = 17 mm/s."""
+    cfg = SensorsConfig()
+    suite = SensorSuite(cfg, VEH, 9)
+    par = params(cfg)
+    cal = calibrate(suite, par)
+    slope = 9.80665 * math.sin(math.radians(1.0))
+    shifted = replace(cal, accel_bias_mps2=(cal.accel_bias_mps2[0] - slope, *cal.accel_bias_mps2[1:]))
+    est = Estimator(par, POSE0, shifted, initial_v_mps=0.1)
+    worst = 0.0
+    for st, s in leader_stream(suite, 30.0, omega=lambda t: 0.0, v=0.1):
+        o = feed(est, s)
+        if st.t_s > 10.0:
+            worst = max(worst, abs(o.v_mps - st.v_mps))
+    assert worst < 0.004
+
+
+# ---------------------------------------------------------------------------------------------- closed loop
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(5))
+def test_paper_experiment_on_estimates_keeps_every_eta_in_its_funnel(seed: int) -> None:
+    """hil-mock sim --scenario paper-experiment --sensors --seed N: controllers see only their estimates."""
+    from hil_mock.sim import SimOptions, run_sim
+    from onboard.core.config import load_scenario
+
+    res = run_sim(load_scenario("paper-experiment"), SimOptions(seed=seed, sensors=True))
+    rep = res.report
+    assert rep["funnel_held"] and rep["leader_in_front"]
+    est = rep["estimator"]
+    assert est["worst_heading_error_rad"] < heading_bound_rad(SensorsConfig(), 70.0)
+    assert est["worst_position_error_m"] < position_bound_m(SensorsConfig(), 70.0)
+    assert all(r["rejected"] == 0 and r["gaps"] == 0 for r in est["robots"].values())

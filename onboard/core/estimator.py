@@ -19,9 +19,11 @@ cumulative counts of the four wheels fl, rl, fr, rr (int32, wrapping), raw gyro 
   observe β; turns observe σ. Fused heading θ̂ = θ_gyro - B̂, fused yaw rate ω̂ = gyro - β̂.
   ``complementary`` re-estimates β from the drift of z over 1 s windows in which the gyro says the robot
   did not turn (a fixed-gain first-order filter). ``encoders`` and ``gyro`` are the single-sensor baselines.
-- **Speed**: v̂ integrates the accelerometer's x (minus its calibrated offset) and is pulled to the encoders'
-  frame speed with time constant ``v_time_constant_s`` (complementary filter: the accelerometer removes the
-  lag, the encoders the drift).
+- **Speed**: v̂ integrates the accelerometer's x (minus its calibrated offset and a tracked residual) and is
+  pulled to the encoders' frame speed with time constant ``v_time_constant_s`` (complementary filter: the
+  accelerometer removes the lag, the encoders the drift). The residual offset b̂_a (a slope's g·sin, tilt)
+  is the filter's integral term, time constant ``accel_bias_tau_s``; without it 1° of slope would bias v̂ by
+  g·sin 1°·τ = 17 mm/s.
 - **Rejected inputs** (counted, never used; the estimate is held): a non-integer or non-finite value, a value
   outside its register's range, a duplicate or backwards MCU time, wheel speeds beyond
   ``max_wheel_speed_radps``. After ``resync_after`` implausible frames in a row the counters are re-anchored
@@ -87,7 +89,8 @@ class EstimatorParams:
     fusion: Fusion = "kalman"
     calibration_s: float = 2.0
     use_accel: bool = True
-    v_time_constant_s: float = 0.05
+    v_time_constant_s: float = 0.1
+    accel_bias_tau_s: float = 2.0
     max_wheel_speed_radps: float = 60.0
     max_gyro_gap_s: float = 0.1
     resync_after: int = 3
@@ -392,6 +395,7 @@ class Estimator:
         self._a_scale = sc.accel_mps2_per_lsb
         self._b0 = calibration.gyro_bias_radps[2]
         self._ab0 = calibration.accel_bias_mps2[0]
+        self._ab = 0.0  # tracked residual accelerometer x offset
         self._rad_per_count = 2.0 * math.pi / p.counts_per_rev
         self._dist_per_count = p.wheel_radius_m * self._rad_per_count / 4.0  # mean of 4 wheels
         self._yaw_per_count = (
@@ -571,9 +575,10 @@ class Estimator:
 
         # Speed: accelerometer-propagated, pulled to the encoders' frame speed.
         v_enc = d_s / dt
-        if p.use_accel:
-            self._v += (a[0] * self._a_scale - self._ab0) * dt
         k = dt / (p.v_time_constant_s + dt)
+        if p.use_accel:
+            self._v += (a[0] * self._a_scale - self._ab0 - self._ab) * dt
+            self._ab -= k / p.accel_bias_tau_s * (v_enc - self._v)
         self._v += k * (v_enc - self._v)
 
         th_mid = 0.5 * (th_prev + self._th)
