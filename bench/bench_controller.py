@@ -1,6 +1,7 @@
 """µs per follower control step: formation_error + the controller step (FT-PPC and FT), 2 in-neighbours.
 
-A trivial float function call is timed in the same run as a baseline, so the ratio says how much Python
+Timed as CPU time of this process (time.process_time), best of --repeat. A trivial float function call is
+timed in the same run as a baseline, so the ratio says how much Python
 work a step is on this machine whatever its speed (a Jetson Nano's A57 is roughly 3-5x slower per call than
 a desktop core). Prints one line per case; never part of the tests.
 
@@ -10,6 +11,7 @@ a desktop core). Prints one line per case; never part of the tests.
 from __future__ import annotations
 
 import argparse
+import time
 import timeit
 from dataclasses import replace
 
@@ -39,7 +41,9 @@ def main() -> None:
     own = sts[i]
 
     def us_per_call(fn) -> float:  # type: ignore[no-untyped-def]
-        return min(timeit.repeat(fn, number=args.n, repeat=args.repeat)) / args.n * 1e6
+        # CPU time of this process: other processes on a busy machine do not count (their cache effects do)
+        best = min(timeit.repeat(fn, number=args.n, repeat=args.repeat, timer=time.process_time))
+        return best / args.n * 1e6
 
     base = us_per_call(lambda: _trivial(0.5))
     print(f"baseline trivial float call: {base:.3f} us")
