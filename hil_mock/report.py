@@ -318,11 +318,10 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
 
     # --- edges and diagonals
     omega_ref = trace.columns.get("ref.omega_radps")
-    turning = (
-        [k for k in range(n) if abs(omega_ref[k]) > TURN_THRESHOLD_RADPS and t[k] >= settle_all]
-        if omega_ref is not None
-        else []
+    turning_all = (
+        [k for k in range(n) if abs(omega_ref[k]) > TURN_THRESHOLD_RADPS] if omega_ref is not None else []
     )
+    turning = [k for k in turning_all if t[k] >= settle_all]
     edges: dict[str, dict[str, float | None]] = {}
     for key, d_des in want.items():
         a_id, b_id = (int(s) for s in key.split("-"))
@@ -338,6 +337,9 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
             "final_m": err[n - 1] + d_des,
             "final_error_m": abs(err[n - 1]),
             "max_error_rotation_m": max(abs(err[k]) for k in turning) if turning else None,
+            "max_error_turning_incl_transient_m": max(abs(err[k]) for k in turning_all)
+            if turning_all
+            else None,
             "max_error_last10s_m": max(abs(err[k]) for k in last10),
         }
 
@@ -409,6 +411,7 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
         ),
         "shortest_side_m": side,
         "turning_samples": len(turning),
+        "turning_first_last_s": [t[turning[0]], t[turning[-1]]] if turning else None,
         "angles": angles,
         "leader_in_front": front_violations == 0,
         "leader_front_margin_m": front_margin,
@@ -451,13 +454,13 @@ def format_table(report: Mapping[str, Any]) -> str:
     ]
     for key, a in report["axes"].items():
         lines.append(
-            f"{key:>5} {a['max_abs_eta_last10s_m']:>21.5f} {a['min_funnel_margin']:>11.3f} "
+            f"{key:>5} {a['max_abs_eta_last10s_m']:>21.2e} {a['min_funnel_margin']:>11.3f} "
             f"{_fmt(a['settling_time_s'], '.2f'):>13}"
         )
     lines += ["", f"{'edge':>5} {'desired (m)':>12} {'final err (m)':>14} {'max err turning (m)':>20}"]
     for key, e in report["edges"].items():
         lines.append(
-            f"{key:>5} {e['desired_m']:>12.4f} {e['final_error_m']:>14.5f} "
+            f"{key:>5} {e['desired_m']:>12.4f} {e['final_error_m']:>14.2e} "
             f"{_fmt(e['max_error_rotation_m'], '.5f'):>20}"
         )
     return "\n".join(lines)

@@ -32,7 +32,7 @@ from hil_mock.plant import Plant
 from hil_mock.report import AXES, WHEELS, Trace, build_report
 from hil_mock.sensors import FleetSensing
 from onboard.core.config import FleetConfig, fleet_to_data
-from onboard.core.formation import Formation, build_formation
+from onboard.core.formation import Formation, build_formation, initial_states
 from onboard.core.ftppc import FtppcState
 from onboard.core.model import RobotState, VehicleParams
 from onboard.core.robot import FollowerController, LeaderController, StepOutput
@@ -141,21 +141,6 @@ def _or(value: T | None, default: T) -> T:
     return default if value is None else value
 
 
-def topological_order(formation: Formation) -> list[int]:
-    """Leader first, then every follower after all of its in-neighbours."""
-    order = [formation.leader_id]
-    placed = {formation.leader_id}
-    rest = list(formation.followers)
-    while rest:
-        ready = [k for k in rest if all(j in placed for j in formation.in_neighbours(k))]
-        if not ready:
-            raise ValueError(f"robots {rest} are on a cycle or unreachable")
-        order.extend(ready)
-        placed.update(ready)
-        rest = [k for k in rest if k not in placed]
-    return order
-
-
 # Controller factories (default: the daemon's own per-robot step, onboard.core.robot).
 LeaderFactory = Callable[[FleetConfig, int], LeaderCtl]
 FollowerFactory = Callable[[FleetConfig, Formation, int], FollowerCtl]
@@ -176,7 +161,7 @@ class Simulator:
         self.options = options or SimOptions()
         self.cfg = cfg = _effective_cfg(cfg, self.options)
         self.formation = build_formation(cfg.shape, cfg.leader_id, cfg.vehicle)
-        self.order = topological_order(self.formation)
+        self.order = list(self.formation.topo_order)  # leader first, neighbours before readers
         self.leader_id = cfg.leader_id
         self.followers = [k for k in self.order if k != self.leader_id]
         self._in_nbs = {i: self.formation.in_neighbours(i) for i in self.followers}
@@ -192,11 +177,7 @@ class Simulator:
         self.network: Network[RobotState] = Network.from_config(cfg.shape.edges, cfg.network)
         self.frame = cfg.controller.frame
         # Initial published states: every robot knows the others' initial states (formation frame = leader's).
-        lead0 = self.plants[self.leader_id].robot_state()
-        self.published: dict[int, RobotState] = {}
-        for k in self.order:
-            s = self.plants[k].robot_state()
-            self.published[k] = replace(s, frame_yaw_rad=lead0.yaw_rad, frame_omega_radps=lead0.omega_radps)
+        self.published: dict[int, RobotState] = initial_states(cfg, self.formation)
         for k in self.order:
             self.network.prime(k, self.published[k], 0.0)
         lf: LeaderFactory = leader_factory or (lambda c, _i: LeaderController(c))

@@ -8,7 +8,7 @@ from dataclasses import replace
 import pytest
 
 from hil_mock.report import Trace
-from hil_mock.sim import SimOptions, Simulator, run_sim, topological_order
+from hil_mock.sim import SimOptions, Simulator, run_sim
 from onboard.core.config import load_scenario
 from onboard.core.formation import build_formation, formation_error
 from onboard.core.model import VehicleParams
@@ -87,12 +87,17 @@ def test_zero_order_hold_and_physics_substeps() -> None:
         Simulator(EXPERIMENT, SimOptions(rate_hz=100.0, physics_hz=500.0))
 
 
-def test_topological_order_puts_neighbours_first() -> None:
-    f = build_formation(EXPERIMENT.shape, EXPERIMENT.leader_id)
-    order = topological_order(f)
-    assert order[0] == EXPERIMENT.leader_id
-    for i in order:
-        assert all(order.index(j) < order.index(i) for j in f.in_neighbours(i))
+def test_robots_decide_in_topological_order() -> None:
+    sim = Simulator(EXPERIMENT, SimOptions(duration_s=1.0))
+    assert sim.order[0] == EXPERIMENT.leader_id
+    for i in sim.order:
+        assert all(sim.order.index(j) < sim.order.index(i) for j in sim.formation.in_neighbours(i))
+    # with an ideal network a follower sees its in-neighbours' states of the same tick
+    sim.tick()
+    for i in sim.followers:
+        for j in sim.formation.in_neighbours(i):
+            got = sim.network.latest(i, j)
+            assert got is not None and got.seq == 1 and got.message == sim.published[j]
 
 
 def test_runs_are_seeded_and_impairment_changes_the_run() -> None:
