@@ -257,17 +257,22 @@ class MockStm32:
 
     # -- physics ------------------------------------------------------------------------------------------
     def _advance(self, mono: float) -> None:
-        """Step the plant up to ``mono`` at the physics rate with the torques held since the last change."""
-        n = int(self._sim_s(mono) / self._dt) - self._steps
+        """Step the plant up to ``mono`` at the physics rate with the torques held since the last change,
+        in batches between two trace samples."""
+        target = int(self._sim_s(mono) / self._dt)
+        n = target - self._steps
         if n <= 0:
             return
-        plant, dt, every = self.plant, self._dt, self._trace_every
-        for _ in range(n):
-            plant.advance(dt)
-            self._steps += 1
+        self.counters.physics_steps += n
+        every = self._trace_every
+        while self._steps < target:
+            batch = target - self._steps
+            if every:
+                batch = min(batch, every - self._steps % every)
+            self.plant.advance_n(batch, self._dt)
+            self._steps += batch
             if every and self._steps % every == 0:
                 self._trace_sample()
-        self.counters.physics_steps += n
 
     def _trace_sample(self) -> None:
         if self._trace_file is None:
