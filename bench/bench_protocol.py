@@ -9,6 +9,7 @@
    before and after), MAVLink 2 framing (0xFD start byte; a parser that does not re-scan after a CRC failure,
    as the reference C parser, and one that does) and HDLC-style byte stuffing (0x7E flags, 0x7D escape):
    frames lost per dropped byte, and wire overhead.
+5. onboard.link over a pseudo-terminal: how fast an unplug is noticed and a replug reconnected.
 """
 
 from __future__ import annotations
@@ -234,6 +235,67 @@ def bench_resync(frames: int, drop_every: int, seed: int = 1) -> None:
         print(f"   {name:<40} {avg:>12.2f} {mx:>11} {lost / drops:>25.2f}{extra}")
 
 
+# ---- 5. the link over a pseudo-terminal ------------------------------------------------------------------
+
+
+def bench_link(cycles: int) -> None:
+    """Unplug detection and reconnect times of onboard.link.SerialLink over a real pseudo-terminal, with the
+    device path a symlink (as udev's /dev/stm32) that is removed on unplug and recreated on plug."""
+    import asyncio
+    import logging
+    import os
+    import statistics
+    import tempfile
+
+    from onboard.link import PtyByteLink, SerialLink
+
+    async def run() -> tuple[list[float], list[float], list[float]]:
+        path = Path(tempfile.mkdtemp()) / "stm32"
+        events: list[tuple[float, bool]] = []
+        link = SerialLink(
+            str(path), 1_000_000, on_state=lambda up, why: events.append((time.monotonic(), up))
+        )
+        task = asyncio.create_task(link.run())
+        detect, reconnect, rtt = [], [], []
+        for _ in range(cycles):
+            pty = PtyByteLink()
+            await pty.open()
+            tmp = path.with_suffix(".tmp")
+            tmp.symlink_to(pty.slave_path)
+            os.replace(tmp, path)
+            t_plug = time.monotonic()
+            await link.wait_connected(5)
+            reconnect.append(events[-1][0] - t_plug)
+            for _ in range(20):  # host -> pty -> host round trip of a TorqueCommand-sized frame
+                t0 = time.perf_counter()
+                link.send(fp.TorqueCommand((0, 0, 0, 0), False))
+                data = await pty.read()
+                rtt.append(time.perf_counter() - t0)
+                assert data
+            t_unplug = time.monotonic()
+            path.unlink()
+            await pty.close()
+            while link.connected:
+                await asyncio.sleep(0.0005)
+            detect.append(events[-1][0] - t_unplug)
+            await asyncio.sleep(0.05)
+        await link.close()
+        await task
+        return detect, reconnect, rtt
+
+    logging.getLogger("onboard.link").setLevel(logging.ERROR)
+    detect, reconnect, rtt = asyncio.run(run())
+    ms = 1e3
+    print(f"\n5. onboard.link over a pseudo-terminal ({cycles} unplug/plug cycles, backoff 50 ms to 1 s)")
+    med, mx = statistics.median(detect) * ms, max(detect) * ms
+    print(f"   unplug noticed after: median {med:.2f} ms, max {mx:.2f} ms")
+    print(
+        f"   reconnected after the device reappeared: median {statistics.median(reconnect) * ms:.1f} ms, "
+        f"max {max(reconnect) * ms:.1f} ms"
+    )
+    print(f"   send() -> bytes at the pty master: median {statistics.median(rtt) * 1e6:.0f} µs")
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--frames", type=int, default=10_000, help="frames in the resynchronisation simulation")
@@ -243,6 +305,7 @@ def main() -> int:
     bench_sizes()
     bench_load()
     bench_resync(a.frames, 20)
+    bench_link(5 if a.quick else 20)
     return 0
 
 

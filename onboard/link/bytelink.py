@@ -170,6 +170,9 @@ class _FdByteLink(ByteLink):
             return
         self._detach_callbacks()
         fd, self._fd = self._fd, None
+        if self._tx and self._failure is None:  # best effort: a last Disarm must not die in our buffer
+            with contextlib.suppress(OSError):
+                os.write(fd, self._tx)
         self._tx.clear()
         with contextlib.suppress(OSError):
             os.close(fd)
