@@ -230,45 +230,53 @@ def _random_scene(rng: random.Random, frame_offsets: bool) -> tuple[dict[int, Bo
     return bodies, i
 
 
+def _fd_eta(f, bodies: dict[int, Body], i: int, frame: str, hstep: float = 2e-4):  # type: ignore[no-untyped-def]
+    """(error at t = 0, central-difference η̇, central-difference η̈) along the exact trajectories."""
+
+    def eta_at(t: float):  # type: ignore[no-untyped-def]
+        sts = {k: state(rk4(b, VEH, t, 10), VEH) for k, b in bodies.items()}
+        return formation_error(f, i, sts[i], sts, frame)  # type: ignore[arg-type]
+
+    em, e0, ep = eta_at(-hstep), eta_at(0.0), eta_at(hstep)
+    d1 = ((ep.eta_x - em.eta_x) / (2 * hstep), (ep.eta_y - em.eta_y) / (2 * hstep))
+    d2 = (
+        (ep.eta_x - 2 * e0.eta_x + em.eta_x) / hstep**2,
+        (ep.eta_y - 2 * e0.eta_y + em.eta_y) / hstep**2,
+    )
+    return e0, d1, d2
+
+
 @pytest.mark.parametrize("frame", ["formation", "literal"])
 @pytest.mark.parametrize("seed", range(12))
 def test_g_and_J_match_finite_differences_of_eta(frame: str, seed: int) -> None:
     rng = random.Random(seed)
     f = paper_formation(rng.uniform(0.5, 10.0))
     bodies, i = _random_scene(rng, frame_offsets=(frame == "formation"))
-    hstep = 2e-4
-
-    def eta_at(t: float):
-        sts = {k: state(rk4(b, VEH, t, 10), VEH) for k, b in bodies.items()}
-        return formation_error(f, i, sts[i], sts, frame)  # type: ignore[arg-type]
-
-    em, e0, ep = eta_at(-hstep), eta_at(0.0), eta_at(hstep)
+    e0, d1, d2 = _fd_eta(f, bodies, i, frame)
     # η̇ from the states equals the central difference of η
-    assert (ep.eta_x - em.eta_x) / (2 * hstep) == pytest.approx(e0.eta_dot_x, abs=1e-6)
-    assert (ep.eta_y - em.eta_y) / (2 * hstep) == pytest.approx(e0.eta_dot_y, abs=1e-6)
+    assert d1 == pytest.approx((e0.eta_dot_x, e0.eta_dot_y), abs=1e-6)
     # η̈ = g + J τ (δ = 0 here: neighbours have no torque, frames rotate uniformly)
     tl, tr = bodies[i].tau_l, bodies[i].tau_r
-    ddx = (ep.eta_x - 2 * e0.eta_x + em.eta_x) / hstep**2
-    ddy = (ep.eta_y - 2 * e0.eta_y + em.eta_y) / hstep**2
-    assert ddx == pytest.approx(e0.g_x + e0.j_xl * tl + e0.j_xr * tr, abs=1e-3)
-    assert ddy == pytest.approx(e0.g_y + e0.j_yl * tl + e0.j_yr * tr, abs=1e-3)
+    assert d2[0] == pytest.approx(e0.g_x + e0.j_xl * tl + e0.j_xr * tr, abs=1e-3)
+    assert d2[1] == pytest.approx(e0.g_y + e0.j_yl * tl + e0.j_yr * tr, abs=1e-3)
 
 
-def test_printed_sign_of_the_g_y_neighbour_term_would_fail() -> None:
-    """DESIGN.md §4.3: with the paper's printed '-' in the y-row, η̈_y ≠ g_y + J_y τ. Guards the test above."""
+def test_the_printed_sign_of_the_g_y_neighbour_term_fails_the_same_check() -> None:
+    """DESIGN.md §4.3: with the paper's printed '-' in the y-row, η̈_y ≠ g_y + J_y τ."""
     rng = random.Random(99)
     f = paper_formation(5.0)
     bodies, i = _random_scene(rng, frame_offsets=False)
     bodies = {k: replace(b, w=0.6, frame_omega=0.6) if k != i else b for k, b in bodies.items()}
+    e0, _, d2 = _fd_eta(f, bodies, i, "literal")
     sts = {k: state(b, VEH) for k, b in bodies.items()}
-    e0 = formation_error(f, i, sts[i], sts, "literal")
-    printed_minus = 0.0
-    for e in f.in_edges[i]:
-        nb = sts[e.j]
-        printed_minus += 2 * e.d_m * nb.omega_radps**2 * math.sin(e.phi_rad + nb.yaw_rad)
-    # the printed sign changes g_y by (2/N) Σ d ω² sin(φ + θ): far outside the 1e-3 tolerance used above
-    assert abs(printed_minus / len(f.in_edges[i])) > 1e-1
-    assert math.isfinite(e0.g_y)
+    # printed: g_y = f_y - (1/N) Σ (f_j,y - d ω_j² sin(φ + θ_j)), i.e. ours + (2/N) Σ d ω_j² sin(φ + θ_j)
+    edges = f.in_edges[i]
+    g_y_printed = e0.g_y + 2 / len(edges) * sum(
+        e.d_m * sts[e.j].omega_radps ** 2 * math.sin(e.phi_rad + sts[e.j].yaw_rad) for e in edges
+    )
+    tl, tr = bodies[i].tau_l, bodies[i].tau_r
+    assert d2[1] == pytest.approx(e0.g_y + e0.j_yl * tl + e0.j_yr * tr, abs=1e-3)
+    assert abs(d2[1] - (g_y_printed + e0.j_yl * tl + e0.j_yr * tr)) > 0.1
 
 
 def test_J_is_invertible_with_the_closed_form_determinant() -> None:
@@ -422,3 +430,33 @@ def test_formation_error_is_finite(
     own = RobotState(-x, y, -th, w, v, fy, fw)
     e = formation_error(f, 3, own, {1: nb, 2: own})
     assert all(math.isfinite(getattr(e, n)) for n in e.__dataclass_fields__)
+
+
+def test_from_config_needs_a_slot_per_robot() -> None:
+    from onboard.core.config import load_scenario
+    from onboard.core.formation import Formation
+
+    cfg = load_scenario("paper-experiment")
+    assert Formation.from_config(cfg).ids == (0, 1, 2, 3)
+    slots = dict(cfg.shape.slots)
+    del slots[3]
+    bad = replace(cfg, shape=ShapeConfig(slots=slots, edges=((0, 1), (0, 2))))
+    with pytest.raises(FleetConfigError, match="do not match"):
+        Formation.from_config(bad)
+
+
+def test_initial_states_propagate_the_leaders_frame() -> None:
+    from onboard.core.config import load_scenario
+    from onboard.core.formation import Formation, initial_states
+
+    cfg = load_scenario("paper-simulation")
+    f = Formation.from_config(cfg)
+    sts = initial_states(cfg, f)
+    assert f.topo_order == (0, 1, 2, 3)
+    lead = cfg.robot(0).initial_pose
+    for k, s in sts.items():
+        pose = cfg.robot(k).initial_pose
+        assert s.yaw_rad == pose.yaw_rad  # each robot keeps its own heading ...
+        assert s.frame_yaw_rad == pytest.approx(lead.yaw_rad)  # ... and carries the leader's frame
+        assert s.x_m == pytest.approx(pose.x_m + VEH.head_offset_m * math.cos(pose.yaw_rad))
+    assert sts[3].v_mps == 0.6

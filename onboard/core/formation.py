@@ -104,6 +104,12 @@ class Formation:
 
     @staticmethod
     def from_config(cfg: FleetConfig) -> Formation:
+        """The fleet file's formation; every robot must have a slot and every slot a robot."""
+        robots = {r.id for r in cfg.robots}
+        if robots != set(cfg.shape.slots):
+            raise FleetConfigError(
+                f"shape.slots: ids {sorted(cfg.shape.slots)} do not match the robots' ids {sorted(robots)}"
+            )
         return build_formation(cfg.shape, cfg.leader_id, cfg.vehicle)
 
 
