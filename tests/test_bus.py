@@ -11,6 +11,7 @@ import pytest
 import zenoh
 
 from onboard import wire
+from onboard.bus.commands import command_payload, send_command
 from onboard.bus.config import router_config, session_config
 from onboard.bus.keys import Keys
 from onboard.bus.session import Bus
@@ -231,3 +232,39 @@ def test_frozen_neighbour_noticed_within_about_a_second(router: ZenohConfig) -> 
         p.kill()
         p.wait()
     assert dt < 1.5
+
+
+def test_command_payloads() -> None:
+    assert json.loads(command_payload("start", at_unix_s=12.5)) == {"at_unix_s": 12.5}
+    assert json.loads(command_payload("stop")) == {}
+    assert json.loads(command_payload("estop", reason="wall")) == {"reason": "wall"}
+    with pytest.raises(ValueError):
+        command_payload("start")
+    with pytest.raises(ValueError):
+        command_payload("jump")
+
+
+def test_send_command_waits_for_a_subscriber(router: ZenohConfig) -> None:
+    keys = Keys.for_fleet("formation", "t")
+
+    async def main() -> tuple[list[tuple[str, bytes]], bool]:
+        inbox = Inbox()
+        bus = inbox.bus(session_config(router), keys, 0, ())
+        op = zenoh.open(session_config(router))
+        try:
+            await bus.open()
+            loop = asyncio.get_running_loop()
+            payload = command_payload("stop", reason="test")
+            matched = await loop.run_in_executor(None, lambda: send_command(op, keys, "stop", payload))
+            await until(lambda: bool(inbox.cmds))
+            alone = await loop.run_in_executor(
+                None, lambda: send_command(op, Keys("nobody/x"), "stop", payload, wait_s=0.1)
+            )
+            assert not alone
+            return inbox.cmds, matched
+        finally:
+            op.close()
+            bus.close()
+
+    cmds, matched = asyncio.run(main())
+    assert matched and cmds == [("stop", b'{"reason": "test"}')]

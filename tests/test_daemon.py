@@ -19,6 +19,7 @@ from firmware_protocol import Disarm, Message, TorqueCommand
 from firmware_protocol.mcu import McuStateMachine
 from onboard import logging as olog
 from onboard import wire
+from onboard.bus.commands import command_payload, send_command
 from onboard.bus.config import router_config, session_config
 from onboard.bus.keys import Keys
 from onboard.core.config import FleetConfig, load_scenario
@@ -415,9 +416,8 @@ def test_onboard_process_against_the_mock_stm32(tmp_path: Any) -> None:
         cfg = load_scenario(str(fleet_path))
         op = zenoh.open(session_config(cfg.zenoh))
         try:
-            op.put(
-                Keys.for_fleet("formation", "proc").cmd("start"), json.dumps({"at_unix_s": time.time() + 0.3})
-            )
+            keys = Keys.for_fleet("formation", "proc")
+            assert send_command(op, keys, "start", command_payload("start", at_unix_s=time.time() + 0.3))
             wait_for(reached("RUNNING"))
         finally:
             op.close()
