@@ -426,6 +426,7 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
         "physics_hz": trace.meta.get("physics_hz", cfg.rates.physics_hz),
         "network": trace.meta.get("network"),
         "k_s": trace.meta.get("k_s"),
+        "notes": trace.meta.get("notes"),
     }
 
 
