@@ -64,6 +64,8 @@ STOP_TIMEOUT_S = 5.0  # systemd's TimeoutStopSec of onboard@.service
 WATCHDOG_USEC = 2_000_000  # WatchdogSec=2s
 READY_TIMEOUT_S = 90.0  # TimeoutStartSec
 TRUTH_HZ = 100.0
+CONTROLLER_COLUMNS = ("S_x", "S_y", "xi_x", "xi_y", "delta_hat_x", "delta_hat_y", "u_x", "u_y")
+"""The followers' controller quantities the fleet trace takes from the daemons' recordings."""
 
 
 class FleetError(RuntimeError):
@@ -435,10 +437,14 @@ def truth_trace(
     t0_unix_s: float,
     t_end_s: float,
     rate_hz: float = TRUTH_HZ,
+    recordings: dict[int, Trace] | None = None,
 ) -> Trace:
     """The fleet's true states on one time grid (t = 0 at ``t0_unix_s``) in the simulator's trace format:
     head points, headings, speeds, applied torques (zero-order hold), the leader's reference and every
-    follower's true η (formation frame: the leader's true heading; DESIGN.md §4.1, as the simulator)."""
+    follower's true η (formation frame: the leader's true heading; DESIGN.md §4.1, as the simulator).
+
+    ``recordings``: the daemons' per-tick recordings; the followers' own controller quantities (S, ξ, δ̂, u:
+    computed from their estimates) are added from them, held from one recorded tick to the next."""
     formation = Formation.from_config(cfg)
     h = formation.vehicle.head_offset_m
     ids = [r.id for r in cfg.robots]
@@ -449,6 +455,15 @@ def truth_trace(
         cols += [f"{k}.tau_{w}_nm" for w in ("fl", "rl", "fr", "rr")]
     for i in followers:
         cols += [f"{i}.eta_x_m", f"{i}.eta_y_m"]
+    held: list[tuple[list[float], list[list[float]]]] = []  # per recorded follower: tick times, columns
+    for i, rec in sorted((recordings or {}).items()):
+        names = [f"{i}.{c}" for c in CONTROLLER_COLUMNS if f"{i}.{c}" in rec]
+        if i not in followers or not names or "t_s" not in rec:
+            continue
+        rt = rec["t_s"]
+        ok = [q for q in range(len(rt)) if math.isfinite(rt[q])]
+        held.append(([rt[q] for q in ok], [[rec[c][q] for q in ok] for c in names]))
+        cols += names
     trace = Trace(
         cols,
         {
@@ -490,6 +505,9 @@ def truth_trace(
             }
             err = formation_error(formation, i, states[i], nbs, frame)
             row += [err.eta_x, err.eta_y]
+        for times, values in held:
+            q = bisect.bisect_right(times, t + 1e-9) - 1
+            row += [v[q] if q >= 0 else math.nan for v in values]
         trace.append_values(row)
     return trace
 
@@ -864,7 +882,11 @@ class FleetRun:
         t_end = min(t_end, self.duration_s)
         if t_end <= 0:
             raise FleetError("the run ended before its start")
-        trace = truth_trace(self.cfg, truths, self.start_at, t_end)
+        recordings: dict[int, Trace] = {}
+        for rid in self.ids:
+            with contextlib.suppress(OSError, ValueError):
+                recordings[rid] = Trace.read_jsonl(self._recording("robot", rid))
+        trace = truth_trace(self.cfg, truths, self.start_at, t_end, recordings=recordings)
         rep = build_report(self.cfg, trace)
         rep["wall_s"] = t_end
         rep["sim_s"] = t_end

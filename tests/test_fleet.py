@@ -1,0 +1,155 @@
+"""The HIL fleet: real daemons, mock STM32s on pseudo-terminals, a real Zenoh router, in real time.
+
+Each test runs ``hil-mock fleet`` as a user would (a subprocess) and reads its JSON report; the long ones take
+tens of seconds (marked ``hil``; CI runs them every time).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from hil_mock.fleet import read_truth, truth_trace
+from onboard.core.config import load_scenario
+
+SIDE_M = 0.9  # the experiment's rhombus
+EXPERIMENT = load_scenario("paper-experiment")
+
+
+def _fleet_cmd(*args: str) -> list[str]:
+    return [sys.executable, "-m", "hil_mock.cli", "fleet", "--scenario", "paper-experiment", *args]
+
+
+def _run(tmp_path: Path, *args: str, timeout_s: float) -> tuple[int, dict[str, Any], str]:
+    out = tmp_path / "fleet.json"
+    r = subprocess.run(
+        _fleet_cmd("--json", str(out), "--record", str(tmp_path / "rec"), *args),
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+    report = json.loads(out.read_text()) if out.exists() else {}
+    return r.returncode, report, r.stderr
+
+
+def _assert_clean(report: dict[str, Any], killed: tuple[str, ...] = ()) -> None:
+    for name, p in report["processes"].items():
+        if name in killed:
+            continue
+        assert p["exit_code"] == 0, (name, p)
+        assert not p["killed_after_timeout"], name
+    for rid, m in report["mocks"].items():
+        first = m["first_torque_unix_s"]
+        assert first is None or first >= report["start_at_unix_s"], f"robot {rid}: torque before the start"
+        assert not report["robots"][rid]["torque_before_start"], rid
+
+
+@pytest.mark.hil
+def test_paper_experiment_fleet(tmp_path: Path) -> None:
+    rc, r, err = _run(tmp_path, timeout_s=240)
+    assert rc == 0, err[-3000:]
+    assert r["sim_s"] == pytest.approx(EXPERIMENT.duration_s, abs=0.2)
+    # the paper's claims, on the plants' true states
+    assert r["funnel_held"], r["axes"]
+    for key, axis in r["axes"].items():
+        assert axis["min_funnel_margin"] > 0.0, key
+        assert axis["max_abs_eta_last10s_m"] < 0.03 * SIDE_M, (key, axis)
+    for key, edge in r["edges"].items():
+        assert edge["final_error_m"] < 0.03 * SIDE_M, (key, edge)
+        assert edge["max_error_rotation_m"] is not None and edge["max_error_rotation_m"] < 0.05 * SIDE_M, key
+    for key, angle in r["angles"].items():
+        assert angle["final_error_deg"] < 3.0, key
+    assert r["leader_in_front"] and r["leader_front_margin_m"] > 0.0
+    # the runtime: every loop on time, every process clean, no torque before the start
+    assert r["clean_exit"]
+    _assert_clean(r)
+    for rid, robot in r["robots"].items():
+        assert robot["overruns"] == 0, (rid, robot)
+        assert robot["loop_hz"] == pytest.approx(EXPERIMENT.rates.control_hz, rel=0.02), rid
+        for key in ("lateness_p50_us", "lateness_p99_us", "lateness_max_us", "crc_errors", "resyncs",
+                    "cpu_percent", "rss_mb"):
+            assert robot[key] is not None, (rid, key)
+        assert robot["crc_errors"] == 0 and robot["resyncs"] == 0, rid
+        if rid != str(EXPERIMENT.leader_id):
+            assert robot["neighbour_age_p99_ms"] < 1000 * EXPERIMENT.failsafe.neighbour_timeout_s, rid
+        assert robot["stop_cause"] and "duration" in robot["stop_cause"], robot["stop_cause"]
+    # "fit on this 2-core machine with room to spare": all nine processes together under one core
+    assert r["cpu_percent_total"] < 100.0, r["processes"]
+    # the recordings are in the simulator's trace format and the truth traces cover the run
+    assert (tmp_path / "rec" / "robot1.jsonl").exists()
+    truths = {k: read_truth(tmp_path / "rec" / f"truth{k}.jsonl")[1] for k in range(4)}
+    tr = truth_trace(EXPERIMENT, truths, r["start_at_unix_s"], 5.0)
+    assert len(tr) == 501 and math.isfinite(tr["3.eta_y_m"][500])
+
+
+@pytest.mark.hil
+def test_sigterm_mid_run_stops_every_process_cleanly_with_zero_torque_last(tmp_path: Path) -> None:
+    out = tmp_path / "fleet.json"
+    p = subprocess.Popen(_fleet_cmd("--duration", "40", "--json", str(out)), stdout=subprocess.DEVNULL,
+                         stderr=subprocess.PIPE, text=True)
+    try:
+        assert p.stderr is not None
+        running_since = None
+        deadline = time.monotonic() + 120
+        for line in p.stderr:
+            if "0:RUNNING 1:RUNNING 2:RUNNING 3:RUNNING" in line:
+                running_since = running_since or time.monotonic()
+                if time.monotonic() - running_since > 3.0:
+                    break
+            assert time.monotonic() < deadline, "the fleet never ran"
+        assert running_since is not None
+        t_term = time.time()
+        p.send_signal(signal.SIGTERM)
+        rest = p.stderr.read()
+        rc = p.wait(30)
+        t_done = time.time()
+    finally:
+        p.kill()
+        p.wait()
+    assert rc == 128 + signal.SIGTERM, rest[-2000:]
+    assert t_done - t_term < 15.0
+    r = json.loads(out.read_text())
+    assert r["stopped_by"] == "SIGTERM"
+    _assert_clean(r)
+    for rid, robot in r["robots"].items():
+        assert robot["exit_code"] == 0, rid
+        assert robot["stop_cause"] == "SIGTERM", robot["stop_cause"]
+        assert robot["stopped_at_unix_s"] - t_term < 1.0, rid  # the daemon's own budget: within a second
+    for rid, m in r["mocks"].items():
+        last = m["last_command"]
+        assert last is not None, rid
+        assert last["torque_mnm"] == [0, 0, 0, 0], (rid, last)
+
+
+@pytest.mark.hil
+def test_a_killed_neighbour_stops_its_followers_within_the_timeout(tmp_path: Path) -> None:
+    leader = EXPERIMENT.leader_id
+    rc, r, err = _run(tmp_path, "--duration", "12", "--kill", f"{leader}@5", timeout_s=150)
+    assert rc == 0, err[-3000:]
+    _assert_clean(r, killed=(f"daemon-{leader}",))
+    (kill,) = [e for e in r["events"] if e["event"] == "kill"]
+    timeout_s = EXPERIMENT.failsafe.neighbour_timeout_s
+    followers = [i for i in (1, 2, 3) if leader in EXPERIMENT.in_neighbours(i)]
+    assert followers == [1, 2]
+    for i in followers:
+        robot = r["robots"][str(i)]
+        assert robot["stopped_at_unix_s"] is not None, i
+        assert 0.0 <= robot["stopped_at_unix_s"] - kill["unix_s"] <= timeout_s, (i, robot)
+        # and the wheels: no torque on its plant from then on (the mock's true-state trace, 100 Hz)
+        _, rows = read_truth(tmp_path / "rec" / f"truth{i}.jsonl")
+        driven = [row[0] for row in rows if any(abs(x) > 0 for x in row[6])]
+        assert driven and driven[-1] - kill["unix_s"] <= timeout_s + 0.02, i
+    # the dead robot's board stopped its own motors: watchdog, zero torque, latched fault
+    dead = r["mocks"][str(leader)]
+    assert dead["watchdog_trips"] == 1 and "watchdog" in dead["faults"]
+    _, rows = read_truth(tmp_path / "rec" / f"truth{leader}.jsonl")
+    driven = [row[0] for row in rows if any(abs(x) > 0 for x in row[6])]
+    assert driven[-1] - kill["unix_s"] <= EXPERIMENT.serial.watchdog_ms / 1000 + 0.02
