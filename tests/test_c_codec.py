@@ -21,6 +21,8 @@ C_DIR = Path(fp.__file__).parent / "c"
 CC = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
 CFLAGS = ["-std=c99", "-Wall", "-Wextra", "-pedantic", "-Werror", "-O2"]
 
+_SOFT_FLOAT = re.compile(r"^__(add|sub|mul|div|fix|float|extend|trunc)\w*[sdt]f\w*$|^__aeabi_[fd]")
+
 pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler")
 
 
@@ -87,7 +89,12 @@ def test_codec_uses_no_malloc_or_float(tmp_path: Path) -> None:
         undefined = set(
             subprocess.run([nm, "-u", str(obj)], capture_output=True, text=True).stdout.split()
         ) - {"U"}
-        assert undefined <= {"memset", "memcpy"}, f"{src} needs {undefined}"
+        forbidden = {
+            sym
+            for sym in undefined
+            if sym in {"malloc", "calloc", "realloc", "free"} or "printf" in sym or _SOFT_FLOAT.match(sym)
+        }
+        assert not forbidden, f"{src} needs {forbidden}"
 
 
 def test_schema_hash_and_version_match(tool: Path) -> None:

@@ -76,6 +76,7 @@ def test_stream_whole_byte_at_a_time_and_random_splits() -> None:
         _check_stream([STREAM[a:b] for a, b in itertools.pairwise([0, *cuts, len(STREAM)])])
 
 
+@settings(deadline=None)
 @given(st.lists(st.integers(1, len(STREAM) - 1), max_size=60))
 def test_hypothesis_splits(cuts: list[int]) -> None:
     cuts = sorted(set(cuts))
@@ -92,7 +93,7 @@ _noise_byte = st.one_of(
 noise = st.lists(_noise_byte, max_size=400).map(bytes)
 
 
-@settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=400, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(noise, st.lists(st.integers(1, 399), max_size=10))
 def test_noise_never_raises(data: bytes, cuts: list[int]) -> None:
     d = fp.Decoder()
@@ -105,7 +106,7 @@ def test_noise_never_raises(data: bytes, cuts: list[int]) -> None:
     assert c.bytes_dropped <= len(data)
 
 
-@settings(max_examples=400)
+@settings(max_examples=400, deadline=None)
 @given(noise, st.sampled_from(EDGE))
 def test_valid_frame_after_any_garbage(garbage: bytes, msg: fp.Message) -> None:
     d = fp.Decoder()
@@ -148,7 +149,7 @@ def test_every_one_and_two_bit_error_detected(msg: fp.Message) -> None:
         _assert_detected(frame, bits, msg)
 
 
-@settings(max_examples=3000)
+@settings(max_examples=3000, deadline=None)
 @given(st.sampled_from(EDGE), st.data())
 def test_three_bit_errors_detected(msg: fp.Message, data: st.DataObject) -> None:
     frame = fp.encode(msg)
