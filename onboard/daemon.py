@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import json
 import math
 import signal
@@ -306,7 +307,8 @@ class Daemon:
             self.log.info("serial link up", device=self.opts.serial_device, detail=detail)
             self._next_hello_mono = -math.inf
         else:
-            self.log.warning("serial link down", device=self.opts.serial_device, detail=detail)
+            log = self.log.info if self._shutdown_cause is not None else self.log.warning
+            log("serial link down", device=self.opts.serial_device, detail=detail)
             self._mcu_status = 0
             self._mcu_hello = None
             self.sm.link_lost(f"serial device {self.opts.serial_device}: {detail}", self._wall())
@@ -389,6 +391,7 @@ class Daemon:
                 )
                 self.sm.calibrated(detail, self._wall())
                 self.notifier.ready(f"READY: {detail}")
+                gc.freeze()  # what exists now lives for the whole run: keep it out of the collector's scans
         elif self.estimator is not None and state in (
             State.READY,
             State.RUNNING,
