@@ -196,11 +196,14 @@ class Plant:
         fl, rl, fr, rr = wheel_torques.fl_nm, wheel_torques.rl_nm, wheel_torques.fr_nm, wheel_torques.rr_nm
         if not math.isfinite(fl + rl + fr + rr):
             raise ValueError(f"wheel torques must be finite, got {wheel_torques}")
-        fl = min(lim, max(-lim, fl))
-        rl = min(lim, max(-lim, rl))
-        fr = min(lim, max(-lim, fr))
-        rr = min(lim, max(-lim, rr))
-        self._applied = WheelTorques(fl, rl, fr, rr)
+        if max(abs(fl), abs(rl), abs(fr), abs(rr)) <= lim:
+            self._applied = wheel_torques  # frozen: safe to hold as given
+        else:
+            fl = min(lim, max(-lim, fl))
+            rl = min(lim, max(-lim, rl))
+            fr = min(lim, max(-lim, fr))
+            rr = min(lim, max(-lim, rr))
+            self._applied = WheelTorques(fl, rl, fr, rr)
         tl, tr = fl + rl, fr + rr
         self._sum_lr = tl + tr
         self._diff_rl = tr - tl
@@ -302,7 +305,9 @@ class Plant:
 
     def robot_state(self) -> RobotState:
         """Head-point RobotState of the true state (formation frame = own heading and yaw rate)."""
-        return RobotState.from_centroid(self.pose, self._v, self._w, self.params.head_offset_m)
+        h, th, w = self.params.head_offset_m, self._th, self._w
+        # RobotState.from_centroid with the cached cos θ, sin θ (this runs every tick for every robot)
+        return RobotState(self._x + h * self._cos, self._y + h * self._sin, th, self._v, w, th, w)
 
     @property
     def applied_torques(self) -> WheelTorques:
