@@ -265,3 +265,24 @@ def test_mcu_logic_identical_in_c_and_python(tool: Path, seed: int, t0: int) -> 
     # the script exercised arming, torque and the watchdog
     assert any(line.split()[2] == "1" and line.split()[3] != "0" for line in c_lines if " out " in line)
     assert any(isinstance(m, fp.FaultReport) and m.fault == fp.FAULT_WATCHDOG for m in msgs)
+
+
+def test_c_under_address_and_undefined_behaviour_sanitizers(tmp_path: Path) -> None:
+    assert CC is not None
+    san = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-g"]
+    exe, tool_exe = tmp_path / "test_fp_san", tmp_path / "fp_tool_san"
+    srcs = [str(C_DIR / s) for s in ("fp_protocol.c", "fp_mcu.c")]
+    r = subprocess.run(
+        [CC, "-std=c99", *san, "-o", str(exe), str(C_DIR / "test_fp.c"), *srcs],
+        capture_output=True,
+        text=True,
+    )
+    if r.returncode != 0:
+        pytest.skip(f"compiler without sanitizer runtime: {r.stderr.strip()[:200]}")
+    subprocess.run([CC, "-std=c99", *san, "-o", str(tool_exe), str(C_DIR / "fp_tool.c"), *srcs], check=True)
+    r = subprocess.run([str(exe)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    rng = random.Random(99)
+    noise = bytes(rng.choice((0, 1, 0xFF, rng.randrange(256))) for _ in range(200_000)) + _noisy_stream(rng)
+    out = _run(tool_exe, "decode", noise)
+    assert json.loads(out[-1]) == _py_decode(noise)[-1]
