@@ -29,7 +29,10 @@ from onboard.core.config import FleetConfig
 
 PUBLISH = ["put", "delete", "liveliness_token"]
 SUBSCRIBE = ["declare_subscriber", "declare_liveliness_subscriber", "liveliness_query"]
-DELIVER = ["put", "delete", "liveliness_token", "reply"]
+# Egress to every client: the data, and the declarations of the subscribers it is for. A client's declared
+# publisher only sends while it knows of a matching subscriber (zenoh's write-side filtering): without the
+# subscribers' declarations reaching the publishers, nothing published through a publisher would flow.
+DELIVER = ["put", "delete", "liveliness_token", "reply", "declare_subscriber"]
 DEFAULT_ROUTER_LISTEN = ("tls/0.0.0.0:7447",)
 
 

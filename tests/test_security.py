@@ -177,16 +177,31 @@ def test_client_with_certificate_of_another_ca_is_refused(router: int, pki: Pki,
         open_session(cfg, timeout_ms=1500).close()
 
 
-def test_normal_traffic_flows_and_robot_2_cannot_publish_as_robot_1(sessions: dict[str, Any]) -> None:
+def publisher(session: Any, key: str) -> Any:
+    """A publisher declared as the daemon's bus declares its state publisher (onboard/bus/session.py)."""
+    return session.declare_publisher(
+        key, congestion_control=zenoh.CongestionControl.DROP, priority=zenoh.Priority.REAL_TIME, express=True
+    )
+
+
+@pytest.mark.parametrize("declared", [True, False], ids=["declared-publishers", "session-put"])
+def test_normal_traffic_flows_and_robot_2_cannot_publish_as_robot_1(
+    sessions: dict[str, Any], declared: bool
+) -> None:
     inboxes = {n: Inbox(s, f"{KEYS.prefix}/robot/*/state") for n, s in sessions.items()}
-    time.sleep(0.3)  # let the subscriptions reach the router
+    time.sleep(0.3)  # let the subscriptions reach the router (and the publishers)
+    r1, r2 = sessions[robot_cn(1)], sessions[robot_cn(2)]
+    pubs = [publisher(r2, KEYS.state(1)), publisher(r2, KEYS.state(2)), publisher(r1, KEYS.state(1))]
+    time.sleep(0.3)
     try:
-        r1, r2 = sessions[robot_cn(1)], sessions[robot_cn(2)]
-        r2.put(KEYS.state(1), b"spoofed by robot 2")
-        r2.put(
-            KEYS.state(2), b"robot 2 own"
-        )  # same link, after the spoof: once it is in, so would the spoof be
-        r1.put(KEYS.state(1), b"robot 1 own")
+        if declared:
+            spoof, own2, own1 = (p.put for p in pubs)
+        else:
+            spoof, own2, own1 = (lambda b, s=s, k=k: s.put(k, b) for s, k in
+                                 ((r2, KEYS.state(1)), (r2, KEYS.state(2)), (r1, KEYS.state(1))))  # fmt: skip
+        spoof(b"spoofed by robot 2")
+        own2(b"robot 2 own")  # same link, after the spoof: once this is in, so would the spoof be
+        own1(b"robot 1 own")
         for name, box in inboxes.items():
             if name != robot_cn(2):  # zenoh delivers a session's own puts locally, before any router
                 assert box.wait_for(KEYS.state(2), b"robot 2 own"), name
@@ -196,6 +211,8 @@ def test_normal_traffic_flows_and_robot_2_cannot_publish_as_robot_1(sessions: di
             if name != robot_cn(2):
                 assert (KEYS.state(1), b"spoofed by robot 2") not in box.got, name
     finally:
+        for p in pubs:
+            p.undeclare()
         for box in inboxes.values():
             box.close()
 
@@ -299,3 +316,68 @@ def test_onboard_ctl_status_over_mutual_tls(
         t.join()
         for tok in tokens:
             tok.undeclare()
+
+
+def test_two_daemons_run_a_formation_through_the_secured_router(
+    router: int, pki: Pki, tmp_path: Path
+) -> None:
+    """The real daemons (in-process, MCUs played by the firmware's own logic as in tests/test_daemon.py) with
+    their rendered mutual-TLS client configurations: the leader's state reaches the follower through the ACL,
+    the operator's start brings both to RUNNING and its estop stops both."""
+    import asyncio
+    import dataclasses
+
+    from test_daemon import FakeMcu  # the daemon's own test double
+
+    from onboard import logging as olog
+    from onboard.core.statemachine import State
+    from onboard.daemon import Daemon, DaemonOptions
+
+    cfg = dataclasses.replace(FLEET, sensors=dataclasses.replace(FLEET.sensors, calibration_s=0.5))
+    olog.configure("json", "warning")
+    daemons: dict[int, Daemon] = {}
+    mcus: dict[int, FakeMcu] = {}
+    for rid in (0, 1):  # robot 1 reads robot 0
+        path = acl.write(client_config(router, pki, robot_cn(rid)), tmp_path / f"robot-{rid}.json5")
+        opts = DaemonOptions(
+            fleet=cfg, robot_id=rid, serial_device="fake", baud=1, zenoh_config_file=str(path)
+        )
+
+        def factory(dev: str, baud: int, on_msg: Any, on_conn: Any, rid: int = rid) -> FakeMcu:
+            mcus[rid] = FakeMcu(on_msg, on_conn)
+            return mcus[rid]
+
+        daemons[rid] = Daemon(opts, link_factory=factory)
+    op = open_session(client_config(router, pki, OPERATOR_CN))
+
+    async def until(cond: Any, timeout: float = 20.0) -> None:
+        t0 = time.monotonic()
+        while not cond():
+            assert time.monotonic() - t0 < timeout, json.dumps(
+                {r: d.status() for r, d in daemons.items()}, default=str
+            )
+            await asyncio.sleep(0.01)
+
+    async def main() -> None:
+        tasks = [asyncio.ensure_future(d.run()) for d in daemons.values()]
+        try:
+            await until(lambda: all(d.sm.state is State.READY and d.bus.is_open for d in daemons.values()))
+            await asyncio.sleep(0.3)
+            op.put(KEYS.cmd("start"), json.dumps({"at_unix_s": time.time() + 0.3}))
+            await until(lambda: all(d.sm.state is State.RUNNING for d in daemons.values()))
+            await asyncio.sleep(0.3)
+            assert daemons[1].cache.view(0, time.time(), time.monotonic()) is not None  # fresh leader state
+            op.put(KEYS.cmd("estop"), json.dumps({"reason": "test"}))
+            await until(lambda: all(d.sm.state is State.STOPPED for d in daemons.values()))
+        finally:
+            for d in daemons.values():
+                d.request_shutdown("SIGTERM")
+            assert await asyncio.wait_for(asyncio.gather(*tasks), 10) == [0, 0]
+
+    try:
+        asyncio.run(main())
+    finally:
+        op.close()
+    for rid, d in daemons.items():
+        assert "emergency stop: test" in (d.sm.stop_cause or ""), rid
+        assert mcus[rid].commands()[-1].torque_mnm == (0, 0, 0, 0)
