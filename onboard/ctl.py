@@ -1,6 +1,7 @@
 """``onboard-ctl``: the operator's command on the ground station, over the fleet's Zenoh router.
 
-    onboard-ctl [--config FLEET.yaml] [--zenoh-config FILE] [--connect ENDPOINT] status [--wait S] [--json]
+    onboard-ctl [--config FLEET.yaml] [--zenoh-config FILE] [--connect ENDPOINT] [--timeout S]
+                status [--wait S] [--json]
     onboard-ctl ... start [--at TIME | --in SECONDS]
     onboard-ctl ... stop [--reason TEXT]
     onboard-ctl ... estop [--reason TEXT]
@@ -32,7 +33,7 @@ from typing import Any
 from onboard import __version__
 from onboard.cli import OneLineParser, config_error, load_fleet_or_exit
 
-CONNECT_TIMEOUT_MS = 5000
+CONNECT_TIMEOUT_S = 5.0
 
 
 @dataclass
@@ -139,6 +140,10 @@ def build_parser() -> argparse.ArgumentParser:
         metavar="ENDPOINT",
         help="router endpoint, e.g. tls/edge.example.net:7447 (repeatable; default: the fleet file's)",
     )
+    p.add_argument(
+        "--timeout", type=float, default=CONNECT_TIMEOUT_S, metavar="S",
+        help=f"give up reaching the router after S seconds (default {CONNECT_TIMEOUT_S:g})",
+    )  # fmt: skip
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = p.add_subparsers(dest="command", required=True, parser_class=OneLineParser)
     s = sub.add_parser("status", help="robots alive, their state, ages, formation errors")
@@ -165,7 +170,7 @@ def _open(fleet: Any, args: argparse.Namespace) -> Any:
     cfg = session_config(fleet.zenoh, mode="client", connect=args.connect, file=args.zenoh_config)
     if args.zenoh_config and args.connect:
         cfg.insert_json5("connect/endpoints", json.dumps(args.connect))
-    cfg.insert_json5("connect/timeout_ms", str(CONNECT_TIMEOUT_MS))
+    cfg.insert_json5("connect/timeout_ms", str(max(1, int(args.timeout * 1000))))
     return zenoh.open(cfg)
 
 

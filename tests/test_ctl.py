@@ -95,9 +95,9 @@ def test_unreachable_router_is_exit_1() -> None:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     t = time.monotonic()
-    out = ctl("--connect", f"tcp/127.0.0.1:{port}", "stop")
+    out = ctl("--connect", f"tcp/127.0.0.1:{port}", "--timeout", "1", "stop")
     assert out.returncode == 1 and "cannot reach the router" in out.stderr
-    assert time.monotonic() - t < 20
+    assert time.monotonic() - t < 15
 
 
 @pytest.fixture(scope="module")
