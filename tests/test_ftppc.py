@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 import pytest
 from hypothesis import given, settings
@@ -478,3 +478,27 @@ def test_paper_simulation_fleet_formation_frame_vs_literal() -> None:
     lit = _fleet_run("paper-simulation", 50.0, "literal", "paper")
     assert max(abs(q - 1.0) for q in lit["ratios"].values()) > 0.05, lit["ratios"]  # type: ignore[attr-defined]
     assert lit["clips"] > 0
+
+
+def test_comparison_law_exponents_must_be_odd_ratios() -> None:
+    cfg = load_scenario("paper-experiment")
+
+    @dataclass(frozen=True)
+    class WithFt(type(cfg.controller)):  # type: ignore[misc]
+        ft_mf_nf: tuple[int, int] = (8, 7)
+
+    bad = replace(cfg, controller=WithFt())
+    with pytest.raises(ValueError, match="odd ratios"):
+        FtppcParams.from_config(bad)
+
+
+def test_real_powers_design_4_4() -> None:
+    from onboard.core.powers import is_odd_function, odd_ratio, spow
+
+    assert spow(-8.0, 1 / 3) == pytest.approx(-2.0)
+    assert spow(0.0, 5 / 7) == 0.0
+    assert odd_ratio(92, 90) == odd_ratio(46, 45)
+    assert not is_odd_function(odd_ratio(46, 45)) and is_odd_function(odd_ratio(9, 7))
+    assert not is_odd_function(odd_ratio(2, 7)) and is_odd_function(odd_ratio(1, 45))
+    with pytest.raises(ValueError, match="not real"):
+        odd_ratio(1, 2)

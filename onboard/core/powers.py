@@ -33,9 +33,3 @@ def odd_ratio(num: int, den: int) -> Fraction:
 def is_odd_function(f: Fraction) -> bool:
     """Whether x -> x^f (f with an odd denominator) is odd (numerator odd) rather than even."""
     return f.numerator % 2 == 1
-
-
-def rpow(x: float, f: Fraction) -> float:
-    """The real power x^f for f with an odd denominator (off the hot path: resolves the parity each call)."""
-    e = float(f)
-    return spow(x, e) if is_odd_function(f) else abs(x) ** e
