@@ -294,6 +294,9 @@ class Daemon:
             "transition", src=tr.src.name, dst=tr.dst.name, cause=tr.cause, at_unix_s=round(tr.at_unix_s, 6)
         )
         self.notifier.status(f"{tr.dst.name}: {tr.cause}")
+        if tr.dst is State.RUNNING:  # loop statistics from here on are the run's
+            self.log.info("loop before start", **self.loop.stats.snapshot().as_dict())
+            self.loop.stats.reset()
         if tr.dst is State.STOPPED:
             self._halted.set()
 

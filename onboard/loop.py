@@ -51,6 +51,12 @@ def _percentile(sorted_values: list[float], q: float) -> float:
 
 class LoopStats:
     def __init__(self, window: int = 2000) -> None:
+        self._window = window
+        self.reset()
+
+    def reset(self) -> None:
+        """Start counting afresh (e.g. at the start of a run, so that start-up hiccups are not counted)."""
+        window = self._window
         self.ticks = 0
         self.overruns = 0
         self.skipped = 0

@@ -123,3 +123,21 @@ def test_real_clock_runs_at_rate() -> None:
 def test_bad_rate() -> None:
     with pytest.raises(ValueError):
         FixedRateLoop(0.0, lambda now, dt, late: None)
+
+
+def test_reset_starts_counting_afresh() -> None:
+    clk = FakeClock()
+    n = 0
+
+    def tick(now: float, dt: float, late: float) -> None:
+        nonlocal n
+        n += 1
+        clk.t += 0.025 if n == 2 else 0.001
+        if n == 5:
+            lp.stats.reset()
+
+    lp = FixedRateLoop(100.0, tick, clock=clk, sleep=clk.sleep)
+    run(lp, 8)
+    s = lp.stats.snapshot()
+    assert n == 13  # max_ticks counts the ticks since the reset
+    assert s.ticks == 8 and s.overruns == 0 and s.skipped == 0 and s.lateness_max_us == 0.0
