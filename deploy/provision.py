@@ -325,13 +325,22 @@ def chrony_server(inv: Inventory) -> str:
     return _template("chrony-server.conf").substitute(upstream=upstream, allow=allow)
 
 
+RECORDINGS = "/var/lib/onboard/recordings"  # the unit's one writable place (StateDirectory=)
+
+
 def robot_env(fleet: FleetConfig, robot_id: int) -> str:
-    role = fleet.robot(robot_id).role
-    extra = f"--record /var/lib/onboard/recordings/robot-{robot_id}.jsonl" if fleet.recording.enabled else ""
+    """The robot's identity for onboard@.service. Recording needs no argument: with ``recording.enabled`` the
+    daemon writes a time-stamped file into ``recording.directory``, which must be the unit's writable one."""
+    if fleet.recording.enabled and fleet.recording.directory.rstrip("/") != RECORDINGS:
+        raise ValueError(
+            f"recording.directory {fleet.recording.directory!r}: on the robots it must be {RECORDINGS} "
+            "(the only directory onboard@.service may write)"
+        )
     return (
         "# Rendered by onboard-deploy from the fleet file: this robot's identity (for onboard@.service).\n"
-        f"ONBOARD_ID={robot_id}\nONBOARD_ROLE={role}\nONBOARD_FLEET={fleet.name}\n"
-        f'ONBOARD_EXTRA_ARGS="{extra}"\n'
+        f"ONBOARD_ID={robot_id}\nONBOARD_ROLE={fleet.robot(robot_id).role}\nONBOARD_FLEET={fleet.name}\n"
+        "# More daemon options, e.g. --log-level debug:\n"
+        'ONBOARD_EXTRA_ARGS=""\n'
     )
 
 

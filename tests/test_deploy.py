@@ -421,3 +421,16 @@ def test_bootstrap_installs_a_rendered_tree_and_a_second_run_changes_nothing(
     assert "installed /etc/chrony/chrony.conf" in stdout
     assert "systemctl restart chrony" in calls and "systemctl daemon-reload" not in calls
     assert not any(c.startswith(("udevadm", "uv ")) for c in calls)
+
+
+def test_recording_must_go_where_the_unit_may_write(pki: Pki) -> None:
+    import dataclasses
+
+    rec = dataclasses.replace(FLEET.recording, enabled=True)
+    ok = dataclasses.replace(FLEET, recording=rec)
+    hosts = render(ok, inventory(), Sources(FLEET_FILE.read_bytes(), pki))
+    env = next(f for f in hosts[0].files if f.path == "/etc/onboard/robot.env").content.decode()
+    assert 'ONBOARD_EXTRA_ARGS=""' in env  # the daemon picks its own file in recording.directory
+    bad = dataclasses.replace(FLEET, recording=dataclasses.replace(rec, directory="/home/jetson/runs"))
+    with pytest.raises(ValueError, match="/var/lib/onboard/recordings"):
+        render(bad, inventory(), Sources(FLEET_FILE.read_bytes(), pki))
