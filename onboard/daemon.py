@@ -33,6 +33,7 @@ import json
 import math
 import signal
 import time
+from collections import deque
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
 from typing import Any, Protocol
@@ -286,6 +287,7 @@ class Daemon:
         self._shutdown = asyncio.Event()
         self.exit_code = 0
         self.commands: list[str] = []
+        self._ages: deque[float] = deque(maxlen=50_000)  # in-neighbour ages seen while RUNNING
 
     # ---------------------------------------------------------------------------------- logging
 
@@ -513,6 +515,11 @@ class Daemon:
         self._command(torques, now_mono, now)
         self._publish(own, out, nbs, now)
         self._record(now, t_s, own, out, torques, now_mono, lateness, dt)
+        if sm.state is State.RUNNING:
+            for j in self.in_neighbours:
+                v = self.cache.view(j, now, now_mono)
+                if v is not None:
+                    self._ages.append(v.age_s)
         self._last_out = out
         if lateness < self.loop.period_s and sm.state is not State.STOPPED:
             self.notifier.watchdog()
@@ -633,6 +640,32 @@ class Daemon:
 
     # ---------------------------------------------------------------------------------- status
 
+    def neighbour_age_stats(self) -> dict[str, float | None]:
+        """p50/p99/max of the in-neighbours' ages (ms) over the RUNNING ticks (None without any)."""
+        ages = sorted(self._ages)
+        if not ages:
+            return {"neighbour_age_p50_ms": None, "neighbour_age_p99_ms": None, "neighbour_age_max_ms": None}
+        n = len(ages) - 1
+        return {
+            "neighbour_age_p50_ms": round(ages[round(0.5 * n)] * 1e3, 3),
+            "neighbour_age_p99_ms": round(ages[round(0.99 * n)] * 1e3, 3),
+            "neighbour_age_max_ms": round(ages[-1] * 1e3, 3),
+        }
+
+    def summary(self) -> dict[str, Any]:
+        """The run's figures (logged at exit as the ``stopped`` event)."""
+        link = self.link.counters()
+        return {
+            **self.loop.stats.snapshot().as_dict(),
+            **self.neighbour_age_stats(),
+            "crc_errors": link.get("crc_errors"),
+            "resyncs": link.get("resyncs"),
+            "reconnects": link.get("reconnects"),
+            "states_rejected": self.cache.rejected_total(),
+            "published": self.bus.published,
+            "received": self.bus.received,
+        }
+
     def status(self) -> dict[str, Any]:
         now, now_mono = self._wall(), self._mono()
         nbs: dict[str, Any] = {}
@@ -665,6 +698,7 @@ class Daemon:
             "start_at_unix_s": self.sm.start_at_unix_s,
             "t_s": self.sm.t_s(now),
             "loop": self.loop.stats.snapshot().as_dict(),
+            "neighbour_ages": self.neighbour_age_stats(),
             "neighbours": nbs,
             "formation": formation,
             "link": {
@@ -794,7 +828,7 @@ class Daemon:
                 state=self.sm.state.name,
                 cause=self.sm.stop_cause or self._shutdown_cause,
                 exit_code=self.exit_code,
-                **self.loop.stats.snapshot().as_dict(),
+                **self.summary(),
             )
         return self.exit_code
 

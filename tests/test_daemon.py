@@ -258,6 +258,10 @@ def test_follower_waits_for_fresh_neighbour_and_stops_when_it_goes_stale(router_
 
     asyncio.run(main())
     assert mcus[0].enabled_in <= {State.RUNNING}
+    ages = d.neighbour_age_stats()
+    assert ages["neighbour_age_p50_ms"] is not None and 0 <= ages["neighbour_age_p50_ms"] < 100
+    summary = d.summary()
+    assert summary["states_rejected"] == 2 and summary["ticks"] > 0
     cmds = mcus[0].commands()
     assert cmds[-1].torque_mnm == (0, 0, 0, 0) and not cmds[-1].enable
     assert not mcus[0].mcu.armed
