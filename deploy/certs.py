@@ -212,7 +212,8 @@ def signed_by(cert: x509.Certificate, ca_cert: x509.Certificate) -> bool:
     return True
 
 
-def _san_names(cert: x509.Certificate) -> set[str]:
+def san_names(cert: x509.Certificate) -> set[str]:
+    """The DNS names and IP addresses a certificate is for (its subject alternative names)."""
     try:
         ext = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
     except x509.ExtensionNotFound:
@@ -233,7 +234,7 @@ def _leaf_ok(pki: Pki, stem: str, ca_cert: x509.Certificate, cn: str, names: Seq
     return (
         signed_by(cert, ca_cert)
         and common_name(cert) == cn
-        and set(names) <= _san_names(cert)
+        and set(names) <= san_names(cert)
         and cert.public_key() == key.public_key()
         and cert.not_valid_after_utc - _now() > RENEW_BEFORE
     )

@@ -49,7 +49,7 @@ import subprocess
 import sys
 import tempfile
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from string import Template
 from typing import Any
@@ -57,8 +57,8 @@ from typing import Any
 import yaml
 
 from deploy import acl
-from deploy.certs import OPERATOR_CN, ROUTER_CN, Pki, load_cert, robot_cn, signed_by
-from onboard.core.config import FleetConfig, FleetConfigError, load_scenario
+from deploy.certs import OPERATOR_CN, ROUTER_CN, Pki, load_cert, robot_cn, san_names, signed_by
+from onboard.core.config import FleetConfig, load_scenario
 
 REPO = Path(__file__).resolve().parents[1]
 UNITS_DIR = REPO / "systemd"
@@ -264,29 +264,26 @@ class Host:
     name: str  # robot-<id> | router | operator
     ssh: str | None  # user@host, None: not installed over ssh
     files: tuple[StagedFile, ...]
-    units: tuple[str, ...] = ()
 
 
-@dataclass
+@dataclass(frozen=True)
 class Sources:
     """What the render reads: the fleet file's text, the PKI, the unit files."""
 
     fleet_text: bytes
     pki: Pki
     units_dir: Path = UNITS_DIR
-    _cache: dict[Path, bytes] = field(default_factory=dict)
 
-    def read(self, path: Path) -> bytes:
-        if path not in self._cache:
-            try:
-                self._cache[path] = path.read_bytes()
-            except OSError as e:
-                raise FileNotFoundError(f"{path}: {e.strerror or e}") from None
-        return self._cache[path]
+    def pki_file(self, path: Path) -> bytes:
+        if not path.exists():
+            raise FileNotFoundError(
+                f"{path}: missing; run onboard-certs --fleet FLEET --out {self.pki.directory}"
+            )
+        return path.read_bytes()
 
     def unit(self, name: str, prefix: str) -> bytes:
-        text = self.read(self.units_dir / name).decode()
-        return text.replace(DEFAULT_PREFIX, prefix).encode() if prefix != DEFAULT_PREFIX else text.encode()
+        """A unit file of systemd/, with the install prefix ``/opt/onboard`` replaced by ``prefix``."""
+        return (self.units_dir / name).read_text().replace(DEFAULT_PREFIX, prefix).encode()
 
 
 def _template(name: str) -> Template:
@@ -384,34 +381,29 @@ def _systemd_common(src: Sources, inv: Inventory) -> list[StagedFile]:
     ]
 
 
-def _router_check(pki: Pki, address: str) -> None:
-    cert = load_cert(pki.cert(ROUTER_CN))
-    from cryptography import x509
-
-    san = cert.extensions.get_extension_for_class(x509.SubjectAlternativeName).value
-    names = {str(n) for n in san.get_values_for_type(x509.DNSName)}
-    names |= {str(n) for n in san.get_values_for_type(x509.IPAddress)}
-    if address not in names:
+def _check_pki(src: Sources, stems: Sequence[str], router_address: str) -> None:
+    """Every certificate is there and signed by the CA; the router's names the address the robots dial."""
+    pki = src.pki
+    src.pki_file(pki.ca_cert)
+    ca = load_cert(pki.ca_cert)
+    for stem in stems:
+        src.pki_file(pki.cert(stem))
+        src.pki_file(pki.key(stem))
+        if not signed_by(load_cert(pki.cert(stem)), ca):
+            raise ValueError(f"{pki.cert(stem)}: not signed by {pki.ca_cert}; re-run onboard-certs")
+    names = san_names(load_cert(pki.cert(ROUTER_CN)))
+    if router_address not in names:
         raise ValueError(
-            f"{pki.cert(ROUTER_CN)}: the router certificate does not name {address!r} (it names "
-            f"{sorted(names)}); re-run onboard-certs with --router-name {address}"
+            f"{pki.cert(ROUTER_CN)}: the router certificate does not name {router_address!r} (it names "
+            f"{sorted(names)}); re-run onboard-certs with --router-name {router_address}"
         )
-
-
-def _pki_file(src: Sources, path: Path) -> bytes:
-    if not path.exists():
-        raise FileNotFoundError(f"{path}: missing; run onboard-certs --fleet FLEET --out {src.pki.directory}")
-    return src.read(path)
 
 
 def render(fleet: FleetConfig, inv: Inventory, src: Sources) -> list[Host]:
     """Every host's files (robots, router, operator). Pure apart from reading the sources."""
     pki = src.pki
-    ca = _pki_file(src, pki.ca_cert)
-    for stem in [ROUTER_CN, OPERATOR_CN, *(robot_cn(i) for i in inv.robots)]:
-        if not signed_by(load_cert(Path(pki.cert(stem))), load_cert(pki.ca_cert)):
-            raise ValueError(f"{pki.cert(stem)}: not signed by {pki.ca_cert}; re-run onboard-certs")
-    _router_check(pki, inv.router.address)
+    _check_pki(src, [ROUTER_CN, OPERATOR_CN, *(robot_cn(i) for i in inv.robots)], inv.router.address)
+    ca = src.pki_file(pki.ca_cert)
     connect = [f"tls/{inv.router.address}:{inv.router.port}"]
     sysd = "/etc/systemd/system"
     hosts: list[Host] = []
@@ -430,8 +422,8 @@ def render(fleet: FleetConfig, inv: Inventory, src: Sources) -> list[Host]:
             StagedFile(f"{ETC}/robot.env", robot_env(fleet, rid).encode()),
             StagedFile(f"{ETC}/zenoh.json5", acl.dumps(zcfg).encode()),
             StagedFile(f"{CERTS}/ca.pem", ca),
-            StagedFile(f"{CERTS}/robot.pem", _pki_file(src, pki.cert(name))),
-            StagedFile(f"{CERTS}/robot.key", _pki_file(src, pki.key(name)), mode=0o640, group="onboard"),
+            StagedFile(f"{CERTS}/robot.pem", src.pki_file(pki.cert(name))),
+            StagedFile(f"{CERTS}/robot.key", src.pki_file(pki.key(name)), mode=0o640, group="onboard"),
             StagedFile("/etc/udev/rules.d/90-onboard-stm32.rules", udev_rule(rid, rh.bridge).encode()),
             StagedFile("/etc/chrony/chrony.conf", chrony_client(inv.time_source).encode()),
             StagedFile(f"{sysd}/onboard@.service", src.unit("onboard@.service", inv.prefix)),
@@ -446,9 +438,7 @@ def render(fleet: FleetConfig, inv: Inventory, src: Sources) -> list[Host]:
             )
         disable = ["systemd-timesyncd.service"] + (["nvgetty.service"] if rh.bridge.uart else [])
         units = ("onboard-timesync.service", unit)
-        hosts.append(
-            Host(name, f"{rh.user}@{rh.host}", _with_deploy_files(inv, files, units, disable), units)
-        )
+        hosts.append(Host(name, f"{rh.user}@{rh.host}", _with_deploy_files(inv, files, units, disable)))
 
     rcfg = acl.router_config(
         fleet,
@@ -461,8 +451,8 @@ def render(fleet: FleetConfig, inv: Inventory, src: Sources) -> list[Host]:
         StagedFile(f"{ETC}/fleet.yaml", src.fleet_text),
         StagedFile(f"{ETC}/router.json5", acl.dumps(rcfg).encode()),
         StagedFile(f"{CERTS}/ca.pem", ca),
-        StagedFile(f"{CERTS}/router.pem", _pki_file(src, pki.cert(ROUTER_CN))),
-        StagedFile(f"{CERTS}/router.key", _pki_file(src, pki.key(ROUTER_CN)), mode=0o640, group="onboard"),
+        StagedFile(f"{CERTS}/router.pem", src.pki_file(pki.cert(ROUTER_CN))),
+        StagedFile(f"{CERTS}/router.key", src.pki_file(pki.key(ROUTER_CN)), mode=0o640, group="onboard"),
         StagedFile("/etc/chrony/chrony.conf", chrony_server(inv).encode()),
         StagedFile(f"{sysd}/onboard-router.service", src.unit("onboard-router.service", inv.prefix)),
         StagedFile(
@@ -472,9 +462,7 @@ def render(fleet: FleetConfig, inv: Inventory, src: Sources) -> list[Host]:
     ]
     units = ("onboard-timesync.service", "onboard-router.service")
     ssh = f"{inv.router.user}@{inv.router.host}" if inv.router.host else None
-    hosts.append(
-        Host("router", ssh, _with_deploy_files(inv, files, units, ["systemd-timesyncd.service"]), units)
-    )
+    hosts.append(Host("router", ssh, _with_deploy_files(inv, files, units, ["systemd-timesyncd.service"])))
 
     op = acl.client_config(
         fleet,
@@ -549,7 +537,7 @@ def apply(root: Path, hosts: Sequence[Host], *, dry_run: bool = False) -> list[C
 
 
 def install_commands(
-    root: Path, hosts: Sequence[Host], wheel_dir: Path, only: Sequence[str] = ()
+    root: Path, hosts: Sequence[Host], wheel_dir: Path, prefix: str, only: Sequence[str] = ()
 ) -> list[list[str]]:
     """The rsync and ssh commands that put each host's tree and the wheel (the only file in ``wheel_dir``) on
     it and run bootstrap.sh there."""
@@ -557,36 +545,13 @@ def install_commands(
     for h in hosts:
         if h.ssh is None or (only and h.name not in only):
             continue
-        user = h.ssh.split("@", 1)[0]
-        sudo = [] if user == "root" else ["sudo", "-n"]
-        prefix = next(f.path for f in h.files if f.path.endswith("/deploy/bootstrap.sh")).rsplit(
-            "/deploy/", 1
-        )[0]
+        sudo = [] if h.ssh.split("@", 1)[0] == "root" else ["sudo", "-n"]
         ssh = ["ssh", "-o", "BatchMode=yes", "-o", "ConnectTimeout=10"]
+        rsync = ["rsync", "-e", shlex.join(ssh), "--delete"]
         cmds.append(
-            [
-                "rsync",
-                "-rlptz",
-                "--delete",
-                "--exclude",
-                "/dist/",
-                "-e",
-                shlex.join(ssh),
-                f"{root / h.name}/",
-                f"{h.ssh}:{STAGE_REMOTE}/",
-            ]
+            [*rsync, "-rlptz", "--exclude", "/dist/", f"{root / h.name}/", f"{h.ssh}:{STAGE_REMOTE}/"]
         )
-        cmds.append(
-            [
-                "rsync",
-                "-rtz",
-                "--delete",
-                "-e",
-                shlex.join(ssh),
-                f"{wheel_dir}/",
-                f"{h.ssh}:{STAGE_REMOTE}/dist/",
-            ]
-        )
+        cmds.append([*rsync, "-rtz", f"{wheel_dir}/", f"{h.ssh}:{STAGE_REMOTE}/dist/"])
         cmds.append([*ssh, h.ssh, *sudo, "sh", f"{STAGE_REMOTE}{prefix}/deploy/bootstrap.sh", STAGE_REMOTE])
     return cmds
 
@@ -642,7 +607,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         fleet = load_scenario(args.fleet)
         inv = load_inventory(args.inventory, fleet)
         hosts = render(fleet, inv, Sources(_fleet_text(args.fleet), Pki(Path(args.pki))))
-    except (FleetConfigError, InventoryError, FileNotFoundError, ValueError) as e:
+    except (OSError, ValueError) as e:  # FleetConfigError and InventoryError are ValueErrors
         print(f"onboard-deploy: {e}", file=sys.stderr)
         return 2
     root = Path(args.root)
@@ -667,7 +632,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 shutil.copy2(args.wheel, dist)
             else:
                 build_wheel(dist, run)
-            for cmd in install_commands(root, hosts, dist, args.only):
+            for cmd in install_commands(root, hosts, dist, inv.prefix, args.only):
                 run(cmd)
     except subprocess.CalledProcessError as e:
         print(f"onboard-deploy: failed ({e.returncode}): {shlex.join(e.cmd)}", file=sys.stderr)
