@@ -69,7 +69,7 @@ from onboard.core.model import RobotState, WheelTorques
 from onboard.core.neighbours import NeighbourCache, NeighbourState
 from onboard.core.robot import FollowerController, LeaderController, StepOutput
 from onboard.core.statemachine import State, StateMachine, Transition
-from onboard.loop import FixedRateLoop, LoopSnapshot
+from onboard.loop import FixedRateLoop, LoopSnapshot, percentile
 from onboard.recording import Recorder, columns
 
 HELLO_PERIOD_S = 0.5
@@ -645,10 +645,9 @@ class Daemon:
         ages = sorted(self._ages)
         if not ages:
             return {"neighbour_age_p50_ms": None, "neighbour_age_p99_ms": None, "neighbour_age_max_ms": None}
-        n = len(ages) - 1
         return {
-            "neighbour_age_p50_ms": round(ages[round(0.5 * n)] * 1e3, 3),
-            "neighbour_age_p99_ms": round(ages[round(0.99 * n)] * 1e3, 3),
+            "neighbour_age_p50_ms": round(percentile(ages, 0.5) * 1e3, 3),
+            "neighbour_age_p99_ms": round(percentile(ages, 0.99) * 1e3, 3),
             "neighbour_age_max_ms": round(ages[-1] * 1e3, 3),
         }
 

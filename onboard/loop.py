@@ -42,7 +42,8 @@ class LoopSnapshot:
         }
 
 
-def _percentile(sorted_values: list[float], q: float) -> float:
+def percentile(sorted_values: list[float], q: float) -> float:
+    """The q-quantile (nearest rank) of already sorted values; 0 for none."""
     if not sorted_values:
         return 0.0
     k = min(len(sorted_values) - 1, max(0, round(q * (len(sorted_values) - 1))))
@@ -81,8 +82,8 @@ class LoopStats:
             overruns=self.overruns,
             skipped=self.skipped,
             loop_hz=hz,
-            lateness_p50_us=_percentile(lat, 0.5) * 1e6,
-            lateness_p99_us=_percentile(lat, 0.99) * 1e6,
+            lateness_p50_us=percentile(lat, 0.5) * 1e6,
+            lateness_p99_us=percentile(lat, 0.99) * 1e6,
             lateness_max_us=self.lateness_max_s * 1e6,
             dt_max_ms=self.dt_max_s * 1e3,
         )
