@@ -548,9 +548,16 @@ def install_commands(
         sudo = [] if h.ssh.split("@", 1)[0] == "root" else ["sudo", "-n"]
         ssh = ["ssh", "-o", "BatchMode=yes", "-o", "ConnectTimeout=10"]
         rsync = ["rsync", "-e", shlex.join(ssh), "--delete"]
-        cmds.append(
-            [*rsync, "-rlptz", "--exclude", "/dist/", f"{root / h.name}/", f"{h.ssh}:{STAGE_REMOTE}/"]
-        )
+        # the staged copy is private to the ssh user (keys); bootstrap.sh installs with the manifest's modes
+        tree = [
+            "-rlptz",
+            "--chmod=go-rwx",
+            "--exclude",
+            "/dist/",
+            f"{root / h.name}/",
+            f"{h.ssh}:{STAGE_REMOTE}/",
+        ]
+        cmds.append([*rsync, *tree])
         cmds.append([*rsync, "-rtz", f"{wheel_dir}/", f"{h.ssh}:{STAGE_REMOTE}/dist/"])
         cmds.append([*ssh, h.ssh, *sudo, "sh", f"{STAGE_REMOTE}{prefix}/deploy/bootstrap.sh", STAGE_REMOTE])
     return cmds
