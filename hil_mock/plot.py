@@ -68,6 +68,42 @@ def _snapshot_indices(t: list[float], count: int = 5) -> list[int]:
     return sorted(set(out))
 
 
+def _funnel_figure(plt: Any, cfg: FleetConfig, trace: Trace, followers: list[int], kz: int) -> Any:
+    """S_x, S_y (top) and η_x, η_y (bottom) with their funnels over the first kz samples."""
+    f = cfg.funnel
+    t = list(trace["t_s"])[:kz]
+    rh = [rho(cfg, tk) for tk in t]
+    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True)
+    for col, a in enumerate(AXES):
+        ax_s, ax_e = axes[0][col], axes[1][col]
+        drawn_ks: set[float] = set()
+        for i in followers:
+            colour = _colour(cfg, i)
+            s_name, e_name = f"{i}.S_{a}", f"{i}.eta_{a}_m"
+            if s_name in trace:
+                ax_s.plot(t, trace[s_name][:kz], color=colour, lw=1.1, label=f"S{i},{a}")
+            if e_name in trace:
+                ax_e.plot(t, trace[e_name][:kz], color=colour, lw=1.1, label=f"η{i},{a}")
+            ks = axis_k_s(cfg, trace, i, a)
+            if ks not in drawn_ks:
+                drawn_ks.add(ks)
+                style = ("--", ":", "-.")[(len(drawn_ks) - 1) % 3]
+                ax_s.plot(t, [ks * r for r in rh], color="k", lw=0.9, ls=style)
+                lower = [-ks * f.k_eta * r for r in rh]
+                ax_s.plot(t, lower, color="k", lw=0.9, ls=style, label=f"funnel, k_s={ks:.3g}")
+        ax_e.plot(t, rh, color="k", lw=0.9, ls="--")
+        ax_e.plot(t, [-f.k_eta * r for r in rh], color="k", lw=0.9, ls="--", label="funnel ρ, -k_η ρ")
+        ax_s.set_title(f"S_{a} in [-k_s k_η ρ, k_s ρ]")
+        ax_e.set_title(f"η_{a} in [-k_η ρ, ρ]")
+        ax_e.set_xlabel("t (s)")
+        ax_s.set_ylabel("S")
+        ax_e.set_ylabel("η (m)")
+        for axx in (ax_s, ax_e):
+            axx.grid(alpha=0.3)
+            axx.legend(fontsize=7, ncol=2)
+    return fig
+
+
 def plot_trace(cfg: FleetConfig, trace: Trace, out_dir: str | Path) -> list[Path]:
     """Write the figures into ``out_dir`` (created); returns the paths written."""
     plt = require_matplotlib()
@@ -154,65 +190,18 @@ def plot_trace(cfg: FleetConfig, trace: Trace, out_dir: str | Path) -> list[Path
     fig.tight_layout()
     save(fig, "distances_angles.png")
 
-    # --- S and η inside their funnels (Fig. 6 / 11)
-    f = cfg.funnel
-    rh = [rho(cfg, tk) for tk in t]
-    fig, axes = plt.subplots(2, 2, figsize=(11, 7.5), sharex=True)
-    for col, a in enumerate(AXES):
-        ax_s, ax_e = axes[0][col], axes[1][col]
-        drawn_ks: set[float] = set()
-        for i in followers:
-            colour = _colour(cfg, i)
-            s_name, e_name = f"{i}.S_{a}", f"{i}.eta_{a}_m"
-            if s_name in trace:
-                ax_s.plot(t, trace[s_name], color=colour, lw=1.1, label=f"S{i},{a}")
-            if e_name in trace:
-                ax_e.plot(t, trace[e_name], color=colour, lw=1.1, label=f"η{i},{a}")
-            ks = axis_k_s(cfg, trace, i, a)
-            if ks not in drawn_ks:
-                drawn_ks.add(ks)
-                style = "--" if len(drawn_ks) == 1 else ":"
-                ax_s.plot(t, [ks * r for r in rh], color="k", lw=0.9, ls=style)
-                ax_s.plot(
-                    t,
-                    [-ks * f.k_eta * r for r in rh],
-                    color="k",
-                    lw=0.9,
-                    ls=style,
-                    label=f"±funnel k_s={ks:.3g}",
-                )
-        ax_e.plot(t, rh, color="k", lw=0.9, ls="--")
-        ax_e.plot(t, [-f.k_eta * r for r in rh], color="k", lw=0.9, ls="--", label="ρ, -k_η ρ")
-        ax_s.set_title(f"S_{a} and its funnel [-k_s k_η ρ, k_s ρ]")
-        ax_e.set_title(f"η_{a} and its funnel [-k_η ρ, ρ]")
-        ax_e.set_xlabel("t (s)")
-        ax_s.set_ylabel("S")
-        ax_e.set_ylabel("η (m)")
-        for axx in (ax_s, ax_e):
-            axx.grid(alpha=0.3)
-            axx.legend(fontsize=7, ncol=2)
+    # --- S and η inside their funnels (Fig. 6 / 11): the whole run, and the transient (3 / k_ρ)
+    t_zoom = t[0] + 3.0 / cfg.funnel.k_rho_per_s
+    kz = next((k for k, tk in enumerate(t) if tk > t_zoom), len(t))
+    fig = _funnel_figure(plt, cfg, trace, followers, len(t))
     fig.suptitle(f"{title}: sliding manifolds and formation errors inside their funnels")
     fig.tight_layout()
     save(fig, "funnels.png")
-
-    # zoomed η: the first 30% of the run, where the funnel matters
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
-    t_zoom = t[0] + 0.3 * (t[-1] - t[0])
-    kz = next((k for k, tk in enumerate(t) if tk > t_zoom), len(t))
-    for col, a in enumerate(AXES):
-        axx = axes[col]
-        for i in followers:
-            name = f"{i}.eta_{a}_m"
-            if name in trace:
-                axx.plot(t[:kz], trace[name][:kz], color=_colour(cfg, i), lw=1.1, label=f"η{i},{a}")
-        axx.plot(t[:kz], rh[:kz], color="k", lw=0.9, ls="--")
-        axx.plot(t[:kz], [-f.k_eta * r for r in rh[:kz]], color="k", lw=0.9, ls="--", label="funnel")
-        axx.set_title(f"η_{a}, first {t_zoom - t[0]:.0f} s")
-        axx.set_xlabel("t (s)")
-        axx.grid(alpha=0.3)
-        axx.legend(fontsize=7)
-    fig.tight_layout()
-    save(fig, "eta_zoom.png")
+    if kz < len(t):
+        fig = _funnel_figure(plt, cfg, trace, followers, kz)
+        fig.suptitle(f"{title}: the first {t[kz - 1] - t[0]:.0f} s (3 / k_ρ) of the funnels")
+        fig.tight_layout()
+        save(fig, "funnels_zoom.png")
 
     # --- wheel torques (Fig. 7 / 12)
     fig, (ax_l, ax_r) = plt.subplots(2, 1, figsize=(9, 6.5), sharex=True)

@@ -137,7 +137,8 @@ def test_plot_from_sim_and_from_a_trace(tmp_path: Path) -> None:
         )
         == 0
     )
-    names = {"trajectories.png", "distances_angles.png", "funnels.png", "eta_zoom.png", "torques.png"}
+    # (no funnels_zoom.png: the run is shorter than the zoom window 3 / k_ρ = 50 s)
+    names = {"trajectories.png", "distances_angles.png", "funnels.png", "torques.png"}
     assert {p.name for p in (tmp_path / "a").iterdir()} == names
     report = tmp_path / "r.json"
     assert main(["plot", "--trace", str(trace), "--out", str(tmp_path / "b"), "--json", str(report)]) == 0
