@@ -111,3 +111,16 @@ def test_from_config_with_overrides() -> None:
         Network(EDGES, loss=1.0)
     with pytest.raises(ValueError):
         Network(EDGES, delay_s=-0.1)
+
+
+def test_prime_gives_initial_values_without_traffic() -> None:
+    net: Network[str] = Network(EDGES, delay_s=0.1)
+    net.prime(0, "initial")
+    got = net.latest(1, 0)
+    assert got is not None and got.message == "initial" and got.seq == 0
+    assert net.stats[(0, 1)].sent == 0
+    net.send(0.0, 0, "first")
+    net.deliver(0.05)
+    assert net.latest(1, 0).message == "initial"  # type: ignore[union-attr]
+    net.deliver(0.1)
+    assert net.latest(1, 0).message == "first"  # type: ignore[union-attr]

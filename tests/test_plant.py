@@ -187,3 +187,23 @@ def test_state_snapshot_and_head_point() -> None:
     assert st.yaw_rate_radps == 0.2 and st.pose == Pose(1.0, 1.0, math.pi / 2)
     with pytest.raises(AttributeError):
         st.x_m = 0.0  # type: ignore[misc]
+
+
+def test_from_config_takes_the_fleet_files_true_parameters() -> None:
+    from dataclasses import replace
+
+    from onboard.core.config import load_scenario
+
+    cfg = load_scenario("paper-experiment")
+    p3 = Plant.from_config(cfg, 3)
+    r3 = cfg.robot(3)
+    assert p3.pose == r3.initial_pose and p3.v_mps == r3.initial_v_mps
+    assert p3.params == cfg.vehicle and p3.torque_limit_nm == cfg.controller.torque_limit_nm
+    assert p3.max_step_s == pytest.approx(1.0 / cfg.rates.physics_hz)
+    true = VehicleParams(mass_kg=12.5)
+    mismatched = replace(cfg, plant=replace(cfg.plant, vehicle=true, disturbance_nm=0.2))
+    p = Plant.from_config(mismatched, 1)
+    assert p.params == true and p.disturbance.amplitude_nm == 0.2
+    # every robot has its own disturbance stream
+    d1, d2 = Plant.from_config(mismatched, 1).disturbance, Plant.from_config(mismatched, 2).disturbance
+    assert d1(1.0) != d2(1.0)
