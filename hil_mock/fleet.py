@@ -353,7 +353,7 @@ class FleetBus:
         zc.insert_json5("connect/timeout_ms", "10000")
         self._raw: dict[int, bytes] = {}
         self._lock = threading.Lock()
-        self.session = zenoh.open(zc)
+        self.session: Any = zenoh.open(zc)
         head = f"{self.prefix}/robot/"
 
         def on_status(sample: Any) -> None:  # zenoh's thread: keep it trivial
@@ -363,7 +363,7 @@ class FleetBus:
                 with self._lock:
                     self._raw[int(rid)] = bytes(sample.payload.to_bytes())
 
-        self._sub = self.session.declare_subscriber(f"{self.prefix}/robot/*/status", on_status)
+        self._sub: Any = self.session.declare_subscriber(f"{self.prefix}/robot/*/status", on_status)
 
     def statuses(self) -> dict[int, dict[str, Any]]:
         with self._lock:

@@ -17,7 +17,17 @@ from typing import Any
 
 import pytest
 
-from hil_mock.fleet import read_truth, truth_trace
+from hil_mock.fleet import (
+    Child,
+    FleetError,
+    NotifyReceiver,
+    fleet_file_for_run,
+    read_truth,
+    stop_all,
+    truth_trace,
+    zenoh_client_config,
+)
+from hil_mock.report import build_report
 from onboard.core.config import load_scenario
 
 SIDE_M = 0.9  # the experiment's rhombus
@@ -55,7 +65,7 @@ def _assert_clean(report: dict[str, Any], killed: tuple[str, ...] = ()) -> None:
 @pytest.mark.hil
 def test_paper_experiment_fleet(tmp_path: Path) -> None:
     rc, r, err = _run(tmp_path, timeout_s=240)
-    assert rc == 0, err[-3000:]
+    assert rc == 0, (err[-3000:], r.get("processes"))
     assert r["sim_s"] == pytest.approx(EXPERIMENT.duration_s, abs=0.2)
     # the paper's claims, on the plants' true states
     assert r["funnel_held"], r["axes"]
@@ -74,8 +84,15 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
     for rid, robot in r["robots"].items():
         assert robot["overruns"] == 0, (rid, robot)
         assert robot["loop_hz"] == pytest.approx(EXPERIMENT.rates.control_hz, rel=0.02), rid
-        for key in ("lateness_p50_us", "lateness_p99_us", "lateness_max_us", "crc_errors", "resyncs",
-                    "cpu_percent", "rss_mb"):
+        for key in (
+            "lateness_p50_us",
+            "lateness_p99_us",
+            "lateness_max_us",
+            "crc_errors",
+            "resyncs",
+            "cpu_percent",
+            "rss_mb",
+        ):
             assert robot[key] is not None, (rid, key)
         assert robot["crc_errors"] == 0 and robot["resyncs"] == 0, rid
         if rid != str(EXPERIMENT.leader_id):
@@ -93,8 +110,12 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
 @pytest.mark.hil
 def test_sigterm_mid_run_stops_every_process_cleanly_with_zero_torque_last(tmp_path: Path) -> None:
     out = tmp_path / "fleet.json"
-    p = subprocess.Popen(_fleet_cmd("--duration", "40", "--json", str(out)), stdout=subprocess.DEVNULL,
-                         stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(
+        _fleet_cmd("--duration", "40", "--json", str(out)),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert p.stderr is not None
         running_since = None
@@ -133,7 +154,7 @@ def test_sigterm_mid_run_stops_every_process_cleanly_with_zero_torque_last(tmp_p
 def test_a_killed_neighbour_stops_its_followers_within_the_timeout(tmp_path: Path) -> None:
     leader = EXPERIMENT.leader_id
     rc, r, err = _run(tmp_path, "--duration", "12", "--kill", f"{leader}@5", timeout_s=150)
-    assert rc == 0, err[-3000:]
+    assert rc == 0, (err[-3000:], r.get("processes"))
     _assert_clean(r, killed=(f"daemon-{leader}",))
     (kill,) = [e for e in r["events"] if e["event"] == "kill"]
     timeout_s = EXPERIMENT.failsafe.neighbour_timeout_s
@@ -153,3 +174,105 @@ def test_a_killed_neighbour_stops_its_followers_within_the_timeout(tmp_path: Pat
     _, rows = read_truth(tmp_path / "rec" / f"truth{leader}.jsonl")
     driven = [row[0] for row in rows if any(abs(x) > 0 for x in row[6])]
     assert driven[-1] - kill["unix_s"] <= EXPERIMENT.serial.watchdog_ms / 1000 + 0.02
+
+
+# ------------------------------------------------------------------------------------------------------------
+# The runner's pieces (fast)
+
+
+def _truth_rows(cfg: Any, rid: int, t0: float, seconds: float, v: float = 0.1) -> list[list[Any]]:
+    """A robot driving straight on from its initial pose at v, sampled at 100 Hz (the mock's format)."""
+    pose = cfg.robot(rid).initial_pose
+    rows = []
+    for n in range(int(seconds * 100) + 1):
+        t = n / 100
+        x = pose.x_m + v * t * math.cos(pose.yaw_rad)
+        y = pose.y_m + v * t * math.sin(pose.yaw_rad)
+        rows.append([t0 + t, x, y, pose.yaw_rad, v, 0.0, [0.1, 0.1, 0.1, 0.1], 1])
+    return rows
+
+
+def test_truth_trace_resamples_and_computes_the_true_eta() -> None:
+    from onboard.core.formation import Formation, formation_error
+    from onboard.core.model import RobotState
+
+    t0 = 1_000_000.0
+    # the mocks' samples are not aligned with each other nor with the start time
+    truths = {k: _truth_rows(EXPERIMENT, k, t0 - 0.5 + 0.003 * k, 3.0) for k in range(4)}
+    tr = truth_trace(EXPERIMENT, truths, t0, 2.0)
+    assert len(tr) == 201
+    assert tr["t_s"][100] == pytest.approx(1.0)
+    p0 = EXPERIMENT.robot(1).initial_pose
+    assert tr["1.x_m"][100] == pytest.approx(p0.x_m + 0.1 * (1.5 - 0.003) + 0.15, abs=1e-9)  # + h
+    assert tr["1.tau_fl_nm"][100] == 0.1
+    formation = Formation.from_config(EXPERIMENT)
+    states = {
+        k: RobotState(tr[f"{k}.x_m"][50], tr[f"{k}.y_m"][50], 0.0, 0.1, 0.0, 0.0, 0.0) for k in range(4)
+    }
+    err = formation_error(formation, 3, states[3], states)
+    assert tr["3.eta_x_m"][50] == pytest.approx(err.eta_x) and tr["3.eta_y_m"][50] == pytest.approx(err.eta_y)
+    report = build_report(EXPERIMENT, tr)
+    assert set(report["axes"]) == {"1x", "1y", "2x", "2y", "3x", "3y"} and report["leader_in_front"]
+
+
+def test_truth_trace_refuses_a_trace_that_starts_too_late() -> None:
+    t0 = 1_000_000.0
+    truths = {k: _truth_rows(EXPERIMENT, k, t0 + 0.5, 3.0) for k in range(4)}
+    with pytest.raises(FleetError):
+        truth_trace(EXPERIMENT, truths, t0, 2.0)
+
+
+def test_fleet_file_copy_and_zenoh_config(tmp_path: Path) -> None:
+    import zenoh
+
+    ep = "tcp/127.0.0.1:45678"
+    cfg = fleet_file_for_run(EXPERIMENT, ep, 12.5, tmp_path / "fleet.yaml")
+    assert cfg.zenoh.connect == (ep,) and cfg.zenoh.mode == "client" and cfg.duration_s == 12.5
+    assert cfg.robots == EXPERIMENT.robots and cfg.controller == EXPERIMENT.controller
+    zc = zenoh_client_config(cfg, ep)
+    path = tmp_path / "z.json5"
+    path.write_text(json.dumps(zc))
+    zenoh.Config.from_file(str(path))  # zenoh accepts it
+
+
+def test_notify_receiver_and_process_stats(tmp_path: Path) -> None:
+    import socket as so
+
+    n = NotifyReceiver(tmp_path / "n.sock")
+    try:
+        with so.socket(so.AF_UNIX, so.SOCK_DGRAM) as s:
+            s.sendto(b"READY=1\nSTATUS=READY: calibrated", str(tmp_path / "n.sock"))
+            s.sendto(b"WATCHDOG=1", str(tmp_path / "n.sock"))
+        time.sleep(0.05)
+        n.poll()
+        assert n.ready_mono is not None and n.status == "READY: calibrated" and len(n.watchdog_pings) == 1
+        t = n.watchdog_pings[0]
+        assert n.watchdog_misses(t - 1.0, t + 1.0) == 0
+        assert n.watchdog_misses(t - 3.0, t + 1.0) == 1
+    finally:
+        n.close()
+    c = Child(
+        "sleeper", [sys.executable, "-c", "import time; x = [0] * 10**6; time.sleep(5)"], tmp_path / "s.log"
+    )
+    try:
+        c.mark()
+        time.sleep(0.5)
+        c.sample()
+        assert c.stats.rss_mb > 5 and 0 <= c.stats.cpu_percent < 100
+        stop_all([c], timeout_s=2.0)
+        assert c.stats.exit_code == -signal.SIGTERM and not c.stats.killed
+    finally:
+        c.kill()
+        c.close()
+
+
+def test_cli_errors_are_one_line_exit_2() -> None:
+    r = subprocess.run(
+        [sys.executable, "-m", "hil_mock.cli", "fleet", "--scenario", "no-such-scenario"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    r = subprocess.run(_fleet_cmd("--kill", "7@3"), capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "7" in r.stderr
