@@ -360,3 +360,13 @@ def test_run_cancellation_closes_device(tmp_path: Path) -> None:
     finally:
         mcu.stop = True
         mcu.join(2)
+
+
+def test_link_counters_include_every_decoder_counter() -> None:
+    import dataclasses
+
+    link = SerialLink("unused")
+    link._decoder.feed(b"\x00\x01\x02\x00" + fp.encode(fp.Arm()))
+    c = link.counters.as_dict()
+    assert set(c) == {f.name for f in dataclasses.fields(LinkCounters)}
+    assert c["frames_in"] == 1 and c["framing_errors"] == 1 and c["bytes_in"] == 14 and c["resyncs"] == 1

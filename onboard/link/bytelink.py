@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import errno
 import fcntl
 import os
 import termios
@@ -396,7 +395,7 @@ class _MemoryHostLink(MemoryByteLink):
     async def open(self) -> None:
         dev = self._device
         if not dev.plugged:
-            raise LinkUnavailable(f"{dev.name}: {errno.errorcode[errno.ENOENT]}: no such device")
+            raise LinkUnavailable(f"{dev.name}: no such device (unplugged)")
         mcu = MemoryByteLink(f"{dev.name}:mcu")
         self.peer, mcu.peer = mcu, self
         self._failure = None

@@ -65,6 +65,10 @@ class LinkCounters:
         return dataclasses.asdict(self)
 
 
+_FROM_DECODER = {"frames": "frames_in"}
+"""DecoderCounters names that LinkCounters spells differently; the others are the same."""
+
+
 class SerialLink:
     """Asyncio transport to the MCU over a :class:`ByteLink` (by default a :class:`SerialByteLink`)."""
 
@@ -107,20 +111,8 @@ class SerialLink:
     @property
     def counters(self) -> LinkCounters:
         c = dataclasses.replace(self._c)
-        d = self._decoder.counters
-        c.frames_in = d.frames
-        c.bytes_in = d.bytes_in
-        for name in (
-            "crc_errors",
-            "framing_errors",
-            "length_errors",
-            "version_errors",
-            "unknown_type",
-            "bytes_dropped",
-            "resyncs",
-            "seq_lost",
-        ):
-            setattr(c, name, getattr(d, name))
+        for name, value in self._decoder.counters.as_dict().items():
+            setattr(c, _FROM_DECODER.get(name, name), value)
         return c
 
     async def wait_connected(self, timeout: float | None = None) -> bool:
