@@ -446,3 +446,22 @@ def test_onboard_process_against_the_mock_stm32(tmp_path: Any) -> None:
     assert st["last_command"]["torque_mnm"] == [0, 0, 0, 0] and st["last_command"]["enable"] is False
     assert st["armed"] is False and st["faults"] == []
     assert os.path.getsize(tmp_path / "rec.jsonl") > 0
+
+
+def test_mcu_reset_is_a_lost_link_then_hello_and_calibration_again(router_ep: str) -> None:
+    cfg = fleet(router_ep, "dr")
+    d, mcus, _ = make(cfg, 0)
+
+    async def main() -> None:
+        task = asyncio.ensure_future(d.run())
+        await until(lambda: d.sm.state is State.READY)
+        mcus[0].mcu = McuStateMachine(firmware_id=0xF00D, now_us=mcus[0].now_us())  # reboot: handshake gone
+        await until(lambda: len(d.sm.history) >= 6, timeout=5)  # LINK, CALIBRATE, READY again
+        d.request_shutdown("SIGTERM")
+        assert await asyncio.wait_for(task, 5) == 0
+
+    asyncio.run(main())
+    dst = [t.dst for t in d.sm.history]
+    assert dst[:7] == [State.LINK, State.CALIBRATE, State.READY, State.LINK, State.CALIBRATE, State.READY,
+                       State.STOPPING]  # fmt: skip
+    assert "forgot the handshake" in d.sm.history[3].cause
