@@ -146,12 +146,14 @@ class Trace:
                     meta.update(obj["meta"])
                 else:
                     rows.append(obj)
-        names: list[str] = []
+        names: dict[str, None] = {}
         for r in rows:
-            names.extend(k for k in r if k not in names)
+            for k in r:
+                if k not in names:
+                    names[k] = None
         trace = Trace(names, meta)
-        for r in rows:
-            trace.append(r)
+        for name, col in trace.columns.items():
+            col.extend(NAN if (v := r.get(name)) is None else float(v) for r in rows)
         return trace
 
 
