@@ -99,24 +99,9 @@ class Network(Generic[M]):
         self._ideal = delay_s == 0.0 and jitter_s == 0.0 and loss == 0.0
 
     @staticmethod
-    def from_config(
-        edges: tuple[tuple[int, int], ...], cfg: NetworkConfig, **overrides: float | int | None
-    ) -> Network[M]:
-        """A network over the graph's edges with the fleet file's impairment; non-None overrides win."""
-        values: dict[str, float | int] = {
-            "delay_s": cfg.delay_s,
-            "jitter_s": cfg.jitter_s,
-            "loss": cfg.loss,
-            "seed": cfg.seed,
-        }
-        values.update({k: v for k, v in overrides.items() if v is not None})
-        return Network(
-            edges,
-            delay_s=float(values["delay_s"]),
-            jitter_s=float(values["jitter_s"]),
-            loss=float(values["loss"]),
-            seed=int(values["seed"]),
-        )
+    def from_config(edges: tuple[tuple[int, int], ...], cfg: NetworkConfig) -> Network[M]:
+        """A network over the graph's edges with the fleet file's impairment (``network`` section)."""
+        return Network(edges, delay_s=cfg.delay_s, jitter_s=cfg.jitter_s, loss=cfg.loss, seed=cfg.seed)
 
     def prime(self, sender: int, message: M, t_s: float = 0.0) -> None:
         """Give every out-neighbour of ``sender`` an initial value (seq 0) without traffic or statistics:

@@ -256,7 +256,7 @@ def settling_time(times: array[float], eta: array[float], band: float) -> float:
     return times[last_out + 1] if last_out >= 0 else times[0]
 
 
-def _true_eta_axes(cfg: FleetConfig, trace: Trace) -> dict[str, array[float]]:
+def _eta_columns(cfg: FleetConfig, trace: Trace) -> dict[str, array[float]]:
     """The controllers' η columns if recorded, by axis key ``"1x"``."""
     out: dict[str, array[float]] = {}
     for r in cfg.robots:
@@ -284,7 +284,7 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
 
     # --- per axis
     axes: dict[str, dict[str, float | None]] = {}
-    eta_cols = _true_eta_axes(cfg, trace)
+    eta_cols = _eta_columns(cfg, trace)
     worst_margin = math.inf
     t_end = t[n - 1]
     last10 = [k for k in range(n) if t[k] >= t_end - 10.0]

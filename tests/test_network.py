@@ -103,10 +103,10 @@ def test_seeded_and_reproducible() -> None:
     assert trace(1) != trace(2)
 
 
-def test_from_config_with_overrides() -> None:
-    cfg = NetworkConfig(delay_s=0.01, jitter_s=0.0, loss=0.05, seed=9)
-    net: Network[int] = Network.from_config(EDGES, cfg, delay_s=0.02, loss=None)
-    assert (net.delay_s, net.loss, net.seed) == (0.02, 0.05, 9)
+def test_from_config_and_validation() -> None:
+    cfg = NetworkConfig(delay_s=0.01, jitter_s=0.002, loss=0.05, seed=9)
+    net: Network[int] = Network.from_config(EDGES, cfg)
+    assert (net.delay_s, net.jitter_s, net.loss, net.seed) == (0.01, 0.002, 0.05, 9)
     with pytest.raises(ValueError):
         Network(EDGES, loss=1.0)
     with pytest.raises(ValueError):
