@@ -263,7 +263,6 @@ class Daemon:
             stats_every_s=STATS_PERIOD_S,
         )
         self.recorder: Recorder | None = None
-        self._record_names: list[str] = []
         # MCU and link state
         self._mcu_hello: Hello | None = None
         self._mcu_status = 0
@@ -275,7 +274,6 @@ class Daemon:
         self._last_arm_mono = -math.inf
         self._last_disarm_mono = -math.inf
         self._stopping_since: float | None = None
-        self._link_problem: str | None = None
         self._refused_arm = 0
         # control and publication
         self._seq = 0
@@ -286,7 +284,6 @@ class Daemon:
         self._halted = asyncio.Event()
         self._shutdown = asyncio.Event()
         self.exit_code = 0
-        self.commands: list[str] = []
         self._ages: deque[float] = deque(maxlen=50_000)  # in-neighbour ages seen while RUNNING
 
     # ---------------------------------------------------------------------------------- logging
@@ -427,7 +424,6 @@ class Daemon:
             self.log.warning("bad fleet command", command=name, error=str(e))
             return
         reason = str(body.get("reason", "operator"))
-        self.commands.append(name)
         if name == "start":
             at = body.get("at_unix_s")
             if isinstance(at, bool) or not isinstance(at, (int, float)) or not math.isfinite(at):
@@ -713,6 +709,7 @@ class Daemon:
                 "faults": self._fault_names(self._mcu_faults),
                 "firmware_id": None if self._mcu_hello is None else f"{self._mcu_hello.firmware_id:08x}",
                 "arm_refused": self._refused_arm,
+                "rx": None if self._mcu_stats is None else self._mcu_stats.to_json(),
             },
             "estimator": None
             if est is None
@@ -771,10 +768,9 @@ class Daemon:
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.add_signal_handler(sig, self.request_shutdown, signal.Signals(sig).name)
         if self.opts.record_path is not None:
-            self._record_names = columns(self.rid, self.role, self.in_neighbours)
             self.recorder = Recorder(
                 self.opts.record_path,
-                self._record_names,
+                columns(self.rid, self.role, self.in_neighbours),
                 {
                     "scenario": self.cfg.name,
                     "robot_id": self.rid,
