@@ -51,6 +51,7 @@ from typing import IO, Any
 import yaml
 
 from hil_mock.report import Trace, build_report
+from hil_mock.stm32 import send_control
 from onboard.core.config import FleetConfig, fleet_to_data, load_fleet
 from onboard.core.formation import Formation, formation_error
 from onboard.core.leader import leader_reference
@@ -77,8 +78,9 @@ class FleetOptions:
     """duration_s: seconds after the start (default the fleet file's). run_dir: where everything goes (default
     a temporary directory, removed afterwards unless ``keep``). record_dir: also record every tick of every
     daemon (``--record``) and keep the mocks' traces there. kill: (robot id, t after the start) pairs:
-    SIGKILL that robot's daemon then (fault injection). mock_args: extra ``hil-mock stm32`` arguments per
-    robot id."""
+    SIGKILL that robot's daemon then (fault injection). faults: (robot id, t after the start, command)
+    triples: send that control command (hil_mock.stm32 fault switches, docs/hil.md) to the robot's mock then.
+    mock_args: extra ``hil-mock stm32`` arguments per robot id."""
 
     duration_s: float | None = None
     run_dir: Path | None = None
@@ -87,6 +89,7 @@ class FleetOptions:
     ready_timeout_s: float = 60.0
     start_delay_s: float | None = None
     kill: tuple[tuple[int, float], ...] = ()
+    faults: tuple[tuple[int, float, dict[str, Any]], ...] = ()  # (robot id, t after the start, mock command)
     mock_args: dict[int, list[str]] = field(default_factory=dict)
     progress: Callable[[str], None] | None = None
     stop_event: threading.Event | None = None  # set it (e.g. from a signal handler) to end the run early
@@ -777,6 +780,7 @@ class FleetRun:
         assert self.start_at is not None
         t_stop = self.start_at + self.duration_s
         kills = sorted(self.opts.kill, key=lambda k: k[1])
+        faults = sorted(self.opts.faults, key=lambda f: f[1])
         killed: set[int] = set()
         cpu_mark = time.monotonic()
         for c in self.children():
@@ -793,9 +797,19 @@ class FleetRun:
                 rid, _ = kills.pop(0)
                 if rid in self.daemons:
                     self.daemons[rid].sample()
+                    self.events.append({"event": "kill", "robot": rid, "t_s": t, "unix_s": time.time()})
                     self.daemons[rid].kill()
                     killed.add(rid)
-                    self.events.append({"event": "kill", "robot": rid, "t_s": t, "unix_s": time.time()})
+            while faults and t >= faults[0][1]:
+                rid, _, cmd = faults.pop(0)
+                sent = time.time()
+                try:
+                    reply = send_control(str(self.run_dir / f"mock{rid}.sock"), cmd)
+                    ok = bool(reply.get("ok"))
+                except (OSError, ValueError) as e:
+                    ok, reply = False, {"error": str(e)}
+                event = {"event": "fault", "robot": rid, "command": cmd, "t_s": t, "unix_s": sent}
+                self.events.append(event if ok else {**event, "error": reply.get("error")})
             if self._overruns_at_start is None and t >= 0.0:
                 self._overruns_at_start = self._overrun_counters()
             for n in self.notify.values():

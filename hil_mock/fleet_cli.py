@@ -33,6 +33,20 @@ def _kill_spec(text: str) -> tuple[int, float]:
         raise argparse.ArgumentTypeError(f"expected ID@SECONDS (e.g. 1@20), got {text!r}") from None
 
 
+def _fault_spec(text: str) -> tuple[int, float, dict[str, Any]]:
+    head, sep, body = text.partition(":")
+    try:
+        rid, at = _kill_spec(head)
+        cmd = json.loads(body) if sep else None
+    except (argparse.ArgumentTypeError, ValueError):
+        cmd = None
+    if not isinstance(cmd, dict):
+        raise argparse.ArgumentTypeError(
+            f"expected ID@SECONDS:JSON (e.g. '1@20:{{\"unplug\": 1}}'), got {text!r}"
+        )
+    return rid, at, cmd
+
+
 def register(sub: Any) -> None:
     p = sub.add_parser(
         "fleet",
@@ -70,6 +84,15 @@ def register(sub: Any) -> None:
         help="SIGKILL robot ID's daemon S seconds after the start (repeatable)",
     )
     p.add_argument(
+        "--fault",
+        type=_fault_spec,
+        action="append",
+        default=[],
+        metavar="ID@S:JSON",
+        help="send a fault-switch command to robot ID's mock S seconds after the start, e.g. "
+        "'1@20:{\"unplug\": 1}' (repeatable; docs/hil.md lists the switches)",
+    )
+    p.add_argument(
         "--ready-timeout",
         type=float,
         default=60.0,
@@ -99,7 +122,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
     try:
         cfg = load_scenario(args.scenario)
-        for rid, _ in args.kill:
+        for rid, *_ in (*args.kill, *args.fault):
             cfg.robot(rid)
     except FleetConfigError as e:
         print(f"hil-mock fleet: {e}", file=sys.stderr)
@@ -132,6 +155,7 @@ def run(args: argparse.Namespace) -> int:
         keep=args.run_dir is not None,
         ready_timeout_s=args.ready_timeout,
         kill=tuple(args.kill),
+        faults=tuple(args.fault),
         progress=None if args.quiet else progress,
         stop_event=stop,
     )

@@ -97,7 +97,8 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
         assert robot["crc_errors"] == 0 and robot["resyncs"] == 0, rid
         if rid != str(EXPERIMENT.leader_id):
             assert robot["neighbour_age_p99_ms"] < 1000 * EXPERIMENT.failsafe.neighbour_timeout_s, rid
-        assert robot["stop_cause"] and "duration" in robot["stop_cause"], robot["stop_cause"]
+        # every robot ran to the end (a follower may see the leader's stop at the end before its own)
+        assert robot["stopped_at_unix_s"] >= r["start_at_unix_s"] + EXPERIMENT.duration_s - 0.1, robot
     # "fit on this 2-core machine with room to spare": all nine processes together under one core
     assert r["cpu_percent_total"] < 100.0, r["processes"]
     # the recordings are in the simulator's trace format and the truth traces cover the run
@@ -174,6 +175,27 @@ def test_a_killed_neighbour_stops_its_followers_within_the_timeout(tmp_path: Pat
     _, rows = read_truth(tmp_path / "rec" / f"truth{leader}.jsonl")
     driven = [row[0] for row in rows if any(abs(x) > 0 for x in row[6])]
     assert driven[-1] - kill["unix_s"] <= EXPERIMENT.serial.watchdog_ms / 1000 + 0.02
+
+
+@pytest.mark.hil
+def test_an_unplugged_board_stops_its_robot_and_the_board_stops_the_motors(tmp_path: Path) -> None:
+    rc, r, err = _run(tmp_path, "--duration", "10", "--fault", '1@4:{"unplug": 1}', timeout_s=150)
+    assert rc == 0, (err[-3000:], r.get("processes"))
+    _assert_clean(r)
+    (fault,) = [e for e in r["events"] if e["event"] == "fault"]
+    assert "error" not in fault
+    robot = r["robots"]["1"]
+    assert "link" in robot["stop_cause"], robot["stop_cause"]
+    assert 0.0 <= robot["stopped_at_unix_s"] - fault["unix_s"] <= EXPERIMENT.failsafe.link_timeout_s
+    assert r["robots"]["3"]["stopped_at_unix_s"] - fault["unix_s"] <= EXPERIMENT.failsafe.neighbour_timeout_s
+    # robot 2 does not read robot 1: it runs to the end (where it may see the leader stop first)
+    assert r["robots"]["2"]["stopped_at_unix_s"] >= r["start_at_unix_s"] + 10.0 - 0.1
+    # the host is gone: the board's watchdog zeroes the torque and latches
+    board = r["mocks"]["1"]
+    assert board["watchdog_trips"] == 1 and "watchdog" in board["faults"]
+    _, rows = read_truth(tmp_path / "rec" / "truth1.jsonl")
+    driven = [row[0] for row in rows if any(abs(x) > 0 for x in row[6])]
+    assert driven[-1] - fault["unix_s"] <= EXPERIMENT.serial.watchdog_ms / 1000 + 0.02
 
 
 # ------------------------------------------------------------------------------------------------------------
