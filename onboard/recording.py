@@ -18,9 +18,10 @@ report and plot tools read a recording as they read a simulated run):
     <k>.age_<j>_s                     age of in-neighbour j's state (sender wall time), per in-neighbour
     <k>.lateness_us, <k>.dt_s         the loop's wake-up lateness and measured dt of this tick
 
-Writing happens on a background thread (the control tick only queues a tuple of floats); :meth:`close`
-flushes. :func:`merge` joins the recordings of several robots into one fleet trace (rows aligned on the tick
-grid), which is what the simulator's report and plots expect.
+Writing happens on a background thread: the control tick only appends a tuple of floats to a batch, handed
+over every ``BATCH`` rows (one thread wake-up per batch, not per tick); :meth:`close` flushes. :func:`merge`
+joins the recordings of several robots into one fleet trace (rows aligned on the tick grid), which is what
+the simulator's report and plots expect.
 """
 
 from __future__ import annotations
@@ -54,6 +55,7 @@ def columns(robot_id: int, role: str, in_neighbours: Sequence[int]) -> list[str]
 
 
 _STOP = object()
+BATCH = 25
 
 
 class Recorder:
@@ -68,6 +70,7 @@ class Recorder:
         self._fh.write(json.dumps({"meta": meta}) + "\n")
         self._fh.flush()
         self._q: queue.SimpleQueue[object] = queue.SimpleQueue()
+        self._batch: list[tuple[float | None, ...]] = []
         self._thread = threading.Thread(target=self._writer, name="recorder", daemon=True)
         self._thread.start()
         self._closed = False
@@ -75,8 +78,11 @@ class Recorder:
     def record(self, values: Sequence[float | None]) -> None:
         """One row, values in the order of ``names`` (None or NaN: not recorded). Cheap: only queues."""
         if not self._closed:
-            self._q.put(tuple(values))
+            self._batch.append(tuple(values))
             self.rows += 1
+            if len(self._batch) >= BATCH:
+                self._q.put(self._batch)
+                self._batch = []
 
     def _writer(self) -> None:
         names = self.names
@@ -85,15 +91,17 @@ class Recorder:
             item = self._q.get()
             if item is _STOP:
                 break
-            assert isinstance(item, tuple)
-            row = {
-                n: (None if v is None or (isinstance(v, float) and not math.isfinite(v)) else v)
-                for n, v in zip(names, item, strict=True)
-            }
+            assert isinstance(item, list)
+            lines = []
+            for values in item:
+                row = {
+                    n: (None if v is None or (isinstance(v, float) and not math.isfinite(v)) else v)
+                    for n, v in zip(names, values, strict=True)
+                }
+                lines.append(json.dumps(row) + "\n")
             try:
-                fh.write(json.dumps(row) + "\n")
-                if self._q.empty():
-                    fh.flush()
+                fh.write("".join(lines))
+                fh.flush()
             except (OSError, ValueError):
                 self.errors += 1
 
@@ -101,6 +109,9 @@ class Recorder:
         if self._closed:
             return
         self._closed = True
+        if self._batch:
+            self._q.put(self._batch)
+            self._batch = []
         self._q.put(_STOP)
         self._thread.join(timeout=2.0)
         try:
