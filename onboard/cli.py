@@ -72,7 +72,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--config",
         metavar="FLEET.yaml",
-        help=f"fleet file (default: the embedded {DEFAULT_SCENARIO} fleet of the paper)",
+        help=f"fleet file (default: the embedded {DEFAULT_SCENARIO} fleet, the paper's Section V experiment)",
     )
     p.add_argument(
         "--serial", metavar="DEV", help="serial device of the motor board (default: serial.device)"
