@@ -42,5 +42,7 @@ def run(args: argparse.Namespace) -> int:
     written = plot_trace(cfg, trace, args.out)
     print(f"plots: {', '.join(str(p) for p in written)}")
     if args.json is not None:
-        args.json.write_text(json.dumps(build_report(cfg, trace), indent=2) + "\n", encoding="utf-8")
+        args.json.write_text(
+            json.dumps(build_report(cfg, trace), indent=2, allow_nan=False) + "\n", encoding="utf-8"
+        )
     return 0

@@ -387,7 +387,7 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
         max_tau = max(max_tau, peak)
 
     side = min(d for d in want.values())
-    return {
+    report: dict[str, Any] = {
         "scenario": cfg.name,
         "controller": trace.meta.get("controller", cfg.controller.kind),
         "funnel_held": worst_margin > 0.0,
@@ -430,6 +430,21 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
         "k_s": trace.meta.get("k_s"),
         "notes": trace.meta.get("notes"),
     }
+    safe = _json_safe(report)
+    assert isinstance(safe, dict)
+    return safe
+
+
+def _json_safe(value: object) -> object:
+    """Non-finite floats (a NaN from an unrecorded column, an infinite settling time) become None, so that the
+    report is strict JSON."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 def axis_k_s(cfg: FleetConfig, trace: Trace, i: int, a: str) -> float:

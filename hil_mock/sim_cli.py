@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         print(format_table(report))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+        args.json.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     if args.trace is not None:
         args.trace.parent.mkdir(parents=True, exist_ok=True)
         result.trace.write_jsonl(args.trace)

@@ -152,3 +152,13 @@ def test_trace_append_adds_columns_and_fills_nan(tmp_path) -> None:  # type: ign
         Trace.read_jsonl(tmp_path / "bad.jsonl")
     with pytest.raises(ValueError, match="no fleet"):
         fleet_of(Trace(["t_s"]))
+
+
+def test_report_is_strict_json_even_with_unrecorded_values() -> None:
+    import json
+
+    tr = formed_trace(n=5)
+    tr.append({**tr.row(4), "t_s": 5.0, "1.eta_x_m": None})  # a tick without the controller's η
+    r = build_report(CFG, tr)
+    json.dumps(r, allow_nan=False)
+    assert r["axes"]["1x"]["settling_time_s"] is None  # NaN counts as outside the band: never settled
