@@ -59,15 +59,17 @@ def test_paper_simulation_470s_shows_the_papers_claims() -> None:
     assert yaw[len(yaw) - 1] - yaw[0] == pytest.approx(2 * math.pi, abs=0.1)
 
 
-def test_true_eta_matches_the_controllers_eta_without_delay() -> None:
-    sim = Simulator(EXPERIMENT, SimOptions(duration_s=3.0))
-    formation = build_formation(EXPERIMENT.shape, EXPERIMENT.leader_id, EXPERIMENT.vehicle)
+@pytest.mark.parametrize("frame", ["formation", "literal"])
+def test_true_eta_matches_the_controllers_eta_without_delay(frame: str) -> None:
+    cfg = replace(EXPERIMENT, controller=replace(EXPERIMENT.controller, frame=frame))
+    sim = Simulator(cfg, SimOptions(duration_s=3.0))
+    formation = build_formation(cfg.shape, cfg.leader_id, cfg.vehicle)
     for _ in range(150):
         sim.tick()
         true = sim.true_eta()
         for i in sim.followers:
             nbs = {j: sim.published[j] for j in formation.in_neighbours(i)}
-            err = formation_error(formation, i, sim.published[i], nbs)
+            err = formation_error(formation, i, sim.published[i], nbs, frame)  # type: ignore[arg-type]
             assert true[i] == pytest.approx((err.eta_x, err.eta_y), abs=1e-12)
             k = len(sim.trace) - 1
             assert sim.trace[f"{i}.eta_x_m"][k] == pytest.approx(err.eta_x, abs=1e-12)
