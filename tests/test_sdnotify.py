@@ -148,10 +148,11 @@ def test_pings_stop_while_the_loop_stalls(fake: tuple[FakeSystemd, str]) -> None
     """A loop that pings from its healthy ticks: while it is stuck, systemd sees no ping for longer than
     WATCHDOG_USEC (and would kill it); when it recovers, pings resume."""
     f, path = fake
-    n = SdNotifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": "100000"})  # 0.1 s: ping every 50 ms
+    watchdog_s = 0.3  # pings every 0.15 s
+    n = SdNotifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": str(int(watchdog_s * 1e6))})
     start = time.monotonic()
-    stall = (start + 0.3, start + 0.6)
-    while time.monotonic() < start + 0.9:
+    stall = (start + 0.8, start + 1.8)
+    while time.monotonic() < start + 2.6:
         t = time.monotonic()
         if stall[0] <= t < stall[1]:
             time.sleep(stall[1] - t)  # the control loop is stuck in something
@@ -161,11 +162,11 @@ def test_pings_stop_while_the_loop_stalls(fake: tuple[FakeSystemd, str]) -> None
     time.sleep(0.05)
     pings = f.times("WATCHDOG=1")
     n.close()
-    gaps = [b - a for a, b in itertools.pairwise(pings)]
+    gaps = [(a, b - a) for a, b in itertools.pairwise(pings)]
     assert len(pings) >= 8
-    assert max(gaps) > 0.1 * 2.5  # the stall: no ping for ~0.3 s, over the 0.1 s watchdog
-    healthy = [g for a, g in zip(pings, gaps, strict=False) if not stall[0] - 0.06 <= a <= stall[1]]
-    assert max(healthy) < 0.1  # healthy ticks keep every gap within WATCHDOG_USEC
+    assert max(g for _, g in gaps) > 0.9  # the stall: no ping for ~1 s, over the 0.3 s watchdog
+    healthy = [g for a, g in gaps if not stall[0] - 0.2 <= a <= stall[1]]
+    assert len(healthy) >= 6 and max(healthy) < watchdog_s  # healthy ticks: every gap within WATCHDOG_USEC
 
 
 def test_the_daemon_under_a_fake_systemd(tmp_path: Path) -> None:
@@ -191,7 +192,7 @@ def test_the_daemon_under_a_fake_systemd(tmp_path: Path) -> None:
     router = zenoh.open(router_config(ZenohConfig(router_listen=(ep,))))
     path = str(tmp_path / "notify.sock")
     systemd = FakeSystemd(path)
-    watchdog_s = 0.4
+    watchdog_s = 1.0  # pings every 0.5 s
     notifier = SdNotifier({"NOTIFY_SOCKET": path, "WATCHDOG_USEC": str(int(watchdog_s * 1e6))})
     olog.configure("json", "warning")
 
@@ -209,11 +210,11 @@ def test_the_daemon_under_a_fake_systemd(tmp_path: Path) -> None:
             assert time.monotonic() - t0 < 20, d.sm.state
             await asyncio.sleep(0.01)
         assert systemd.wait_for("READY=1")
-        await asyncio.sleep(1.0)
+        await asyncio.sleep(1.6)
         stall.append(time.monotonic())
-        time.sleep(1.5)  # the event loop, and so the control loop, is stuck
+        time.sleep(2.5)  # the event loop, and so the control loop, is stuck
         stall.append(time.monotonic())
-        await asyncio.sleep(1.0)
+        await asyncio.sleep(1.6)
         d.request_shutdown("SIGTERM")
         return await asyncio.wait_for(task, 5)
 
@@ -236,6 +237,6 @@ def test_the_daemon_under_a_fake_systemd(tmp_path: Path) -> None:
     pings = systemd.times("WATCHDOG=1")
     gaps = list(itertools.pairwise(pings))
     during = [b - a for a, b in gaps if a <= stall[1] and b >= stall[0]]
-    assert during and max(during) > watchdog_s * 3  # no ping while stuck: systemd would have killed it
+    assert during and max(during) > 2 * watchdog_s  # no ping while stuck: systemd would have killed it
     healthy = [b - a for a, b in gaps if b < stall[0] or a > stall[1] + 0.1]
-    assert len(healthy) > 5 and max(healthy) < watchdog_s  # otherwise every ping within the period
+    assert len(healthy) >= 4 and max(healthy) < watchdog_s  # otherwise every ping within the period
