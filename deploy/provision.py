@@ -2,7 +2,7 @@
 
     onboard-deploy render  --fleet FLEET --inventory INV.yaml --pki DIR --root DIR [--dry-run]
     onboard-deploy install --fleet FLEET --inventory INV.yaml --pki DIR --root DIR [--dry-run]
-                           [--only NAME ...] [--wheel FILE]
+                           [--only NAME ...] [--wheel FILE] [--uv FILE]
 
 ``render`` writes, under ``--root``, one staging tree per host, laid out like that host's filesystem:
 ``<root>/robot-<id>/...`` for each robot, ``<root>/router/...`` for the router host, and ``<root>/operator/``
@@ -605,6 +605,9 @@ def build_parser() -> argparse.ArgumentParser:
                 help="only this host (robot-<id> or router; repeatable)",
             )
             s.add_argument("--wheel", help="the project wheel to install (default: built from this checkout)")
+            s.add_argument(
+                "--uv", metavar="FILE", help="a uv binary for the hosts (default: they download it)"
+            )
     return p
 
 
@@ -639,6 +642,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 shutil.copy2(args.wheel, dist)
             else:
                 build_wheel(dist, run)
+            if args.uv:
+                shutil.copy2(args.uv, dist / "uv")
             for cmd in install_commands(root, hosts, dist, inv.prefix, args.only):
                 run(cmd)
     except subprocess.CalledProcessError as e:

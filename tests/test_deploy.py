@@ -284,8 +284,20 @@ def test_cli_render_twice_and_install_dry_run(tmp_path: Path, pki: Pki) -> None:
     assert second.returncode == 0 and second.stdout.strip().endswith("0 file(s) changed"), second.stdout
     wheel = tmp_path / "formation_onboard-0.1.0-py3-none-any.whl"
     wheel.write_bytes(b"not really a wheel")
+    uv = tmp_path / "uv"
+    uv.write_bytes(b"an aarch64 uv binary")
     dry = deploy_cli(
-        "install", *common, "--dry-run", "--wheel", str(wheel), "--only", "robot-2", "--only", "router"
+        "install",
+        *common,
+        "--dry-run",
+        "--wheel",
+        str(wheel),
+        "--uv",
+        str(uv),
+        "--only",
+        "robot-2",
+        "--only",
+        "router",
     )
     assert dry.returncode == 0, dry.stderr
     runs = [line for line in dry.stdout.splitlines() if line.startswith("would run: ")]
