@@ -23,8 +23,9 @@ Definitions (docs/simulator.md explains why):
   negative outside; ``funnel_held`` iff the minimum over every axis, follower and sample is > 0.
 - settling time of an axis: the first time after which |η| stays ≤ the band until the end; the band is 1% of
   the shortest desired distance (9 mm for the experiment's 0.9 m rhombus) unless given.
-- "the leader turns": |ω_L,ref| > ``TURN_THRESHOLD_RADPS``, at samples after ``settle_s`` (the largest
-  settling time of all axes), so that the rotation error measures the formed shape, not the initial approach.
+- "the leader turns": |ω_L,ref| > ``TURN_THRESHOLD_RADPS``, at samples from ``formed_s`` on (the first
+  sample at which every |η| is within the band), so that the rotation error measures the formed shape, not
+  the initial approach; a shape that deforms in the turn afterwards still counts.
 - "leader in front": in the leader's frame (origin its head point, x along its heading) every follower's head
   point has x < 0, at every sample.
 """
@@ -323,7 +324,12 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
     turning_all = (
         [k for k in range(n) if abs(omega_ref[k]) > TURN_THRESHOLD_RADPS] if omega_ref is not None else []
     )
-    turning = [k for k in turning_all if t[k] >= settle_all]
+    # the shape has formed when every |η| is within the band at the same sample, for the first time
+    formed_k = next(
+        (k for k in range(n) if eta_cols and all(abs(col[k]) <= band for col in eta_cols.values())), None
+    )
+    formed_s = t[formed_k] if formed_k is not None else math.inf
+    turning = [k for k in turning_all if t[k] >= formed_s]
     edges: dict[str, dict[str, float | None]] = {}
     for key, d_des in want.items():
         a_id, b_id = (int(s) for s in key.split("-"))
@@ -395,6 +401,7 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
         "funnel_checked_at": "physics steps" if any(f"{i}.margin_x" in trace for i in followers) else "ticks",
         "settle_band_m": band,
         "settled_s": settle_all,
+        "formed_s": formed_s,
         "axes": axes,
         "edges": edges,
         "max_edge_error_rotation_m": max(

@@ -93,6 +93,7 @@ def test_report_of_a_perfect_formation() -> None:
         assert e["final_error_m"] == pytest.approx(0.0, abs=1e-12)
         assert e["max_error_rotation_m"] == pytest.approx(0.0, abs=1e-12)
     assert r["axes"]["1x"]["settling_time_s"] == 0.0
+    assert r["formed_s"] == 0.0 and r["turning_samples"] == 101
     assert r["max_wheel_torque_nm"] == pytest.approx(0.1)
     assert r["max_wheel_torque_per_robot_nm"]["2"] == pytest.approx(0.1)
     assert "funnel held: True" in format_table(r)
@@ -102,6 +103,23 @@ def test_no_turning_means_no_rotation_error() -> None:
     r = build_report(CFG, formed_trace(omega_ref=0.0))
     assert r["turning_samples"] == 0
     assert all(e["max_error_rotation_m"] is None for e in r["edges"].values())
+
+
+def test_turning_counts_from_when_the_shape_first_formed() -> None:
+    tr = formed_trace(n=10, omega_ref=0.05)
+    late = Trace(tr.names)
+    for k in range(10):
+        row = tr.row(k)
+        if k < 4:  # not formed yet: η outside the band (1% of 0.9 m)
+            row["2.eta_x_m"] = 0.05
+        if k == 7:  # formed, then deformed while turning: this must count
+            row["3.x_m"] -= 0.1
+            row["2.eta_x_m"] = 0.05
+        late.append(row)
+    r = build_report(CFG, late)
+    assert r["formed_s"] == 4.0 and r["settled_s"] == 8.0
+    assert r["turning_samples"] == 6 and r["turning_first_last_s"] == [4.0, 9.0]
+    assert r["edges"]["0-3"]["max_error_rotation_m"] == pytest.approx(0.1)
 
 
 def test_edge_errors_and_a_funnel_breach() -> None:
