@@ -1,12 +1,16 @@
-"""Estimator benchmark: update cost per telemetry frame, and the accuracy of each heading fusion.
+"""Estimator benchmark: update cost per telemetry frame, the accuracy of each heading fusion, and δ̂.
 
     .venv/bin/python bench/bench_estimator.py             # cost, µs per frame, vs a bare baseline
     .venv/bin/python bench/bench_estimator.py --accuracy  # errors after the experiment's 70 s leader motion
+    .venv/bin/python bench/bench_estimator.py --delta-hat [--duration S]  # δ̂ with sensors off/on (§4.8)
 
 Cost: the same 14 000 recorded frames (70 s at 200 Hz) through each estimator; the baseline is the least an
 odometry can do per frame (modular deltas, mean and difference of the wheels, one cos/sin), in plain Python,
 timed in the same run. Accuracy: seeds 0-4, default sensors, skid-steer slip 0 and 0.1, and a gyro whose
 bias wanders 10x the datasheet's (warm-up); final and worst errors of heading and centroid position.
+δ̂ (DESIGN.md §4.8): paper-experiment in the simulator, controller mode paper and robust, ideal sensing and
+--sensors, seeds 0-2: the largest δ̂ of any follower axis over time and at the end, when it first exceeds
+0.5, whether the funnel held, and the worst |η| of the last 10 s.
 """
 
 from __future__ import annotations
@@ -169,14 +173,48 @@ def bench_accuracy(seeds: int) -> None:
             print(f"{label:25s} {fusion:14s} {fmt(fin_th):>18s} {fmt(worst_th):>18s} {fmt(fin_p):>16s}")
 
 
+def bench_delta_hat(duration_s: float, seeds: int) -> None:
+    from hil_mock.sim import SimOptions, run_sim
+    from onboard.core.config import load_scenario
+
+    base = load_scenario("paper-experiment")
+    print(f"δ̂ in paper-experiment, {duration_s:g} s, seeds 0-{seeds - 1} (max over follower axes)")
+    print(
+        f"{'mode':7s} {'sensing':8s} {'seed':>4s} {'max δ̂':>8s} {'final δ̂':>9s} {'δ̂ > 0.5 at':>11s} "
+        f"{'funnel':>6s} {'max |η| last 10 s':>18s}"
+    )
+    for mode in ("paper", "robust"):
+        cfg = replace(base, controller=replace(base.controller, mode=mode))
+        for sensors in (False, True):
+            for seed in range(seeds):
+                res = run_sim(cfg, SimOptions(seed=seed, sensors=sensors, duration_s=duration_s))
+                tr = res.trace
+                cols = [tr[c] for c in tr.columns if ".delta_hat_" in c]
+                t = tr["t_s"]
+                top = [max(c[k] for c in cols) for k in range(len(t))]
+                over = next((f"{t[k]:.1f} s" for k in range(len(t)) if top[k] > 0.5), "never")
+                rep = res.report
+                eta = max(a["max_abs_eta_last10s_m"] for a in rep["axes"].values())
+                print(
+                    f"{mode:7s} {'sensors' if sensors else 'ideal':8s} {seed:4d} "
+                    f"{max(top):8.3f} {top[-1]:9.3f} "
+                    f"{over:>11s} {rep['funnel_held']!s:>6s} {eta * 1e3:15.2f} mm",
+                    flush=True,
+                )
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--accuracy", action="store_true", help="fusion accuracy table instead of the cost")
+    ap.add_argument("--delta-hat", action="store_true", help="δ̂ drift with sensors off/on, both modes")
+    ap.add_argument("--duration", type=float, default=70.0, help="simulated seconds for --delta-hat")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seeds", type=int, default=5)
     a = ap.parse_args()
     if a.accuracy:
         bench_accuracy(a.seeds)
+    elif a.delta_hat:
+        bench_delta_hat(a.duration, min(a.seeds, 3))
     else:
         bench_cost(a.repeats)
 
