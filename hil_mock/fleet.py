@@ -216,11 +216,12 @@ class Child:
         if mem is not None:
             self.stats.rss_mb, self.stats.peak_rss_mb = mem[0], max(self.stats.peak_rss_mb, mem[1])
 
-    def cpu_percent_since(self, cpu0: float | None, t0: float) -> float | None:
+    def cpu_percent_now(self) -> float | None:
+        """CPU % since :meth:`mark` (None before it or once the process is gone)."""
         cpu = _proc_cpu_s(self.pid)
-        if cpu is None or cpu0 is None:
+        if cpu is None or self._cpu0 is None:
             return None
-        return 100.0 * (cpu - cpu0) / max(1e-6, time.monotonic() - t0)
+        return 100.0 * (cpu - self._cpu0) / max(1e-6, time.monotonic() - self._t0)
 
     def terminate(self) -> None:
         if self.alive():
@@ -576,7 +577,6 @@ class FleetRun:
     """One run; :func:`run_fleet` is the entry point."""
 
     def __init__(self, cfg: FleetConfig, opts: FleetOptions) -> None:
-        self.base_cfg = cfg
         self.opts = opts
         self.duration_s = opts.duration_s if opts.duration_s is not None else cfg.duration_s
         self._tmp: tempfile.TemporaryDirectory[str] | None = None
@@ -605,6 +605,7 @@ class FleetRun:
         self._last_status: dict[int, dict[str, Any]] = {}
         self._overruns_at_start: dict[int, int] | None = None
         self._overruns_at_end: dict[int, int] = {}
+        self._run_mono = (0.0, 0.0)  # monotonic start and end of the run
 
     def _say(self, text: str) -> None:
         if self.opts.progress is not None:
@@ -732,13 +733,9 @@ class FleetRun:
                 n.poll()
             self._check_alive()
             states = self._states()
-            ready = [
-                rid
-                for rid in self.ids
-                if states.get(rid) == "READY"
-                or (self.notify[rid].ready_mono is not None and states.get(rid) in (None, "READY"))
-            ]
-            if len(ready) == len(self.ids) and all(states.get(rid) == "READY" for rid in self.ids):
+            # READY in the status: calibrated, versions matched, in-neighbours fresh (sd_notify's READY=1
+            # comes after the calibration, before the neighbours are known: it is recorded, not waited for)
+            if all(states.get(rid) == "READY" for rid in self.ids):
                 return
             if self._stop_requested():
                 raise FleetError("stopped before the start")
@@ -781,8 +778,8 @@ class FleetRun:
         t_stop = self.start_at + self.duration_s
         kills = sorted(self.opts.kill, key=lambda k: k[1])
         faults = sorted(self.opts.faults, key=lambda f: f[1])
+        self._run_mono = (time.monotonic(), time.monotonic())
         killed: set[int] = set()
-        cpu_mark = time.monotonic()
         for c in self.children():
             c.mark()
         last_say = 0.0
@@ -817,8 +814,9 @@ class FleetRun:
             self._check_alive(allow_dead=killed)
             if time.monotonic() - last_say >= 1.0:
                 last_say = time.monotonic()
-                self._say(self._progress_line(t, cpu_mark))
+                self._say(self._progress_line(t))
             time.sleep(0.1)
+        self._run_mono = (self._run_mono[0], time.monotonic())
         self._states()
         self._overruns_at_end = self._overrun_counters()
         for c in self.children():
@@ -834,7 +832,7 @@ class FleetRun:
                 out[rid] = n
         return out
 
-    def _progress_line(self, t: float, cpu_mark: float) -> str:
+    def _progress_line(self, t: float) -> str:
         states = self._states()
         parts = []
         worst = 0.0
@@ -848,7 +846,7 @@ class FleetRun:
                     worst = max(worst, abs(v))
         cpu = []
         for c in [*self.daemons.values(), *self.mocks.values()]:
-            p = c.cpu_percent_since(c._cpu0, c._t0)
+            p = c.cpu_percent_now()
             cpu.append("-" if p is None else f"{p:.0f}")
         return (
             f"t={t:6.1f}/{self.duration_s:.0f} s  {' '.join(parts)}  max|η|={worst:.3f} m  "
@@ -866,8 +864,8 @@ class FleetRun:
                 if all(states.get(r) == "STOPPED" or not self.daemons[r].alive() for r in self.ids):
                     break
                 time.sleep(0.1)
-        for c in self.children():
-            if c.alive() and c.stats.window_s == 0.0 and c._cpu0 is not None:
+        for c in self.children():  # a run cut short by an error was not sampled at its end
+            if c.alive() and c.stats.window_s == 0.0:
                 c.sample()
         with contextlib.suppress(Exception):
             if self.bus is not None:
@@ -983,6 +981,8 @@ class FleetRun:
         if n is not None:
             out["sd_ready"] = n.ready_mono is not None
             out["sd_watchdog_pings"] = len(n.watchdog_pings)
+            # gaps longer than WatchdogSec during the run: systemd would have killed the daemon
+            out["sd_watchdog_misses"] = n.watchdog_misses(*self._run_mono)
         assert self.start_at is not None
         out["torque_before_start"] = any(
             row[0] < self.start_at - 0.005 and any(abs(x) > 0 for x in row[6]) for row in truth

@@ -95,6 +95,7 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
         ):
             assert robot[key] is not None, (rid, key)
         assert robot["crc_errors"] == 0 and robot["resyncs"] == 0, rid
+        assert robot["sd_ready"] and robot["sd_watchdog_misses"] == 0, rid
         if rid != str(EXPERIMENT.leader_id):
             assert robot["neighbour_age_p99_ms"] < 1000 * EXPERIMENT.failsafe.neighbour_timeout_s, rid
         # every robot ran to the end (a follower may see the leader's stop at the end before its own)
