@@ -141,6 +141,31 @@ def test_drift_over_the_experiment_within_the_spec_bound(seed: int) -> None:
     assert est.last.slip == pytest.approx(0.1, abs=0.02)  # the slip fraction is learnt in the turn
 
 
+def test_complementary_fusion_stays_within_the_bound_too() -> None:
+    cfg = replace(SensorsConfig(), wheel_slip=0.1)
+    _, worst_p, _, worst_th, _ = run(cfg, 3, fusion="complementary")
+    assert worst_th < heading_bound_rad(cfg, 70.0)
+    assert worst_p < position_bound_m(cfg, 70.0)
+
+
+def test_params_from_the_fleet_file_use_the_nominal_vehicle() -> None:
+    from onboard.core.config import load_scenario
+
+    cfg = load_scenario("paper-experiment")
+    cfg = replace(
+        cfg,
+        plant=replace(cfg.plant, vehicle=replace(cfg.vehicle, wheel_radius_m=0.08)),
+        sensors=replace(cfg.sensors, fusion="gyro", dlpf=5, gyro_full_scale_dps=500),
+        rates=replace(cfg.rates, telemetry_hz=100.0),
+    )
+    par = EstimatorParams.from_config(cfg)
+    assert par.wheel_radius_m == cfg.vehicle.wheel_radius_m == 0.075  # never the plant's true 0.08
+    assert (par.fusion, par.gyro_delay_s, par.telemetry_hz) == ("gyro", 13.4e-3, 100.0)
+    assert par.scale.gyro_lsb_per_radps == pytest.approx(65.5 * 180 / math.pi)
+    with pytest.raises(ValueError, match="fusion"):
+        replace(par, fusion="magic")
+
+
 def test_fusion_beats_encoders_under_slip() -> None:
     cfg = replace(SensorsConfig(), wheel_slip=0.1)
     _, _, fused, _, _ = run(cfg, 4)
