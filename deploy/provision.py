@@ -2,7 +2,7 @@
 
     onboard-deploy render  --fleet FLEET --inventory INV.yaml --pki DIR --root DIR [--dry-run]
     onboard-deploy install --fleet FLEET --inventory INV.yaml --pki DIR --root DIR [--dry-run]
-                           [--only NAME ...] [--wheel FILE] [--uv FILE]
+                           [--only NAME ...] [--wheel FILE] [--uv FILE] [--wheelhouse DIR]
 
 ``render`` writes, under ``--root``, one staging tree per host, laid out like that host's filesystem:
 ``<root>/robot-<id>/...`` for each robot, ``<root>/router/...`` for the router host, and ``<root>/operator/``
@@ -608,6 +608,11 @@ def build_parser() -> argparse.ArgumentParser:
             s.add_argument(
                 "--uv", metavar="FILE", help="a uv binary for the hosts (default: they download it)"
             )
+            s.add_argument(
+                "--wheelhouse",
+                metavar="DIR",
+                help="more wheels for the hosts, preferred over PyPI's (e.g. eclipse-zenoh for glibc 2.27)",
+            )
     return p
 
 
@@ -644,6 +649,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 build_wheel(dist, run)
             if args.uv:
                 shutil.copy2(args.uv, dist / "uv")
+            for whl in sorted(Path(args.wheelhouse).glob("*.whl")) if args.wheelhouse else ():
+                shutil.copy2(whl, dist)
             for cmd in install_commands(root, hosts, dist, inv.prefix, args.only):
                 run(cmd)
     except subprocess.CalledProcessError as e:

@@ -286,6 +286,8 @@ def test_cli_render_twice_and_install_dry_run(tmp_path: Path, pki: Pki) -> None:
     wheel.write_bytes(b"not really a wheel")
     uv = tmp_path / "uv"
     uv.write_bytes(b"an aarch64 uv binary")
+    (tmp_path / "wheelhouse").mkdir()
+    (tmp_path / "wheelhouse" / "eclipse_zenoh-1.10.2-cp39-abi3-linux_aarch64.whl").write_bytes(b"zenoh")
     dry = deploy_cli(
         "install",
         *common,
@@ -294,6 +296,8 @@ def test_cli_render_twice_and_install_dry_run(tmp_path: Path, pki: Pki) -> None:
         str(wheel),
         "--uv",
         str(uv),
+        "--wheelhouse",
+        str(tmp_path / "wheelhouse"),
         "--only",
         "robot-2",
         "--only",
@@ -383,6 +387,7 @@ def test_bootstrap_installs_a_rendered_tree_and_a_second_run_changes_nothing(
     (stage / "dist" / "uv").write_text(UV_STUB)
     (stage / "dist" / "uv").chmod(0o755)
     (stage / "dist" / "formation_onboard-0.1.0-py3-none-any.whl").write_bytes(b"wheel v1")
+    (stage / "dist" / "eclipse_zenoh-1.10.2-cp39-abi3-linux_aarch64.whl").write_bytes(b"a wheelhouse's")
     stubs = tmp_path / "stubs"
     stubs.mkdir()
     for tool in ("systemctl", "udevadm", "useradd", "groupadd", "usermod", "getent", "id", "chgrp", "chown",
@@ -411,7 +416,11 @@ def test_bootstrap_installs_a_rendered_tree_and_a_second_run_changes_nothing(
             assert stat.S_IMODE((dest / path.lstrip("/")).stat().st_mode) == int(mode, 8)
     assert "chgrp onboard " + str(dest / "etc/onboard/certs/robot.key") in calls
     assert (dest / "opt/onboard/venv/bin/python").exists()
-    assert any(c.startswith("uv pip install --python") and c.endswith(".whl") for c in calls)
+    pip = [c for c in calls if c.startswith("uv pip install --python")]
+    assert len(pip) == 1 and f"--find-links {stage}/dist" in pip[0]
+    assert (
+        "eclipse_zenoh-1.10.2-cp39-abi3-linux_aarch64.whl" in pip[0] and "formation_onboard-0.1.0" in pip[0]
+    )
     for expected in (
         "uv python install 3.11",
         "udevadm control --reload-rules",

@@ -78,11 +78,15 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$UV" venv --python "$PYTHON_VERSION" "$VENV"
   changed_any=1
 fi
+# Other wheels in dist/ (a wheelhouse, e.g. eclipse-zenoh built for glibc 2.27) are installed with it.
 WHEEL=$(find "$STAGE/dist" -maxdepth 1 -name 'formation_onboard-*.whl' 2>/dev/null | sort | tail -n 1)
 if [ -n "$WHEEL" ]; then
-  sum=$(sha256sum "$WHEEL" | cut -d' ' -f1)
+  sum=$(find "$STAGE/dist" -maxdepth 1 -name '*.whl' | sort | xargs cat | sha256sum | cut -d' ' -f1)
   if [ "$(cat "$D$PREFIX/deploy/wheel.sha256" 2>/dev/null || true)" != "$sum" ]; then
-    "$UV" pip install --python "$VENV/bin/python" --reinstall-package formation-onboard "$WHEEL"
+    # every wheel of dist/ is a requirement: a wheelhouse's versions win over newer ones on PyPI
+    # shellcheck disable=SC2046
+    "$UV" pip install --python "$VENV/bin/python" --find-links "$STAGE/dist" \
+      --reinstall-package formation-onboard $(find "$STAGE/dist" -maxdepth 1 -name '*.whl' | sort)
     echo "$sum" > "$D$PREFIX/deploy/wheel.sha256"
     say "installed $(basename "$WHEEL")"
     changed_any=1
