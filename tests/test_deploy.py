@@ -417,7 +417,7 @@ def test_bootstrap_installs_a_rendered_tree_and_a_second_run_changes_nothing(
     assert "chgrp onboard " + str(dest / "etc/onboard/certs/robot.key") in calls
     assert (dest / "opt/onboard/venv/bin/python").exists()
     pip = [c for c in calls if c.startswith("uv pip install --python")]
-    assert len(pip) == 1 and f"--find-links {stage}/dist" in pip[0]
+    assert len(pip) == 1 and f"--no-build --find-links {stage}/dist" in pip[0]
     assert (
         "eclipse_zenoh-1.10.2-cp39-abi3-linux_aarch64.whl" in pip[0] and "formation_onboard-0.1.0" in pip[0]
     )

@@ -83,9 +83,11 @@ WHEEL=$(find "$STAGE/dist" -maxdepth 1 -name 'formation_onboard-*.whl' 2>/dev/nu
 if [ -n "$WHEEL" ]; then
   sum=$(find "$STAGE/dist" -maxdepth 1 -name '*.whl' | sort | xargs cat | sha256sum | cut -d' ' -f1)
   if [ "$(cat "$D$PREFIX/deploy/wheel.sha256" 2>/dev/null || true)" != "$sum" ]; then
-    # every wheel of dist/ is a requirement: a wheelhouse's versions win over newer ones on PyPI
+    # Every wheel of dist/ is a requirement (a wheelhouse's versions win over newer ones on PyPI), and nothing
+    # is built on the robot: --no-build picks the newest version of each dependency with a wheel for this
+    # glibc (e.g. numpy with manylinux_2_17 wheels on JetPack 4's glibc 2.27).
     # shellcheck disable=SC2046
-    "$UV" pip install --python "$VENV/bin/python" --find-links "$STAGE/dist" \
+    "$UV" pip install --python "$VENV/bin/python" --no-build --find-links "$STAGE/dist" \
       --reinstall-package formation-onboard $(find "$STAGE/dist" -maxdepth 1 -name '*.whl' | sort)
     echo "$sum" > "$D$PREFIX/deploy/wheel.sha256"
     say "installed $(basename "$WHEEL")"
