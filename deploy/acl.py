@@ -5,8 +5,8 @@ The router's ``access_control`` section is rendered from the fleet file, default
 * robot N (certificate CN ``robot-N``) may publish (put, delete, liveliness token) only under
   ``<prefix>/robot/N/**``;
 * everyone with a fleet certificate may subscribe (subscribers, liveliness subscribers and liveliness
-  queries) to anything
-  under ``<prefix>/**`` and is sent what is published there;
+  queries) to anything under ``<prefix>/**``, and is sent what is published there and the subscribers'
+  declarations (a declared publisher only sends to subscribers it knows of);
 * only the operator (CN ``operator``) may publish fleet commands, ``<prefix>/cmd/**``.
 
 ``<prefix>`` is ``<zenoh.key_prefix>/<fleet name>``. A denied put is dropped silently by the router: the
