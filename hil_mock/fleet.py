@@ -142,6 +142,29 @@ def _proc_cpu_s(pid: int) -> float | None:
         return None
 
 
+def _host_busy_s() -> float | None:
+    """CPU seconds the whole machine has been busy (all cores; /proc/stat: all but idle and iowait)."""
+    try:
+        with open("/proc/stat", encoding="ascii") as f:
+            vals = [int(v) for v in f.readline().split()[1:]]
+        return (sum(vals[:8]) - vals[3] - vals[4]) / CLK_TCK
+    except (OSError, ValueError, IndexError):
+        return None
+
+
+def host_load(busy0: float | None, ours_s: float, window_s: float) -> dict[str, Any]:
+    """The machine's load during the run: its busy CPU % and the part of it not ours (100 = one core)."""
+    busy1 = _host_busy_s()
+    out: dict[str, Any] = {"loadavg": None, "busy_cpu_percent": None, "other_cpu_percent": None}
+    with contextlib.suppress(OSError):
+        out["loadavg"] = [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
+    if busy0 is not None and busy1 is not None and window_s > 0:
+        busy = 100.0 * (busy1 - busy0) / window_s
+        out["busy_cpu_percent"] = round(busy, 1)
+        out["other_cpu_percent"] = round(max(0.0, busy - 100.0 * ours_s / window_s), 1)
+    return out
+
+
 def _proc_rss_mb(pid: int) -> tuple[float, float] | None:
     """(VmRSS, VmHWM) in MiB."""
     try:
@@ -606,6 +629,9 @@ class FleetRun:
         self._overruns_at_start: dict[int, int] | None = None
         self._overruns_at_end: dict[int, int] = {}
         self._run_mono = (0.0, 0.0)  # monotonic start and end of the run
+        self._host_busy0: float | None = None
+        self._self_cpu0 = 0.0
+        self._host: dict[str, Any] = {}
 
     def _say(self, text: str) -> None:
         if self.opts.progress is not None:
@@ -779,6 +805,8 @@ class FleetRun:
         kills = sorted(self.opts.kill, key=lambda k: k[1])
         faults = sorted(self.opts.faults, key=lambda f: f[1])
         self._run_mono = (time.monotonic(), time.monotonic())
+        self._host_busy0 = _host_busy_s()
+        self._self_cpu0 = time.process_time()
         killed: set[int] = set()
         for c in self.children():
             c.mark()
@@ -817,11 +845,13 @@ class FleetRun:
                 self._say(self._progress_line(t))
             time.sleep(0.1)
         self._run_mono = (self._run_mono[0], time.monotonic())
-        self._states()
-        self._overruns_at_end = self._overrun_counters()
         for c in self.children():
             if c.alive():
                 c.sample()
+        ours = sum(c.stats.cpu_s for c in self.children()) + time.process_time() - self._self_cpu0
+        self._host = host_load(self._host_busy0, ours, self._run_mono[1] - self._run_mono[0])
+        self._states()
+        self._overruns_at_end = self._overrun_counters()
 
     def _overrun_counters(self) -> dict[int, int]:
         """The daemons' cumulative overrun counters in their latest status (≤ 0.5 s old)."""
@@ -911,6 +941,7 @@ class FleetRun:
         total = sum(c.stats.cpu_percent for c in self.children())
         rep["cpu_percent_total"] = round(total, 1)
         rep["cpu_cores"] = os.cpu_count()
+        rep["host"] = self._host
         rep["mocks"] = {str(rid): self._mock_summary(rid) for rid in self.ids}
         rep["overruns_total"] = sum(int(r.get("overruns") or 0) for r in rep["robots"].values())
         return rep, trace
