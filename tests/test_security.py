@@ -323,7 +323,7 @@ def test_two_daemons_run_a_formation_through_the_secured_router(
 ) -> None:
     """The real daemons (in-process, MCUs played by the firmware's own logic as in tests/test_daemon.py) with
     their rendered mutual-TLS client configurations: the leader's state reaches the follower through the ACL,
-    the operator's start brings both to RUNNING and its estop stops both."""
+    the operator's start brings both to RUNNING, ``onboard-ctl status`` sees them, its estop stops both."""
     import asyncio
     import dataclasses
 
@@ -348,6 +348,7 @@ def test_two_daemons_run_a_formation_through_the_secured_router(
             return mcus[rid]
 
         daemons[rid] = Daemon(opts, link_factory=factory)
+    op_cfg = acl.write(client_config(router, pki, OPERATOR_CN), tmp_path / "operator.json5")
     op = open_session(client_config(router, pki, OPERATOR_CN))
 
     async def until(cond: Any, timeout: float = 20.0) -> None:
@@ -367,6 +368,16 @@ def test_two_daemons_run_a_formation_through_the_secured_router(
             await until(lambda: all(d.sm.state is State.RUNNING for d in daemons.values()))
             await asyncio.sleep(0.3)
             assert daemons[1].cache.view(0, time.time(), time.monotonic()) is not None  # fresh leader state
+            ctl = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "onboard.ctl", "--zenoh-config", str(op_cfg), "status", "--wait", "1.5",
+                "--json", stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+            )  # fmt: skip
+            out, err = await asyncio.wait_for(ctl.communicate(), 30)
+            assert ctl.returncode == 1, err  # robots 2 and 3 are not there
+            seen = {r["id"]: r for r in json.loads(out)["robots"]}
+            assert [seen[i]["alive"] for i in range(4)] == [True, True, False, False]
+            assert seen[0]["status"]["state"] == seen[1]["status"]["state"] == "RUNNING"
+            assert seen[1]["status"]["neighbours"]["0"]["age_ms"] < 500
             op.put(KEYS.cmd("estop"), json.dumps({"reason": "test"}))
             await until(lambda: all(d.sm.state is State.STOPPED for d in daemons.values()))
         finally:
