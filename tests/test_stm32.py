@@ -118,7 +118,7 @@ def test_pty_is_throttled_to_the_baud_rate(tmp_path: Path) -> None:
         data, _ = result[0]
         elapsed = time.monotonic() - t0
         assert data == payload
-        assert 0.45 < elapsed < 0.65, elapsed
+        assert 0.45 < elapsed < 1.0, elapsed  # 0.5 s on the wire; the upper bound is loose for busy machines
     finally:
         p.close()
     assert not os.path.lexists(link)
