@@ -255,6 +255,10 @@ class MockStm32:
     def stop(self) -> None:
         self._stop = True
 
+    def request(self, cmd: dict[str, Any]) -> None:
+        """Run a control command on the loop's next pass (safe from a signal handler)."""
+        self._schedule.insert(0, (0.0, cmd))
+
     # -- physics ------------------------------------------------------------------------------------------
     def _advance(self, mono: float) -> None:
         """Step the plant up to ``mono`` at the physics rate with the torques held since the last change,
@@ -481,7 +485,7 @@ class MockStm32:
         self._advance(mono)
         while self._schedule and mono >= self._mono0 + self._schedule[0][0] / self.opts.time_scale:
             _, cmd = self._schedule.pop(0)
-            self._log({"event": "scheduled", "command": cmd})
+            self._log({"event": "command", "command": cmd})
             self.control(cmd)
         if self._replug_at is not None and mono >= self._replug_at:
             self._plug()
@@ -559,10 +563,10 @@ def install_signal_handlers(board: MockStm32) -> None:
         board.stop()
 
     def _reset(signum: int, frame: object) -> None:
-        board._schedule.insert(0, (0.0, {"reset": True}))
+        board.request({"reset": True})
 
     def _silent(signum: int, frame: object) -> None:
-        board._schedule.insert(0, (0.0, {"silent": not board.faults.silent}))
+        board.request({"silent": not board.faults.silent})
 
     signal.signal(signal.SIGTERM, _stop)
     signal.signal(signal.SIGINT, _stop)

@@ -6,6 +6,7 @@ from __future__ import annotations
 import itertools
 import json
 import os
+import signal
 import subprocess
 import sys
 import threading
@@ -372,9 +373,13 @@ def test_cli_prints_the_device_and_stops_on_sigterm(tmp_path: Path) -> None:
         host = Host(str(link))
         assert len(_telemetry(host.read(0.2))) > 20
         host.close()
+        p.send_signal(signal.SIGUSR1)  # reset
+        p.send_signal(signal.SIGUSR2)  # silent
+        time.sleep(0.3)
         p.terminate()
         assert p.wait(5) == 0
-        assert json.loads(summary.read_text())["robot_id"] == 3
+        status = json.loads(summary.read_text())
+        assert status["robot_id"] == 3 and status["board"]["resets"] == 1 and status["switches"]["silent"]
     finally:
         p.kill()
         p.wait()
