@@ -602,13 +602,12 @@ class FleetRun:
     def __init__(self, cfg: FleetConfig, opts: FleetOptions) -> None:
         self.opts = opts
         self.duration_s = opts.duration_s if opts.duration_s is not None else cfg.duration_s
-        self._tmp: tempfile.TemporaryDirectory[str] | None = None
+        self.temporary = opts.run_dir is None  # removed after a successful run; kept after a failure
         if opts.run_dir is not None:
             self.run_dir = Path(opts.run_dir)
             self.run_dir.mkdir(parents=True, exist_ok=True)
         else:
-            self._tmp = tempfile.TemporaryDirectory(prefix="hil-fleet-")
-            self.run_dir = Path(self._tmp.name)
+            self.run_dir = Path(tempfile.mkdtemp(prefix="hil-fleet-"))
         self.port = free_port()
         self.endpoint = f"tcp/127.0.0.1:{self.port}"
         self.fleet_path = self.run_dir / "fleet.yaml"
@@ -1053,6 +1052,6 @@ def run_fleet(cfg: FleetConfig, opts: FleetOptions | None = None) -> FleetResult
     report["clean_exit"] = clean
     code = 0 if clean else 1
     result = FleetResult(report, trace, run.run_dir, code)
-    if run._tmp is not None and not opts.keep:
-        run._tmp.cleanup()
+    if run.temporary and not opts.keep:
+        shutil.rmtree(run.run_dir, ignore_errors=True)
     return result
