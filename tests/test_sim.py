@@ -153,3 +153,17 @@ def test_trace_round_trips_through_json_lines(tmp_path) -> None:  # type: ignore
     assert back.meta["scenario"] == "paper-experiment"
     for name in ("t_s", "0.x_m", "3.eta_y_m", "1.tau_fl_nm", "2.margin_x"):
         assert list(back[name]) == pytest.approx(list(result.trace[name]))
+
+
+def test_the_leader_follows_its_reference_on_the_plant() -> None:
+    result = run_sim(EXPERIMENT, SimOptions(duration_s=60.0))
+    tr = result.trace
+    lid = EXPERIMENT.leader_id
+    t, w_ref, v_ref = tr["t_s"], tr["ref.omega_radps"], tr["ref.v_mps"]
+    w, v, yaw = tr[f"{lid}.omega_radps"], tr[f"{lid}.v_mps"], tr[f"{lid}.yaw_rad"]
+    n = len(t)
+    assert max(abs(w[k] - w_ref[k]) for k in range(n)) < 0.002  # rad/s, ramps followed without lag
+    assert max(abs(v[k] - v_ref[k]) for k in range(n)) < 1e-3
+    turned = sum(0.5 * (w_ref[k] + w_ref[k + 1]) * (t[k + 1] - t[k]) for k in range(n - 1))
+    assert turned > 1.5  # eq. (45) turns by about 93 degrees
+    assert yaw[n - 1] - yaw[0] == pytest.approx(turned, rel=0.01)
