@@ -11,7 +11,7 @@ import argparse
 import sys
 from collections.abc import Callable, Sequence
 
-from hil_mock import fleet_cli, plot_cli, sim_cli, stm32_cli
+from hil_mock import fleet_cli, matrix, plot_cli, sim_cli, stm32_cli
 
 Register = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
 
@@ -20,6 +20,7 @@ SUBCOMMANDS: tuple[Register, ...] = (
     plot_cli.register,
     stm32_cli.register,
     fleet_cli.register,
+    matrix.register,
 )
 
 

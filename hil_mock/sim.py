@@ -84,7 +84,12 @@ class FollowerCtl(Protocol):
     def start(self, t_s: float, own: RobotState, neighbours: Mapping[int, RobotState]) -> tuple[str, ...]: ...
 
     def step(
-        self, t_s: float, dt_s: float, own: RobotState, neighbours: Mapping[int, RobotState]
+        self,
+        t_s: float,
+        dt_s: float,
+        own: RobotState,
+        neighbours: Mapping[int, RobotState],
+        ages_s: Mapping[int, float] | None = None,
     ) -> StepOutput: ...
 
 
@@ -286,11 +291,13 @@ class Simulator:
         fouts: dict[int, StepOutput] = {}
         for i in self.followers:
             nbs: dict[int, RobotState] = {}
+            ages: dict[int, float] = {}
             for j in self._in_nbs[i]:
                 got = net.latest(i, j)
                 assert got is not None  # primed at construction
                 nbs[j] = got.message
-            out = self.follower_ctl[i].step(t, self.dt_s, self.own_state(i), nbs)
+                ages[j] = t - got.sent_s  # the controller extrapolates by it in mode robust
+            out = self.follower_ctl[i].step(t, self.dt_s, self.own_state(i), nbs, ages)
             fouts[i] = out
             self.plants[i].set_torques(out.torques)
             self.published[i] = out.published

@@ -55,7 +55,7 @@ def _error(data: object) -> str:
 
 
 def test_scenario_names() -> None:
-    assert scenario_names() == ["paper-experiment", "paper-simulation"]
+    assert scenario_names() == ["chain-4", "paper-experiment", "paper-simulation", "rhombus-steps", "wedge-5"]
 
 
 def _phi(cfg: FleetConfig, j: int, i: int) -> tuple[float, float]:

@@ -369,8 +369,11 @@ def test_robust_mode_projects_leaks_and_freezes_when_saturated() -> None:
 def test_discrete_closed_loop_stays_in_the_funnel_with_a_disturbance(
     mode: str, scenario: str, x0: tuple[float, float, float, float], duration: float
 ) -> None:
-    """100 Hz, zero-order hold, exact double integrator η̈ = g + J τ + δ with constant δ = (0.05, -0.05)."""
-    p = params(scenario, mode=mode)
+    """100 Hz, zero-order hold, exact double integrator η̈ = g + J τ + δ with constant δ = (0.05, -0.05).
+
+    Robust mode without its dead-zone here (leakage, projection, anti-windup); the dead-zone trades this
+    steady-state accuracy for noise robustness and is tested in tests/test_robust.py."""
+    p = params(scenario, mode=mode, dead_zone_xi=0.0)
     x = list(x0)
     dt = 0.01
     delta = (0.05, -0.05)

@@ -86,6 +86,9 @@ class ControllerConfig:
     delta_hat0: δ̂(0). xi0_target: where Remark 5 puts ξ(0) when k_s must be enlarged (DESIGN.md §4.6).
     strict_initial: refuse instead of enlarging k_s. torque_limit_nm: per-wheel torque limit.
     ft_alpha, ft_beta: α, β of the comparison law (47).
+    Mode ``robust`` only (onboard.core.robust, docs/robustness.md): leakage_per_s: λ of the adaptive law;
+    delta_hat_max: projection bound of δ̂; dead_zone_xi: dead-zone of the adaptation on |ξ|;
+    extrapolation_horizon_s: neighbour states are extrapolated by their age up to this, older ones are stale.
     """
 
     kind: Literal["ftppc", "ft"] = "ftppc"
@@ -109,6 +112,10 @@ class ControllerConfig:
     torque_limit_nm: float = 2.0
     ft_alpha: float = 0.07
     ft_beta: float = 0.2
+    leakage_per_s: float = 0.1
+    delta_hat_max: float = 1.0
+    dead_zone_xi: float = 0.2
+    extrapolation_horizon_s: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -141,6 +148,8 @@ class LeaderConfig:
 
     profile: ``paper-experiment`` (eq. 45), ``paper-simulation`` (eq. 43) or ``piecewise`` (``segments``).
     v_mps: constant speed of the paper profiles. k_v_per_s, k_omega_per_s: first-order tracker gains.
+    shaping_budget: mode ``robust`` shapes the reference (onboard.core.shaping) so that every slot's required
+    wheel torque stays within this fraction of the torque limit (the rest is left to the feedback).
     """
 
     profile: Literal["paper-experiment", "paper-simulation", "piecewise"] = "paper-experiment"
@@ -148,6 +157,7 @@ class LeaderConfig:
     segments: tuple[ProfileSegment, ...] = ()
     k_v_per_s: float = 5.0
     k_omega_per_s: float = 10.0
+    shaping_budget: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -329,6 +339,10 @@ _CHECKS: dict[type, dict[str, _Check]] = {
         "torque_limit_nm": _POSITIVE,
         "ft_alpha": _POSITIVE,
         "ft_beta": _POSITIVE,
+        "leakage_per_s": _NON_NEGATIVE,
+        "delta_hat_max": _POSITIVE,
+        "dead_zone_xi": _UNIT_HALF_OPEN,
+        "extrapolation_horizon_s": _POSITIVE,
     },
     FunnelConfig: {
         "rho0_m": _POSITIVE,
@@ -337,7 +351,11 @@ _CHECKS: dict[type, dict[str, _Check]] = {
         "k_eta": _POSITIVE,
     },
     ProfileSegment: {"t_start_s": _NON_NEGATIVE},
-    LeaderConfig: {"k_v_per_s": _POSITIVE, "k_omega_per_s": _POSITIVE},
+    LeaderConfig: {
+        "k_v_per_s": _POSITIVE,
+        "k_omega_per_s": _POSITIVE,
+        "shaping_budget": _Check(lambda x: 0 < x <= 1, "a value with 0 < value <= 1"),
+    },
     RatesConfig: {"control_hz": _POSITIVE, "telemetry_hz": _POSITIVE, "physics_hz": _POSITIVE},
     SerialConfig: {"device": _NON_EMPTY, "baud": _POSITIVE, "watchdog_ms": _POSITIVE},
     ZenohConfig: {"lease_ms": _POSITIVE},

@@ -36,7 +36,9 @@ Modes (ControllerConfig.mode):
 - ``paper``: exactly the above.
 - ``robust`` (DESIGN.md §4.8): the adaptive law becomes δ̂̇ = κ1 ζ2 sat(ζ2) - κ2 δ̂³ - λ δ̂ (leakage λ =
   ``leakage_per_s``), δ̂ is projected onto [0, ``delta_hat_max``], and δ̂ does not grow while the torques are
-  saturated (conditional integration, an anti-windup). Everything else is as in ``paper``.
+  saturated (conditional integration, an anti-windup), with an optional dead-zone on ξ (``dead_zone_xi``):
+  :mod:`onboard.core.robust`. The follower step adds feed-forward and neighbour extrapolation
+  (:mod:`onboard.core.robot`); the law itself is otherwise as in ``paper``.
 
 Initial conditions (Remark 5, DESIGN.md §4.6): :func:`init_ftppc` computes ξ(0) per axis; where it is outside
 (-k_η, 1) that axis's k_s is enlarged so that ξ(0) = ``xi0_target`` × the violated bound (0.9 by default);
@@ -54,6 +56,7 @@ from onboard.core.allocation import saturate, split_sides
 from onboard.core.formation import FormationError
 from onboard.core.model import WheelTorques
 from onboard.core.powers import is_odd_function, odd_ratio, spow
+from onboard.core.robust import adapt_robust
 
 if TYPE_CHECKING:
     from onboard.core.config import FleetConfig
@@ -115,6 +118,7 @@ class FtppcParams:
     delta_hat_cap: float = 1e6
     leakage_per_s: float = DEFAULT_LEAKAGE_PER_S
     delta_hat_max: float = DEFAULT_DELTA_HAT_MAX
+    dead_zone_xi: float = 0.0
     ft_alpha: float = 0.07
     ft_beta: float = 0.2
     ft_alpha_f: float = DEFAULT_FT_ALPHA_F
@@ -202,6 +206,7 @@ class FtppcParams:
             mu_threshold=c.sigma ** (p / (q - p)),
             leakage_per_s=float(getattr(c, "leakage_per_s", DEFAULT_LEAKAGE_PER_S)),
             delta_hat_max=float(getattr(c, "delta_hat_max", DEFAULT_DELTA_HAT_MAX)),
+            dead_zone_xi=float(getattr(c, "dead_zone_xi", 0.0)),
             ft_alpha=c.ft_alpha,
             ft_beta=c.ft_beta,
             ft_alpha_f=float(getattr(c, "ft_alpha_f", DEFAULT_FT_ALPHA_F)),
@@ -339,16 +344,11 @@ def _ppc_axis(
     return u, s, xi, zeta, mu, clipped
 
 
-def _adapt(P: FtppcParams, dhat: float, zeta: float, dt: float, saturated: bool) -> float:
-    """One step of (20) (+ the robust modification in mode ``robust``)."""
-    drive = P.kappa1 * zeta * sat(P, zeta)  # ≥ 0
+def _adapt(P: FtppcParams, dhat: float, zeta: float, dt: float, saturated: bool, xi: float = 0.0) -> float:
+    """One step of (20) (+ the robust modification in mode ``robust``: :func:`.robust.adapt_robust`)."""
     if P.mode == "robust":
-        if saturated:
-            drive = 0.0
-        x = dhat + dt * drive
-        x = x / math.sqrt(1.0 + 2.0 * P.kappa2 * x * x * dt) if P.kappa2 > 0.0 else x
-        x *= math.exp(-P.leakage_per_s * dt)
-        return min(max(x, 0.0), P.delta_hat_max)
+        return adapt_robust(P, dhat, zeta, xi, dt, saturated)
+    drive = P.kappa1 * zeta * sat(P, zeta)  # ≥ 0
     x = dhat + dt * drive
     if P.kappa2 > 0.0:
         x = x / math.sqrt(1.0 + 2.0 * P.kappa2 * x * x * dt)
@@ -417,8 +417,8 @@ def finish_step(
     tl, tr, saturated = saturate(tl_raw, tr_raw, params.torque_limit_nm)
     if ok:
         new_state = FtppcState(
-            delta_hat_x=_adapt(params, state.delta_hat_x, zx, dt_s, saturated),
-            delta_hat_y=_adapt(params, state.delta_hat_y, zy, dt_s, saturated),
+            delta_hat_x=_adapt(params, state.delta_hat_x, zx, dt_s, saturated, xix),
+            delta_hat_y=_adapt(params, state.delta_hat_y, zy, dt_s, saturated, xiy),
             k_s_x=state.k_s_x,
             k_s_y=state.k_s_y,
             initialised=state.initialised,

@@ -21,10 +21,12 @@ from dataclasses import dataclass, replace
 
 from onboard.core.allocation import split_sides
 from onboard.core.config import FleetConfig
+from onboard.core.extrapolate import neighbours_at
 from onboard.core.formation import Formation, formation_error, formation_frame, formation_frame_alpha
 from onboard.core.ftppc import FtppcParams, FtppcState, ftppc_step, init_ftppc
 from onboard.core.leader import leader_reference, leader_torques
 from onboard.core.model import RobotState, WheelTorques
+from onboard.core.shaping import ReferenceShaper
 
 NAN = math.nan
 
@@ -53,10 +55,14 @@ class StepOutput:
 class LeaderController:
     def __init__(self, cfg: FleetConfig) -> None:
         self.cfg = cfg
+        # mode robust: the reference is shaped so that the whole formation can follow it (DESIGN.md §4.10)
+        self.shaper = ReferenceShaper.from_config(cfg) if cfg.controller.mode == "robust" else None
 
     def step(self, t_s: float, own: RobotState) -> StepOutput:
         cfg, p = self.cfg, self.cfg.vehicle
         ref = leader_reference(cfg.leader, t_s)
+        if self.shaper is not None:
+            ref = self.shaper.step(t_s, ref)
         tl, tr = leader_torques(
             p, cfg.leader, ref, own.v_mps, own.omega_radps, cfg.controller.torque_limit_nm
         )
@@ -92,6 +98,8 @@ class FollowerController:
         self.params = FtppcParams.from_config(cfg)
         self.frame = cfg.controller.frame
         self.feedforward = cfg.controller.mode == "robust"
+        self.horizon_s = cfg.controller.extrapolation_horizon_s
+        self.stale_ticks = 0  # ticks on which an in-neighbour was older than the extrapolation horizon
         if cfg.controller.kind == "ft":
             from onboard.core.ft import ft_step, init_ft
 
@@ -121,8 +129,21 @@ class FollowerController:
         return self.state.notes
 
     def step(
-        self, t_s: float, dt_s: float, own: RobotState, neighbours: Mapping[int, RobotState]
+        self,
+        t_s: float,
+        dt_s: float,
+        own: RobotState,
+        neighbours: Mapping[int, RobotState],
+        ages_s: Mapping[int, float] | None = None,
     ) -> StepOutput:
+        """One tick. ``ages_s``: how old each neighbour's state is (s); in mode ``robust`` the states are
+        extrapolated by it (onboard.core.extrapolate; older than the horizon: counted in ``stale_ticks``)."""
+        if ages_s is not None and self.feedforward:
+            neighbours, stale = neighbours_at(
+                neighbours, ages_s, self.formation.vehicle.head_offset_m, self.horizon_s
+            )
+            if stale:
+                self.stale_ticks += 1
         if self.state is None:
             self.start(t_s, own, neighbours)
         assert self.state is not None

@@ -1,0 +1,156 @@
+"""The robust mode's pieces (onboard.core.robust, docs/robustness.md): the adaptive law, the feed-forward's
+residual, and the paper's guarantees kept in the noise-free case."""
+
+from __future__ import annotations
+
+import math
+import random
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+
+from hil_mock.matrix import Case, measure_residual, run_case
+from hil_mock.sim import SimOptions, run_sim
+from onboard.core.config import load_scenario
+from onboard.core.ftppc import FtppcParams, FtppcState, ftppc_step
+from onboard.core.robust import adapt_robust, dead_zone_weight
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_ftppc import err_of, realised  # the double-integrator helpers of the law's tests
+
+
+def params(mode: str = "robust", **kw: object) -> FtppcParams:
+    p = FtppcParams.from_config(load_scenario("paper-experiment"))
+    return replace(p, mode=mode, **kw)  # type: ignore[arg-type]
+
+
+def test_dead_zone_weight() -> None:
+    assert dead_zone_weight(0.5, 0.0) == 1.0
+    assert dead_zone_weight(0.1, 0.2) == 0.0 and dead_zone_weight(-0.2, 0.2) == 0.0
+    assert dead_zone_weight(0.3, 0.2) == pytest.approx(0.5) and dead_zone_weight(-0.3, 0.2) == pytest.approx(
+        0.5
+    )
+    assert dead_zone_weight(0.4, 0.2) == 1.0 and dead_zone_weight(-0.9, 0.2) == 1.0
+
+
+def test_adapt_robust_dead_zone_leakage_projection_freeze() -> None:
+    p = params(kappa2=0.0, leakage_per_s=0.5, delta_hat_max=0.4, dead_zone_xi=0.2)
+    dt = 0.01
+    # inside the dead-zone: only the leakage acts
+    assert adapt_robust(p, 0.3, 5.0, 0.1, dt, False) == pytest.approx(0.3 * math.exp(-0.5 * dt))
+    # outside: the drive κ1 ζ sat(ζ) acts, then leakage
+    got = adapt_robust(p, 0.1, 0.5, 0.5, dt, False)
+    assert got == pytest.approx((0.1 + dt * p.kappa1 * 0.5 * 0.5) * math.exp(-0.5 * dt))
+    # projection onto [0, δ̂_max]
+    assert adapt_robust(replace(p, kappa1=1e6), 0.1, 1.0, 0.9, dt, False) == 0.4
+    # saturated torques: no drive (anti-windup)
+    assert adapt_robust(p, 0.1, 1.0, 0.9, dt, True) == pytest.approx(0.1 * math.exp(-0.5 * dt))
+
+
+def _noisy_double_integrator(p: FtppcParams, sd: float, seed: int = 1) -> tuple[FtppcState, float, float]:
+    """η̈ = g + J τ (exact, 100 Hz ZOH) measured with white noise (η: sd/2, η̇: sd) for 80 s, then 40 s
+    without. Returns the final state, the peak δ̂ and the final |η|."""
+    rng = random.Random(seed)
+    x = [0.05, -0.03, 0.0, 0.0]
+    dt = 0.01
+    s = FtppcState.fresh(p)
+    peak = 0.0
+    for n in range(int(120 / dt)):
+        e = sd if n * dt < 80.0 else 0.0
+        meas = (
+            x[0] + rng.gauss(0, e / 2),
+            x[1] + rng.gauss(0, e / 2),
+            x[2] + rng.gauss(0, e),
+            x[3] + rng.gauss(0, e),
+        )
+        s, o = ftppc_step(p, s, n * dt, dt, err_of(meas))
+        peak = max(peak, s.delta_hat_x, s.delta_hat_y)
+        ax, ay = realised(o)
+        x = [
+            x[0] + dt * x[2] + dt * dt / 2 * ax,
+            x[1] + dt * x[3] + dt * dt / 2 * ay,
+            x[2] + dt * ax,
+            x[3] + dt * ay,
+        ]
+    return s, peak, math.hypot(x[0], x[1])
+
+
+def test_noise_drives_the_printed_law_but_not_the_robust_one() -> None:
+    """1 mm/s of velocity noise: the printed (20) integrates it into δ̂ ≫ 1 and chatters into the funnel's
+    barrier; leakage + projection alone only cap it (δ̂ stuck at the bound, a chatter that sustains itself);
+    with the dead-zone δ̂ stays 0 and η converges once the noise stops."""
+    paper, paper_peak, _ = _noisy_double_integrator(params("paper"), 0.001)
+    capped, capped_peak, _ = _noisy_double_integrator(params(dead_zone_xi=0.0), 0.001)
+    robust, robust_peak, robust_eta = _noisy_double_integrator(params(), 0.001)
+    assert paper_peak > 10.0 and paper.xi_clips > 100
+    assert capped_peak == capped.delta_hat_x == params().delta_hat_max
+    assert robust_peak < 0.01 and robust.xi_clips == 0 and robust_eta < 1e-5
+
+
+@pytest.mark.parametrize("scenario", ["paper-experiment", "paper-simulation"])
+def test_dead_zone_keeps_the_funnel_under_a_constant_disturbance(scenario: str) -> None:
+    """The price of the dead-zone: a constant δ is compensated only down to the dead-zone, so the steady error
+    is larger than without it (tests/test_ftppc.py), but η stays inside its funnel, S never reaches the
+    barrier, and the error stays a fraction of ρ∞."""
+    p = FtppcParams.from_config(load_scenario(scenario))
+    assert p.mode == "robust" and p.dead_zone_xi == 0.2
+    x = [0.3 * p.rho0_m, -0.2 * p.rho0_m, 0.0, 0.0]
+    dt = 0.01
+    s = FtppcState.fresh(p)
+    for n in range(int(200 / dt)):
+        s, o = ftppc_step(p, s, n * dt, dt, err_of(tuple(x)))  # type: ignore[arg-type]
+        assert -p.k_eta * o.rho < x[0] < o.rho and -p.k_eta * o.rho < x[1] < o.rho
+        ax, ay = realised(o)
+        ax, ay = ax + 0.05, ay - 0.05
+        x = [
+            x[0] + dt * x[2] + dt * dt / 2 * ax,
+            x[1] + dt * x[3] + dt * dt / 2 * ay,
+            x[2] + dt * ax,
+            x[3] + dt * ay,
+        ]
+    assert s.xi_clips == 0
+    assert abs(x[0]) < 0.5 * p.rho_inf_m and abs(x[1]) < 0.5 * p.rho_inf_m
+
+
+def test_feedforward_removes_the_residual_of_a_turn_step() -> None:
+    """δ_i = η̈ - g - J τ at the (shaped) step of the chain's turn rate, from the true states: without the
+    neighbours' accelerations and the frame's angular acceleration in g it grows along the chain; with them
+    it is two orders of magnitude smaller (what is left: one tick of zero-order hold)."""
+    res = measure_residual("chain-4", 13.5, 16.0)
+    without = [res[i]["peak_without_ff"] for i in (1, 2, 3)]
+    with_ff = [res[i]["peak_with_ff"] for i in (1, 2, 3)]
+    assert without[0] < without[1] < without[2] and without[0] > 0.03
+    assert all(w < 0.02 * wo for w, wo in zip(with_ff, without, strict=True)), res
+
+
+# --- the paper's guarantees in the noise-free case, robust mode ------------------------------------------
+
+
+@pytest.mark.slow
+def test_paper_experiment_robust_ideal_keeps_the_paper_claims() -> None:
+    cfg = load_scenario("paper-experiment")
+    assert cfg.controller.mode == "robust"
+    rep = run_sim(cfg, SimOptions()).report
+    assert rep["funnel_held"] and rep["leader_in_front"]
+    assert max(e["final_error_m"] for e in rep["edges"].values()) < 0.01 * 0.9
+    assert max(a["final_error_deg"] for a in rep["angles"].values()) < 1.0
+
+
+@pytest.mark.slow
+def test_paper_simulation_robust_ideal_keeps_the_funnel() -> None:
+    """The first 150 s of the 470 s simulation: the funnel's whole transient and the start of the turn."""
+    rep = run_sim(load_scenario("paper-simulation"), SimOptions(duration_s=150.0)).report
+    assert rep["funnel_held"] and rep["leader_in_front"]
+
+
+@pytest.mark.slow
+def test_the_dead_zone_is_what_stops_the_chatter_in_the_loop() -> None:
+    """chain-4 with sensors, 30 ± 10 ms and 2 % loss, 30 s: without the dead-zone δ̂ drifts to its bound and
+    the wheels chatter at the torque limit; with it the torques stay small."""
+    base = Case("chain-4", "robust", "delay+loss", duration_s=30.0)
+    without = run_case(replace(base, overrides=(("dead_zone_xi", 0.0),)))
+    with_dz = run_case(base)
+    assert without.max_torque_nm > 1.5
+    assert with_dz.max_torque_nm < 0.5 and with_dz.funnel_held
