@@ -79,16 +79,22 @@ class FaultSwitches:
     silent: bool = False
 
     def update(self, values: dict[str, Any]) -> None:
+        """Set some switches; nothing changes if any value is invalid."""
+        new: dict[str, Any] = {}
         for k, v in values.items():
             if k == "silent":
-                self.silent = bool(v)
+                if not isinstance(v, bool):
+                    raise ValueError(f"silent: expected true or false, got {v!r}")
+                new[k] = v
             elif k in ("tx_drop", "tx_corrupt", "rx_drop", "rx_corrupt"):
-                p = float(v)
+                p = float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else -1.0
                 if not 0.0 <= p <= 1.0:
                     raise ValueError(f"{k}: expected a probability in [0, 1], got {v!r}")
-                setattr(self, k, p)
+                new[k] = p
             else:
                 raise ValueError(f"unknown fault switch {k!r}")
+        for k, v in new.items():
+            setattr(self, k, v)
 
 
 def impair(data: bytes, drop_p: float, corrupt_p: float, rng: random.Random) -> tuple[bytes, int, int]:

@@ -68,7 +68,10 @@ def test_fault_switches_validate() -> None:
     f.update({"tx_drop": 0.5, "silent": True})
     assert f.tx_drop == 0.5 and f.silent
     with pytest.raises(ValueError):
-        f.update({"tx_drop": 2})
+        f.update({"rx_drop": 0.1, "tx_drop": 2})
+    assert f.rx_drop == 0.0  # all or nothing
+    with pytest.raises(ValueError):
+        f.update({"silent": "yes"})
     with pytest.raises(ValueError):
         f.update({"nonsense": 1})
 
