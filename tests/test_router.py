@@ -118,3 +118,23 @@ def test_port_taken_is_exit_1() -> None:
 def test_version() -> None:
     r = run(["--version"])
     assert r.returncode == 0 and r.stdout.startswith("onboard-router ")
+
+
+def test_zenoh_config_file_is_used_in_router_mode(tmp_path: Path) -> None:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    f = tmp_path / "router.json5"
+    f.write_text(
+        '{ mode: "peer", // forced to router\n'
+        f'  listen: {{ endpoints: ["{ep}"] }},\n'
+        "  scouting: { multicast: { enabled: false } } }\n"
+    )
+    p = start(["--zenoh-config", str(f)])
+    try:
+        s = zenoh.open(session_config(ZenohConfig(connect=(ep,))))
+        assert any(True for _ in s.info.routers_zid())  # connected to a router, not a peer
+        s.close()
+        p.send_signal(signal.SIGTERM)
+        assert p.wait(5) == 0
+    finally:
+        p.kill()
+        p.wait()
