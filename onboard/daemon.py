@@ -285,6 +285,7 @@ class Daemon:
         self._shutdown = asyncio.Event()
         self.exit_code = 0
         self._ages: deque[float] = deque(maxlen=50_000)  # in-neighbour ages seen while RUNNING
+        self._run_anchor: tuple[float, float] | None = None  # (t_s, monotonic) at the RUNNING transition
 
     # ---------------------------------------------------------------------------------- logging
 
@@ -481,8 +482,18 @@ class Daemon:
             return f"MCU disarmed itself (faults: {self._fault_names(self._mcu_faults)})"
         return None
 
-    def _neighbour_states(self, now: float, now_mono: float) -> dict[int, RobotState]:
-        return {j: v.state for j, v in self.cache.fresh_views(now, now_mono).items()}
+    def _fleet_time(self, now: float, now_mono: float) -> float | None:
+        """The fleet's t: from the start command's wall time up to RUNNING, then on the monotonic clock (a wall
+        clock step during the run does not move t)."""
+        if self.sm.state is State.RUNNING:
+            if self._run_anchor is None:
+                t0 = self.sm.t_s(now)
+                if t0 is None:
+                    return None
+                self._run_anchor = (t0, now_mono)
+            t_a, mono_a = self._run_anchor
+            return t_a + (now_mono - mono_a)
+        return self.sm.t_s(now)
 
     def _tick(self, now_mono: float, dt: float, lateness: float) -> None:
         now = self._wall()
@@ -498,13 +509,15 @@ class Daemon:
                 self.log.info("waiting to start", problem=problem)
             self._last_problem = problem
         sm.tick(now, problem)
-        nbs = self._neighbour_states(now, now_mono)
-        t_s = sm.t_s(now)
+        views = self.cache.fresh_views(now, now_mono)
+        nbs = {j: v.state for j, v in views.items()}
+        t_s = self._fleet_time(now, now_mono)
         out: StepOutput | None = None
         if sm.state is State.RUNNING and own is not None and t_s is not None:
-            out = self._control(t_s, dt, own, nbs, now)
+            out = self._control(t_s, dt, own, nbs, {j: v.age_s for j, v in views.items()}, now)
         elif sm.state is not State.RUNNING:
             self._was_running = False
+            self._run_anchor = None
         torques = sm.gate(out.torques if out is not None else WheelTorques.zero())
         if not _finite_torques(torques):
             torques = WheelTorques.zero()
@@ -521,7 +534,13 @@ class Daemon:
             self.notifier.watchdog()
 
     def _control(
-        self, t_s: float, dt: float, own: RobotState, nbs: dict[int, RobotState], now: float
+        self,
+        t_s: float,
+        dt: float,
+        own: RobotState,
+        nbs: dict[int, RobotState],
+        ages: dict[int, float],
+        now: float,
     ) -> StepOutput | None:
         sm = self.sm
         if not self._was_running:
@@ -534,7 +553,7 @@ class Daemon:
             out = self.leader.step(t_s, own)
         else:
             assert self.follower is not None
-            out = self.follower.step(t_s, dt, own, nbs)
+            out = self.follower.step(t_s, dt, own, nbs, ages)  # robust mode extrapolates by the ages
         margin = self.cfg.failsafe.funnel_margin
         if t_s >= self.cfg.duration_s:
             sm.fault(f"scenario duration {self.cfg.duration_s:g} s reached", now)
