@@ -366,6 +366,13 @@ class MockStm32:
         for key in ("fault", "clear_fault"):
             if key in cmd and cmd[key] not in _FAULT_BITS:
                 raise ValueError(f"{key}: expected one of {', '.join(_FAULT_BITS)}, got {cmd[key]!r}")
+        unplug_s: float | None = None  # None: until "plug"
+        if "unplug" in cmd:
+            secs = cmd["unplug"]
+            if secs is not None and secs is not True:
+                if isinstance(secs, bool) or not isinstance(secs, (int, float)) or not 0 <= secs < 1e6:
+                    raise ValueError(f"unplug: expected seconds >= 0, true or null, got {secs!r}")
+                unplug_s = float(secs) or None
         mono = time.monotonic()
         self._advance(mono)
         switches = {k: v for k, v in cmd.items() if k in _SWITCH_KEYS}
@@ -380,12 +387,10 @@ class MockStm32:
         if "clear_fault" in cmd:
             self.mcu.active_faults &= ~_FAULT_BITS[cmd["clear_fault"]]
         if "unplug" in cmd:
-            secs = cmd["unplug"]
             self.pty.unplug()
             self._watch_pty()
-            forever = secs is None or secs is True or secs == 0
-            self._replug_at = None if forever else mono + float(secs)
-            self._log({"event": "unplugged", "for_s": None if forever else float(secs)})
+            self._replug_at = None if unplug_s is None else mono + unplug_s
+            self._log({"event": "unplugged", "for_s": unplug_s})
         if cmd.get("plug"):
             self._plug()
         if cmd.get("reset"):

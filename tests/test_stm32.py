@@ -313,6 +313,8 @@ def test_board_fault_switches_at_run_time(board: MockStm32, tmp_path: Path) -> N
         assert [m.status for m in host.read(0.1) if isinstance(m, Ack)] == [ACK_OK]
         reply = send_control(sock, {"bogus": 1})
         assert not reply["ok"] and "bogus" in reply["error"]
+        reply = send_control(sock, {"unplug": "soon"})
+        assert not reply["ok"] and "unplug" in reply["error"] and board.pty.plugged
         # unplug for 0.3 s: the host's reads fail, then the device is back under the same link
         send_control(sock, {"unplug": 0.3})
         with pytest.raises(serial.SerialException):
