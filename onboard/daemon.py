@@ -483,8 +483,8 @@ class Daemon:
         return None
 
     def _fleet_time(self, now: float, now_mono: float) -> float | None:
-        """The fleet's t: from the start command's wall time up to RUNNING, then on the monotonic clock (a wall
-        clock step during the run does not move t)."""
+        """The fleet's t: from the start command's wall time up to RUNNING, then on the monotonic clock
+        (a wall-clock step during the run does not move t)."""
         if self.sm.state is State.RUNNING:
             if self._run_anchor is None:
                 t0 = self.sm.t_s(now)

@@ -128,7 +128,9 @@ def fleet(ep: str, name: str, **failsafe: float) -> FleetConfig:
     )
 
 
-def make(cfg: FleetConfig, rid: int, tmp_path: Any = None) -> tuple[Daemon, list[FakeMcu], RecordingNotifier]:
+def make(
+    cfg: FleetConfig, rid: int, tmp_path: Any = None, **kw: Any
+) -> tuple[Daemon, list[FakeMcu], RecordingNotifier]:
     olog.configure("json", "warning")
     mcus: list[FakeMcu] = []
 
@@ -140,7 +142,7 @@ def make(cfg: FleetConfig, rid: int, tmp_path: Any = None) -> tuple[Daemon, list
     record = None if tmp_path is None else str(tmp_path / f"rec{rid}.jsonl")
     opts = DaemonOptions(fleet=cfg, robot_id=rid, serial_device="fake", baud=1, record_path=record)
     n = RecordingNotifier()
-    d = Daemon(opts, notifier=n, link_factory=factory)
+    d = Daemon(opts, notifier=n, link_factory=factory, **kw)
     for m in mcus:
         m.daemon_state = lambda: d.sm.state
     return d, mcus, n
@@ -465,3 +467,28 @@ def test_mcu_reset_is_a_lost_link_then_hello_and_calibration_again(router_ep: st
     assert dst[:7] == [State.LINK, State.CALIBRATE, State.READY, State.LINK, State.CALIBRATE, State.READY,
                        State.STOPPING]  # fmt: skip
     assert "forgot the handshake" in d.sm.history[3].cause
+
+
+def test_a_wall_clock_step_while_running_does_not_move_the_fleet_time(router_ep: str) -> None:
+    cfg = fleet(router_ep, "dw")
+    step = [0.0]
+    d, _, _ = make(cfg, 0, wall=lambda: time.time() + step[0])
+
+    async def main() -> tuple[float, float]:
+        task = asyncio.ensure_future(d.run())
+        await until(lambda: d.sm.state is State.READY)
+        d.sm.start_command(time.time(), time.time())
+        await until(lambda: d.sm.state is State.RUNNING)
+        await asyncio.sleep(0.2)
+        before = d._fleet_time(d._wall(), time.monotonic())
+        step[0] = 100.0  # chrony steps the clock by 100 s
+        await asyncio.sleep(0.3)
+        after = d._fleet_time(d._wall(), time.monotonic())
+        assert d.sm.state is State.RUNNING  # not "duration reached"
+        d.request_shutdown("SIGTERM")
+        assert await asyncio.wait_for(task, 5) == 0
+        assert before is not None and after is not None
+        return before, after
+
+    before, after = asyncio.run(main())
+    assert 0.25 < after - before < 0.5
