@@ -699,6 +699,7 @@ class Daemon:
                 "eta_y_m": out.eta[1],
                 "rho_m": out.rho_m,
                 "margin": out.margin,
+                "stale_ticks": self.follower.stale_ticks,  # neighbour older than the extrapolation horizon
             }
         est = self.estimator
         return {
