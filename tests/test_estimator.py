@@ -240,9 +240,9 @@ def test_wraparound_of_clock_and_counters_changes_nothing() -> None:
     assert plain[4].counters.time_wraps == plain[4].counters.encoder_wraps == 0
 
 
-def _estimator() -> tuple[Estimator, SensorSuite, Iterable]:
+def _estimator(**suite_kw: int) -> tuple[Estimator, SensorSuite, Iterable]:
     cfg = SensorsConfig()
-    suite = SensorSuite(cfg, VEH, 8)
+    suite = SensorSuite(cfg, VEH, 8, **suite_kw)  # type: ignore[arg-type]
     par = params(cfg)
     est = Estimator(par, POSE0, calibrate(suite, par), initial_v_mps=0.1)
     return est, suite, leader_stream(suite, 70.0)
@@ -284,21 +284,28 @@ def test_invalid_inputs_are_rejected_and_counted() -> None:
     assert o.accepted and o.frames == 100 + len(bad) + 1
 
 
-def test_counter_reset_resyncs_without_moving_the_estimate() -> None:
-    """An MCU reset (counts back near zero): rejected as implausible, then re-anchored after 3 frames."""
-    est, _, stream = _estimator()
+@pytest.mark.parametrize("reset", ["counters", "clock and counters", "after 50 min"])
+def test_mcu_reset_resyncs_without_moving_the_estimate(reset: str) -> None:
+    """An MCU reset: counts (and the clock) restart from zero. 3 frames are rejected, then re-anchored.
+    After 50 min of uptime a restarted clock looks like a jump forward by 21 min: not bridged either."""
+    start = 3_000_000_000 - 4_000_000 if reset == "after 50 min" else 0
+    est, _, stream = _estimator(mcu_time_start_us=start)
     it = iter(stream)
     for _ in range(400):
         _, s = next(it)
         feed(est, s)
-    offs = None
+    offs: tuple[int, ...] = ()
+    t_reset = 0
     for _ in range(300):
         st, s = next(it)
-        if offs is None:
-            offs = s.encoder_counts
-        reset = tuple(ci - oi for ci, oi in zip(s.encoder_counts, offs, strict=True))
-        o = est.update(s.mcu_time_us, reset, s.gyro_raw, s.accel_raw)  # type: ignore[arg-type]
-    assert est.counters.resyncs == 1 and est.counters.rejected_implausible == 3
+        if not offs:
+            offs, t_reset = s.encoder_counts, s.mcu_time_us
+        counts = tuple(ci - oi for ci, oi in zip(s.encoder_counts, offs, strict=True))
+        t = s.mcu_time_us if reset == "counters" else (s.mcu_time_us - t_reset + 1000) % 2**32
+        o = est.update(t, counts, s.gyro_raw, s.accel_raw)
+    c = est.counters
+    assert c.resyncs == 1 and c.rejected == 3
+    assert (c.rejected_implausible if reset == "counters" else c.rejected_time) == 3
     assert o.accepted
     # Only the 3 rejected frames' motion is lost (15 ms at 0.1 m/s: 1.5 mm), on top of the usual drift.
     assert math.hypot(o.pose.x_m - st.x_m, o.pose.y_m - st.y_m) < 0.01

@@ -26,8 +26,8 @@ cumulative counts of the four wheels fl, rl, fr, rr (int32, wrapping), raw gyro 
   g·sin 1°·τ = 17 mm/s.
 - **Rejected inputs** (counted, never used; the estimate is held): a non-integer or non-finite value, a value
   outside its register's range, a duplicate or backwards MCU time, wheel speeds beyond
-  ``max_wheel_speed_radps``. After ``resync_after`` implausible frames in a row the counters are re-anchored
-  (an MCU reset) without moving the estimate.
+  ``max_wheel_speed_radps``. After ``resync_after`` backwards or implausible frames in a row (an MCU reset:
+  its clock and counters restart) the references are re-anchored without moving the estimate.
 """
 
 from __future__ import annotations
@@ -70,6 +70,8 @@ class EstimatorParams:
 
     max_wheel_speed_radps: wheel speeds beyond it are implausible (rejected). max_gyro_gap_s: over a longer
     telemetry gap the heading increment comes from the encoders (slip-corrected), not the gyro's trapezoid.
+    max_gap_s: a longer gap is not bridged (the daemon has stopped the robot long before): treated like a
+    backwards clock, i.e. re-anchored after resync_after frames.
     slip_prior: prior standard deviation of the slip fraction σ; slip_random: random slip per radian turned;
     slip_change: how fast σ may change (per √rad turned). calib_*: calibration refusal thresholds.
     """
@@ -93,6 +95,7 @@ class EstimatorParams:
     accel_bias_tau_s: float = 2.0
     max_wheel_speed_radps: float = 60.0
     max_gyro_gap_s: float = 0.1
+    max_gap_s: float = 5.0
     resync_after: int = 3
     slip_prior: float = 0.3
     slip_random: float = 0.01
@@ -398,11 +401,11 @@ class Estimator:
         self._ab = 0.0  # tracked residual accelerometer x offset
         self._rad_per_count = 2.0 * math.pi / p.counts_per_rev
         self._dist_per_count = p.wheel_radius_m * self._rad_per_count / 4.0  # mean of 4 wheels
-        self._yaw_per_count = (
-            p.wheel_radius_m * self._rad_per_count / (4.0 * p.half_track_m)
-        )  # ((fr+rr)-(fl+rl))
+        # yaw = r ((fr + rr) - (fl + rl)) / (4 l)
+        self._yaw_per_count = p.wheel_radius_m * self._rad_per_count / (4.0 * p.half_track_m)
         self._max_counts_per_s = p.max_wheel_speed_radps / self._rad_per_count
         self._gap_us = 1.5e6 / p.telemetry_hz
+        self._max_gap_us = p.max_gap_s * 1e6
         self._h = p.head_offset_m
         # State.
         self._x = initial_pose.x_m
@@ -411,7 +414,6 @@ class Estimator:
         self._th_g = initial_pose.yaw_rad  # gyro heading (calibrated bias only)
         self._th_e = initial_pose.yaw_rad  # encoder heading (geometric track)
         self._v = initial_v_mps
-        self._w = 0.0
         self._g_prev = 0.0
         self._t_us = 0  # unwrapped MCU time since the first frame
         self._t_last: int | None = None
@@ -499,22 +501,24 @@ class Estimator:
         g_rate = gz_raw * self._g_scale - self._b0
         if self._t_last is None:  # first frame: the reference
             self._t_last, self._c_last, self._g_prev = t, c, g_rate
-            self._w = g_rate
             self._frames += 1
             self._out = replace(self._out, omega_radps=g_rate, frames=self._frames)
             return self._out
         dt_us = (t - self._t_last) % _UINT32
-        if dt_us == 0 or dt_us >= _HALF32:
+        if dt_us == 0:  # a duplicate
             return self._reject("time")
         dc = [((ci - cl + _HALF32) % _UINT32) - _HALF32 for ci, cl in zip(c, self._c_last, strict=True)]
-        lim = self._max_counts_per_s * dt_us * 1e-6 + 2.0
-        if max(abs(d) for d in dc) > lim:
+        backwards = dt_us >= _HALF32 or dt_us > self._max_gap_us
+        if backwards or max(abs(d) for d in dc) > self._max_counts_per_s * dt_us * 1e-6 + 2.0:
+            # A clock that went back (or jumped by more than max_gap_s) or counts that jumped. One bad frame
+            # is rejected; resync_after of them in a row are an MCU reset (clock and counters restart; after
+            # 35 min of uptime a restarted clock looks like a jump forward): re-anchor there, keep the pose.
             self._bad_run += 1
-            if self._bad_run >= p.resync_after:  # a counter reset (MCU reboot): re-anchor, keep the pose
+            if self._bad_run >= p.resync_after:
                 self._bad_run = 0
                 self._t_last, self._c_last, self._g_prev = t, c, g_rate
                 self._count("resyncs")
-            return self._reject("implausible")
+            return self._reject("time" if backwards else "implausible")
         self._bad_run = 0
         # Accepted: bookkeeping of wraps and gaps.
         cnt = self._cnt
@@ -571,7 +575,6 @@ class Estimator:
         else:  # encoders
             self._th = self._th_e
             w, beta = d_th_e / dt, 0.0
-        self._w = w
 
         # Speed: accelerometer-propagated, pulled to the encoders' frame speed.
         v_enc = d_s / dt
