@@ -154,17 +154,12 @@ class SensorSuite:
         self._in_prev = (0.0, 0.0, 0.0)  # ω, a_long, a_lat at the previous call
         self._yaw0 = 0.0
 
-    # ------------------------------------------------------------------ introspection (tests, reports)
+    # ------------------------------------------------------------------ introspection (tests)
 
     @property
     def gyro_bias_radps(self) -> tuple[float, float, float]:
         """The gyro's current true bias (constant part plus the walk so far)."""
         return (self._bias[0], self._bias[1], self._bias[2])
-
-    @property
-    def delays_samples(self) -> tuple[int, int]:
-        """Pure-delay samples of the gyro and accelerometer DLPF models."""
-        return (self._delay_g, self._delay_a)
 
     # ------------------------------------------------------------------ sampling
 
