@@ -135,7 +135,8 @@ def test_two_sessions_through_the_router(router: ZenohConfig) -> None:
                 await until(lambda: len(b_in.cmds) >= 2 and len(a_in.cmds) >= 2)
             finally:
                 op.close()
-            assert b_in.cmds[0] == ("start", b'{"at_unix_s": 123.5}') and b_in.cmds[1][0] == "estop"
+            # two keys: their relative order is not guaranteed
+            assert sorted(b_in.cmds) == [("estop", b"{}"), ("start", b'{"at_unix_s": 123.5}')]
             # the neighbour leaves: its liveliness token goes at once
             a.close()
             await until(lambda: (0, False) in b_in.alive)
