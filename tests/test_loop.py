@@ -113,11 +113,12 @@ def test_stats_callback_periodic_and_stop() -> None:
 
 
 def test_real_clock_runs_at_rate() -> None:
-    lp = FixedRateLoop(200.0, lambda now, dt, late: None)
-    asyncio.run(lp.run(max_ticks=40))
+    lp = FixedRateLoop(100.0, lambda now, dt, late: None)
+    asyncio.run(lp.run(max_ticks=50))
     s = lp.stats.snapshot()
-    assert 150 < s.loop_hz < 210
-    assert s.overruns <= 2
+    assert s.ticks == 50
+    assert 90 < s.loop_hz < 101  # whole periods only: never faster than the rate
+    assert s.overruns <= 3  # the machine may be busy with other work
 
 
 def test_bad_rate() -> None:
