@@ -422,8 +422,10 @@ class Daemon:
             if not isinstance(body, dict):
                 raise ValueError("expected a JSON object")
         except (ValueError, UnicodeDecodeError) as e:
-            self.log.warning("bad fleet command", command=name, error=str(e))
-            return
+            self.log.warning("bad fleet command body", command=name, error=str(e))
+            if name == "start":
+                return
+            body = {"reason": "command with an unreadable body"}  # a stop is a stop all the same
         reason = str(body.get("reason", "operator"))
         if name == "start":
             at = body.get("at_unix_s")

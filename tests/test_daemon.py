@@ -492,3 +492,15 @@ def test_a_wall_clock_step_while_running_does_not_move_the_fleet_time(router_ep:
 
     before, after = asyncio.run(main())
     assert 0.25 < after - before < 0.5
+
+
+@pytest.mark.parametrize("body", [b"not json", b"[1, 2]", b"\xff\xfe"])
+def test_a_stop_with_an_unreadable_body_still_stops_a_start_does_not_start(body: bytes) -> None:
+    cfg = fleet("tcp/127.0.0.1:9", "du")
+    d, _, _ = make(cfg, 0)
+    d._on_command("start", body)
+    assert d.sm.start_at_unix_s is None
+    d._on_command("start", b'{"at_unix_s": "soon"}')
+    assert d.sm.start_at_unix_s is None
+    d._on_command("estop", body)
+    assert d.sm.state is State.STOPPED and "unreadable body" in (d.sm.stop_cause or "")
