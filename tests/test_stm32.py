@@ -299,7 +299,7 @@ def test_board_fault_switches_at_run_time(board: MockStm32, tmp_path: Path) -> N
         send_control(sock, {"reset": True})
         after = _telemetry(host.read(0.1))
         assert not board.mcu.hello_ok and not after[-1].status & STATUS_HELLO_OK
-        assert after[0].mcu_time_us < before.mcu_time_us
+        assert after[-1].mcu_time_us < before.mcu_time_us  # (after[0] may have left before the reset)
         # a fault condition: latched, reported, Arm refused while it lasts
         host.send(HELLO)
         host.read(0.05)
