@@ -66,7 +66,7 @@ from onboard.core.config import FleetConfig
 from onboard.core.estimator import CalibrationError, Calibrator, Estimator, EstimatorParams
 from onboard.core.formation import Formation
 from onboard.core.model import RobotState, WheelTorques
-from onboard.core.neighbours import NeighbourCache, NeighbourState
+from onboard.core.neighbours import NeighbourCache, NeighbourState, NeighbourView
 from onboard.core.robot import FollowerController, LeaderController, StepOutput
 from onboard.core.statemachine import State, StateMachine, Transition
 from onboard.loop import FixedRateLoop, LoopSnapshot, percentile
@@ -465,12 +465,14 @@ class Daemon:
             elif age > timeout:
                 self.sm.link_lost(f"no telemetry for {age:.3f} s > {timeout:g} s", now)
 
-    def _problem(self, now: float, now_mono: float, own: RobotState | None) -> str | None:
-        """Why the robot may not (keep) run(ning), or None."""
+    def _problem(
+        self, now: float, now_mono: float, own: RobotState | None, views: dict[int, NeighbourView]
+    ) -> str | None:
+        """Why the robot may not (keep) run(ning), or None. ``views``: the fresh in-neighbours."""
         p = self.cache.first_problem(now, now_mono)
         if p is not None:
             return p
-        for j, v in self.cache.fresh_views(now, now_mono).items():
+        for j, v in views.items():
             if v.status in (State.STOPPING, State.STOPPED):
                 return f"in-neighbour {j} is {State(v.status).name}"
         st = self.sm.state
@@ -505,13 +507,13 @@ class Daemon:
             self.link.send(Hello(PROTOCOL_VERSION, HOST_FIRMWARE_ID, SCHEMA_HASH))
             self._next_hello_mono = now_mono + HELLO_PERIOD_S
         own = self.estimator.last.state if self.estimator is not None else None
-        problem = self._problem(now, now_mono, own)
+        views = self.cache.fresh_views(now, now_mono)
+        problem = self._problem(now, now_mono, own, views)
         if sm.state is State.READY and sm.start_at_unix_s is not None and problem != self._last_problem:
             if problem is not None:
                 self.log.info("waiting to start", problem=problem)
             self._last_problem = problem
         sm.tick(now, problem)
-        views = self.cache.fresh_views(now, now_mono)
         nbs = {j: v.state for j, v in views.items()}
         t_s = self._fleet_time(now, now_mono)
         out: StepOutput | None = None
@@ -527,12 +529,9 @@ class Daemon:
         self._publish(own, out, nbs, now)
         self._record(now, t_s, own, out, torques, now_mono, lateness, dt)
         if sm.state is State.RUNNING:
-            for j in self.in_neighbours:
-                v = self.cache.view(j, now, now_mono)
-                if v is not None:
-                    self._ages.append(v.age_s)
+            self._ages.extend(v.age_s for v in views.values())
         self._last_out = out
-        if lateness < self.loop.period_s and sm.state is not State.STOPPED:
+        if lateness < self.loop.period_s:  # a healthy tick (STOPPED included: the loop still runs)
             self.notifier.watchdog()
 
     def _control(
