@@ -78,6 +78,10 @@ STOP_CONFIRM_S = 0.3
 SHUTDOWN_BUDGET_S = 0.6
 STATUS_PERIOD_S = 0.5
 STATS_PERIOD_S = 10.0
+PHASE_STEP_S = 0.002
+"""Tick phase per graph hop: robot at depth d ticks at wall-clock phase d·PHASE_STEP_S of the control period,
+so that its in-neighbours' states of this period (published ~1 ms after their tick, delivered in ~0.5 ms) are
+already there: neighbour ages of ~2 ms instead of anywhere in one period."""
 HOST_FIRMWARE_ID = 0x484F5354  # "HOST"
 
 
@@ -162,6 +166,15 @@ class DaemonOptions:
     record_path: str | None = None
     log_format: olog.LogFormat = "json"
     log_level: str = "info"
+
+
+def _depths(formation: Formation) -> dict[int, int]:
+    """Hops from the leader along the graph: 0 for the leader, 1 + the deepest in-neighbour otherwise."""
+    depth: dict[int, int] = {}
+    for k in formation.topo_order:
+        nbs = formation.in_neighbours(k)
+        depth[k] = 0 if k == formation.leader_id or not nbs else 1 + max(depth[j] for j in nbs)
+    return depth
 
 
 def _finite_torques(t: WheelTorques) -> bool:
@@ -255,12 +268,14 @@ class Daemon:
             on_alive=self._on_neighbour_alive,
             on_command=self._on_command,
         )
+        self.depth = _depths(self.formation)[self.rid]
         self.loop = FixedRateLoop(
             cfg.rates.control_hz,
             self._tick,
             clock=mono,
             on_stats=self._on_loop_stats,
             stats_every_s=STATS_PERIOD_S,
+            phase=self._phase_delay,
         )
         self.recorder: Recorder | None = None
         # MCU and link state
@@ -485,6 +500,11 @@ class Daemon:
         elif st is State.RUNNING and not armed:
             return f"MCU disarmed itself (faults: {self._fault_names(self._mcu_faults)})"
         return None
+
+    def _phase_delay(self) -> float:
+        """Delay of the first tick so that ticks fall at wall-clock phase depth·PHASE_STEP_S of the period."""
+        period = self.loop.period_s
+        return ((self.depth * PHASE_STEP_S) % period - self._wall()) % period
 
     def _fleet_time(self, now: float, now_mono: float) -> float | None:
         """The fleet's t: from the start command's wall time up to RUNNING, then on the monotonic clock

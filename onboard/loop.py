@@ -104,7 +104,10 @@ class FixedRateLoop:
         on_stats: Callable[[LoopSnapshot], None] | None = None,
         stats_every_s: float = 10.0,
         window: int = 2000,
+        phase: Callable[[], float] | None = None,
     ) -> None:
+        """``phase``: called once at the start, returns the delay (s, in [0, period)) of the first deadline,
+        e.g. to put this loop's ticks at a chosen phase of the wall clock; None: at once."""
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.period_s = 1.0 / rate_hz
@@ -114,6 +117,7 @@ class FixedRateLoop:
         self._on_stats = on_stats
         self._stats_every_s = stats_every_s
         self.stats = LoopStats(window)
+        self._phase = phase
         self._stopping = False
 
     def stop(self) -> None:
@@ -122,7 +126,7 @@ class FixedRateLoop:
 
     async def run(self, max_ticks: int | None = None) -> None:
         period = self.period_s
-        t0 = self._clock()
+        t0 = self._clock() + (self._phase() % period if self._phase is not None else 0.0)
         k = 0  # index of the next deadline
         prev_start: float | None = None
         next_stats = t0 + self._stats_every_s

@@ -504,3 +504,15 @@ def test_a_stop_with_an_unreadable_body_still_stops_a_start_does_not_start(body:
     assert d.sm.start_at_unix_s is None
     d._on_command("estop", body)
     assert d.sm.state is State.STOPPED and "unreadable body" in (d.sm.stop_cause or "")
+
+
+def test_ticks_are_phased_along_the_graph() -> None:
+    from onboard.core.formation import Formation
+    from onboard.daemon import PHASE_STEP_S, _depths
+
+    cfg = fleet("tcp/127.0.0.1:9", "dp")
+    assert _depths(Formation.from_config(cfg)) == {0: 0, 1: 1, 2: 1, 3: 2}
+    d, _, _ = make(cfg, 3, wall=lambda: 1000.0037)
+    # robot 3 (depth 2) ticks at wall phase 2 · PHASE_STEP_S of the 10 ms period
+    assert d._phase_delay() == pytest.approx((2 * PHASE_STEP_S - 0.0037) % 0.01, abs=1e-6)
+    assert 0 <= d._phase_delay() < 0.01

@@ -142,3 +142,12 @@ def test_reset_starts_counting_afresh() -> None:
     s = lp.stats.snapshot()
     assert n == 13  # max_ticks counts the ticks since the reset
     assert s.ticks == 8 and s.overruns == 0 and s.skipped == 0 and s.lateness_max_us == 0.0
+
+
+def test_phase_delays_the_first_deadline_and_all_after_it() -> None:
+    clk = FakeClock()
+    starts: list[float] = []
+    lp = FixedRateLoop(100.0, lambda now, dt, late: starts.append(now), clock=clk, sleep=clk.sleep,
+                       phase=lambda: 0.0234)  # fmt: skip
+    run(lp, 3)
+    assert [round((s - 1000.0) * 1e3, 6) for s in starts] == [3.4, 13.4, 23.4]  # 23.4 ms mod 10 ms
