@@ -152,6 +152,8 @@ def test_sigterm_mid_run_stops_every_process_cleanly_with_zero_torque_last(tmp_p
     finally:
         p.kill()
         p.wait()
+        if p.stderr is not None:
+            p.stderr.close()
     assert rc == 128 + signal.SIGTERM, rest[-2000:]
     assert t_done - t_term < 15.0
     r = json.loads(out.read_text())

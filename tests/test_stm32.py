@@ -387,7 +387,7 @@ def test_cli_prints_the_device_and_stops_on_sigterm(tmp_path: Path) -> None:
         assert status["robot_id"] == 3 and status["board"]["resets"] == 1 and status["switches"]["silent"]
     finally:
         p.kill()
-        p.wait()
+        p.communicate()
 
 
 def test_cli_errors_are_one_line_exit_2() -> None:
@@ -426,4 +426,4 @@ def test_cli_ctl(tmp_path: Path) -> None:
         assert p.wait(5) == 0
     finally:
         p.kill()
-        p.wait()
+        p.communicate()
