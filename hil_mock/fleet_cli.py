@@ -226,7 +226,8 @@ def _robots_table(report: dict[str, Any]) -> str:
         lines.append(f"{rid:>5} " + " ".join(cells))
     procs = report.get("processes", {})
     lines.append(
-        f"cpu total {report.get('cpu_percent_total')}% of {report.get('cpu_cores')} cores; "
+        f"cpu (100% = one core of {report.get('cpu_cores')}): fleet total {report.get('cpu_percent_total')}%, "
+        f"other processes {(report.get('host') or {}).get('other_cpu_percent')}%; "
         + ", ".join(f"{n} {p['cpu_percent']:.1f}%" for n, p in procs.items() if not n.startswith("daemon"))
     )
     return "\n".join(lines)
