@@ -225,8 +225,9 @@ def _robots_table(report: dict[str, Any]) -> str:
                 cells.append(f"{v!s:>11}")
         lines.append(f"{rid:>5} " + " ".join(cells))
     procs = report.get("processes", {})
+    total = report.get("cpu_percent_total")
     lines.append(
-        f"cpu (100% = one core of {report.get('cpu_cores')}): fleet total {report.get('cpu_percent_total')}%, "
+        f"cpu (100% = one core of {report.get('cpu_cores')}): fleet total {total}%, "
         f"other processes {(report.get('host') or {}).get('other_cpu_percent')}%; "
         + ", ".join(f"{n} {p['cpu_percent']:.1f}%" for n, p in procs.items() if not n.startswith("daemon"))
     )
