@@ -399,6 +399,9 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
         "funnel_held": worst_margin > 0.0,
         "min_funnel_margin": worst_margin if math.isfinite(worst_margin) else None,
         "funnel_checked_at": "physics steps" if any(f"{i}.margin_x" in trace for i in followers) else "ticks",
+        "s_funnel_held": (
+            all((a.get("min_S_funnel_margin") or 0.0) > 0.0 for a in axes.values()) if axes else None
+        ),
         "settle_band_m": band,
         "settled_s": settle_all,
         "formed_s": formed_s,

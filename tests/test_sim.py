@@ -19,6 +19,7 @@ EXPERIMENT = load_scenario("paper-experiment")
 def assert_paper_claims(report: dict, side_m: float) -> None:
     assert report["funnel_held"], report["axes"]
     assert report["funnel_checked_at"] == "physics steps"
+    assert report["s_funnel_held"]  # S inside its funnel (17) at every tick, as in Figs. 6(a), 6(b)
     for key, axis in report["axes"].items():
         assert axis["min_funnel_margin"] > 0.0, key
         assert axis["settling_time_s"] is not None, key
@@ -125,7 +126,8 @@ def test_funnel_holds_with_delay_loss_and_model_mismatch() -> None:
     r = run_sim(EXPERIMENT, opts).report
     assert r["funnel_held"]
     assert r["leader_in_front"]
-    assert all(a["max_abs_eta_last10s_m"] < 0.02 for a in r["axes"].values())
+    # inside the funnel's steady-state bound ρ∞ by the end (the residual set the paper guarantees)
+    assert all(a["max_abs_eta_last10s_m"] < EXPERIMENT.funnel.rho_inf_m for a in r["axes"].values())
 
 
 def test_funnel_breach_is_detected_at_physics_steps() -> None:
