@@ -58,6 +58,7 @@ class SimOptions:
     disturbance_nm: the plants' bounded disturbance; record_every: record one trace row every N ticks.
     sensors: each robot controls on (and publishes) its own estimate from the sensor models, with telemetry
     at the fleet file's rate (hil_mock.sensors.FleetSensing); the report adds ``estimator``.
+    mode: the controller mode, ``paper`` (the law as printed) or ``robust`` (docs/robustness.md).
     """
 
     rate_hz: float | None = None
@@ -72,6 +73,7 @@ class SimOptions:
     disturbance_nm: float | None = None
     record_every: int = 1
     sensors: bool = False
+    mode: Literal["paper", "robust"] | None = None
 
 
 class LeaderCtl(Protocol):
@@ -134,7 +136,11 @@ def _effective_cfg(cfg: FleetConfig, opt: SimOptions) -> FleetConfig:
         rates=rates,
         network=net,
         plant=plant,
-        controller=replace(cfg.controller, kind=_or(opt.controller, cfg.controller.kind)),
+        controller=replace(
+            cfg.controller,
+            kind=_or(opt.controller, cfg.controller.kind),
+            mode=_or(opt.mode, cfg.controller.mode),
+        ),
         duration_s=_or(opt.duration_s, cfg.duration_s),
     )
 

@@ -32,6 +32,9 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the file's)")
     p.add_argument("--controller", choices=("ftppc", "ft"), help="FT-PPC (paper) or the comparison law (47)")
+    p.add_argument(
+        "--mode", choices=("paper", "robust"), help="the law as printed, or robust (default: the file's)"
+    )
     p.add_argument("--delay", type=float, metavar="S", help="neighbour-exchange delay")
     p.add_argument("--jitter", type=float, metavar="S", help="extra uniform random delay in [0, S)")
     p.add_argument("--loss", type=float, metavar="P", help="neighbour-message loss probability in [0, 1)")
@@ -64,6 +67,7 @@ def options_from_args(args: argparse.Namespace) -> SimOptions:
         seed=args.seed,
         disturbance_nm=args.disturbance,
         sensors=args.sensors,
+        mode=args.mode,
     )
 
 

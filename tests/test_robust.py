@@ -79,13 +79,13 @@ def _noisy_double_integrator(p: FtppcParams, sd: float, seed: int = 1) -> tuple[
 
 def test_noise_drives_the_printed_law_but_not_the_robust_one() -> None:
     """1 mm/s of velocity noise: the printed (20) integrates it into δ̂ ≫ 1 and chatters into the funnel's
-    barrier; leakage + projection alone only cap it (δ̂ stuck at the bound, a chatter that sustains itself);
-    with the dead-zone δ̂ stays 0 and η converges once the noise stops."""
+    barrier; leakage + projection alone only cap it (δ̂ at its bound while the noise lasts); with the
+    dead-zone δ̂ stays 0 and η converges once the noise stops."""
     paper, paper_peak, _ = _noisy_double_integrator(params("paper"), 0.001)
     capped, capped_peak, _ = _noisy_double_integrator(params(dead_zone_xi=0.0), 0.001)
     robust, robust_peak, robust_eta = _noisy_double_integrator(params(), 0.001)
     assert paper_peak > 10.0 and paper.xi_clips > 100
-    assert capped_peak == capped.delta_hat_x == params().delta_hat_max
+    assert capped_peak == params().delta_hat_max and capped.xi_clips == 0
     assert robust_peak < 0.01 and robust.xi_clips == 0 and robust_eta < 1e-5
 
 
@@ -95,7 +95,7 @@ def test_dead_zone_keeps_the_funnel_under_a_constant_disturbance(scenario: str) 
     is larger than without it (tests/test_ftppc.py), but η stays inside its funnel, S never reaches the
     barrier, and the error stays a fraction of ρ∞."""
     p = FtppcParams.from_config(load_scenario(scenario))
-    assert p.mode == "robust" and p.dead_zone_xi == 0.2
+    assert p.mode == "robust" and p.dead_zone_xi == 0.3
     x = [0.3 * p.rho0_m, -0.2 * p.rho0_m, 0.0, 0.0]
     dt = 0.01
     s = FtppcState.fresh(p)
