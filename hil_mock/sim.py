@@ -283,8 +283,10 @@ class Simulator:
             return self.sensing.own_state(robot_id)
         return self.plants[robot_id].robot_state()
 
-    def tick(self) -> None:
-        """One control tick at self.t_s: decide, publish, record (no physics)."""
+    def tick(self, record: bool | None = None) -> None:
+        """One control tick at self.t_s: decide, publish, record (no physics).
+
+        ``record``: whether to add a trace row (default: every ``options.record_every`` ticks)."""
         t = self.t_s
         net = self.network
         net.deliver(t)
@@ -308,7 +310,7 @@ class Simulator:
             self.plants[i].set_torques(out.torques)
             self.published[i] = out.published
             net.send(t, i, out.published)
-        if self.k % self.options.record_every == 0:
+        if record or (record is None and self.k % self.options.record_every == 0):
             self._record(lout, fouts)
 
     def _record(self, lout: StepOutput, fouts: Mapping[int, StepOutput]) -> None:
@@ -394,9 +396,7 @@ class Simulator:
         for _ in range(n_ticks):
             self.tick()
             self.advance_physics()
-        # the final state at t = duration (decided but not applied)
-        self.options = replace(self.options, record_every=1)
-        self.tick()
+        self.tick(record=True)  # the final state at t = duration (decided but not applied)
         wall = time.perf_counter() - wall0
         sim_s = n_ticks * self.dt_s
         self.trace.meta.update(

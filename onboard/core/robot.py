@@ -10,6 +10,10 @@ The same decisions as the lockstep simulator's controllers (hil_mock/sim.py ``Ve
   :func:`formation_error` and the FT-PPC step (or the comparison law with ``controller.kind: ft``), and
   publishes its commanded head-point acceleration and the frame's angular acceleration.
 
+Mode ``robust`` (docs/robustness.md) adds: the leader's reference is shaped (:mod:`onboard.core.shaping`);
+the follower uses the neighbours' published accelerations in g (feed-forward) and extrapolates each neighbour
+by its age (:mod:`onboard.core.extrapolate`); the adaptive law is :mod:`onboard.core.robust`'s.
+
 :meth:`FollowerController.start` initialises the controller from the states at the fleet's t = 0 (Remark 5).
 """
 
