@@ -56,6 +56,9 @@ __all__ = [
 
 TURN_THRESHOLD_RADPS = 1e-3
 SETTLE_BAND_FRACTION = 0.01  # settled: |η| within 1% of the shortest desired distance
+CONVERGED_REL = 0.01  # claim "shape converged": every final pair error < 1% of its desired distance ...
+CONVERGED_DEG = 1.0  # ... and every final interior-angle error < 1 degree
+RIGID_TURN_REL = 0.02  # claim "rigid while turning": every pair error while turning < 2% of its distance
 AXES = ("x", "y")
 WHEELS = ("fl", "rl", "fr", "rr")
 NAN = float("nan")
@@ -440,9 +443,25 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
         "k_s": trace.meta.get("k_s"),
         "notes": trace.meta.get("notes"),
     }
+    report["claims"] = _claims(report)
     safe = _json_safe(report)
     assert isinstance(safe, dict)
     return safe
+
+
+def _claims(r: Mapping[str, Any]) -> dict[str, bool | None]:
+    """The paper's claims as booleans (thresholds: module constants, docs/simulator.md)."""
+    edges = r["edges"].values()
+    final_rel = max((e["final_error_m"] / e["desired_m"] for e in edges), default=math.inf)
+    final_deg = max((a["final_error_deg"] for a in r["angles"].values()), default=math.inf)
+    rot = r["max_edge_error_rotation_rel"]
+    return {
+        "eta_inside_funnel": r["funnel_held"],
+        "s_inside_funnel": r["s_funnel_held"],
+        "shape_converged": final_rel < CONVERGED_REL and final_deg < CONVERGED_DEG,
+        "rigid_while_turning": (rot < RIGID_TURN_REL) if rot is not None and math.isfinite(rot) else None,
+        "leader_in_front": r["leader_in_front"],
+    }
 
 
 def _json_safe(value: object) -> object:
@@ -477,6 +496,7 @@ def format_table(report: Mapping[str, Any]) -> str:
         f"checked at {report['funnel_checked_at']})   leader in front: {report['leader_in_front']} "
         f"(margin {report['leader_front_margin_m']:.3f} m)   "
         f"max wheel torque {report['max_wheel_torque_nm']:.3f} N·m",
+        "claims: " + "  ".join(f"{k} {v}" for k, v in (report.get("claims") or {}).items()),
         "",
         f"{'axis':>5} {'max|η| last 10 s (m)':>21} {'min margin':>11} {'settling (s)':>13}",
     ]

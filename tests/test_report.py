@@ -97,6 +97,7 @@ def test_report_of_a_perfect_formation() -> None:
     assert r["max_wheel_torque_nm"] == pytest.approx(0.1)
     assert r["max_wheel_torque_per_robot_nm"]["2"] == pytest.approx(0.1)
     assert "funnel held: True" in format_table(r)
+    assert r["claims"]["shape_converged"] and r["claims"]["rigid_while_turning"]
 
 
 def test_no_turning_means_no_rotation_error() -> None:
@@ -130,6 +131,7 @@ def test_edge_errors_and_a_funnel_breach() -> None:
     assert r["edges"]["0-3"]["final_error_m"] == pytest.approx(0.1)
     assert r["edges"]["0-1"]["final_error_m"] == pytest.approx(0.0, abs=1e-12)
     assert r["edges"]["1-3"]["final_error_m"] > 0.05
+    assert r["claims"]["shape_converged"] is False and r["claims"]["eta_inside_funnel"] is False
 
 
 def test_physics_margins_override_tick_margins() -> None:

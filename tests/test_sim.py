@@ -34,6 +34,13 @@ def assert_paper_claims(report: dict, side_m: float) -> None:
     assert 0.0 < report["max_wheel_torque_nm"] <= report["torque_limit_nm"]
     for angle in report["angles"].values():
         assert angle["final_error_deg"] < 1.0
+    assert report["claims"] == {
+        "eta_inside_funnel": True,
+        "s_inside_funnel": True,
+        "shape_converged": True,
+        "rigid_while_turning": True,
+        "leader_in_front": True,
+    }
 
 
 def test_paper_experiment_shows_the_papers_claims() -> None:
