@@ -299,18 +299,17 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
             eta = eta_cols.get(key)
             if eta is None:
                 continue
-            tick_margins = [funnel_margin(eta[k], rhos[k], f.k_eta) for k in range(n)]
+            # NaN (a tick without a recorded η) is left out here; it does count against settling
+            margins = _finite(funnel_margin(eta[k], rhos[k], f.k_eta) for k in range(n))
             margin_col = f"{i}.margin_{a}"
             if margin_col in trace:
-                phys = _finite(trace[margin_col])
-                m = min(min(tick_margins), min(phys)) if phys else min(tick_margins)
-            else:
-                m = min(tick_margins)
+                margins += _finite(trace[margin_col])
+            m = min(margins, default=math.inf)
             worst_margin = min(worst_margin, m)
             ts = settling_time(t, eta, band)
             settle_all = max(settle_all, ts)
             entry: dict[str, float | None] = {
-                "max_abs_eta_last10s_m": max(abs(eta[k]) for k in last10),
+                "max_abs_eta_last10s_m": max(_finite(abs(eta[k]) for k in last10), default=None),
                 "min_funnel_margin": m,
                 "settling_time_s": ts if math.isfinite(ts) else None,
                 "final_eta_m": eta[n - 1],
@@ -502,7 +501,7 @@ def format_table(report: Mapping[str, Any]) -> str:
     ]
     for key, a in report["axes"].items():
         lines.append(
-            f"{key:>5} {a['max_abs_eta_last10s_m']:>21.2e} {a['min_funnel_margin']:>11.3f} "
+            f"{key:>5} {_fmt(a['max_abs_eta_last10s_m'], '.2e'):>21} {_fmt(a['min_funnel_margin']):>11} "
             f"{_fmt(a['settling_time_s'], '.2f'):>13}"
         )
     lines += ["", f"{'edge':>5} {'desired (m)':>12} {'final err (m)':>14} {'max err turning (m)':>20}"]
