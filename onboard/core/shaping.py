@@ -45,8 +45,8 @@ MAX_FOLLOWER_HEADING_RAD = math.radians(60.0)
 JERK_TIME_S = 0.25
 V_FLOOR_FRACTION = 0.25
 MERGE_S = 0.5  # s: limited intervals closer than this are reported as one
-_TOL_V = 1e-4  # m/s: shaped and raw references count as equal within this (the report's threshold)
-_TOL_W = 1e-4  # rad/s
+_TOL_V = 1e-3  # m/s: shaped and raw references count as equal within this (the report's threshold)
+_TOL_W = 1e-3  # rad/s (a ramp's lag in the jerk-limited filter, a²/2j, stays below it)
 
 
 @dataclass(frozen=True)
