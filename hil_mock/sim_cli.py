@@ -46,9 +46,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--json", type=Path, metavar="OUT", help="write the JSON report here")
     p.add_argument("--trace", type=Path, metavar="OUT", help="write the per-tick trace (JSON lines) here")
     p.add_argument("--plot", type=Path, metavar="DIR", help="write PNG plots into DIR (needs matplotlib)")
-    p.add_argument(
-        "--check", action="store_true", help="exit 1 unless the funnel held and the leader stayed in front"
-    )
+    p.add_argument("--check", action="store_true", help="exit 1 if one of the report's claims is false")
     p.add_argument("--quiet", action="store_true", help="no table on stdout")
     p.set_defaults(func=run)
 
@@ -107,6 +105,6 @@ def run(args: argparse.Namespace) -> int:
         written = plot_trace(result.cfg, result.trace, args.plot)
         if not args.quiet:
             print(f"plots: {', '.join(str(p) for p in written)}")
-    if args.check and not (report["funnel_held"] and report["leader_in_front"]):
+    if args.check and False in report["claims"].values():
         return 1
     return 0

@@ -64,13 +64,18 @@ def test_sim_options_reach_the_simulator(tmp_path: Path) -> None:
         "--json",
         str(out),
         "--quiet",
-        "--check",
     ]
     assert main(argv) == 0
     r = json.loads(out.read_text())
     assert r["controller"] == "ft" and r["control_hz"] == 50.0
     assert r["network"] == {"delay_s": 0.02, "jitter_s": 0.0, "loss": 0.1, "seed": 7}
     assert r["ticks"] == 101
+
+
+def test_check_fails_when_a_claim_is_false(tmp_path: Path) -> None:
+    # 3 s are too short for the shape to converge: "shape_converged" is false
+    argv = ["sim", "--scenario", "paper-experiment", "--duration", "3", "--quiet", "--check"]
+    assert main(argv) == 1
 
 
 def test_sim_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
