@@ -401,9 +401,7 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
         "funnel_held": worst_margin > 0.0,
         "min_funnel_margin": worst_margin if math.isfinite(worst_margin) else None,
         "funnel_checked_at": "physics steps" if any(f"{i}.margin_x" in trace for i in followers) else "ticks",
-        "s_funnel_held": (
-            all((a.get("min_S_funnel_margin") or 0.0) > 0.0 for a in axes.values()) if axes else None
-        ),
+        "s_funnel_held": _s_funnel_held(axes),
         "settle_band_m": band,
         "settled_s": settle_all,
         "formed_s": formed_s,
@@ -446,6 +444,14 @@ def build_report(cfg: FleetConfig, trace: Trace, *, settle_band_m: float | None 
     safe = _json_safe(report)
     assert isinstance(safe, dict)
     return safe
+
+
+def _s_funnel_held(axes: Mapping[str, Mapping[str, float | None]]) -> bool | None:
+    """S inside its funnel on every axis with a recorded S; None if no S was recorded."""
+    margins = [a["min_S_funnel_margin"] for a in axes.values() if "min_S_funnel_margin" in a]
+    if not margins:
+        return None
+    return all(m is not None and m > 0.0 for m in margins)
 
 
 def _claims(r: Mapping[str, Any]) -> dict[str, bool | None]:

@@ -100,6 +100,14 @@ def test_report_of_a_perfect_formation() -> None:
     assert r["claims"]["shape_converged"] and r["claims"]["rigid_while_turning"]
 
 
+def test_without_s_columns_the_s_claim_is_unknown() -> None:
+    r = build_report(CFG, formed_trace())
+    assert r["s_funnel_held"] is None and r["claims"]["s_inside_funnel"] is None
+    tr = formed_trace()
+    tr.append({**tr.row(len(tr) - 1), "t_s": 101.0, "1.S_x": 0.0})
+    assert build_report(CFG, tr)["s_funnel_held"] is True
+
+
 def test_no_turning_means_no_rotation_error() -> None:
     r = build_report(CFG, formed_trace(omega_ref=0.0))
     assert r["turning_samples"] == 0
