@@ -184,6 +184,50 @@ def test_fusion_beats_gyro_on_drift() -> None:
     assert rms(fused) < 0.6 * rms(gyro)
 
 
+def test_a_long_turn_neither_slip_nor_bias_walk_fools_the_fusion() -> None:
+    """The simulation scenario's leader (eq. 43, 1 m/s) for 200 s: 10 s straight, then a slow ramp into a
+    turn that never ends. Heading is observable only from the gyro there; the filter must stay within the
+    gyro's own bound (an earlier design reached 0.14 rad here by explaining the bias walk as slip)."""
+    cfg = replace(SensorsConfig(), wheel_slip=0.1, sample_hz=500.0)
+    k_w = 6.98e-5
+    suite = SensorSuite(cfg, VEH, 1)
+    par = params(cfg)
+    est = Estimator(par, POSE0, calibrate(suite, par), initial_v_mps=1.0)
+    worst = 0.0
+    for st, s in leader_stream(suite, 200.0, omega=lambda t: k_w * max(0.0, t - 10.0), v=1.0):
+        o = feed(est, s)
+        worst = max(worst, abs(o.yaw_rad - st.yaw_rad))
+    assert worst < heading_bound_rad(cfg, 200.0, omega_max=0.014)
+    assert o.slip == pytest.approx(0.1, abs=0.02)
+
+
+def omega_eq43(t: float) -> float:
+    """The simulation scenario's leader turn rate, eq. (43)."""
+    k_w = 6.98e-5
+    return 0.0 if t < 20.0 else k_w * (min(t, 320.0) - 20.0)
+
+
+@pytest.mark.slow
+def test_the_470_s_turn_of_the_simulation_scenario() -> None:
+    """eq. (43) at 1 m/s: 450 s of turning without a straight stretch to learn the bias from. The fusion may
+    not do much better than the gyro here, but it must not do worse by much (the design that explained the
+    bias walk as slip was 2.8x worse: docs/sensing.md)."""
+    cfg = replace(SensorsConfig(), sample_hz=500.0)
+    errs: dict[str, list[float]] = {"kalman": [], "gyro": []}
+    for seed in range(3):
+        for fusion, out in errs.items():
+            suite = SensorSuite(cfg, VEH, seed)
+            par = params(cfg, fusion=fusion)
+            est = Estimator(par, POSE0, calibrate(suite, par), initial_v_mps=1.0)
+            err = 0.0
+            for st, s in leader_stream(suite, 470.0, omega=omega_eq43, v=1.0):
+                err = feed(est, s).yaw_rad - st.yaw_rad
+            out.append(err)
+    rms = {k: math.sqrt(sum(e * e for e in v) / len(v)) for k, v in errs.items()}
+    assert rms["kalman"] < 1.5 * rms["gyro"]
+    assert rms["kalman"] < heading_bound_rad(cfg, 470.0, omega_max=0.021)
+
+
 def test_outputs_v_omega_and_head_point() -> None:
     cfg = SensorsConfig()
     suite = SensorSuite(cfg, VEH, 5)

@@ -12,11 +12,11 @@ cumulative counts of the four wheels fl, rl, fr, rr (int32, wrapping), raw gyro 
   lost. Distance travelled = r · mean of the four wheel angles; the encoders' yaw increment is the two sides'
   difference / 2l.
 - **Heading fusion** (``fusion``; the choice is measured in docs/sensing.md): ``kalman`` (default) is a
-  4-state linear Kalman filter on the two headings' errors, x = [B, β, S, σ]: B = θ_gyro - θ (the gyro
+  4-state linear Kalman filter on the two headings' errors, x = [B, β, S, s]: B = θ_gyro - θ (the gyro
   heading's accumulated bias error), β = the gyro's residual bias (random walk), S = θ_enc - θ (the encoder
-  heading's accumulated slip error) and σ = the skid-steer slip fraction (S grows by σ·Δθ_enc). The
-  measurement is z = θ_gyro - θ_enc = B - S; the true heading cancels. Straight driving and standstill
-  observe β; turns observe σ. Fused heading θ̂ = θ_gyro - B̂, fused yaw rate ω̂ = gyro - β̂.
+  heading's slip error) and s = the skid-steer slip (S grows by s times the turn). The measurement, every
+  ``kalman_update_s``, is z = θ_gyro - θ_enc = B - S; the true heading cancels. Straight driving and
+  standstill observe β; turns observe s. Fused heading θ̂ = θ_gyro - B̂, fused yaw rate ω̂ = gyro - β̂.
   ``complementary`` re-estimates β from the drift of z over 1 s windows in which the gyro says the robot
   did not turn (a fixed-gain first-order filter). ``encoders`` and ``gyro`` are the single-sensor baselines.
 - **Speed**: v̂ integrates the accelerometer's x (minus its calibrated offset and a tracked residual) and is
@@ -72,8 +72,10 @@ class EstimatorParams:
     telemetry gap the heading increment comes from the encoders (slip-corrected), not the gyro's trapezoid.
     max_gap_s: a longer gap is not bridged (the daemon has stopped the robot long before): treated like a
     backwards clock, i.e. re-anchored after resync_after frames.
-    slip_prior: prior standard deviation of the slip fraction σ; slip_random: random slip per radian turned;
-    slip_change: how fast σ may change (per √rad turned). calib_*: calibration refusal thresholds.
+    slip_prior: prior standard deviation of the slip s; slip_random: random slip per radian turned;
+    slip_change: how fast s may change (per √rad turned); turn_gate_radps: below this yaw rate the robot
+    counts as not turning (no slip). kalman_update_s: the filter's update interval. calib_*: calibration
+    refusal thresholds.
     """
 
     wheel_radius_m: float
@@ -96,10 +98,12 @@ class EstimatorParams:
     max_wheel_speed_radps: float = 60.0
     max_gyro_gap_s: float = 0.1
     max_gap_s: float = 5.0
+    kalman_update_s: float = 1.0
     resync_after: int = 3
     slip_prior: float = 0.3
     slip_random: float = 0.01
     slip_change: float = 0.002
+    turn_gate_radps: float = 0.001
     complementary_window_s: float = 1.0
     complementary_tau_s: float = 20.0
     complementary_gate_radps: float = 0.01
@@ -355,7 +359,8 @@ class EstimateOut:
 
     pose: the centroid pose. t_s: MCU time since the first frame (unwrapped). accepted: whether this frame was
     used; reject_reason: why not ("nonfinite", "range", "time", "implausible"). gyro_bias_radps: calibrated
-    plus tracked yaw-rate bias; slip: the estimated slip fraction σ (kalman only).
+    plus tracked yaw-rate bias; slip: the estimated skid-steer slip s (the encoders' differential turns 1 + s
+    times the true turn; kalman only).
     """
 
     t_s: float
@@ -422,7 +427,7 @@ class Estimator:
         self._frames = 0
         self._cnt: dict[str, int] = dict.fromkeys(EstimatorCounters.__dataclass_fields__, 0)
         self._counters = EstimatorCounters()
-        # Kalman filter x = [B, β, S, σ], P symmetric (10 entries).
+        # Kalman filter x = [B, β, S, s], P symmetric (10 entries).
         nd = p.gyro_noise_radps_per_sqrt_hz
         t_cal = max(calibration.duration_s, 1e-3)
         lsb = self._g_scale
@@ -434,8 +439,10 @@ class Estimator:
         }  # fmt: skip
         self._q_arw = nd * nd / 2.0  # heading variance per second from white rate noise
         self._q_walk = p.gyro_bias_walk_radps_per_sqrt_s**2
-        rq = p.wheel_radius_m * self._rad_per_count
-        self._r_quant = rq * rq / (48.0 * p.half_track_m**2) * 4.0  # θ_enc quantisation (+ floor margin)
+        # θ_e's quantisation: within ±1 count of one side over 2l (each side is the mean of two floors).
+        q_th = p.wheel_radius_m * self._rad_per_count / (2.0 * p.half_track_m)
+        self._r_quant = q_th * q_th / 3.0
+        self._k_dt = self._k_u = self._k_au = self._k_qB = 0.0  # accumulated since the last update
         # Complementary filter state.
         self._cb = 0.0  # β̂
         self._cB = 0.0  # ∫β̂ dt
@@ -547,7 +554,7 @@ class Estimator:
             cnt["gyro_saturated"] += saturated
             cnt["gyro_gap_fallbacks"] += 1
             events = True
-            d_th_g = d_th_e * (1.0 - self._kx[3])
+            d_th_g = d_th_e / (1.0 + self._kx[3])
             if saturated:
                 g_rate = d_th_g / dt
         else:
@@ -562,7 +569,7 @@ class Estimator:
         if fusion == "kalman":
             self._kalman(dt, d_th_g, abs(g_rate), fallback)
             beta = self._kx[1]
-            self._th = self._th_g - self._kx[0]
+            self._th = self._th_g - (self._kx[0] + beta * self._k_dt)
             w = g_rate - beta
         elif fusion == "complementary":
             self._complementary(dt_us, g_rate)
@@ -609,23 +616,33 @@ class Estimator:
     # ------------------------------------------------------------------ fusion filters
 
     def _kalman(self, dt: float, u: float, abs_w: float, fallback: bool) -> None:
-        """Predict x = [B, β, S, σ] over dt with the yaw increment u, then update with z = θ_g - θ_e.
+        """Accumulate one frame (dt, the gyro's yaw increment u); every ``kalman_update_s`` predict
+        x = [B, β, S, s] over the accumulated interval and update with z = θ_g - θ_e.
 
-        S grows by σ·u with u the gyro's increment, not the encoders': the encoders' is quantised (one count
-        is 1.6 mrad of yaw here), and that jitter, taken for turning, made σ and the unobservable B + S
-        wander.
+        S grows by s times the turn, the turn being the gyro's increment where the gyro says the robot turns
+        (|ω| ≥ turn_gate_radps) and 0 elsewhere. Three traps met on the way (docs/sensing.md): the gyro's
+        increment everywhere contains the bias drift itself, and s = -1 then explains any drift (on a 470 s
+        simulation the filter did worse than the gyro alone); the encoders' increment carries their
+        quantisation, a slow sawtooth of ±1 count (1.6 mrad of yaw here) that correlates with z and biased s;
+        and a per-frame update takes that sawtooth for a yaw rate. Hence the gate and the decimated update.
         """
         p = self.params
+        self._k_dt += dt
+        if abs_w >= p.turn_gate_radps:
+            self._k_u += u
+            self._k_au += abs(u)
+        if fallback:  # the increment came from the encoders: the gyro heading inherits their slip uncertainty
+            self._k_qB += (p.slip_prior * u) ** 2
+        if self._k_dt < p.kalman_update_s:
+            return
+        dt, u, au = self._k_dt, self._k_u, self._k_au
         P = self._P
         x = self._kx
         bb, Bb, Bs, bS, bs = P["bb"], P["Bb"], P["Bs"], P["bS"], P["bs"]
         Ss, ss = P["Ss"], P["ss"]
-        au = abs(u)
-        # P' = F P Fᵀ + Q with F = [[1, dt, 0, 0], [0, 1, 0, 0], [0, 0, 1, u], [0, 0, 0, 1]].
-        q_b = self._q_arw * dt
-        if fallback:  # the increment came from the encoders: the gyro heading inherits their slip uncertainty
-            q_b += (p.slip_prior * au) ** 2
-        P["BB"] = P["BB"] + 2.0 * dt * Bb + dt * dt * bb + q_b
+        # P' = F P Fᵀ + Q with F = [[1, dt, 0, 0], [0, 1, 0, 0], [0, 0, 1, u], [0, 0, 0, 1]] (frames compose
+        # additively in dt and u; their Q add up).
+        P["BB"] = P["BB"] + 2.0 * dt * Bb + dt * dt * bb + self._q_arw * dt + self._k_qB
         P["BS"] = P["BS"] + u * Bs + dt * (bS + u * bs)
         P["Bb"] = Bb + dt * bb
         P["Bs"] = Bs + dt * bs
@@ -636,6 +653,7 @@ class Estimator:
         P["ss"] = ss + p.slip_change**2 * au
         x[0] += dt * x[1]
         x[2] += u * x[3]
+        self._k_dt = self._k_u = self._k_au = self._k_qB = 0.0
         # Update with H = [1, 0, -1, 0].
         lag = abs_w * p.gyro_delay_s
         r = self._r_quant + lag * lag
