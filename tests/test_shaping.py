@@ -6,7 +6,6 @@ import math
 from dataclasses import replace
 from typing import Any
 
-import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -164,15 +163,3 @@ def test_unshaped_steps_are_infeasible() -> None:
     assert max(ideal_follower_torques(cfg.vehicle, levers(cfg), shaped)) <= (
         cfg.leader.shaping_budget * cfg.controller.torque_limit_nm
     )
-
-
-def test_start_from_rest_ramps_to_the_profile() -> None:
-    cfg = load_scenario("chain-4")
-    lim = derive_limits(cfg)
-    shaper = ReferenceShaper(lim)
-    shaper.start(0.0, 0.0, 0.0)
-    outs = [shaper.step(k * DT, leader_reference(cfg.leader, k * DT)) for k in range(1, 400)]
-    assert outs[0].v_mps == pytest.approx(lim.dv_max_mps2 * DT)
-    assert max(abs(o.dv_mps2) for o in outs) <= lim.dv_max_mps2 * (1 + 1e-9)
-    assert outs[-1].v_mps == pytest.approx(0.15)
-    assert shaper.events and "speed change" in shaper.events[0]

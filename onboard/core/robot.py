@@ -66,8 +66,6 @@ class LeaderController:
         cfg, p = self.cfg, self.cfg.vehicle
         ref = leader_reference(cfg.leader, t_s)
         if self.shaper is not None:
-            if not self.shaper.started:  # from the leader's actual motion, not a jump to the profile's
-                self.shaper.start(t_s, own.v_mps, own.omega_radps)
             ref = self.shaper.step(t_s, ref)
         tl, tr = leader_torques(
             p, cfg.leader, ref, own.v_mps, own.omega_radps, cfg.controller.torque_limit_nm

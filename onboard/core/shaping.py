@@ -192,19 +192,6 @@ class ReferenceShaper:
     def from_config(cfg: FleetConfig) -> ReferenceShaper:
         return ReferenceShaper(derive_limits(cfg))
 
-    @property
-    def started(self) -> bool:
-        return self._t is not None
-
-    def start(self, t_s: float, v_mps: float, omega_radps: float) -> None:
-        """Start from the leader's actual motion (e.g. at rest while the profile asks for speed): the shaped
-        reference then ramps to the profile within the limits. Without it the first :meth:`step` starts on
-        the profile itself."""
-        self._t = t_s
-        self.v = max(v_mps, 0.0)
-        self.w = omega_radps
-        self.a = self.dv = 0.0
-
     def step(self, t_s: float, raw: LeaderReference) -> LeaderReference:
         L = self.limits
         causes: set[str] = set()
