@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bench_estimator.py             # cost, µs per frame, vs a bare baseline
     .venv/bin/python bench/bench_estimator.py --accuracy  # errors after the experiment's 70 s leader motion
+    .venv/bin/python bench/bench_estimator.py --accuracy --long --seeds 3  # the simulation's 470 s motion
     .venv/bin/python bench/bench_estimator.py --delta-hat [--duration S]  # δ̂ with sensors off/on (§4.8)
 
 Cost: the same 14 000 recorded frames (70 s at 200 Hz) through each estimator; the baseline is the least an
@@ -42,6 +43,15 @@ def omega_eq45(t: float) -> float:
     return 0.0
 
 
+def omega_eq43(t: float) -> float:
+    return 0.0 if t < 20.0 else 6.98e-5 * (min(t, 320.0) - 20.0)
+
+
+# Leader motions: (label, v, ω(t), duration)
+EXPERIMENT = ("the experiment's 70 s leader motion (eq. 45, 0.1 m/s)", 0.1, omega_eq45, 70.0)
+SIMULATION = ("the simulation's 470 s leader motion (eq. 43, 1 m/s)", 1.0, omega_eq43, 470.0)
+
+
 def params(cfg: SensorsConfig, fusion: str) -> EstimatorParams:
     return EstimatorParams(
         wheel_radius_m=VEH.wheel_radius_m,
@@ -54,8 +64,9 @@ def params(cfg: SensorsConfig, fusion: str) -> EstimatorParams:
     )
 
 
-def record(cfg: SensorsConfig, seed: int, duration_s: float = 70.0):
+def record(cfg: SensorsConfig, seed: int, motion=EXPERIMENT):  # type: ignore[no-untyped-def]
     """Calibration frames (2 s standstill), then (truth, frame) pairs of the leader's motion."""
+    _, v, omega, duration_s = motion
     suite = SensorSuite(cfg, VEH, seed)
     cal = [
         suite.sample(st.t_s, st)
@@ -63,17 +74,17 @@ def record(cfg: SensorsConfig, seed: int, duration_s: float = 70.0):
     ]
     run = [
         (st, suite.sample(2.0 + 1.0 / RATE + st.t_s, st))
-        for st in kinematic_states(lambda t: 0.1, omega_eq45, duration_s, RATE, VEH, POSE0, substeps=2)
+        for st in kinematic_states(lambda t: v, omega, duration_s, RATE, VEH, POSE0, substeps=2)
     ]
     return cal, run
 
 
-def calibrated(cfg: SensorsConfig, fusion: str, cal: list[SensorSample]) -> Estimator:
+def calibrated(cfg: SensorsConfig, fusion: str, cal: list[SensorSample], v0: float = 0.1) -> Estimator:
     par = params(cfg, fusion)
     c = Calibrator(par)
     for s in cal:
         c.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
-    return Estimator(par, POSE0, c.result(), initial_v_mps=0.1)
+    return Estimator(par, POSE0, c.result(), initial_v_mps=v0)
 
 
 class BareOdometry:
@@ -136,7 +147,7 @@ def bench_cost(repeats: int) -> None:
     print(f"{'Calibrator.add':34s} {(time.perf_counter() - t0) / len(cal) * 1e6:9.2f}")
 
 
-def bench_accuracy(seeds: int) -> None:
+def bench_accuracy(seeds: int, motion=EXPERIMENT) -> None:  # type: ignore[no-untyped-def]
     cases = [
         ("no slip", replace(SensorsConfig(), wheel_slip=0.0)),
         ("slip 0.1", replace(SensorsConfig(), wheel_slip=0.1)),
@@ -145,20 +156,17 @@ def bench_accuracy(seeds: int) -> None:
             replace(SensorsConfig(), wheel_slip=0.1, gyro_bias_walk_dps_per_sqrt_s=0.005),
         ),
     ]
-    print(
-        f"accuracy after the experiment's 70 s leader motion (eq. 45), seeds 0-{seeds - 1}: "
-        "mean (max) over seeds"
-    )
+    print(f"accuracy after {motion[0]}, seeds 0-{seeds - 1}: mean (max) over seeds")
     print(
         f"{'case':25s} {'fusion':14s} {'final |Δθ| mrad':>18s} {'worst |Δθ| mrad':>18s} "
         f"{'final |Δp| mm':>16s}"
     )
     for label, cfg in cases:
-        recs = [record(cfg, seed) for seed in range(seeds)]
+        recs = [record(cfg, seed, motion) for seed in range(seeds)]
         for fusion in ("kalman", "complementary", "gyro", "encoders"):
             fin_th, worst_th, fin_p = [], [], []
             for cal, run in recs:
-                est = calibrated(cfg, fusion, cal)
+                est = calibrated(cfg, fusion, cal, motion[1])
                 w = 0.0
                 for st, s in run:
                     o = est.update(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
@@ -206,13 +214,14 @@ def bench_delta_hat(duration_s: float, seeds: int) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--accuracy", action="store_true", help="fusion accuracy table instead of the cost")
+    ap.add_argument("--long", action="store_true", help="--accuracy on the simulation's 470 s leader motion")
     ap.add_argument("--delta-hat", action="store_true", help="δ̂ drift with sensors off/on, both modes")
     ap.add_argument("--duration", type=float, default=70.0, help="simulated seconds for --delta-hat")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--seeds", type=int, default=5)
     a = ap.parse_args()
     if a.accuracy:
-        bench_accuracy(a.seeds)
+        bench_accuracy(a.seeds, SIMULATION if a.long else EXPERIMENT)
     elif a.delta_hat:
         bench_delta_hat(a.duration, min(a.seeds, 3))
     else:

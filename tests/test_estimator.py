@@ -198,7 +198,8 @@ def test_a_long_turn_neither_slip_nor_bias_walk_fools_the_fusion() -> None:
         o = feed(est, s)
         worst = max(worst, abs(o.yaw_rad - st.yaw_rad))
     assert worst < heading_bound_rad(cfg, 200.0, omega_max=0.014)
-    assert o.slip == pytest.approx(0.1, abs=0.02)
+    # The slip is learnt only where the turn is slow (0.001-0.005 rad/s: the first 60 s of the ramp).
+    assert o.slip == pytest.approx(0.1, abs=0.04)
 
 
 def omega_eq43(t: float) -> float:
@@ -252,10 +253,13 @@ def test_outputs_v_omega_and_head_point() -> None:
 
 
 def test_lost_frames_do_not_corrupt_odometry() -> None:
-    """30% of frames lost at random plus a 0.5 s blackout in the turn: same pose as with every frame."""
+    """30% of frames lost at random, a 0.5 s blackout in the turn (bridged by the gyro's trapezoid) and a
+    2 s one on the straight (over max_gyro_gap_s: bridged by the encoders): same pose as with every frame."""
     cfg = replace(SensorsConfig(), wheel_slip=0.1)
     rnd = random.Random(1)
-    drop = {k for k in range(14_001) if rnd.random() < 0.3} | set(range(4000, 4100))
+    drop = (
+        {k for k in range(14_001) if rnd.random() < 0.3} | set(range(4000, 4100)) | set(range(11000, 11400))
+    )
     full = run(cfg, 6)
     lossy = run(cfg, 6, keep=lambda k: k not in drop or k == 14_000)
     a, b = full[4].last, lossy[4].last

@@ -74,8 +74,9 @@ class EstimatorParams:
     backwards clock, i.e. re-anchored after resync_after frames.
     slip_prior: prior standard deviation of the slip s; slip_random: random slip per radian turned;
     slip_change: how fast s may change (per √rad turned); turn_gate_radps: below this yaw rate the robot
-    counts as not turning (no slip). kalman_update_s: the filter's update interval. calib_*: calibration
-    refusal thresholds.
+    counts as not turning (no slip). kalman_update_s: the filter's update interval; update_gate_radps: no
+    update in an interval that turned faster (predict only). slip_min, slip_max: the slip's projection
+    range. calib_*: calibration refusal thresholds.
     """
 
     wheel_radius_m: float
@@ -96,7 +97,7 @@ class EstimatorParams:
     v_time_constant_s: float = 0.1
     accel_bias_tau_s: float = 2.0
     max_wheel_speed_radps: float = 60.0
-    max_gyro_gap_s: float = 0.1
+    max_gyro_gap_s: float = 1.0
     max_gap_s: float = 5.0
     kalman_update_s: float = 1.0
     resync_after: int = 3
@@ -104,6 +105,9 @@ class EstimatorParams:
     slip_random: float = 0.01
     slip_change: float = 0.002
     turn_gate_radps: float = 0.001
+    slip_min: float = -0.05
+    slip_max: float = 1.0
+    update_gate_radps: float = 0.005
     complementary_window_s: float = 1.0
     complementary_tau_s: float = 20.0
     complementary_gate_radps: float = 0.01
@@ -654,6 +658,11 @@ class Estimator:
         x[0] += dt * x[1]
         x[2] += u * x[3]
         self._k_dt = self._k_u = self._k_au = self._k_qB = 0.0
+        if au > p.update_gate_radps * dt:
+            # Turning: z = B - S cannot tell the bias from the slip, and in a long turn the filter walked
+            # off along that direction (1.3 rad in 470 s with a 10x bias walk, against 0.15-0.42 for the
+            # gyro alone). Predict only; the turn's z is used when the robot drives straight again.
+            return
         # Update with H = [1, 0, -1, 0].
         lag = abs_w * p.gyro_delay_s
         r = self._r_quant + lag * lag
@@ -678,6 +687,11 @@ class Estimator:
         P["SS"] -= kS * hS
         P["Ss"] -= kS * hs
         P["ss"] -= ks * hs
+        # Projection onto the physical range: a skid-steer's encoders over-count turns (s >= 0, a little
+        # below for a track slightly wider than nominal). Without it, in an endless turn s and β drift
+        # together along the direction the turn cannot observe.
+        if not p.slip_min <= x[3] <= p.slip_max:
+            x[3] = min(max(x[3], p.slip_min), p.slip_max)
 
     def _complementary(self, dt_us: int, g_rate: float) -> None:
         """β̂ from the drift of θ_g - θ_e over windows without turning; ∫β̂ corrects the gyro heading."""
