@@ -113,7 +113,7 @@ class ControllerConfig:
     ft_alpha: float = 0.07
     ft_beta: float = 0.2
     leakage_per_s: float = 0.1
-    delta_hat_max: float = 0.2
+    delta_hat_max: float = 0.1
     dead_zone_xi: float = 0.3
     extrapolation_horizon_s: float = 0.2
 
