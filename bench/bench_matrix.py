@@ -56,7 +56,8 @@ def main() -> None:
         for label, over in (
             ("no dead-zone (dead_zone_xi 0)", (("dead_zone_xi", 0.0),)),
             ("no tight projection (delta_hat_max 1)", (("delta_hat_max", 1.0),)),
-            ("defaults (dead_zone_xi 0.3, delta_hat_max 0.2)", ()),
+            ("projection 0.2 (delta_hat_max 0.2)", (("delta_hat_max", 0.2),)),
+            ("defaults (dead_zone_xi 0.3, delta_hat_max 0.1)", ()),
         ):
             rs = run_matrix(
                 cases(LIBRARY, ["robust"], ["delay+loss"], seeds, overrides=over), workers=args.workers

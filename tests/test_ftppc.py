@@ -372,7 +372,7 @@ def test_discrete_closed_loop_stays_in_the_funnel_with_a_disturbance(
     """100 Hz, zero-order hold, exact double integrator η̈ = g + J τ + δ with constant δ = (0.05, -0.05).
 
     Robust mode without its dead-zone and with a wide projection bound here (leakage, projection,
-    anti-windup); the defaults (dead-zone 0.3, δ̂ ≤ 0.2) trade this steady-state accuracy for noise
+    anti-windup); the defaults (dead-zone 0.3, δ̂ ≤ 0.1) trade this steady-state accuracy for noise
     robustness and are tested in tests/test_robust.py."""
     p = params(scenario, mode=mode, dead_zone_xi=0.0, delta_hat_max=1.0)
     x = list(x0)
