@@ -46,7 +46,7 @@ import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, Literal
 
 import yaml
 
@@ -91,6 +91,7 @@ class FleetOptions:
     kill: tuple[tuple[int, float], ...] = ()
     faults: tuple[tuple[int, float, dict[str, Any]], ...] = ()  # (robot id, t after the start, mock command)
     mock_args: dict[int, list[str]] = field(default_factory=dict)
+    realtime: Literal["auto", "on", "off"] = "auto"
     progress: Callable[[str], None] | None = None
     stop_event: threading.Event | None = None  # set it (e.g. from a signal handler) to end the run early
 
@@ -187,6 +188,52 @@ def _die_with_parent() -> None:
         ctypes.CDLL(None, use_errno=True).prctl(1, signal.SIGTERM)  # PR_SET_PDEATHSIG
 
 
+STAND_IN_NICE = 10
+"""Niceness of the processes that stand in for other machines (the mock STM32s, the router).
+
+On the robots the STM32 is its own processor and the router runs on the edge server: neither competes with a
+daemon for the Jetson's CPU. Sharing one host, they must not either, or a burst of mock physics delays a
+daemon's tick and the run measures the test rig rather than the daemon. They still get all the CPU they need
+(the whole fleet uses well under the two cores); they just yield it to a daemon that wakes up."""
+
+
+def _stand_in_child() -> None:
+    """preexec for a stand-in process: die with the runner, and yield the CPU to the daemons."""
+    _die_with_parent()
+    with contextlib.suppress(OSError):
+        os.nice(STAND_IN_NICE)
+
+
+DAEMON_RT_PRIORITY = 50
+"""SCHED_FIFO priority of the daemons when run in real time: that of systemd/onboard-realtime.conf."""
+
+
+def _realtime_child() -> None:
+    """preexec for a daemon under the real-time drop-in: die with the runner, SCHED_FIFO 50, reset on fork
+    (CPUSchedulingPolicy=fifo, CPUSchedulingPriority=50, CPUSchedulingResetOnFork=yes of the drop-in)."""
+    _die_with_parent()
+    os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(DAEMON_RT_PRIORITY))
+
+
+def realtime_permitted() -> bool:
+    """Whether this host lets a child take SCHED_FIFO (root, CAP_SYS_NICE or an RLIMIT_RTPRIO)."""
+    if not hasattr(os, "SCHED_FIFO"):
+        return False
+    probe = f"import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param({DAEMON_RT_PRIORITY}))"
+    try:
+        return subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=10).returncode == 0
+    except (OSError, subprocess.SubprocessError):
+        return False
+
+
+def _preexec(stand_in: bool, realtime: bool = False) -> Callable[[], None] | None:
+    if not sys.platform.startswith("linux"):
+        return None
+    if stand_in:
+        return _stand_in_child
+    return _realtime_child if realtime else _die_with_parent
+
+
 class Child:
     """One child process with its log file and CPU accounting."""
 
@@ -198,7 +245,11 @@ class Child:
         env: dict[str, str] | None = None,
         cwd: str | None = None,
         stdout_pipe: bool = False,
+        stand_in: bool = False,
+        realtime: bool = False,
     ) -> None:
+        """``stand_in``: the process plays another machine (mock STM32, router): run it at STAND_IN_NICE.
+        ``realtime``: a daemon started as under systemd/onboard-realtime.conf (SCHED_FIFO 50)."""
         self.name = name
         self.argv = list(argv)
         self.log_path = log_path
@@ -211,7 +262,7 @@ class Child:
             env=env,
             cwd=cwd,
             start_new_session=True,
-            preexec_fn=_die_with_parent if sys.platform.startswith("linux") else None,
+            preexec_fn=_preexec(stand_in, realtime),
         )
         self.stats = ProcessStats(name, self.popen.pid)
         self._cpu0: float | None = None
@@ -601,6 +652,14 @@ class FleetRun:
 
     def __init__(self, cfg: FleetConfig, opts: FleetOptions) -> None:
         self.opts = opts
+        if opts.realtime == "off":
+            self.realtime = False
+        else:
+            self.realtime = realtime_permitted()
+            if opts.realtime == "on" and not self.realtime:
+                raise FleetError(
+                    "--realtime on: this host does not permit SCHED_FIFO (needs root or CAP_SYS_NICE)"
+                )
         self.duration_s = opts.duration_s if opts.duration_s is not None else cfg.duration_s
         self.temporary = opts.run_dir is None  # removed after a successful run; kept after a failure
         if opts.run_dir is not None:
@@ -625,7 +684,6 @@ class FleetRun:
         self.events: list[dict[str, Any]] = []
         self.stopped_by: str | None = None
         self._last_status: dict[int, dict[str, Any]] = {}
-        self._overruns_at_start: dict[int, int] | None = None
         self._overruns_at_end: dict[int, int] = {}
         self._run_mono = (0.0, 0.0)  # monotonic start and end of the run
         self._host_busy0: float | None = None
@@ -646,7 +704,7 @@ class FleetRun:
             argv = [*cmd, "--listen", self.endpoint, "--config", str(self.fleet_path), "--log-format", "json"]
         else:
             argv = [sys.executable, "-c", _INLINE_ROUTER, self.endpoint]
-        self.router = Child("router", argv, self.run_dir / "router.log")
+        self.router = Child("router", argv, self.run_dir / "router.log", stand_in=True)
         deadline = time.monotonic() + 15.0
         while time.monotonic() < deadline:
             if not self.router.alive():
@@ -686,7 +744,9 @@ class FleetRun:
                 str(self.run_dir / f"mock{rid}.sock"),
                 *self.opts.mock_args.get(rid, []),
             ]
-            self.mocks[rid] = Child(f"mock-{rid}", argv, self.run_dir / f"mock{rid}.log", stdout_pipe=True)
+            self.mocks[rid] = Child(
+                f"mock-{rid}", argv, self.run_dir / f"mock{rid}.log", stdout_pipe=True, stand_in=True
+            )
         for rid, child in self.mocks.items():
             line = _readline(child, 20.0)
             if not line:
@@ -729,7 +789,12 @@ class FleetRun:
                 str(self._recording("robot", r.id)),
             ]
             self.daemons[r.id] = Child(
-                f"daemon-{r.id}", argv, self.run_dir / f"daemon{r.id}.log", env=env, cwd="/"
+                f"daemon-{r.id}",
+                argv,
+                self.run_dir / f"daemon{r.id}.log",
+                env=env,
+                cwd="/",
+                realtime=self.realtime,
             )
 
     def children(self) -> list[Child]:
@@ -834,8 +899,6 @@ class FleetRun:
                     ok, reply = False, {"error": str(e)}
                 event = {"event": "fault", "robot": rid, "command": cmd, "t_s": t, "unix_s": sent}
                 self.events.append(event if ok else {**event, "error": reply.get("error")})
-            if self._overruns_at_start is None and t >= 0.0:
-                self._overruns_at_start = self._overrun_counters()
             for n in self.notify.values():
                 n.poll()
             self._check_alive(allow_dead=killed)
@@ -940,7 +1003,10 @@ class FleetRun:
         total = sum(c.stats.cpu_percent for c in self.children())
         rep["cpu_percent_total"] = round(total, 1)
         rep["cpu_cores"] = os.cpu_count()
-        rep["host"] = self._host
+        rep["host"] = {
+            **self._host,
+            "daemon_scheduling": f"fifo-{DAEMON_RT_PRIORITY}" if self.realtime else "other",
+        }
         rep["mocks"] = {str(rid): self._mock_summary(rid) for rid in self.ids}
         rep["overruns_total"] = sum(int(r.get("overruns") or 0) for r in rep["robots"].values())
         return rep, trace
@@ -976,10 +1042,10 @@ class FleetRun:
             "rss_mb": round(d.stats.rss_mb, 1),
             "exit_code": d.stats.exit_code,
         }
-        base = (self._overruns_at_start or {}).get(rid)
+        # The daemon resets its loop statistics when it enters RUNNING: its counter covers the run only.
         end = self._overruns_at_end.get(rid)
-        if base is not None and end is not None:  # the daemon's own counter, over the run
-            out["overruns"] = end - base
+        if end is not None:
+            out["overruns"] = end
         rec = self._recording("robot", rid)
         if rec.exists():
             with contextlib.suppress(OSError, ValueError):
@@ -989,6 +1055,8 @@ class FleetRun:
         stopped = [e for e in journal if e.get("event") == "stopped"]
         # the daemon's own counter covers its whole life (start-up and calibration included)
         out["overruns_lifetime"] = stopped[-1].get("overruns") if stopped else None
+        if stopped and isinstance(stopped[-1].get("overruns"), int):  # the final count, from the journal
+            out["overruns"] = stopped[-1]["overruns"]
         st = self._last_status.get(rid)
         if st is not None:
             loop = st.get("loop") or {}

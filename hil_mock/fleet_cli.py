@@ -104,6 +104,13 @@ def register(sub: Any) -> None:
         action="store_true",
         help="exit 1 unless the funnel held, the leader stayed in front and no loop overran",
     )
+    p.add_argument(
+        "--realtime",
+        choices=("auto", "on", "off"),
+        default="auto",
+        help="run the daemons SCHED_FIFO 50 as systemd/onboard-realtime.conf does on the robots "
+        "(auto: when the host permits it; default auto)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress line and no table")
     p.set_defaults(func=run)
 
@@ -158,6 +165,7 @@ def run(args: argparse.Namespace) -> int:
         faults=tuple(args.fault),
         progress=None if args.quiet else progress,
         stop_event=stop,
+        realtime=args.realtime,
     )
     try:
         result = run_fleet(cfg, opts)

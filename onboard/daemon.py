@@ -32,6 +32,7 @@ import gc
 import json
 import math
 import signal
+import sys
 import time
 from collections import deque
 from collections.abc import Callable, Coroutine
@@ -889,9 +890,16 @@ def _notifier_from_environment() -> Notifier | None:
     return n  # type: ignore[no-any-return]
 
 
+GIL_SWITCH_INTERVAL_S = 0.0005
+"""How long another Python thread (the recorder's writer, Zenoh's callback thread) may keep the GIL once the
+control loop's thread wants it back. CPython's default, 5 ms, let a busy writer delay a tick by up to two
+intervals: 10-13 ms lateness maxima, overruns at 100 Hz. At 0.5 ms the hand-off costs a few more switches."""
+
+
 def run(opts: DaemonOptions) -> int:
     """Run the daemon until SIGTERM/SIGINT; the process exit code."""
     olog.configure(opts.log_format, opts.log_level)
+    sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
 
     async def main() -> int:
         d = Daemon(opts, notifier=_notifier_from_environment())
