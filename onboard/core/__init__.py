@@ -1,1 +1,3 @@
-"""Pure functional core: fleet model, formation maths, controllers, estimator. No I/O, no asyncio, no clocks."""
+"""Pure functional core: fleet model, formation maths, controllers, estimator.
+
+No I/O, no asyncio, no clocks."""

@@ -208,7 +208,8 @@ class SensorsConfig:
     """Sensor models of the virtual plant and the estimator's knowledge of them (issue: sensing).
 
     See docs/sensing.md. wheel_slip: skid-steer turning slip s, the wheels' differential turns (1 + s) times
-    what the yaw rate needs (effective track 2l(1 + s)). accel_bias_mg: constant accelerometer offsets (x, y, z).
+    what the yaw rate needs (effective track 2l(1 + s)).
+    accel_bias_mg: constant accelerometer offsets (x, y, z).
     fusion: the estimator's heading source: ``kalman`` (default), ``complementary``, or the baselines
     ``encoders`` / ``gyro``. calibration_s: the standstill gyro calibration before the start.
     """
