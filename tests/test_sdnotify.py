@@ -231,7 +231,14 @@ def test_the_daemon_under_a_fake_systemd(tmp_path: Path) -> None:
     assert any(m.startswith("STATUS=LINK") for m in msgs[:ready])
     assert any(m.startswith("STATUS=CALIBRATE") for m in msgs[:ready])
     assert "STATUS=READY" in msgs[ready]
-    assert sum(m.startswith("READY=1") for m in msgs) == 1
+    # READY=1 only ever after a calibration: once at start, and again only if the stall made the daemon
+    # lose its link and recalibrate (a READY daemon that loses the link goes back through LINK, CALIBRATE).
+    readies = [i for i, m in enumerate(msgs) if m.startswith("READY=1")]
+    assert readies[0] == ready
+    for prev, nxt in itertools.pairwise(readies):
+        assert any(m.startswith("STATUS=CALIBRATE") for m in msgs[prev + 1 : nxt]), msgs[prev : nxt + 1]
+    ready_times = [t for t, m in systemd.messages if m.startswith("READY=1")]
+    assert all(t >= stall[1] for t in ready_times[1:])  # no second READY=1 before the stall
     assert msgs[-1].startswith("STOPPING=1") or any(m.startswith("STOPPING=1") for m in msgs[-3:])
     assert statuses
     pings = systemd.times("WATCHDOG=1")
