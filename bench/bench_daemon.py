@@ -4,7 +4,8 @@
 
 1. wire codec: encode and decode+validate rates of the 100-byte state message;
 2. one follower control step (robot 3 of paper-experiment: frame, η, FT-PPC, allocation) and one leader step;
-3. the fixed-rate loop at 100 Hz on the real clock with an idle tick: lateness p50/p99/max, overruns;
+3. the fixed-rate loop at 100 Hz on the real clock running the follower step, against a bare asyncio loop
+   (absolute deadlines, no work) measured in the same run: lateness p50/p99/max, overruns, p99 ratio;
 4. neighbour state through a real router on 127.0.0.1 (client -> router -> client), 100 Hz for S seconds:
    one-way delay from the sender's wall time (same host, same clock) p50/p99/max and losses.
 """
@@ -40,6 +41,18 @@ def pct(xs: list[float], q: float) -> float:
     return s[min(len(s) - 1, round(q * (len(s) - 1)))]
 
 
+async def bare_loop(rate_hz: float, ticks: int) -> list[float]:
+    """The baseline: asyncio.sleep to absolute deadlines, no work; each wake-up's lateness in µs."""
+    period = 1.0 / rate_hz
+    t0 = time.monotonic()
+    out: list[float] = []
+    for k in range(1, ticks + 1):
+        deadline = t0 + k * period
+        await asyncio.sleep(max(0.0, deadline - time.monotonic()))
+        out.append(max(0.0, time.monotonic() - deadline) * 1e6)
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--seconds", type=float, default=5.0)
@@ -70,13 +83,20 @@ def main() -> None:
         f"{1e6 / rate(lambda: lead.step(1.0, s0[0]), n):.1f} µs"
     )
 
-    lp = FixedRateLoop(100.0, lambda now, dt, late: None)
-    asyncio.run(lp.run(max_ticks=int(args.seconds * 100)))
+    ticks = int(args.seconds * 100)
+    bare = asyncio.run(bare_loop(100.0, ticks))
+    lp = FixedRateLoop(100.0, lambda now, dt, late: fstep())  # the daemon's loop with a real follower step
+    asyncio.run(lp.run(max_ticks=ticks))
     snap = lp.stats.snapshot()
     print(
-        f"loop 100 Hz, {snap.ticks} ticks: {snap.loop_hz:.2f} Hz, "
+        f"bare asyncio loop 100 Hz, {ticks} ticks (baseline): lateness p50 {pct(bare, 0.5):.0f} µs, "
+        f"p99 {pct(bare, 0.99):.0f} µs, max {max(bare):.0f} µs"
+    )
+    print(
+        f"FixedRateLoop 100 Hz with the follower step, {snap.ticks} ticks: {snap.loop_hz:.2f} Hz, "
         f"lateness p50 {snap.lateness_p50_us:.0f} µs, p99 {snap.lateness_p99_us:.0f} µs, "
-        f"max {snap.lateness_max_us:.0f} µs, overruns {snap.overruns}"
+        f"max {snap.lateness_max_us:.0f} µs, overruns {snap.overruns}; "
+        f"p99 ratio to the bare loop {snap.lateness_p99_us / max(pct(bare, 0.99), 1.0):.2f}x"
     )
 
     with socket.socket() as sk:
