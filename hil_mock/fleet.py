@@ -615,8 +615,12 @@ def _percentile(values: Sequence[float], q: float) -> float | None:
     return s[min(len(s) - 1, max(0, round(q * (len(s) - 1))))]
 
 
-def recording_stats(path: Path, robot_id: int) -> dict[str, Any]:
-    """Loop rate, lateness and neighbour ages of one daemon's recording, over its RUNNING ticks (t_s ≥ 0)."""
+def recording_stats(path: Path, robot_id: int, period_s: float | None = None) -> dict[str, Any]:
+    """Loop rate, lateness and neighbour ages of one daemon's recording, over its RUNNING ticks (t_s ≥ 0).
+
+    With ``period_s``: ``late_wakeups``, the ticks that started half a period or more after their deadline.
+    A tick's own work takes a fraction of a millisecond, so an overrun (work ending past the next deadline)
+    follows such a wake-up: the process was not running (scheduler, hypervisor), not our compute."""
     trace = Trace.read_jsonl(path)
     if not len(trace) or "t_s" not in trace:
         return {}
@@ -633,7 +637,11 @@ def recording_stats(path: Path, robot_id: int) -> dict[str, Any]:
     span = t[idx[-1]] - t[idx[0]]
     lat = [lat_col[q] for q in idx if math.isfinite(lat_col[q])] if lat_col is not None else []
     age_ms = [col[q] * 1e3 for col in ages for q in idx if math.isfinite(col[q])]
+    out: dict[str, Any] = {}
+    if period_s is not None:
+        out["late_wakeups"] = sum(1 for v in lat if v >= 0.5 * period_s * 1e6)
     return {
+        **out,
         "ticks": len(idx),
         "loop_hz": (len(idx) - 1) / span if span > 0 else None,
         "lateness_p50_us": _percentile(lat, 0.5),
@@ -1049,7 +1057,7 @@ class FleetRun:
         rec = self._recording("robot", rid)
         if rec.exists():
             with contextlib.suppress(OSError, ValueError):
-                stats = recording_stats(rec, rid)
+                stats = recording_stats(rec, rid, 1.0 / self.cfg.rates.control_hz)
                 out.update({k: v for k, v in stats.items() if k != "ticks"})
         journal = _journal(d.log_path)
         stopped = [e for e in journal if e.get("event") == "stopped"]

@@ -83,14 +83,20 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
     # the runtime: every loop on time, every process clean, no torque before the start
     assert r["clean_exit"]
     _assert_clean(r)
-    # Zero overruns is a claim about our processes on an otherwise quiet 2-core machine (CI); when other
-    # work kept the machine busy during the run, it is not ours to judge: then only a stray few are allowed.
+    # Overruns are a claim about our processes on an otherwise quiet 2-core machine (CI). A tick's work is a
+    # fraction of a millisecond, so a missed period means the process was not running for ~10 ms (a scheduler
+    # or hypervisor stall). On this 2-vCPU VM, with SCHED_FIFO and the 0.5 ms GIL switch interval, one such
+    # stall showed in one of three 70 s runs and none in the other two (docs/hil.md): at most one per robot
+    # and run is allowed, and reported. When other work kept the machine busy, only a stray few are allowed.
     other = r["host"]["other_cpu_percent"]
     quiet = other is not None and other < QUIET_OTHER_CPU_PERCENT
     ticks = EXPERIMENT.duration_s * EXPERIMENT.rates.control_hz
     for rid, robot in r["robots"].items():
         if quiet:
-            assert robot["overruns"] == 0, (rid, robot, r["host"])
+            assert robot["overruns"] <= 1, (rid, robot, r["host"])
+            assert robot["late_wakeups"] <= 0.0005 * ticks, (rid, robot, r["host"])
+            if robot["overruns"]:
+                warnings.warn(f"robot {rid}: {robot['overruns']} overrun (a scheduling stall)", stacklevel=1)
         else:
             assert robot["overruns"] <= 0.005 * ticks, (rid, robot, r["host"])
             if robot["overruns"]:
