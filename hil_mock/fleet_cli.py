@@ -120,12 +120,9 @@ def run(args: argparse.Namespace) -> int:
     from hil_mock.report import format_table
 
     if args.plot is not None:
-        from hil_mock.plot import require_matplotlib
+        from hil_mock.plot import matplotlib_missing
 
-        try:
-            require_matplotlib()
-        except RuntimeError as e:
-            print(f"hil-mock fleet: {e}", file=sys.stderr)
+        if matplotlib_missing("hil-mock fleet"):
             return 2
     try:
         cfg = load_scenario(args.scenario)

@@ -8,6 +8,7 @@ when a plot is drawn, never by the simulator or the report.
 from __future__ import annotations
 
 import math
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +25,7 @@ from hil_mock.report import (
 )
 from onboard.core.config import FleetConfig
 
-__all__ = ["plot_trace", "require_matplotlib"]
+__all__ = ["matplotlib_missing", "plot_trace", "require_matplotlib"]
 
 _COLOURS = ("#d62728", "#1f77b4", "#2ca02c", "#ff7f0e", "#9467bd", "#8c564b", "#e377c2", "#17becf")
 
@@ -41,6 +42,16 @@ def require_matplotlib() -> Any:
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def matplotlib_missing(prog: str) -> bool:
+    """For a CLI before a long run: True, after one line on stderr naming the fix, if plots are impossible."""
+    try:
+        require_matplotlib()
+    except RuntimeError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return True
+    return False
 
 
 def _colour(cfg: FleetConfig, rid: int) -> str:

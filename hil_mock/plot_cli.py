@@ -23,14 +23,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil_mock.plot import plot_trace, require_matplotlib
+    from hil_mock.plot import matplotlib_missing, plot_trace
     from hil_mock.report import Trace, build_report, fleet_of
     from onboard.core.config import FleetConfigError
 
-    try:
-        require_matplotlib()
-    except RuntimeError as e:
-        print(f"hil-mock plot: {e}", file=sys.stderr)
+    if matplotlib_missing("hil-mock plot"):
         return 2
     try:
         trace = Trace.read_jsonl(args.trace)

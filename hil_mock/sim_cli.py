@@ -74,12 +74,9 @@ def run(args: argparse.Namespace) -> int:
     from hil_mock.sim import run_sim
 
     if args.plot is not None:
-        from hil_mock.plot import require_matplotlib
+        from hil_mock.plot import matplotlib_missing
 
-        try:
-            require_matplotlib()
-        except RuntimeError as e:
-            print(f"hil-mock sim: {e}", file=sys.stderr)
+        if matplotlib_missing("hil-mock sim"):
             return 2
     try:
         cfg = load_scenario(args.scenario)

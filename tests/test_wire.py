@@ -110,7 +110,8 @@ def test_rejects_implausible(field: str, value: float) -> None:
 
 
 def test_plausible_limits_are_inclusive() -> None:
-    wire.decode(wire.encode(_msg(v_mps=5.0, omega_radps=-20.0)), expected_id=3)
+    m = wire.decode(wire.encode(_msg(v_mps=5.0, omega_radps=-20.0)), expected_id=3)
+    assert (m.state.v_mps, m.state.omega_radps) == (5.0, -20.0)
 
 
 def test_rejects_unknown_status() -> None:
