@@ -11,8 +11,10 @@ import argparse
 import os
 import sys
 from collections.abc import Callable, Sequence
+from typing import NoReturn
 
 from hil_mock import fleet_cli, matrix, plot_cli, sim_cli, stm32_cli
+from onboard.entry import run as run_entry
 
 Register = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
 
@@ -51,5 +53,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 1
 
 
+def entry() -> NoReturn:
+    """The console script: ``main()``, then exit without interpreter finalization (onboard/entry.py)."""
+    run_entry(main)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -20,6 +20,7 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING, NoReturn
 
 from onboard import __version__
+from onboard.entry import run as run_entry
 
 if TYPE_CHECKING:
     from onboard.core.config import FleetConfig
@@ -182,5 +183,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     return int(run(opts))
 
 
+def entry() -> NoReturn:
+    """The console script: ``main()``, then exit without interpreter finalization (onboard/entry.py)."""
+    run_entry(main)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

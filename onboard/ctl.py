@@ -28,10 +28,11 @@ import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NoReturn
 
 from onboard import __version__
 from onboard.cli import OneLineParser, config_error, load_fleet_or_exit
+from onboard.entry import run as run_entry
 
 CONNECT_TIMEOUT_S = 5.0
 
@@ -307,5 +308,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         session.close()
 
 
+def entry() -> NoReturn:
+    """The console script: ``main()``, then exit without interpreter finalization (onboard/entry.py)."""
+    run_entry(main)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()

@@ -22,10 +22,11 @@ import sys
 import threading
 from collections.abc import Sequence
 from types import FrameType
-from typing import Any
+from typing import Any, NoReturn
 
 from onboard import __version__
 from onboard.cli import OneLineParser, config_error
+from onboard.entry import run as run_entry
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -91,5 +92,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     return 0
 
 
+def entry() -> NoReturn:
+    """The console script: ``main()``, then exit without interpreter finalization (onboard/entry.py)."""
+    run_entry(main)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    entry()
