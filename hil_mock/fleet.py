@@ -128,6 +128,30 @@ class FleetResult:
     trace: Trace
     run_dir: Path
     exit_code: int
+    failures: tuple[str, ...] = ()  # one paragraph per process that did not exit cleanly (log tail included)
+
+
+def describe_exit(code: int | None) -> str:
+    """``exited with 1``, ``was killed by SIGABRT (-6)``, as a person reads an exit status."""
+    if code is None:
+        return "did not exit"
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        return f"was killed by {name} ({code})"
+    return f"exited with {code}"
+
+
+def log_tail(path: Path, lines: int = 8, max_chars: int = 2000) -> str:
+    """The last lines of a child's log (its stdout and stderr), for a failure report."""
+    try:
+        data = path.read_bytes()[-64 * 1024 :]
+    except OSError as e:
+        return f"(cannot read {path}: {e.strerror})"
+    text = "\n".join(data.decode("utf-8", "replace").splitlines()[-lines:])
+    return text[-max_chars:]
 
 
 # ------------------------------------------------------------------------------------------------ processes
@@ -778,6 +802,7 @@ class FleetRun:
                 "NOTIFY_SOCKET": str(sock),
                 "WATCHDOG_USEC": str(WATCHDOG_USEC),
                 "INVOCATION_ID": f"hil-{os.getpid()}-{r.id}",
+                "PYTHONFAULTHANDLER": "1",  # as systemd/onboard@.service: a crash dumps every thread's stack
             }
             argv = [
                 *cmd,
@@ -1124,10 +1149,16 @@ def run_fleet(cfg: FleetConfig, opts: FleetOptions | None = None) -> FleetResult
     run.shutdown()
     report, trace = run.report()
     killed = {f"daemon-{rid}" for rid, _ in opts.kill}
-    clean = all(c.stats.exit_code == 0 for c in run.children() if c.name not in killed)
-    report["clean_exit"] = clean
-    code = 0 if clean else 1
-    result = FleetResult(report, trace, run.run_dir, code)
-    if run.temporary and not opts.keep:
+    unclean = [c for c in run.children() if c.name not in killed and c.stats.exit_code != 0]
+    report["clean_exit"] = not unclean
+    kept = not run.temporary or opts.keep or bool(unclean)  # the logs of a failed run are evidence
+    failures = tuple(
+        f"{c.name} {describe_exit(c.stats.exit_code)}"
+        + (" (SIGKILL after the stop timeout)" if c.stats.killed else "")
+        + f"; its log{' (kept)' if kept else ''}: {c.log_path}\n{log_tail(c.log_path)}"
+        for c in unclean
+    )
+    result = FleetResult(report, trace, run.run_dir, 1 if unclean else 0, failures)
+    if not kept:
         shutil.rmtree(run.run_dir, ignore_errors=True)
     return result

@@ -194,6 +194,8 @@ def run(args: argparse.Namespace) -> int:
         written = plot_trace(cfg, result.trace, args.plot)
         if not args.quiet:
             print(f"plots: {', '.join(str(p) for p in written)}")
+    for failure in result.failures:
+        print(f"hil-mock fleet: {failure}", file=sys.stderr)
     if caught:
         return 128 + caught[0]
     if result.exit_code:

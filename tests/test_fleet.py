@@ -22,7 +22,9 @@ from hil_mock.fleet import (
     Child,
     FleetError,
     NotifyReceiver,
+    describe_exit,
     fleet_file_for_run,
+    log_tail,
     read_truth,
     stop_all,
     truth_trace,
@@ -310,6 +312,17 @@ def test_notify_receiver_and_process_stats(tmp_path: Path) -> None:
     finally:
         c.kill()
         c.close()
+
+
+def test_unclean_exits_are_described_with_the_log_tail(tmp_path: Path) -> None:
+    assert describe_exit(-6) == "was killed by SIGABRT (-6)"
+    assert describe_exit(1) == "exited with 1"
+    assert describe_exit(None) == "did not exit"
+    log = tmp_path / "daemon0.log"
+    log.write_bytes(b"".join(b'{"event": "line %d"}\n' % i for i in range(100)) + b"FATAL: \xff\n")
+    tail = log_tail(log, lines=3)
+    assert tail.splitlines() == ['{"event": "line 98"}', '{"event": "line 99"}', "FATAL: \ufffd"]
+    assert "cannot read" in log_tail(tmp_path / "missing.log")
 
 
 def test_cli_errors_are_one_line_exit_2() -> None:
