@@ -70,7 +70,7 @@ from onboard.core.model import RobotState, WheelTorques
 from onboard.core.neighbours import NeighbourCache, NeighbourState, NeighbourView
 from onboard.core.robot import FollowerController, LeaderController, StepOutput
 from onboard.core.statemachine import State, StateMachine, Transition
-from onboard.loop import FixedRateLoop, LoopSnapshot, percentile
+from onboard.loop import FixedRateLoop, LoopSnapshot, Overrun, percentile
 from onboard.recording import Recorder, columns
 
 HELLO_PERIOD_S = 0.5
@@ -79,6 +79,8 @@ STOP_CONFIRM_S = 0.3
 SHUTDOWN_BUDGET_S = 0.6
 STATUS_PERIOD_S = 0.5
 STATS_PERIOD_S = 10.0
+OVERRUN_LOGS_PER_S = 10
+"""At most this many ``overrun`` log lines a second; the rest are counted (``overruns_not_logged``)."""
 PHASE_STEP_S = 0.002
 """Tick phase per graph hop: robot at depth d ticks at wall-clock phase d·PHASE_STEP_S of the control period,
 so that its in-neighbours' states of this period (published ~1 ms after their tick, delivered in ~0.5 ms) are
@@ -277,7 +279,10 @@ class Daemon:
             on_stats=self._on_loop_stats,
             stats_every_s=STATS_PERIOD_S,
             phase=self._phase_delay,
+            on_overrun=self._on_overrun,
         )
+        self._overrun_logged: deque[float] = deque(maxlen=OVERRUN_LOGS_PER_S)
+        self.overruns_not_logged = 0
         self.recorder: Recorder | None = None
         # MCU and link state
         self._mcu_hello: Hello | None = None
@@ -301,6 +306,8 @@ class Daemon:
         self._shutdown = asyncio.Event()
         self.exit_code = 0
         self._ages: deque[float] = deque(maxlen=50_000)  # in-neighbour ages seen while RUNNING
+        # in-neighbour ages at arrival on the loop (Zenoh's one-way delay plus our hand-over), while RUNNING
+        self._arrival_ages: deque[float] = deque(maxlen=50_000)
         self._run_anchor: tuple[float, float] | None = None  # (t_s, monotonic) at the RUNNING transition
 
     # ---------------------------------------------------------------------------------- logging
@@ -315,6 +322,25 @@ class Daemon:
             self.loop.stats.reset()
         if tr.dst is State.STOPPED:
             self._halted.set()
+
+    def _on_overrun(self, o: Overrun) -> None:
+        """Each overrun in the journal with its wall-clock time, so that it can be laid against other clocks'
+        events (a host stall seen by another process, a Zenoh hiccup)."""
+        q = self._overrun_logged
+        if len(q) == q.maxlen and o.done_s - q[0] < 1.0:
+            self.overruns_not_logged += 1
+            return
+        q.append(o.done_s)
+        to_wall = self._wall() - self._mono()
+        self.log.warning(
+            "overrun",
+            state=self.sm.state.name,
+            deadline_unix_s=round(o.deadline_s + to_wall, 6),
+            done_unix_s=round(o.done_s + to_wall, 6),
+            late_ms=round(o.late_s * 1e3, 3),
+            work_ms=round(o.work_s * 1e3, 3),
+            skipped=o.skipped,
+        )
 
     def _on_loop_stats(self, snap: LoopSnapshot) -> None:
         self.log.info("loop", state=self.sm.state.name, **snap.as_dict())
@@ -425,7 +451,8 @@ class Daemon:
         except wire.WireError as e:
             self.cache.reject(rid, e.reason)
             return
-        self.cache.accept(msg, self._mono())
+        if self.cache.accept(msg, self._mono()) and self.sm.state is State.RUNNING:
+            self._arrival_ages.append(self._wall() - msg.sent_unix_s)
 
     def _on_neighbour_alive(self, rid: int, alive: bool) -> None:
         self.cache.set_alive(rid, alive)
@@ -678,21 +705,23 @@ class Daemon:
     # ---------------------------------------------------------------------------------- status
 
     def neighbour_age_stats(self) -> dict[str, float | None]:
-        """p50/p99/max of the in-neighbours' ages (ms) over the RUNNING ticks (None without any)."""
-        ages = sorted(self._ages)
-        if not ages:
-            return {"neighbour_age_p50_ms": None, "neighbour_age_p99_ms": None, "neighbour_age_max_ms": None}
-        return {
-            "neighbour_age_p50_ms": round(percentile(ages, 0.5) * 1e3, 3),
-            "neighbour_age_p99_ms": round(percentile(ages, 0.99) * 1e3, 3),
-            "neighbour_age_max_ms": round(ages[-1] * 1e3, 3),
-        }
+        """p50/p99/max (ms) of the in-neighbours' ages over the RUNNING ticks (the age the controller used),
+        and p50/p99 of their ages on arrival (what Zenoh and our hand-over to the loop cost); None without."""
+        out: dict[str, float | None] = {}
+        for name, values in (("neighbour_age", self._ages), ("neighbour_arrival_age", self._arrival_ages)):
+            ages = sorted(values)
+            out[f"{name}_p50_ms"] = round(percentile(ages, 0.5) * 1e3, 3) if ages else None
+            out[f"{name}_p99_ms"] = round(percentile(ages, 0.99) * 1e3, 3) if ages else None
+            if name == "neighbour_age":
+                out[f"{name}_max_ms"] = round(ages[-1] * 1e3, 3) if ages else None
+        return out
 
     def summary(self) -> dict[str, Any]:
         """The run's figures (logged at exit as the ``stopped`` event)."""
         link = self.link.counters()
         return {
             **self.loop.stats.snapshot().as_dict(),
+            "overruns_not_logged": self.overruns_not_logged,
             **self.neighbour_age_stats(),
             "crc_errors": link.get("crc_errors"),
             "resyncs": link.get("resyncs"),

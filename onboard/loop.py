@@ -93,6 +93,25 @@ Tick = Callable[[float, float, float], None]
 """tick(now_mono_s, dt_s, lateness_s): the control step; synchronous, it must not block."""
 
 
+@dataclass(frozen=True)
+class Overrun:
+    """One overrun: the tick due at ``deadline_s`` started at ``start_s`` and finished at ``done_s`` (the
+    loop's clock), past the next deadline; ``skipped`` whole periods were dropped."""
+
+    deadline_s: float
+    start_s: float
+    done_s: float
+    skipped: int
+
+    @property
+    def late_s(self) -> float:
+        return self.start_s - self.deadline_s
+
+    @property
+    def work_s(self) -> float:
+        return self.done_s - self.start_s
+
+
 class FixedRateLoop:
     def __init__(
         self,
@@ -105,9 +124,11 @@ class FixedRateLoop:
         stats_every_s: float = 10.0,
         window: int = 2000,
         phase: Callable[[], float] | None = None,
+        on_overrun: Callable[[Overrun], None] | None = None,
     ) -> None:
         """``phase``: called once at the start, returns the delay (s, in [0, period)) of the first deadline,
-        e.g. to put this loop's ticks at a chosen phase of the wall clock; None: at once."""
+        e.g. to put this loop's ticks at a chosen phase of the wall clock; None: at once. ``on_overrun``: told
+        of each overrun as it happens (when, how late, how long the work took)."""
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.period_s = 1.0 / rate_hz
@@ -118,6 +139,7 @@ class FixedRateLoop:
         self._stats_every_s = stats_every_s
         self.stats = LoopStats(window)
         self._phase = phase
+        self._on_overrun = on_overrun
         self._stopping = False
 
     def stop(self) -> None:
@@ -151,6 +173,8 @@ class FixedRateLoop:
                 self.stats.overruns += 1
                 self.stats.skipped += missed
                 k += missed
+                if self._on_overrun is not None:
+                    self._on_overrun(Overrun(deadline, now, done, missed))
             if self._on_stats is not None and done >= next_stats:
                 next_stats = done + self._stats_every_s
                 self._on_stats(self.stats.snapshot())

@@ -2,7 +2,7 @@ import asyncio
 
 import pytest
 
-from onboard.loop import FixedRateLoop, LoopSnapshot
+from onboard.loop import FixedRateLoop, LoopSnapshot, Overrun
 
 
 class FakeClock:
@@ -62,10 +62,14 @@ def test_overrun_skips_whole_periods_and_passes_measured_dt() -> None:
         else:
             clk.t += 0.001
 
-    lp = FixedRateLoop(100.0, tick, clock=clk, sleep=clk.sleep)
+    seen: list[Overrun] = []
+    lp = FixedRateLoop(100.0, tick, clock=clk, sleep=clk.sleep, on_overrun=seen.append)
     run(lp, 6)
     rel = [round((s - 1000.0) * 1000, 6) for s in starts]
     assert rel == [0.0, 10.0, 20.0, 50.0, 60.0, 70.0]  # 30 and 40 skipped, never back to back
+    assert len(seen) == 1 and seen[0].skipped == 2
+    assert seen[0].deadline_s == pytest.approx(1000.02) and seen[0].late_s == pytest.approx(0.0)
+    assert seen[0].work_s == pytest.approx(0.025)
     assert dts[3] == pytest.approx(0.03)
     s = lp.stats.snapshot()
     assert s.overruns == 1 and s.skipped == 2
@@ -81,11 +85,13 @@ def test_late_wakeup_counts_as_overrun_when_past_the_next_deadline() -> None:
         n += 1
         clk.t += s + (0.015 if n == 2 else 0.0)  # one wake-up 15 ms late
 
-    lp = FixedRateLoop(100.0, lambda now, dt, late: None, clock=clk, sleep=sleep)
+    seen: list[Overrun] = []
+    lp = FixedRateLoop(100.0, lambda now, dt, late: None, clock=clk, sleep=sleep, on_overrun=seen.append)
     run(lp, 5)
     s = lp.stats.snapshot()
     assert s.lateness_max_us == pytest.approx(15000.0)
     assert s.overruns == 1 and s.skipped == 1
+    assert [(round(o.late_s, 6), o.skipped) for o in seen] == [(0.015, 1)]
 
 
 def test_stats_callback_periodic_and_stop() -> None:
