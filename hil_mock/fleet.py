@@ -51,6 +51,7 @@ from typing import IO, Any, Literal
 import yaml
 
 from hil_mock.report import Trace, build_report
+from hil_mock.stallprobe import Stall, overlapping, stalls_from_journal
 from hil_mock.stm32 import send_control
 from onboard.core.config import FleetConfig, fleet_to_data, load_fleet
 from onboard.core.formation import Formation, formation_error
@@ -232,11 +233,20 @@ DAEMON_RT_PRIORITY = 50
 """SCHED_FIFO priority of the daemons when run in real time: that of systemd/onboard-realtime.conf."""
 
 
-def _realtime_child() -> None:
+PROBE_RT_PRIORITY = DAEMON_RT_PRIORITY + 1
+"""The stall probes' SCHED_FIFO priority: above the daemons, so that none of ours can delay them."""
+MAX_PROBES = 4  # one per CPU, up to this many (each costs about 3 % of a core)
+
+
+def _realtime_child(priority: int = DAEMON_RT_PRIORITY) -> None:
     """preexec for a daemon under the real-time drop-in: die with the runner, SCHED_FIFO 50, reset on fork
     (CPUSchedulingPolicy=fifo, CPUSchedulingPriority=50, CPUSchedulingResetOnFork=yes of the drop-in)."""
     _die_with_parent()
-    os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(DAEMON_RT_PRIORITY))
+    os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+
+
+def _probe_child() -> None:
+    _realtime_child(PROBE_RT_PRIORITY)
 
 
 def realtime_permitted() -> bool:
@@ -250,12 +260,14 @@ def realtime_permitted() -> bool:
         return False
 
 
-def _preexec(stand_in: bool, realtime: bool = False) -> Callable[[], None] | None:
+def _preexec(stand_in: bool, realtime: bool = False, probe: bool = False) -> Callable[[], None] | None:
     if not sys.platform.startswith("linux"):
         return None
     if stand_in:
         return _stand_in_child
-    return _realtime_child if realtime else _die_with_parent
+    if realtime:
+        return _probe_child if probe else _realtime_child
+    return _die_with_parent
 
 
 class Child:
@@ -271,9 +283,11 @@ class Child:
         stdout_pipe: bool = False,
         stand_in: bool = False,
         realtime: bool = False,
+        probe: bool = False,
     ) -> None:
         """``stand_in``: the process plays another machine (mock STM32, router): run it at STAND_IN_NICE.
-        ``realtime``: a daemon started as under systemd/onboard-realtime.conf (SCHED_FIFO 50)."""
+        ``realtime``: a daemon started as under systemd/onboard-realtime.conf (SCHED_FIFO 50); with ``probe``,
+        the stall probe (SCHED_FIFO 51)."""
         self.name = name
         self.argv = list(argv)
         self.log_path = log_path
@@ -286,7 +300,7 @@ class Child:
             env=env,
             cwd=cwd,
             start_new_session=True,
-            preexec_fn=_preexec(stand_in, realtime),
+            preexec_fn=_preexec(stand_in, realtime, probe),
         )
         self.stats = ProcessStats(name, self.popen.pid)
         self._cpu0: float | None = None
@@ -639,12 +653,15 @@ def _percentile(values: Sequence[float], q: float) -> float | None:
     return s[min(len(s) - 1, max(0, round(q * (len(s) - 1))))]
 
 
-def recording_stats(path: Path, robot_id: int, period_s: float | None = None) -> dict[str, Any]:
+def recording_stats(
+    path: Path, robot_id: int, period_s: float | None = None, stalls: Sequence[Stall] = ()
+) -> dict[str, Any]:
     """Loop rate, lateness and neighbour ages of one daemon's recording, over its RUNNING ticks (t_s ≥ 0).
 
-    With ``period_s``: ``late_wakeups``, the ticks that started half a period or more after their deadline.
-    A tick's own work takes a fraction of a millisecond, so an overrun (work ending past the next deadline)
-    follows such a wake-up: the process was not running (scheduler, hypervisor), not our compute."""
+    With ``period_s``: ``late_wakeups``, the ticks that started half a period or more after their deadline,
+    and ``late_wakeups_host_stall``, those of them during which the stall probe was held off too (``stalls``):
+    the host's doing, not ours. A tick's own work takes a fraction of a millisecond, so an overrun (work
+    ending past the next deadline) follows such a wake-up."""
     trace = Trace.read_jsonl(path)
     if not len(trace) or "t_s" not in trace:
         return {}
@@ -660,10 +677,23 @@ def recording_stats(path: Path, robot_id: int, period_s: float | None = None) ->
         return {}
     span = t[idx[-1]] - t[idx[0]]
     lat = [lat_col[q] for q in idx if math.isfinite(lat_col[q])] if lat_col is not None else []
+    unix = trace.columns.get("unix_s")
     age_ms = [col[q] * 1e3 for col in ages for q in idx if math.isfinite(col[q])]
     out: dict[str, Any] = {}
     if period_s is not None:
-        out["late_wakeups"] = sum(1 for v in lat if v >= 0.5 * period_s * 1e6)
+        late = (
+            [
+                (unix[q] if unix is not None else math.nan, lat_col[q] * 1e-6)
+                for q in idx
+                if lat_col[q] >= 0.5 * period_s * 1e6
+            ]
+            if lat_col is not None
+            else []
+        )
+        out["late_wakeups"] = len(late)
+        if unix is not None:
+            shared = [w for w, late_s in late if overlapping(w - late_s, w, stalls) is not None]
+            out["late_wakeups_host_stall"] = len(shared)
     return {
         **out,
         "ticks": len(idx),
@@ -707,6 +737,7 @@ class FleetRun:
         self.zenoh_path.write_text(json.dumps(zenoh_client_config(self.cfg, self.endpoint), indent=1))
         self.ids = [r.id for r in self.cfg.robots]
         self.router: Child | None = None
+        self.probes: list[Child] = []
         self.mocks: dict[int, Child] = {}
         self.daemons: dict[int, Child] = {}
         self.notify: dict[int, NotifyReceiver] = {}
@@ -721,6 +752,8 @@ class FleetRun:
         self._host_busy0: float | None = None
         self._self_cpu0 = 0.0
         self._host: dict[str, Any] = {}
+        self._stalls: list[Stall] = []
+        self._probe_summaries: list[dict[str, Any]] = []
 
     def _say(self, text: str) -> None:
         if self.opts.progress is not None:
@@ -730,6 +763,22 @@ class FleetRun:
         return self.opts.stop_event is not None and self.opts.stop_event.is_set()
 
     # -- bring-up -------------------------------------------------------------------------------------
+    def start_probes(self) -> None:
+        """The host-stall probes (hil_mock/stallprobe.py), one pinned to each CPU this process may use, above
+        the daemons when they run real-time."""
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
+        for cpu in cpus[:MAX_PROBES]:
+            argv = [
+                sys.executable,
+                "-m",
+                "hil_mock.stallprobe",
+                *([] if cpu is None else ["--cpu", str(cpu)]),
+            ]
+            name = "stall-probe" if cpu is None else f"stall-probe-{cpu}"
+            self.probes.append(
+                Child(name, argv, self.run_dir / f"{name}.log", realtime=self.realtime, probe=True)
+            )
+
     def start_router(self) -> None:
         cmd = _console_script("onboard-router")
         if cmd is not None:
@@ -832,7 +881,8 @@ class FleetRun:
 
     def children(self) -> list[Child]:
         out = [*self.daemons.values(), *self.mocks.values()]
-        return out + ([self.router] if self.router is not None else [])
+        out += [self.router] if self.router is not None else []
+        return out + self.probes
 
     def _states(self) -> dict[int, str]:
         assert self.bus is not None
@@ -1002,6 +1052,7 @@ class FleetRun:
             self.bus = None
         if self.router is not None:
             stop_all([self.router])
+        stop_all(self.probes)
         for n in self.notify.values():
             n.poll()
             n.close()
@@ -1024,6 +1075,12 @@ class FleetRun:
             with contextlib.suppress(OSError, ValueError):
                 recordings[rid] = Trace.read_jsonl(self._recording("robot", rid))
         trace = truth_trace(self.cfg, truths, self.start_at, t_end, recordings=recordings)
+        self._stalls, self._probe_summaries = [], []
+        for probe in self.probes:
+            stalls, summary = stalls_from_journal(_journal(probe.log_path))
+            self._stalls += stalls
+            if summary is not None:
+                self._probe_summaries.append(summary)
         rep = build_report(self.cfg, trace)
         rep["wall_s"] = t_end
         rep["sim_s"] = t_end
@@ -1033,16 +1090,68 @@ class FleetRun:
         rep["events"] = self.events
         rep["robots"] = {str(rid): self._robot_metrics(rid, truths[rid]) for rid in self.ids}
         rep["processes"] = {c.name: c.stats.as_dict() for c in self.children()}
-        total = sum(c.stats.cpu_percent for c in self.children())
+        total = sum(c.stats.cpu_percent for c in self.children() if c not in self.probes)
         rep["cpu_percent_total"] = round(total, 1)
         rep["cpu_cores"] = os.cpu_count()
         rep["host"] = {
             **self._host,
             "daemon_scheduling": f"fifo-{DAEMON_RT_PRIORITY}" if self.realtime else "other",
+            "stall_probe": self._stall_probe_summary(t_end),
         }
         rep["mocks"] = {str(rid): self._mock_summary(rid) for rid in self.ids}
         rep["overruns_total"] = sum(int(r.get("overruns") or 0) for r in rep["robots"].values())
+        rep["overruns_unexplained_total"] = sum(
+            int(r.get("overruns_unexplained") or 0) for r in rep["robots"].values()
+        )
         return rep, trace
+
+    def _overrun_attribution(
+        self, journal: list[dict[str, Any]], overruns: int | None, running_at: float | None
+    ) -> dict[str, Any]:
+        """Each overrun the daemon logged during the run, laid against the stall probe's stalls: those the
+        probe shared were the host's (``overruns_host_stall``), the others ours (``overruns_unexplained``,
+        which also counts overruns the daemon counted but did not log)."""
+        assert self.start_at is not None
+        since = self.start_at if running_at is None else running_at
+        events = []
+        for e in journal:
+            d, done = e.get("deadline_unix_s"), e.get("done_unix_s")
+            if e.get("event") != "overrun" or not isinstance(d, (int, float)):
+                continue
+            if not isinstance(done, (int, float)) or d < since:
+                continue
+            stall = overlapping(d, done, self._stalls)
+            events.append(
+                {
+                    "t_s": round(d - self.start_at, 3),
+                    "late_ms": e.get("late_ms"),
+                    "work_ms": e.get("work_ms"),
+                    "host_stall_ms": None if stall is None else round(stall.gap_s * 1e3, 1),
+                }
+            )
+        host = sum(1 for e in events if e["host_stall_ms"] is not None)
+        return {
+            "overrun_events": events,
+            "overruns_host_stall": host,
+            "overruns_unexplained": None if overruns is None else max(0, overruns - host),
+        }
+
+    def _stall_probe_summary(self, t_end: float) -> dict[str, Any]:
+        """What the stall probe saw during the run (stalls overlapping [start, start + t_end])."""
+        assert self.start_at is not None
+        lo, hi = self.start_at, self.start_at + t_end
+        in_run = [x for x in self._stalls if x.end_unix_s >= lo and x.start_unix_s <= hi]
+        sums = self._probe_summaries
+        return {
+            "scheduling": f"fifo-{PROBE_RT_PRIORITY}" if self.realtime else "other",
+            "probes": len(self.probes),
+            "ran": bool(self.probes) and len(sums) == len(self.probes),
+            "wakeups": min((int(x.get("wakeups") or 0) for x in sums), default=None),  # of the least awake
+            "threshold_ms": sums[0].get("threshold_ms") if sums else None,
+            "stalls": len(in_run),
+            "max_gap_ms": round(max((x.gap_s for x in in_run), default=0.0) * 1e3, 1),
+            "stalled_ms": round(sum(x.gap_s for x in in_run) * 1e3, 1),
+        }
 
     def _mock_summary(self, rid: int) -> dict[str, Any] | None:
         path = self.run_dir / f"mock{rid}.json"
@@ -1082,7 +1191,7 @@ class FleetRun:
         rec = self._recording("robot", rid)
         if rec.exists():
             with contextlib.suppress(OSError, ValueError):
-                stats = recording_stats(rec, rid, 1.0 / self.cfg.rates.control_hz)
+                stats = recording_stats(rec, rid, 1.0 / self.cfg.rates.control_hz, self._stalls)
                 out.update({k: v for k, v in stats.items() if k != "ticks"})
         journal = _journal(d.log_path)
         stopped = [e for e in journal if e.get("event") == "stopped"]
@@ -1090,6 +1199,8 @@ class FleetRun:
         out["overruns_lifetime"] = stopped[-1].get("overruns") if stopped else None
         if stopped and isinstance(stopped[-1].get("overruns"), int):  # the final count, from the journal
             out["overruns"] = stopped[-1]["overruns"]
+        for k in ("neighbour_arrival_age_p50_ms", "neighbour_arrival_age_p99_ms"):  # only the daemon knows
+            out[k] = stopped[-1].get(k) if stopped else None
         st = self._last_status.get(rid)
         if st is not None:
             loop = st.get("loop") or {}
@@ -1108,6 +1219,7 @@ class FleetRun:
         out["running_at_unix_s"] = running[0].get("at_unix_s") if running else None
         out["stopped_at_unix_s"] = stopping[0].get("at_unix_s") if stopping else None
         out["stop_cause"] = stopping[0].get("cause") if stopping else None
+        out.update(self._overrun_attribution(journal, out["overruns"], out["running_at_unix_s"]))
         n = self.notify.get(rid)
         if n is not None:
             out["sd_ready"] = n.ready_mono is not None
@@ -1136,6 +1248,7 @@ def run_fleet(cfg: FleetConfig, opts: FleetOptions | None = None) -> FleetResult
     opts = opts or FleetOptions()
     run = FleetRun(cfg, opts)
     try:
+        run.start_probes()
         run.start_router()
         run.start_mocks()
         run.bus = FleetBus(run.cfg, run.endpoint)

@@ -1,4 +1,4 @@
-"""onboard.entry: console scripts leave with main's exit code, flushed, and without interpreter finalization."""
+"""onboard.entry: console scripts leave with main's exit code, flushed, without interpreter finalization."""
 
 from __future__ import annotations
 
@@ -56,8 +56,8 @@ def test_buffered_output_is_flushed_and_finalization_skipped() -> None:
 
 
 def test_exits_while_zenoh_threads_still_deliver_samples() -> None:
-    """A callback subscriber kept busy up to the end: the interpreter's own exit waits on it forever (FACTS.md);
-    run() leaves at once with main's code."""
+    """A callback subscriber kept busy up to the end: the interpreter's own exit waits on it forever
+    (FACTS.md); run() leaves at once with main's code."""
     r = _run(
         """
         import threading, time, zenoh

@@ -85,27 +85,32 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
     # the runtime: every loop on time, every process clean, no torque before the start
     assert r["clean_exit"]
     _assert_clean(r)
-    # Overruns are a claim about our processes on an otherwise quiet 2-core machine (CI). A tick's work is a
-    # fraction of a millisecond, so a missed period means the process was not running for ~10 ms (a scheduler
-    # or hypervisor stall). On this 2-vCPU VM, with SCHED_FIFO and the 0.5 ms GIL switch interval, one such
-    # stall showed in one of three 70 s runs and none in the other two (docs/hil.md): at most one per robot
-    # and run is allowed, and reported. When other work kept the machine busy, only a stray few are allowed.
+    # Overruns are a claim about our processes. A tick's work is a fraction of a millisecond, so a missed
+    # period means the process was not running for ~10 ms: either ours (a thread holding the GIL, a blocking
+    # call) or the host's (this VM's vCPUs not run: stalls of 5-20 ms that a do-nothing SCHED_FIFO process
+    # above the daemons sees too). The runner's stall probe tells them apart in the same run
+    # (hil_mock/stallprobe.py): on a quiet machine no overrun may be ours; the host's are reported. With
+    # other work on the machine only a stray few are allowed.
+    probe = r["host"]["stall_probe"]
+    assert probe["ran"] and probe["wakeups"] > 1000 * EXPERIMENT.duration_s * 0.5, probe
     other = r["host"]["other_cpu_percent"]
     quiet = other is not None and other < QUIET_OTHER_CPU_PERCENT
     ticks = EXPERIMENT.duration_s * EXPERIMENT.rates.control_hz
     for rid, robot in r["robots"].items():
+        ours = robot["overruns_unexplained"]
+        late_ours = robot["late_wakeups"] - robot["late_wakeups_host_stall"]
+        assert ours is not None and ours + robot["overruns_host_stall"] == robot["overruns"], (rid, robot)
         if quiet:
-            assert robot["overruns"] <= 1, (rid, robot, r["host"])
-            assert robot["late_wakeups"] <= 0.0005 * ticks, (rid, robot, r["host"])
-            if robot["overruns"]:
-                warnings.warn(f"robot {rid}: {robot['overruns']} overrun (a scheduling stall)", stacklevel=1)
+            assert ours == 0, (rid, robot["overrun_events"], probe, r["host"])
+            assert late_ours <= 0.0005 * ticks, (rid, robot, probe, r["host"])
         else:
             assert robot["overruns"] <= 0.005 * ticks, (rid, robot, r["host"])
-            if robot["overruns"]:
-                warnings.warn(
-                    f"robot {rid}: {robot['overruns']} overruns while other processes used {other}% CPU",
-                    stacklevel=1,
-                )
+        if robot["overruns"]:
+            warnings.warn(
+                f"robot {rid}: {robot['overruns']} overrun(s), {robot['overruns_host_stall']} during a host "
+                f"stall ({probe['stalls']} stalls, longest {probe['max_gap_ms']} ms; other CPU {other}%)",
+                stacklevel=1,
+            )
         assert robot["loop_hz"] == pytest.approx(EXPERIMENT.rates.control_hz, rel=0.02), rid
         for key in (
             "lateness_p50_us",

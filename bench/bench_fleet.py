@@ -1,0 +1,190 @@
+"""The daemon in the HIL fleet against its baselines, measured in one run (prints numbers; not a test).
+
+    .venv/bin/python bench/bench_fleet.py [--duration S] [--raw-seconds S]
+
+1. raw Zenoh publish/subscribe between two processes through a router on 127.0.0.1 (a publisher process at
+   100 Hz, the state message of onboard/wire.py; this process subscribes): one-way delay p50/p99;
+2. ``hil-mock fleet --scenario paper-experiment --duration S`` and, for the same seconds and with the same
+   scheduling as the daemons (SCHED_FIFO 50 when the host permits it), a bare asyncio loop process at 100 Hz
+   (absolute deadlines, no work): the baseline of lateness under exactly the fleet's conditions;
+3. per daemon, against the aims of issue 5: lateness p99 / the bare loop's p99 (aim ≤ 1.2x); neighbour age on
+   arrival (Zenoh plus our hand-over to the loop) / raw Zenoh p50 (aim ≤ 1.5x); the age the controller used
+   (arrival plus the wait for the tick: the tick-phase design of docs/daemon.md) / raw Zenoh p50; CPU
+   (aim ≤ 10 % of a core) and RSS (aim ≤ 100 MB); the stall probe's view of the host.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+from typing import Any
+
+import zenoh
+
+from onboard import wire
+from onboard.bus.config import router_config, session_config
+from onboard.core.config import ZenohConfig
+
+PUBLISHER = textwrap.dedent(
+    """
+    import sys, time, zenoh
+    from onboard import wire
+    from onboard.bus.config import session_config
+    from onboard.core.config import ZenohConfig, load_scenario
+    from onboard.core.formation import Formation, initial_states
+    from onboard.core.neighbours import NeighbourState
+    ep, n = sys.argv[1], int(sys.argv[2])
+    cfg = load_scenario("paper-experiment")
+    s0 = initial_states(cfg, Formation.from_config(cfg))[1]
+    s = zenoh.open(session_config(ZenohConfig(connect=(ep,), router_listen=(ep,))))
+    pub = s.declare_publisher("b/x/robot/1/state", priority=zenoh.Priority.REAL_TIME, express=True)
+    time.sleep(0.5)
+    t_next = time.monotonic()
+    for i in range(n):
+        pub.put(wire.encode(NeighbourState(1, i, time.time_ns(), s0, 4)))
+        t_next += 0.01
+        time.sleep(max(0.0, t_next - time.monotonic()))
+    time.sleep(0.2)
+    pub.undeclare()
+    s.close()
+    """
+)
+
+BARE_LOOP = textwrap.dedent(
+    """
+    import asyncio, json, os, sys, time
+    seconds, rt = float(sys.argv[1]), sys.argv[2] == "1"
+    if rt:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    async def main():
+        period, out = 0.01, []
+        t0 = time.monotonic()
+        for k in range(1, int(seconds * 100) + 1):
+            deadline = t0 + k * period
+            await asyncio.sleep(max(0.0, deadline - time.monotonic()))
+            out.append(max(0.0, time.monotonic() - deadline) * 1e6)
+        return out
+    print(json.dumps(asyncio.run(main())))
+    """
+)
+
+
+def pct(xs: list[float], q: float) -> float:
+    s = sorted(xs)
+    return s[min(len(s) - 1, round(q * (len(s) - 1)))]
+
+
+def free_port() -> int:
+    with socket.socket() as sk:
+        sk.bind(("127.0.0.1", 0))
+        return int(sk.getsockname()[1])
+
+
+def raw_zenoh_one_way_us(seconds: float) -> tuple[list[float], int, int]:
+    """One-way delays (µs) of states published by another process at 100 Hz, through a router."""
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    z = ZenohConfig(connect=(ep,), router_listen=(ep,))
+    router = zenoh.open(router_config(z))
+    sub_session = zenoh.open(session_config(z))
+    delays: list[float] = []
+
+    def on(sample: zenoh.Sample) -> None:
+        m = wire.decode(sample.payload.to_bytes(), expected_id=1)
+        delays.append((time.time_ns() - m.sent_unix_ns) / 1e3)
+
+    sub = sub_session.declare_subscriber("b/x/robot/1/state", on)
+    n = int(seconds * 100)
+    subprocess.run([sys.executable, "-c", PUBLISHER, ep, str(n)], check=True, timeout=seconds + 60)
+    sub.undeclare()
+    sub_session.close()
+    router.close()
+    return delays, n, len(delays)
+
+
+def realtime_permitted() -> bool:
+    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))"
+    return subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=10).returncode == 0
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--duration", type=float, default=30.0, help="fleet seconds after the start")
+    ap.add_argument("--raw-seconds", type=float, default=10.0)
+    args = ap.parse_args()
+
+    raw, sent, got = raw_zenoh_one_way_us(args.raw_seconds)
+    raw_p50, raw_p99 = pct(raw, 0.5), pct(raw, 0.99)
+    print(
+        f"raw zenoh, publisher process -> router -> this process, {sent} states at 100 Hz: received {got}, "
+        f"one-way p50 {raw_p50:.0f} µs, p99 {raw_p99:.0f} µs"
+    )
+
+    rt = realtime_permitted()
+    with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
+        out = Path(tmp) / "fleet.json"
+        fleet = subprocess.Popen(
+            [
+                *[sys.executable, "-m", "hil_mock.cli", "fleet", "--scenario", "paper-experiment"],
+                *["--duration", str(args.duration), "--json", str(out), "--record", tmp, "--quiet"],
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+        )
+        time.sleep(12.0)  # bring-up (about 5 s) and the start delay: the bare loop then runs in the run
+        bare_s = max(5.0, args.duration - 5.0)
+        bare_out = subprocess.run(
+            [sys.executable, "-c", BARE_LOOP, str(bare_s), "1" if rt else "0"],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=bare_s + 60,
+        ).stdout
+        _, err = fleet.communicate(timeout=args.duration + 240)
+        if fleet.returncode != 0 or not out.exists():
+            sys.exit(f"bench_fleet: hil-mock fleet exited with {fleet.returncode}: {err[-2000:]}")
+        report: dict[str, Any] = json.loads(out.read_text())
+    bare: list[float] = json.loads(bare_out)
+    bare_p99 = pct(bare, 0.99)
+    sched = "SCHED_FIFO 50" if rt else "SCHED_OTHER"
+    print(
+        f"bare asyncio loop process, 100 Hz, {len(bare)} ticks during the fleet run ({sched}, as the "
+        "daemons): "
+        f"lateness p50 {pct(bare, 0.5):.0f} µs, p99 {bare_p99:.0f} µs, max {max(bare):.0f} µs"
+    )
+    print(f"fleet: {report['host']}")
+    print(
+        f"{'robot':>5} {'late p99 µs':>11} {'/bare':>6} {'arrival p50 ms':>14} {'/raw':>5} "
+        f"{'used p50 ms':>11} {'/raw':>5} {'overruns':>8} {'cpu %':>6} {'rss MB':>6}"
+    )
+    for rid, r in sorted(report["robots"].items(), key=lambda kv: int(kv[0])):
+        arr, used = r.get("neighbour_arrival_age_p50_ms"), r.get("neighbour_age_p50_ms")
+
+        def ratio(ms: float | None) -> str:
+            return "-" if ms is None else f"{ms * 1e3 / raw_p50:.2f}x"
+
+        print(
+            f"{rid:>5} {r['lateness_p99_us']:>11.0f} {r['lateness_p99_us'] / max(bare_p99, 1.0):>5.2f}x "
+            f"{'-' if arr is None else f'{arr:.3f}':>14} {ratio(arr):>5} "
+            f"{'-' if used is None else f'{used:.3f}':>11} {ratio(used):>5} "
+            f"{r['overruns']:>8} {r['cpu_percent']:>6.1f} {r['rss_mb']:>6.1f}"
+        )
+    print(
+        "aims (issue 5): lateness p99 ≤ 1.2x the bare loop, neighbour age p50 ≤ 1.5x raw Zenoh, ≤ 10 % CPU,"
+    )
+    print(
+        f"≤ 100 MB per daemon. Fleet total {report['cpu_percent_total']} % of one core "
+        f"({os.cpu_count()} cores)."
+    )
+
+
+if __name__ == "__main__":
+    main()

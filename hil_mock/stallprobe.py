@@ -1,0 +1,177 @@
+"""The host-stall probe: a process that only wakes every millisecond, and notes each time it could not.
+
+Why. A daemon's control tick takes a fraction of a millisecond, so an overrun (a tick ending past the next
+deadline, 10 ms later at 100 Hz) means the daemon was not running for most of a period. That has two kinds of
+cause: ours (a thread of the daemon holding the GIL, a blocking call, the collector) and the host's (the
+hypervisor not running the VM's vCPUs, a kernel stall), which no code of ours can prevent. The fleet runner
+starts this probe next to the daemons, under SCHED_FIFO one step above them when they run real-time, so that
+nothing of ours can delay it: a stall the probe saw at the same moment as a daemon's overrun is the host's;
+an overrun without one is ours. It is the baseline measured in the same run, the way a benchmark compares
+against a bare loop. The runner pins one probe to each CPU (``--cpu``): a hypervisor may hold off one vCPU
+and not the other.
+
+    python -m hil_mock.stallprobe [--period-ms 1] [--threshold-ms 4] [--cpu N]
+
+prints one JSON line per stall, ``{"event": "stall", "start_unix_s", "end_unix_s", "gap_ms"}`` (the last
+on-time wake-up and the late one, wall clock), and at SIGTERM/SIGINT a last line ``{"event": "summary",
+"wakeups", "stalls", "max_gap_ms", "stalled_ms", ...}``, then exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass
+from types import FrameType
+from typing import Any
+
+PERIOD_S = 0.001
+THRESHOLD_S = 0.004
+"""A gap between two wake-ups longer than this is a stall: 4 periods, well above the wake-up jitter of an idle
+machine (p99 below 0.2 ms here) and well below the 10 ms a daemon must lose to overrun."""
+
+
+@dataclass(frozen=True)
+class Stall:
+    """The probe did not run between ``start_unix_s`` (its last wake-up) and ``end_unix_s`` (the late one)."""
+
+    start_unix_s: float
+    end_unix_s: float
+
+    @property
+    def gap_s(self) -> float:
+        return self.end_unix_s - self.start_unix_s
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "event": "stall",
+            "start_unix_s": round(self.start_unix_s, 6),
+            "end_unix_s": round(self.end_unix_s, 6),
+            "gap_ms": round(self.gap_s * 1e3, 3),
+        }
+
+
+class StallDetector:
+    """Pure: fed every wake-up as (monotonic s, wall s); returns a :class:`Stall` when the monotonic gap since
+    the previous wake-up exceeds ``threshold_s`` (the wall times only place it)."""
+
+    def __init__(self, threshold_s: float = THRESHOLD_S) -> None:
+        if not threshold_s > 0:
+            raise ValueError(f"threshold_s must be > 0, got {threshold_s}")
+        self.threshold_s = threshold_s
+        self.wakeups = 0
+        self.stalls = 0
+        self.max_gap_s = 0.0
+        self.stalled_s = 0.0
+        self._prev: tuple[float, float] | None = None
+
+    def wake(self, mono_s: float, unix_s: float) -> Stall | None:
+        self.wakeups += 1
+        prev, self._prev = self._prev, (mono_s, unix_s)
+        if prev is None:
+            return None
+        gap = mono_s - prev[0]
+        self.max_gap_s = max(self.max_gap_s, gap)
+        if gap <= self.threshold_s:
+            return None
+        self.stalls += 1
+        self.stalled_s += gap
+        return Stall(unix_s - gap, unix_s)
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "event": "summary",
+            "wakeups": self.wakeups,
+            "stalls": self.stalls,
+            "max_gap_ms": round(self.max_gap_s * 1e3, 3),
+            "stalled_ms": round(self.stalled_s * 1e3, 3),
+            "threshold_ms": round(self.threshold_s * 1e3, 3),
+        }
+
+
+def overlapping(start_unix_s: float, end_unix_s: float, stalls: Iterable[Stall]) -> Stall | None:
+    """The longest stall overlapping the interval [start, end] (e.g. a tick's deadline to its end), if any."""
+    hits = [s for s in stalls if s.start_unix_s < end_unix_s and s.end_unix_s > start_unix_s]
+    return max(hits, key=lambda s: s.gap_s, default=None)
+
+
+def stalls_from_journal(lines: Iterable[dict[str, Any]]) -> tuple[list[Stall], dict[str, Any] | None]:
+    """The probe's stalls and summary from its JSON lines (as a journal reader hands them over)."""
+    stalls: list[Stall] = []
+    summary: dict[str, Any] | None = None
+    for obj in lines:
+        if obj.get("event") == "stall":
+            try:
+                stalls.append(Stall(float(obj["start_unix_s"]), float(obj["end_unix_s"])))
+            except (KeyError, TypeError, ValueError):
+                continue
+        elif obj.get("event") == "summary":
+            summary = obj
+    return stalls, summary
+
+
+def run(
+    period_s: float,
+    detector: StallDetector,
+    emit: Callable[[dict[str, Any]], None],
+    stopping: Callable[[], bool],
+    *,
+    mono: Callable[[], float] = time.monotonic,
+    wall: Callable[[], float] = time.time,
+    sleep: Callable[[float], None] = time.sleep,
+) -> None:
+    """Wake on absolute deadlines every ``period_s`` until ``stopping()``; after a stall, resume on the
+    grid (no catching up)."""
+    t0 = mono()
+    k = 0
+    while not stopping():
+        k += 1
+        delay = t0 + k * period_s - mono()
+        if delay > 0:
+            sleep(delay)
+        now = mono()
+        stall = detector.wake(now, wall())
+        if stall is not None:
+            emit(stall.as_dict())
+            k = max(k, int((now - t0) / period_s))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="hil-stallprobe", description=__doc__.split("\n\n")[0])
+    p.add_argument("--period-ms", type=float, default=PERIOD_S * 1e3)
+    p.add_argument("--threshold-ms", type=float, default=THRESHOLD_S * 1e3)
+    p.add_argument("--cpu", type=int, help="run on this CPU only (sched_setaffinity)")
+    args = p.parse_args(argv)
+    if not (args.period_ms > 0 and args.threshold_ms > args.period_ms):
+        p.error("expected 0 < --period-ms < --threshold-ms")
+    if args.cpu is not None:
+        try:
+            os.sched_setaffinity(0, {args.cpu})
+        except (OSError, ValueError) as e:
+            p.error(f"--cpu {args.cpu}: {e}")
+    stop = False
+
+    def on_signal(_signum: int, _frame: FrameType | None) -> None:
+        nonlocal stop
+        stop = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+
+    def emit(obj: dict[str, Any]) -> None:
+        sys.stdout.write(json.dumps(obj) + "\n")
+        sys.stdout.flush()
+
+    detector = StallDetector(args.threshold_ms / 1e3)
+    run(args.period_ms / 1e3, detector, emit, lambda: stop)
+    emit(detector.summary())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
