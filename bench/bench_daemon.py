@@ -6,7 +6,8 @@
 2. one follower control step (robot 3 of paper-experiment: frame, η, FT-PPC, allocation) and one leader step;
 3. the fixed-rate loop at 100 Hz on the real clock running the follower step, against a bare asyncio loop
    (absolute deadlines, no work) measured in the same run: lateness p50/p99/max, overruns, p99 ratio;
-4. neighbour state through a real router on 127.0.0.1 (client -> router -> client), 100 Hz for S seconds:
+4. the status message's neighbour-age quantiles: sorting every age seen (the old way) against LogHistogram;
+5. neighbour state through a real router on 127.0.0.1 (client -> router -> client), 100 Hz for S seconds:
    one-way delay from the sender's wall time (same host, same clock) p50/p99/max and losses.
 """
 
@@ -81,6 +82,30 @@ def main() -> None:
     print(
         f"control step: follower {1e6 / rate(fstep, n):.1f} µs, leader "
         f"{1e6 / rate(lambda: lead.step(1.0, s0[0]), n):.1f} µs"
+    )
+
+    # the status message's neighbour-age quantiles, 70 s into a run of a follower with two in-neighbours
+    import random
+
+    from onboard.histogram import LogHistogram
+
+    ages = [random.lognormvariate(-6.2, 0.6) for _ in range(14_000)]
+    hist = LogHistogram()
+    hist.extend(ages)
+    n_q = 50
+    t0 = time.perf_counter()
+    for _ in range(n_q):
+        s = sorted(ages)
+        _ = (s[len(s) // 2], s[int(0.99 * (len(s) - 1))])
+    sort_us = (time.perf_counter() - t0) / n_q * 1e6
+    t0 = time.perf_counter()
+    for _ in range(n_q):
+        _ = (hist.quantile(0.5), hist.quantile(0.99))
+    hist_us = (time.perf_counter() - t0) / n_q * 1e6
+    print(
+        f"neighbour-age p50+p99 over {len(ages)} ages (one kind; the status had two, every 0.5 s): sorting "
+        f"{sort_us:.0f} µs (the old way, baseline), LogHistogram {hist_us:.0f} µs, "
+        f"{sort_us / hist_us:.1f}x less"
     )
 
     ticks = int(args.seconds * 100)

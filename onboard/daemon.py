@@ -70,7 +70,8 @@ from onboard.core.model import RobotState, WheelTorques
 from onboard.core.neighbours import NeighbourCache, NeighbourState, NeighbourView
 from onboard.core.robot import FollowerController, LeaderController, StepOutput
 from onboard.core.statemachine import State, StateMachine, Transition
-from onboard.loop import FixedRateLoop, LoopSnapshot, Overrun, percentile
+from onboard.histogram import LogHistogram
+from onboard.loop import FixedRateLoop, LoopSnapshot, Overrun
 from onboard.recording import Recorder, columns
 
 HELLO_PERIOD_S = 0.5
@@ -305,9 +306,9 @@ class Daemon:
         self._halted = asyncio.Event()
         self._shutdown = asyncio.Event()
         self.exit_code = 0
-        self._ages: deque[float] = deque(maxlen=50_000)  # in-neighbour ages seen while RUNNING
+        self._ages = LogHistogram()  # in-neighbour ages the controller used, while RUNNING (s)
         # in-neighbour ages at arrival on the loop (Zenoh's one-way delay plus our hand-over), while RUNNING
-        self._arrival_ages: deque[float] = deque(maxlen=50_000)
+        self._arrival_ages = LogHistogram()
         self._run_anchor: tuple[float, float] | None = None  # (t_s, monotonic) at the RUNNING transition
 
     # ---------------------------------------------------------------------------------- logging
@@ -452,7 +453,7 @@ class Daemon:
             self.cache.reject(rid, e.reason)
             return
         if self.cache.accept(msg, self._mono()) and self.sm.state is State.RUNNING:
-            self._arrival_ages.append(self._wall() - msg.sent_unix_s)
+            self._arrival_ages.add(self._wall() - msg.sent_unix_s)
 
     def _on_neighbour_alive(self, rid: int, alive: bool) -> None:
         self.cache.set_alive(rid, alive)
@@ -707,13 +708,16 @@ class Daemon:
     def neighbour_age_stats(self) -> dict[str, float | None]:
         """p50/p99/max (ms) of the in-neighbours' ages over the RUNNING ticks (the age the controller used),
         and p50/p99 of their ages on arrival (what Zenoh and our hand-over to the loop cost); None without."""
+
+        def ms(x: float | None) -> float | None:
+            return None if x is None else round(x * 1e3, 3)
+
         out: dict[str, float | None] = {}
-        for name, values in (("neighbour_age", self._ages), ("neighbour_arrival_age", self._arrival_ages)):
-            ages = sorted(values)
-            out[f"{name}_p50_ms"] = round(percentile(ages, 0.5) * 1e3, 3) if ages else None
-            out[f"{name}_p99_ms"] = round(percentile(ages, 0.99) * 1e3, 3) if ages else None
+        for name, h in (("neighbour_age", self._ages), ("neighbour_arrival_age", self._arrival_ages)):
+            out[f"{name}_p50_ms"] = ms(h.quantile(0.5))
+            out[f"{name}_p99_ms"] = ms(h.quantile(0.99))
             if name == "neighbour_age":
-                out[f"{name}_max_ms"] = round(ages[-1] * 1e3, 3) if ages else None
+                out[f"{name}_max_ms"] = ms(h.max) if h.count else None
         return out
 
     def summary(self) -> dict[str, Any]:
