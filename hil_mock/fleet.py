@@ -1151,6 +1151,10 @@ class FleetRun:
             "stalls": len(in_run),
             "max_gap_ms": round(max((x.gap_s for x in in_run), default=0.0) * 1e3, 1),
             "stalled_ms": round(sum(x.gap_s for x in in_run) * 1e3, 1),
+            # over each probe's whole life (bring-up included): the worst probe's figures
+            "held_off_percent": max((float(x.get("held_off_percent") or 0.0) for x in sums), default=None),
+            "gap_p99_ms": max((float(x.get("gap_p99_ms") or 0.0) for x in sums), default=None),
+            "gap_p999_ms": max((float(x.get("gap_p999_ms") or 0.0) for x in sums), default=None),
         }
 
     def _mock_summary(self, rid: int) -> dict[str, Any] | None:

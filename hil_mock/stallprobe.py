@@ -30,6 +30,8 @@ from dataclasses import dataclass
 from types import FrameType
 from typing import Any
 
+from onboard.histogram import LogHistogram
+
 PERIOD_S = 0.001
 THRESHOLD_S = 0.004
 """A gap between two wake-ups longer than this is a stall: 4 periods, well above the wake-up jitter of an idle
@@ -58,25 +60,36 @@ class Stall:
 
 class StallDetector:
     """Pure: fed every wake-up as (monotonic s, wall s); returns a :class:`Stall` when the monotonic gap since
-    the previous wake-up exceeds ``threshold_s`` (the wall times only place it)."""
+    the previous wake-up exceeds ``threshold_s`` (the wall times only place it).
 
-    def __init__(self, threshold_s: float = THRESHOLD_S) -> None:
+    It also keeps the distribution of all gaps and ``held_off_s``, the time lost beyond one period of
+    lateness (Σ max(0, gap - 2·period)) by every wake-up, stalls or not: a host that takes the CPU away in
+    slices shorter than the threshold shows there, and nowhere in /proc/stat of a VM without steal time."""
+
+    def __init__(self, threshold_s: float = THRESHOLD_S, period_s: float = PERIOD_S) -> None:
         if not threshold_s > 0:
             raise ValueError(f"threshold_s must be > 0, got {threshold_s}")
         self.threshold_s = threshold_s
+        self.period_s = period_s
         self.wakeups = 0
         self.stalls = 0
         self.max_gap_s = 0.0
         self.stalled_s = 0.0
+        self.held_off_s = 0.0
+        self.gaps = LogHistogram(lo=1e-5, hi=10.0, ratio=1.02)
+        self._first_mono: float | None = None
         self._prev: tuple[float, float] | None = None
 
     def wake(self, mono_s: float, unix_s: float) -> Stall | None:
         self.wakeups += 1
         prev, self._prev = self._prev, (mono_s, unix_s)
         if prev is None:
+            self._first_mono = mono_s
             return None
         gap = mono_s - prev[0]
         self.max_gap_s = max(self.max_gap_s, gap)
+        self.gaps.add(gap)
+        self.held_off_s += max(0.0, gap - 2.0 * self.period_s)
         if gap <= self.threshold_s:
             return None
         self.stalls += 1
@@ -84,6 +97,11 @@ class StallDetector:
         return Stall(unix_s - gap, unix_s)
 
     def summary(self) -> dict[str, Any]:
+        span = self._prev[0] - self._first_mono if self._prev and self._first_mono is not None else 0.0
+
+        def ms(x: float | None) -> float | None:
+            return None if x is None else round(x * 1e3, 3)
+
         return {
             "event": "summary",
             "wakeups": self.wakeups,
@@ -91,6 +109,12 @@ class StallDetector:
             "max_gap_ms": round(self.max_gap_s * 1e3, 3),
             "stalled_ms": round(self.stalled_s * 1e3, 3),
             "threshold_ms": round(self.threshold_s * 1e3, 3),
+            "period_ms": round(self.period_s * 1e3, 3),
+            "gap_p50_ms": ms(self.gaps.quantile(0.5)),
+            "gap_p99_ms": ms(self.gaps.quantile(0.99)),
+            "gap_p999_ms": ms(self.gaps.quantile(0.999)),
+            "held_off_ms": round(self.held_off_s * 1e3, 3),
+            "held_off_percent": round(100.0 * self.held_off_s / span, 3) if span > 0 else None,
         }
 
 
@@ -167,7 +191,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stdout.write(json.dumps(obj) + "\n")
         sys.stdout.flush()
 
-    detector = StallDetector(args.threshold_ms / 1e3)
+    detector = StallDetector(args.threshold_ms / 1e3, args.period_ms / 1e3)
     run(args.period_ms / 1e3, detector, emit, lambda: stop)
     emit(detector.summary())
     return 0

@@ -35,6 +35,7 @@ from onboard.core.config import load_scenario
 
 SIDE_M = 0.9  # the experiment's rhombus
 QUIET_OTHER_CPU_PERCENT = 25.0  # CPU used by processes not of the fleet during the run (100 = one core)
+QUIET_HELD_OFF_PERCENT = 1.0  # time the stall probes could not run, beyond a period of lateness
 EXPERIMENT = load_scenario("paper-experiment")
 
 
@@ -90,11 +91,17 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
     # call) or the host's (this VM's vCPUs not run: stalls of 5-20 ms that a do-nothing SCHED_FIFO process
     # above the daemons sees too). The runner's stall probe tells them apart in the same run
     # (hil_mock/stallprobe.py): on a quiet machine no overrun may be ours; the host's are reported. With
-    # other work on the machine only a stray few are allowed.
+    # other work on the machine, or a host that takes the CPU away in short slices (the probes held off more
+    # than 1 % of the time, where quiet runs measure 0.05-0.2 %), only a stray few are allowed.
     probe = r["host"]["stall_probe"]
     assert probe["ran"] and probe["wakeups"] > 1000 * EXPERIMENT.duration_s * 0.5, probe
     other = r["host"]["other_cpu_percent"]
-    quiet = other is not None and other < QUIET_OTHER_CPU_PERCENT
+    quiet = (
+        other is not None
+        and other < QUIET_OTHER_CPU_PERCENT
+        and probe["held_off_percent"] is not None
+        and probe["held_off_percent"] < QUIET_HELD_OFF_PERCENT
+    )
     ticks = EXPERIMENT.duration_s * EXPERIMENT.rates.control_hz
     for rid, robot in r["robots"].items():
         ours = robot["overruns_unexplained"]
@@ -104,6 +111,7 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
             assert ours == 0, (rid, robot["overrun_events"], probe, r["host"])
             assert late_ours <= 0.0005 * ticks, (rid, robot, probe, r["host"])
         else:
+            warnings.warn(f"not a quiet host: {r['host']}", stacklevel=1)
             assert robot["overruns"] <= 0.005 * ticks, (rid, robot, r["host"])
         if robot["overruns"]:
             warnings.warn(

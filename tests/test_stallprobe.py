@@ -26,6 +26,13 @@ def test_detector_reports_only_gaps_above_the_threshold() -> None:
     summ = d.summary()
     assert (summ["wakeups"], summ["stalls"]) == (6, 1)
     assert summ["max_gap_ms"] == pytest.approx(10.0) and summ["stalled_ms"] == pytest.approx(10.0)
+    # lost beyond one period of lateness: only the 10 ms gap, by 8 ms, over a 14.5 ms life
+    assert summ["held_off_ms"] == pytest.approx(8.0) and summ["held_off_percent"] == pytest.approx(
+        55.17, abs=0.01
+    )
+    assert summ["gap_p50_ms"] == pytest.approx(1.0, rel=0.02) and summ["gap_p999_ms"] == pytest.approx(
+        10.0, rel=0.02
+    )
     with pytest.raises(ValueError, match="threshold_s"):
         StallDetector(0.0)
 
