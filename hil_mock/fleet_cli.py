@@ -214,6 +214,8 @@ def _robots_table(report: dict[str, Any]) -> str:
         ("lateness_p99_us", "p99 µs", ".0f"),
         ("lateness_max_us", "max µs", ".0f"),
         ("overruns", "overruns", "d"),
+        ("overruns_host_stall", "in stalls", "d"),
+        ("neighbour_arrival_age_p50_ms", "arrival ms", ".2f"),
         ("neighbour_age_p50_ms", "age p50 ms", ".2f"),
         ("neighbour_age_p99_ms", "p99 ms", ".2f"),
         ("crc_errors", "crc", "d"),
@@ -238,4 +240,11 @@ def _robots_table(report: dict[str, Any]) -> str:
         f"other processes {(report.get('host') or {}).get('other_cpu_percent')}%; "
         + ", ".join(f"{n} {p['cpu_percent']:.1f}%" for n, p in procs.items() if not n.startswith("daemon"))
     )
+    probe = (report.get("host") or {}).get("stall_probe")
+    if probe:
+        lines.append(
+            f"host stalls (stall probes, {probe.get('scheduling')}): {probe.get('stalls')} over 4 ms during "
+            f"the run, longest {probe.get('max_gap_ms')} ms; probes held off {probe.get('held_off_percent')} "
+            "% of the time; 'in stalls': overruns during one (the host's, not the daemon's)"
+        )
     return "\n".join(lines)

@@ -338,6 +338,36 @@ def test_unclean_exits_are_described_with_the_log_tail(tmp_path: Path) -> None:
     assert "cannot read" in log_tail(tmp_path / "missing.log")
 
 
+def test_robots_table_shows_overruns_in_host_stalls_and_the_probes_view() -> None:
+    from hil_mock.fleet_cli import _robots_table
+
+    robot = {"loop_hz": 100.0, "overruns": 3, "overruns_host_stall": 2, "neighbour_arrival_age_p50_ms": 0.81}
+    report = {
+        "robots": {"1": robot},
+        "processes": {"daemon-1": {"cpu_percent": 9.0}, "stall-probe-0": {"cpu_percent": 3.2}},
+        "cpu_percent_total": 9.0,
+        "cpu_cores": 2,
+        "host": {
+            "stall_probe": {"scheduling": "fifo-51", "stalls": 4, "max_gap_ms": 18.3, "held_off_percent": 0.1}
+        },
+    }
+    lines = _robots_table(report).splitlines()
+
+    def cell(title: str) -> str:  # right-aligned columns: a value ends where its title ends
+        end = lines[0].index(title) + len(title)
+        return lines[1][end - 11 : end].strip()
+
+    assert lines[1].split()[0] == "1"
+    assert (cell("overruns"), cell("in stalls"), cell("arrival ms"), cell("age p50 ms")) == (
+        "3",
+        "2",
+        "0.81",
+        "-",
+    )
+    assert "stall-probe-0 3.2%" in lines[2]
+    assert "4 over 4 ms" in lines[3] and "longest 18.3 ms" in lines[3] and "held off 0.1 %" in lines[3]
+
+
 def test_cli_errors_are_one_line_exit_2() -> None:
     r = subprocess.run(
         [sys.executable, "-m", "hil_mock.cli", "fleet", "--scenario", "no-such-scenario"],
