@@ -516,3 +516,29 @@ def test_ticks_are_phased_along_the_graph() -> None:
     # robot 3 (depth 2) ticks at wall phase 2 · PHASE_STEP_S of the 10 ms period
     assert d._phase_delay() == pytest.approx((2 * PHASE_STEP_S - 0.0037) % 0.01, abs=1e-6)
     assert 0 <= d._phase_delay() < 0.01
+
+
+def test_overruns_are_logged_with_wall_clock_times_at_most_ten_a_second(capsys: Any) -> None:
+    from onboard.loop import Overrun
+
+    cfg = fleet("tcp/127.0.0.1:9", "do")
+    d, _, _ = make(cfg, 1, wall=lambda: 5000.0, mono=lambda: 100.0)
+    olog.configure("json", "info")
+    d.log = olog.get_logger(robot=1)
+    for k in range(12):  # twelve overruns within one second: ten logged, two counted
+        d._on_overrun(
+            Overrun(
+                deadline_s=99.0 + 0.05 * k, start_s=99.012 + 0.05 * k, done_s=99.013 + 0.05 * k, skipped=1
+            )
+        )
+    d._on_overrun(
+        Overrun(deadline_s=100.5, start_s=100.52, done_s=100.53, skipped=2)
+    )  # a second later: logged
+    lines = [json.loads(x) for x in capsys.readouterr().out.splitlines() if '"overrun"' in x]
+    assert len(lines) == 11 and d.overruns_not_logged == 2
+    first = lines[0]
+    assert first["deadline_unix_s"] == pytest.approx(4999.0) and first["done_unix_s"] == pytest.approx(
+        4999.013
+    )
+    assert (first["late_ms"], first["work_ms"], first["skipped"]) == (12.0, 1.0, 1)
+    assert lines[-1]["skipped"] == 2 and d.summary()["overruns_not_logged"] == 2
