@@ -51,7 +51,7 @@ from typing import IO, Any, Literal
 import yaml
 
 from hil_mock.report import Trace, build_report
-from hil_mock.stallprobe import Stall, overlapping, stalls_from_journal
+from hil_mock.stallprobe import ProbeJournal, Stall, overlapping, read_probe_journal
 from hil_mock.stm32 import send_control
 from onboard.core.config import FleetConfig, fleet_to_data, load_fleet
 from onboard.core.formation import Formation, formation_error
@@ -681,18 +681,12 @@ def recording_stats(
     age_ms = [col[q] * 1e3 for col in ages for q in idx if math.isfinite(col[q])]
     out: dict[str, Any] = {}
     if period_s is not None:
-        late = (
-            [
-                (unix[q] if unix is not None else math.nan, lat_col[q] * 1e-6)
-                for q in idx
-                if lat_col[q] >= 0.5 * period_s * 1e6
-            ]
-            if lat_col is not None
-            else []
-        )
+        late = [q for q in idx if lat_col[q] >= 0.5 * period_s * 1e6] if lat_col is not None else []
         out["late_wakeups"] = len(late)
-        if unix is not None:
-            shared = [w for w, late_s in late if overlapping(w - late_s, w, stalls) is not None]
+        if unix is not None and lat_col is not None:  # a wake-up's lateness ends at its tick's wall time
+            shared = [
+                q for q in late if overlapping(unix[q] - lat_col[q] * 1e-6, unix[q], stalls) is not None
+            ]
             out["late_wakeups_host_stall"] = len(shared)
     return {
         **out,
@@ -753,7 +747,7 @@ class FleetRun:
         self._self_cpu0 = 0.0
         self._host: dict[str, Any] = {}
         self._stalls: list[Stall] = []
-        self._probe_summaries: list[dict[str, Any]] = []
+        self._probe_journals: list[ProbeJournal] = []
 
     def _say(self, text: str) -> None:
         if self.opts.progress is not None:
@@ -1075,12 +1069,8 @@ class FleetRun:
             with contextlib.suppress(OSError, ValueError):
                 recordings[rid] = Trace.read_jsonl(self._recording("robot", rid))
         trace = truth_trace(self.cfg, truths, self.start_at, t_end, recordings=recordings)
-        self._stalls, self._probe_summaries = [], []
-        for probe in self.probes:
-            stalls, summary = stalls_from_journal(_journal(probe.log_path))
-            self._stalls += stalls
-            if summary is not None:
-                self._probe_summaries.append(summary)
+        self._probe_journals = [read_probe_journal(_journal(p.log_path)) for p in self.probes]
+        self._stalls = [s for j in self._probe_journals for s in j.stalls]
         rep = build_report(self.cfg, trace)
         rep["wall_s"] = t_end
         rep["sim_s"] = t_end
@@ -1141,7 +1131,8 @@ class FleetRun:
         assert self.start_at is not None
         lo, hi = self.start_at, self.start_at + t_end
         in_run = [x for x in self._stalls if x.end_unix_s >= lo and x.start_unix_s <= hi]
-        sums = self._probe_summaries
+        sums = [j.summary for j in self._probe_journals if j.summary is not None]
+        held = [j.held_off_percent(lo, hi) for j in self._probe_journals]
         return {
             "scheduling": f"fifo-{PROBE_RT_PRIORITY}" if self.realtime else "other",
             "probes": len(self.probes),
@@ -1151,8 +1142,9 @@ class FleetRun:
             "stalls": len(in_run),
             "max_gap_ms": round(max((x.gap_s for x in in_run), default=0.0) * 1e3, 1),
             "stalled_ms": round(sum(x.gap_s for x in in_run) * 1e3, 1),
-            # over each probe's whole life (bring-up included): the worst probe's figures
-            "held_off_percent": max((float(x.get("held_off_percent") or 0.0) for x in sums), default=None),
+            # during the run, the worst probe's (None: no probe's intervals cover the run)
+            "held_off_percent": max((h for h in held if h is not None), default=None),
+            # over each probe's whole life (bring-up included), the worst probe's
             "gap_p99_ms": max((float(x.get("gap_p99_ms") or 0.0) for x in sums), default=None),
             "gap_p999_ms": max((float(x.get("gap_p999_ms") or 0.0) for x in sums), default=None),
         }

@@ -13,8 +13,10 @@ and not the other.
     python -m hil_mock.stallprobe [--period-ms 1] [--threshold-ms 4] [--cpu N]
 
 prints one JSON line per stall, ``{"event": "stall", "start_unix_s", "end_unix_s", "gap_ms"}`` (the last
-on-time wake-up and the late one, wall clock), and at SIGTERM/SIGINT a last line ``{"event": "summary",
-"wakeups", "stalls", "max_gap_ms", "stalled_ms", ...}``, then exits 0.
+on-time wake-up and the late one, wall clock), one a second ``{"event": "interval", "start_unix_s",
+"end_unix_s", "wakeups", "held_off_ms"}`` (so that a reader can take the figures of any time window), and at
+SIGTERM/SIGINT a last line ``{"event": "summary", "wakeups", "stalls", "max_gap_ms", "stalled_ms", ...}``,
+then exits 0.
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from typing import Any
 from onboard.histogram import LogHistogram
 
 PERIOD_S = 0.001
+INTERVAL_S = 1.0
 THRESHOLD_S = 0.004
 """A gap between two wake-ups longer than this is a stall: 4 periods, well above the wake-up jitter of an idle
 machine (p99 below 0.2 ms here) and well below the 10 ms a daemon must lose to overrun."""
@@ -79,6 +82,9 @@ class StallDetector:
         self.gaps = LogHistogram(lo=1e-5, hi=10.0, ratio=1.02)
         self._first_mono: float | None = None
         self._prev: tuple[float, float] | None = None
+        self._iv_start: float | None = None  # the current interval: its start (wall), wake-ups, time held off
+        self._iv_wakeups = 0
+        self._iv_held_off_s = 0.0
 
     def wake(self, mono_s: float, unix_s: float) -> Stall | None:
         self.wakeups += 1
@@ -89,12 +95,33 @@ class StallDetector:
         gap = mono_s - prev[0]
         self.max_gap_s = max(self.max_gap_s, gap)
         self.gaps.add(gap)
-        self.held_off_s += max(0.0, gap - 2.0 * self.period_s)
+        held = max(0.0, gap - 2.0 * self.period_s)
+        self.held_off_s += held
+        self._iv_wakeups += 1
+        self._iv_held_off_s += held
         if gap <= self.threshold_s:
             return None
         self.stalls += 1
         self.stalled_s += gap
         return Stall(unix_s - gap, unix_s)
+
+    def take_interval(self, unix_s: float, every_s: float = INTERVAL_S) -> dict[str, Any] | None:
+        """Once ``every_s`` has passed since the last one: the wake-ups and the time held off since then (the
+        counters restart); else None."""
+        if self._iv_start is None:
+            self._iv_start = unix_s
+            return None
+        if unix_s - self._iv_start < every_s:
+            return None
+        out = {
+            "event": "interval",
+            "start_unix_s": round(self._iv_start, 6),
+            "end_unix_s": round(unix_s, 6),
+            "wakeups": self._iv_wakeups,
+            "held_off_ms": round(self._iv_held_off_s * 1e3, 3),
+        }
+        self._iv_start, self._iv_wakeups, self._iv_held_off_s = unix_s, 0, 0.0
+        return out
 
     def summary(self) -> dict[str, Any]:
         span = self._prev[0] - self._first_mono if self._prev and self._first_mono is not None else 0.0
@@ -124,19 +151,61 @@ def overlapping(start_unix_s: float, end_unix_s: float, stalls: Iterable[Stall])
     return max(hits, key=lambda s: s.gap_s, default=None)
 
 
-def stalls_from_journal(lines: Iterable[dict[str, Any]]) -> tuple[list[Stall], dict[str, Any] | None]:
-    """The probe's stalls and summary from its JSON lines (as a journal reader hands them over)."""
+@dataclass(frozen=True)
+class Interval:
+    """One of the probe's per-second records: wake-ups and time held off in [start, end] (wall clock)."""
+
+    start_unix_s: float
+    end_unix_s: float
+    wakeups: int
+    held_off_ms: float
+
+
+@dataclass(frozen=True)
+class ProbeJournal:
+    """What one probe printed: its stalls, its per-second intervals, its summary (None if it died)."""
+
+    stalls: tuple[Stall, ...]
+    intervals: tuple[Interval, ...]
+    summary: dict[str, Any] | None
+
+    def held_off_percent(self, start_unix_s: float, end_unix_s: float) -> float | None:
+        """The share of [start, end] the probe was held off, from the intervals centred within it."""
+        inside = [
+            iv
+            for iv in self.intervals
+            if start_unix_s <= 0.5 * (iv.start_unix_s + iv.end_unix_s) <= end_unix_s
+        ]
+        span = sum(iv.end_unix_s - iv.start_unix_s for iv in inside)
+        if span <= 0:
+            return None
+        return round(100.0 * sum(iv.held_off_ms for iv in inside) / 1e3 / span, 3)
+
+
+def read_probe_journal(lines: Iterable[dict[str, Any]]) -> ProbeJournal:
+    """A probe's JSON lines (as a journal reader hands them over); malformed ones are skipped."""
     stalls: list[Stall] = []
+    intervals: list[Interval] = []
     summary: dict[str, Any] | None = None
     for obj in lines:
-        if obj.get("event") == "stall":
-            try:
+        event = obj.get("event")
+        try:
+            if event == "stall":
                 stalls.append(Stall(float(obj["start_unix_s"]), float(obj["end_unix_s"])))
-            except (KeyError, TypeError, ValueError):
-                continue
-        elif obj.get("event") == "summary":
-            summary = obj
-    return stalls, summary
+            elif event == "interval":
+                intervals.append(
+                    Interval(
+                        float(obj["start_unix_s"]),
+                        float(obj["end_unix_s"]),
+                        int(obj["wakeups"]),
+                        float(obj["held_off_ms"]),
+                    )
+                )
+            elif event == "summary":
+                summary = obj
+        except (KeyError, TypeError, ValueError):
+            continue
+    return ProbeJournal(tuple(stalls), tuple(intervals), summary)
 
 
 def run(
@@ -159,10 +228,14 @@ def run(
         if delay > 0:
             sleep(delay)
         now = mono()
-        stall = detector.wake(now, wall())
+        unix = wall()
+        stall = detector.wake(now, unix)
         if stall is not None:
             emit(stall.as_dict())
             k = max(k, int((now - t0) / period_s))
+        interval = detector.take_interval(unix)
+        if interval is not None:
+            emit(interval)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

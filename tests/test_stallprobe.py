@@ -11,7 +11,15 @@ import time
 
 import pytest
 
-from hil_mock.stallprobe import Stall, StallDetector, overlapping, run, stalls_from_journal
+from hil_mock.stallprobe import (
+    Interval,
+    ProbeJournal,
+    Stall,
+    StallDetector,
+    overlapping,
+    read_probe_journal,
+    run,
+)
 
 
 def test_detector_reports_only_gaps_above_the_threshold() -> None:
@@ -47,14 +55,42 @@ def test_overlapping_picks_the_longest_stall_within_an_interval() -> None:
 
 def test_journal_round_trip_skips_foreign_and_broken_lines() -> None:
     s = Stall(5.0, 5.012)
+    iv = {"event": "interval", "start_unix_s": 4.0, "end_unix_s": 5.0, "wakeups": 990, "held_off_ms": 8.0}
     lines = [
         s.as_dict(),
         {"event": "stall", "start_unix_s": "x"},
+        iv,
+        {"event": "interval", "start_unix_s": 5.0},
         {"event": "other"},
         {"event": "summary", "n": 1},
     ]
-    stalls, summary = stalls_from_journal(json.loads(json.dumps(x)) for x in lines)
-    assert stalls == [s] and summary == {"event": "summary", "n": 1}
+    j = read_probe_journal(json.loads(json.dumps(x)) for x in lines)
+    assert j.stalls == (s,) and j.summary == {"event": "summary", "n": 1}
+    assert j.intervals == (Interval(4.0, 5.0, 990, 8.0),)
+
+
+def test_held_off_share_of_a_window_from_the_intervals_inside_it() -> None:
+    ivs = tuple(
+        Interval(float(t), t + 1.0, 1000, held) for t, held in [(0, 50.0), (1, 5.0), (2, 5.0), (3, 50.0)]
+    )
+    j = ProbeJournal((), ivs, None)
+    assert j.held_off_percent(1.0, 3.0) == pytest.approx(0.5)  # 10 ms of 2 s: the bring-up and end left out
+    assert j.held_off_percent(0.0, 4.0) == pytest.approx(2.75)
+    assert j.held_off_percent(10.0, 20.0) is None
+
+
+def test_detector_intervals_restart_their_counters() -> None:
+    d = StallDetector(threshold_s=0.004)
+    out = []
+    for k in range(2501):  # 2.5 s of 1 ms wake-ups, one 9 ms gap in the second second
+        t = k * 0.001 + (0.008 if k >= 1500 else 0.0)
+        d.wake(t, 100.0 + t)
+        iv = d.take_interval(100.0 + t)
+        if iv is not None:
+            out.append(iv)
+    assert [iv["event"] for iv in out] == ["interval", "interval"]
+    assert out[0]["held_off_ms"] == 0.0 and out[1]["held_off_ms"] == pytest.approx(7.0)  # 9 ms gap - 2 ms
+    assert out[0]["wakeups"] == 1000 and out[1]["start_unix_s"] == out[0]["end_unix_s"]
 
 
 def test_run_on_a_fake_clock_sees_an_injected_stall_and_resumes_on_the_grid() -> None:
@@ -78,7 +114,7 @@ def test_run_on_a_fake_clock_sees_an_injected_stall_and_resumes_on_the_grid() ->
         wall=lambda: 100.0 + t[0],
         sleep=sleep,
     )
-    assert [e["event"] for e in emitted] == ["stall"]
+    assert [e["event"] for e in emitted] == ["stall"]  # 30 ms of fake time: no interval yet
     assert emitted[0]["gap_ms"] == pytest.approx(13.3, abs=0.01)
     gaps = [b - a for a, b in itertools.pairwise(wakes[11:])]
     assert max(gaps) == pytest.approx(0.001, abs=1e-9)  # no burst of catch-up wake-ups after the stall
@@ -91,7 +127,7 @@ def test_the_probe_process_runs_until_sigterm_and_prints_its_summary() -> None:
         stderr=subprocess.PIPE,
         text=True,
     )
-    time.sleep(1.0)
+    time.sleep(1.5)  # at least one interval line
     p.send_signal(signal.SIGTERM)
     out, err = p.communicate(timeout=10)
     assert p.returncode == 0, err
@@ -99,7 +135,10 @@ def test_the_probe_process_runs_until_sigterm_and_prints_its_summary() -> None:
     summary = lines[-1]
     assert summary["event"] == "summary" and summary["threshold_ms"] == 4.0
     assert summary["wakeups"] > 100  # ~1000 a second, minus whatever a busy machine takes away
-    assert all(x["event"] == "stall" for x in lines[:-1]) and summary["stalls"] == len(lines) - 1
+    stalls = [x for x in lines[:-1] if x["event"] == "stall"]
+    intervals = [x for x in lines[:-1] if x["event"] == "interval"]
+    assert summary["stalls"] == len(stalls) and len(stalls) + len(intervals) == len(lines) - 1
+    assert intervals and all(x["end_unix_s"] - x["start_unix_s"] >= 1.0 for x in intervals)
 
 
 def test_probe_usage_error_exit_2() -> None:
