@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import socket
 import subprocess
 import sys
 import tempfile
@@ -29,9 +28,11 @@ from typing import Any
 
 import zenoh
 
+from hil_mock.fleet import DAEMON_RT_PRIORITY, free_port, realtime_permitted
 from onboard import wire
 from onboard.bus.config import router_config, session_config
 from onboard.core.config import ZenohConfig
+from onboard.loop import percentile
 
 PUBLISHER = textwrap.dedent(
     """
@@ -61,9 +62,9 @@ PUBLISHER = textwrap.dedent(
 BARE_LOOP = textwrap.dedent(
     """
     import asyncio, json, os, sys, time
-    seconds, rt = float(sys.argv[1]), sys.argv[2] == "1"
-    if rt:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))
+    seconds, priority = float(sys.argv[1]), int(sys.argv[2])
+    if priority:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
     async def main():
         period, out = 0.01, []
         t0 = time.monotonic()
@@ -78,14 +79,7 @@ BARE_LOOP = textwrap.dedent(
 
 
 def pct(xs: list[float], q: float) -> float:
-    s = sorted(xs)
-    return s[min(len(s) - 1, round(q * (len(s) - 1)))]
-
-
-def free_port() -> int:
-    with socket.socket() as sk:
-        sk.bind(("127.0.0.1", 0))
-        return int(sk.getsockname()[1])
+    return percentile(sorted(xs), q)
 
 
 def raw_zenoh_one_way_us(seconds: float) -> tuple[list[float], int, int]:
@@ -107,11 +101,6 @@ def raw_zenoh_one_way_us(seconds: float) -> tuple[list[float], int, int]:
     sub_session.close()
     router.close()
     return delays, n, len(delays)
-
-
-def realtime_permitted() -> bool:
-    probe = "import os; os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(50))"
-    return subprocess.run([sys.executable, "-c", probe], capture_output=True, timeout=10).returncode == 0
 
 
 def main() -> None:
@@ -142,7 +131,7 @@ def main() -> None:
         time.sleep(12.0)  # bring-up (about 5 s) and the start delay: the bare loop then runs in the run
         bare_s = max(5.0, args.duration - 5.0)
         bare_out = subprocess.run(
-            [sys.executable, "-c", BARE_LOOP, str(bare_s), "1" if rt else "0"],
+            [sys.executable, "-c", BARE_LOOP, str(bare_s), str(DAEMON_RT_PRIORITY if rt else 0)],
             capture_output=True,
             text=True,
             check=True,
@@ -154,7 +143,7 @@ def main() -> None:
         report: dict[str, Any] = json.loads(out.read_text())
     bare: list[float] = json.loads(bare_out)
     bare_p99 = pct(bare, 0.99)
-    sched = "SCHED_FIFO 50" if rt else "SCHED_OTHER"
+    sched = f"SCHED_FIFO {DAEMON_RT_PRIORITY}" if rt else "SCHED_OTHER"
     print(
         f"bare asyncio loop process, 100 Hz, {len(bare)} ticks during the fleet run ({sched}, as the "
         "daemons): "
