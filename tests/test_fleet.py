@@ -88,7 +88,7 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
     _assert_clean(r)
     # Overruns are a claim about our processes. A tick's work is a fraction of a millisecond, so a missed
     # period means the process was not running for ~10 ms: either ours (a thread holding the GIL, a blocking
-    # call) or the host's (this VM's vCPUs not run: stalls of 5-20 ms that a do-nothing SCHED_FIFO process
+    # call) or the host's (this VM's vCPUs not run: stalls of 5-30 ms that a do-nothing SCHED_FIFO process
     # above the daemons sees too). The runner's stall probe tells them apart in the same run
     # (hil_mock/stallprobe.py): on a quiet machine no overrun may be ours; the host's are reported. With
     # other work on the machine, or a host that takes the CPU away in short slices (the probes held off more
