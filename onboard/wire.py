@@ -1,25 +1,30 @@
 """The neighbour-state binary layout on Zenoh (``<prefix>/<fleet>/robot/<id>/state``). Pure: no I/O.
 
-Version 1, 100 bytes, little-endian, no padding (``struct`` format ``<2sBBHHIq10d``):
+Version 2, 104 bytes, little-endian, no padding (``struct`` format ``<2sBBHHIIq10d``):
 
     offset size type     field
     0      2    bytes    magic b"FS" (formation state)
-    2      1    u8       version (1)
+    2      1    u8       version (2)
     3      1    u8       status: the sender's state machine state (onboard.core.statemachine.State)
     4      2    u16      robot id (must match the id in the key)
     6      2    u16      flags (0; reserved, ignored by readers)
-    8      4    u32      seq (the sender's tick counter, wraps after 2^32)
-    12     8    i64      sender wall time, ns since the Unix epoch
-    20     8    f64      head point x, m (world frame)
-    28     8    f64      head point y, m
-    36     8    f64      θ, rad
-    44     8    f64      v, m/s (centroid speed)
-    52     8    f64      ω, rad/s
-    60     8    f64      θ_F, rad (formation frame heading, DESIGN.md §4.1)
-    68     8    f64      ω_F, rad/s
-    76     8    f64      commanded head-point acceleration ax, m/s² (world frame; 0 if not known)
-    84     8    f64      commanded head-point acceleration ay, m/s²
-    92     8    f64      formation frame angular acceleration, rad/s²
+    8      4    u32      boot id: random, drawn once per start of the sender's daemon
+    12     4    u32      seq (the sender's tick counter, wraps after 2^32)
+    16     8    i64      sender wall time, ns since the Unix epoch
+    24     8    f64      head point x, m (world frame)
+    32     8    f64      head point y, m
+    40     8    f64      θ, rad
+    48     8    f64      v, m/s (centroid speed)
+    56     8    f64      ω, rad/s
+    64     8    f64      θ_F, rad (formation frame heading, docs/design.md)
+    72     8    f64      ω_F, rad/s
+    80     8    f64      commanded head-point acceleration ax, m/s² (world frame; 0 if not known)
+    88     8    f64      commanded head-point acceleration ay, m/s²
+    96     8    f64      formation frame angular acceleration, rad/s²
+
+Version 1 (100 bytes) had no boot id: a receiver could not tell a restarted sender (seq from 0 again) from an
+old message, and ordered by "seq or sender time newer", which one forged or clock-ahead message could lock
+for good. The ordering rule that uses the boot id is in onboard/core/neighbours.py and docs/daemon.md.
 
 :func:`decode` rejects (raises :class:`WireError` with a ``reason``): a wrong length (``length``), wrong magic
 (``magic``), another version (``version``), any non-finite float (``non_finite``), implausible values
@@ -37,9 +42,9 @@ from onboard.core.neighbours import NeighbourState
 from onboard.core.statemachine import State
 
 MAGIC = b"FS"
-VERSION = 1
-_LAYOUT = struct.Struct("<2sBBHHIq10d")
-SIZE = _LAYOUT.size  # 100
+VERSION = 2
+_LAYOUT = struct.Struct("<2sBBHHIIq10d")
+SIZE = _LAYOUT.size  # 104
 
 MAX_SPEED_MPS = 5.0
 MAX_RATE_RADPS = 20.0
@@ -68,6 +73,7 @@ def encode(msg: NeighbourState) -> bytes:
         int(msg.status),
         msg.robot_id,
         0,
+        msg.boot_id & 0xFFFFFFFF,
         msg.seq & 0xFFFFFFFF,
         msg.sent_unix_ns,
         s.x_m,
@@ -87,7 +93,7 @@ def decode(data: bytes | bytearray | memoryview, expected_id: int | None = None)
     """Decode and validate one state message; ``expected_id`` is the id in the key it arrived on."""
     if len(data) != SIZE:
         raise WireError("length", f"{len(data)} bytes, expected {SIZE}")
-    magic, version, status, rid, _flags, seq, sent_ns, *f = _LAYOUT.unpack(data)
+    magic, version, status, rid, _flags, boot_id, seq, sent_ns, *f = _LAYOUT.unpack(data)
     if magic != MAGIC:
         raise WireError("magic", f"{bytes(magic)!r}, expected {MAGIC!r}")
     if version != VERSION:
@@ -117,4 +123,5 @@ def decode(data: bytes | bytearray | memoryview, expected_id: int | None = None)
         sent_unix_ns=sent_ns,
         state=RobotState(x, y, yaw, v, w, fyaw, fw, ax, ay, falpha),
         status=status,
+        boot_id=boot_id,
     )

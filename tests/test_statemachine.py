@@ -1,7 +1,7 @@
 import pytest
 
 from onboard.core.model import WheelTorques
-from onboard.core.statemachine import State, StateMachine, Transition
+from onboard.core.statemachine import StartRefused, State, StateMachine, Transition
 
 T = WheelTorques(0.5, 0.5, -0.5, -0.5)
 
@@ -157,3 +157,76 @@ def test_start_is_refused_while_running() -> None:
     sm = running_sm()
     assert not sm.start_command(50.0, 12.0)
     assert sm.start_at_unix_s == 10.0
+
+
+def test_a_start_in_the_past_or_too_far_ahead_is_refused() -> None:
+    """Before: a start 30 s in the past half-started the fleet (t = 30 s at once) and one 10 years ahead armed
+    every board indefinitely. Now neither is accepted, and a pending start is left as it was."""
+    sm = ready_sm()
+    with pytest.raises(StartRefused, match="in the past"):
+        sm.start_command(3.0 - 30.0, 3.0)
+    with pytest.raises(StartRefused, match="max_start_ahead_s"):
+        sm.start_command(3.0 + 10 * 365 * 86400.0, 3.0)
+    with pytest.raises(StartRefused):
+        sm.start_command(float("nan"), 3.0)
+    assert sm.start_at_unix_s is None
+    assert sm.start_command(3.0 + 60.0, 3.0)  # the bound is inclusive
+    with pytest.raises(StartRefused):
+        sm.start_command(2.0, 3.0)
+    assert sm.start_at_unix_s == 63.0
+
+
+def test_the_board_is_armed_only_when_running_is_imminent() -> None:
+    sm = ready_sm()
+    assert not sm.arm_wanted(3.0, 0.5)
+    sm.start_command(40.0, 3.0)
+    assert not sm.arm_wanted(3.0, 0.5) and not sm.arm_wanted(39.4, 0.5)
+    assert sm.arm_wanted(39.5, 0.5)
+    sm.tick(40.0, None)
+    assert sm.state is State.RUNNING and sm.arm_wanted(41.0, 0.5)
+    sm.stop_command("op", 42.0)
+    assert not sm.arm_wanted(42.0, 0.5)
+
+
+def test_a_start_missed_by_more_than_the_grace_is_cancelled_and_reported() -> None:
+    log: list[Transition] = []
+    sm = ready_sm(log)
+    sm.start_grace_s = 0.5
+    sm.start_command(10.0, 3.0)
+    assert sm.tick(10.4, "in-neighbour 0 is READY") is None
+    tr = sm.tick(10.6, "in-neighbour 0 is READY")
+    assert tr is not None and tr.missed_start and "start missed" in tr.cause and "READY" in tr.cause
+    assert sm.state is State.READY and sm.start_at_unix_s is None
+    assert sm.tick(11.0, None) is None and sm.state is State.READY  # no late start without a new command
+
+
+def test_a_refused_config_latches_stopped_and_never_runs() -> None:
+    sm = ready_sm()
+    sm.start_command(10.0, 3.0)
+    tr = sm.mcu_refused("Config out of range", 4.0)
+    assert tr is not None and tr.dst is State.STOPPED and sm.start_at_unix_s is None
+    assert not sm.start_command(20.0, 5.0)
+    sm.tick(20.0, None)
+    assert sm.state is State.STOPPED
+
+
+def test_commanded_stops_are_marked_and_own_stops_are_not() -> None:
+    for event, commanded in (
+        (lambda m: m.stop_command("op", 12.0), True),
+        (lambda m: m.estop("op", 12.0), True),
+        (lambda m: m.fleet_halt("robot 2: link lost", 12.0), True),
+        (lambda m: m.fault("funnel breach", 12.0), False),
+        (lambda m: m.link_lost("unplugged", 12.0), False),
+        (lambda m: m.shutdown("SIGTERM", 12.0), False),
+        (lambda m: m.tick(12.0, "in-neighbour 0 stale"), False),
+    ):
+        sm = running_sm()
+        tr = event(sm)
+        assert tr is not None and tr.dst is State.STOPPING and tr.commanded is commanded, tr
+
+
+def test_a_fleet_halt_cancels_a_pending_start() -> None:
+    sm = ready_sm()
+    sm.start_command(10.0, 3.0)
+    assert sm.fleet_halt("robot 3: start missed", 4.0) is None
+    assert sm.start_at_unix_s is None and sm.state is State.READY

@@ -31,18 +31,20 @@ def _msg(**kw: float) -> NeighbourState:
         sent_unix_ns=1_765_000_000_123_456_789,
         state=RobotState(**s),
         status=int(State.RUNNING),
+        boot_id=0xDEADBEEF,
     )
 
 
 def test_size_and_layout_is_fixed_little_endian() -> None:
     b = wire.encode(_msg())
-    assert len(b) == wire.SIZE == 100
-    assert b[:2] == b"FS" and b[2] == 1 and b[3] == int(State.RUNNING)
+    assert len(b) == wire.SIZE == 104
+    assert b[:2] == b"FS" and b[2] == 2 and b[3] == int(State.RUNNING)
     assert struct.unpack_from("<H", b, 4)[0] == 3
-    assert struct.unpack_from("<I", b, 8)[0] == 42
-    assert struct.unpack_from("<q", b, 12)[0] == 1_765_000_000_123_456_789
-    assert struct.unpack_from("<d", b, 20)[0] == 1.5
-    assert struct.unpack_from("<d", b, 92)[0] == 0.003
+    assert struct.unpack_from("<I", b, 8)[0] == 0xDEADBEEF
+    assert struct.unpack_from("<I", b, 12)[0] == 42
+    assert struct.unpack_from("<q", b, 16)[0] == 1_765_000_000_123_456_789
+    assert struct.unpack_from("<d", b, 24)[0] == 1.5
+    assert struct.unpack_from("<d", b, 96)[0] == 0.003
 
 
 def test_round_trip() -> None:
@@ -76,7 +78,7 @@ def _reason(data: bytes, expected_id: int | None = 3) -> str:
 
 def test_rejects_bad_version_magic_length() -> None:
     b = bytearray(wire.encode(_msg()))
-    b[2] = 2
+    b[2] = 1  # version 1 (no boot id) is not read: its ordering could be locked by one message
     assert _reason(bytes(b)) == "version"
     b = bytearray(wire.encode(_msg()))
     b[0] = ord("X")

@@ -191,10 +191,24 @@ class ZenohConfig:
 
 @dataclass(frozen=True)
 class FailsafeConfig:
+    """Timeouts and the fleet's failure policy (docs/daemon.md, "Failure policy").
+
+    stop_policy: ``fleet`` (default): a robot that stops for a fault of its own tells the fleet (a halt),
+    and every robot also watches its out-neighbours, so the whole rigid formation stops; ``downstream``:
+    only the robots that depend on it (its out-neighbours, transitively) stop.
+    max_start_ahead_s: a start command further ahead is refused (a start in the past always is).
+    start_grace_s: a robot not RUNNING this long after the start time has missed the start.
+    arm_lead_s: the motor board is armed this long before the start time, not earlier.
+    """
+
     neighbour_timeout_s: float = 0.5
     link_timeout_s: float = 0.2
     funnel_margin: float = 0.05
     start_delay_s: float = 2.0
+    stop_policy: Literal["fleet", "downstream"] = "fleet"
+    max_start_ahead_s: float = 60.0
+    start_grace_s: float = 1.0
+    arm_lead_s: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -283,6 +297,10 @@ class FleetConfig:
         """The j of every edge (j, i) with i = robot_id, in file order."""
         return tuple(j for (j, i) in self.shape.edges if i == robot_id)
 
+    def out_neighbours(self, robot_id: int) -> tuple[int, ...]:
+        """The i of every edge (j, i) with j = robot_id, in file order: the robots that read this one."""
+        return tuple(i for (j, i) in self.shape.edges if j == robot_id)
+
 
 # ----------------------------------------------------------------------------------------------------
 # The loader. Sections are parsed generically from the dataclass fields above (so a field added to a
@@ -365,6 +383,9 @@ _CHECKS: dict[type, dict[str, _Check]] = {
         "link_timeout_s": _POSITIVE,
         "funnel_margin": _NON_NEGATIVE,
         "start_delay_s": _NON_NEGATIVE,
+        "max_start_ahead_s": _POSITIVE,
+        "start_grace_s": _POSITIVE,
+        "arm_lead_s": _POSITIVE,
     },
     RecordingConfig: {"directory": _NON_EMPTY},
     SensorsConfig: {
@@ -714,7 +735,17 @@ def _validate(data: object) -> FleetConfig:
     _check_leader(cfg.leader)
     _check_zenoh(cfg.zenoh)
     _check_rates(cfg)
+    _check_failsafe(cfg.failsafe)
     return cfg
+
+
+def _check_failsafe(fs: FailsafeConfig) -> None:
+    if fs.start_delay_s > fs.max_start_ahead_s:
+        _fail(
+            "failsafe.max_start_ahead_s",
+            f"expected at least start_delay_s = {fs.start_delay_s:g} s (a default start would be refused), "
+            f"got {fs.max_start_ahead_s:g}",
+        )
 
 
 class _Loader(yaml.SafeLoader):

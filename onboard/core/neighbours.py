@@ -13,6 +13,21 @@ timeout: the value is not used (clock skew).
 
 Messages that fail decoding are rejected by the caller (onboard/wire.py) and counted here with :meth:`reject`;
 duplicates and messages older than the held one are counted and dropped by :meth:`accept`.
+
+Ordering (docs/daemon.md, "Which state is newer"): a message is *newer* than the held one when
+
+1. its sender time lies within ``timeout`` of this host's wall clock (a message from further in the future
+   is rejected as ``clock_skew``, one older than the timeout is counted as ``late`` and dropped: neither can
+   ever be held, so neither can make later genuine states look old);
+2. and, while the held value is live (received less than ``timeout`` ago on this host's monotonic clock):
+   from the same sender boot (``boot_id``), its seq is ahead in serial-number arithmetic (RFC 1982, modulo
+   2^32: a wrap is not a restart); from another boot, its sender time is later than the held one's.
+   Once the held value has expired, any message that passes 1 is taken.
+
+So no single message, forged or from a sender whose clock ran ahead, locks a neighbour out for longer than
+``timeout``: a held message that later ones cannot replace ages on the sender-time clock, and the neighbour
+turns stale (the robot stops: the safe side) when it expires. What an authenticated sender can still do by
+lying is in docs/daemon.md.
 """
 
 from __future__ import annotations
@@ -35,6 +50,7 @@ class NeighbourState:
     sent_unix_ns: int
     state: RobotState
     status: int
+    boot_id: int = 0  # random per start of the sender's daemon: tells a restart from a seq wrap
 
     @property
     def sent_unix_s(self) -> float:
@@ -49,6 +65,8 @@ class _Entry:
     alive: bool | None = None  # None: no liveliness news yet
     accepted: int = 0
     old: int = 0  # duplicates or older than the held value
+    late: int = 0  # sender time older than the timeout on arrival
+    reboots: int = 0  # accepted from a new sender boot while the held value was live
     rejected: Counter[str] = field(default_factory=Counter)
 
 
@@ -64,14 +82,34 @@ class NeighbourView:
     recv_age_s: float  # reception age (this host's monotonic clock)
 
 
-class NeighbourCache:
-    """The latest valid state of each in-neighbour. Only the ids given at construction are kept."""
+SEQ_MODULUS = 1 << 32
 
-    def __init__(self, ids: tuple[int, ...] | list[int], timeout_s: float) -> None:
+
+def seq_newer(a: int, b: int) -> bool:
+    """Whether u32 seq ``a`` is ahead of ``b`` in serial-number arithmetic (RFC 1982): 0 < (a - b) mod 2^32
+    < 2^31. A wrap from 2^32 - 1 to 0 is a step forward."""
+    d = (a - b) % SEQ_MODULUS
+    return 0 < d < SEQ_MODULUS // 2
+
+
+class NeighbourCache:
+    """The latest valid state of each watched robot. Only the ids given at construction are kept.
+
+    ``kinds`` names each robot's relation in the problem strings (default ``in-neighbour``; the daemon also
+    watches its out-neighbours, as ``out-neighbour``).
+    """
+
+    def __init__(
+        self,
+        ids: tuple[int, ...] | list[int],
+        timeout_s: float,
+        kinds: dict[int, str] | None = None,
+    ) -> None:
         if timeout_s <= 0:
             raise ValueError(f"timeout_s must be > 0, got {timeout_s}")
         self.timeout_s = float(timeout_s)
         self._entries: dict[int, _Entry] = {i: _Entry(i) for i in ids}
+        self._kinds = {i: (kinds or {}).get(i, "in-neighbour") for i in ids}
 
     @property
     def ids(self) -> tuple[int, ...]:
@@ -80,18 +118,29 @@ class NeighbourCache:
     def __contains__(self, robot_id: object) -> bool:
         return robot_id in self._entries
 
-    def accept(self, msg: NeighbourState, now_mono_s: float) -> bool:
-        """Store ``msg`` if it is newer than the held value. Returns whether it was stored.
-
-        Newer means a higher seq, or a later sender time (a restarted sender begins again at seq 0).
-        """
+    def accept(self, msg: NeighbourState, now_unix_s: float, now_mono_s: float) -> bool:
+        """Store ``msg`` if it is newer than the held value (the module's ordering rule). Returns whether."""
         e = self._entries.get(msg.robot_id)
         if e is None:
             return False
-        last = e.last
-        if last is not None and msg.seq <= last.seq and msg.sent_unix_ns <= last.sent_unix_ns:
-            e.old += 1
+        age_s = now_unix_s - msg.sent_unix_s
+        if age_s < -self.timeout_s:
+            e.rejected["clock_skew"] += 1
             return False
+        if age_s > self.timeout_s:
+            e.late += 1
+            return False
+        last = e.last
+        if last is not None and now_mono_s - e.recv_mono_s <= self.timeout_s:
+            if msg.boot_id == last.boot_id:
+                if not seq_newer(msg.seq, last.seq):
+                    e.old += 1
+                    return False
+            elif msg.sent_unix_ns <= last.sent_unix_ns:
+                e.old += 1
+                return False
+            else:
+                e.reboots += 1
         e.last = msg
         e.recv_mono_s = now_mono_s
         e.accepted += 1
@@ -125,32 +174,41 @@ class NeighbourCache:
     def problem(self, robot_id: int, now_unix_s: float, now_mono_s: float) -> str | None:
         """Why ``robot_id`` is not fresh, or None when it is."""
         e = self._entries[robot_id]
+        who = f"{self._kinds[robot_id]} {robot_id}"
         if e.alive is False:
-            return f"in-neighbour {robot_id} lost (liveliness token withdrawn)"
+            return f"{who} lost (liveliness token withdrawn)"
         v = self.view(robot_id, now_unix_s, now_mono_s)
         if v is None:
-            return f"in-neighbour {robot_id}: no valid state received yet"
+            rej = ", ".join(f"{k}: {n}" for k, n in sorted(e.rejected.items()))
+            rej = f" ({rej} rejected)" if rej else ""
+            return f"{who}: no valid state received yet{rej}"
         if v.age_s > self.timeout_s:
-            return f"in-neighbour {robot_id} stale: age {v.age_s:.3f} s > {self.timeout_s:g} s"
+            return f"{who} stale: age {v.age_s:.3f} s > {self.timeout_s:g} s"
         if v.recv_age_s > self.timeout_s:
             ago = v.recv_age_s
-            return f"in-neighbour {robot_id} stale: last received {ago:.3f} s ago > {self.timeout_s:g} s"
+            return f"{who} stale: last received {ago:.3f} s ago > {self.timeout_s:g} s"
         if v.age_s < -self.timeout_s:
-            return f"in-neighbour {robot_id}: clock skew, its state is {-v.age_s:.3f} s in the future"
+            return f"{who}: clock skew, its state is {-v.age_s:.3f} s in the future"
         return None
 
-    def first_problem(self, now_unix_s: float, now_mono_s: float) -> str | None:
-        """Why the first in-neighbour that is not fresh is not (a cause string); None when all are fresh."""
-        for i in self._entries:
+    def problem_of(self, ids: tuple[int, ...], now_unix_s: float, now_mono_s: float) -> str | None:
+        """The first problem among ``ids`` (all of them known to the cache), or None."""
+        for i in ids:
             p = self.problem(i, now_unix_s, now_mono_s)
             if p is not None:
                 return p
         return None
 
-    def fresh_views(self, now_unix_s: float, now_mono_s: float) -> dict[int, NeighbourView]:
-        """Views of all fresh in-neighbours."""
+    def first_problem(self, now_unix_s: float, now_mono_s: float) -> str | None:
+        """Why the first in-neighbour that is not fresh is not (a cause string); None when all are fresh."""
+        return self.problem_of(self.ids, now_unix_s, now_mono_s)
+
+    def fresh_views(
+        self, now_unix_s: float, now_mono_s: float, ids: tuple[int, ...] | None = None
+    ) -> dict[int, NeighbourView]:
+        """Views of the fresh ones among ``ids`` (default: every watched robot)."""
         out: dict[int, NeighbourView] = {}
-        for i in self._entries:
+        for i in self._entries if ids is None else ids:
             if self.problem(i, now_unix_s, now_mono_s) is None:
                 v = self.view(i, now_unix_s, now_mono_s)
                 assert v is not None
@@ -163,6 +221,8 @@ class NeighbourCache:
             i: {
                 "accepted": e.accepted,
                 "old": e.old,
+                "late": e.late,
+                "reboots": e.reboots,
                 "rejected": dict(e.rejected),
                 "rejected_total": sum(e.rejected.values()),
                 "alive": e.alive,

@@ -6,8 +6,14 @@
     STOPPING --zero torque sent and disarmed--> STOPPED
 
 - LINK waits for the hello exchange; a protocol version mismatch is a fault: -> STOPPED (never armed).
+- The motor board refusing the Config (:meth:`StateMachine.mcu_refused`) latches STOPPED before RUNNING:
+  a board running on other limits than the fleet file's is never armed.
 - A lost link before RUNNING goes back to LINK (hello again, then calibrate again: the MCU may have reset).
-- ``stop`` before RUNNING cancels a pending start; ``estop`` before RUNNING latches STOPPED.
+- A start is accepted only for a time not in the past and at most ``max_start_ahead_s`` ahead; a robot still
+  in READY ``start_grace_s`` after its start time has *missed* the start: the start is cancelled (a
+  READY -> READY transition, so that the shell can tell the fleet).
+- ``stop`` before RUNNING cancels a pending start; ``estop`` before RUNNING latches STOPPED; a fleet halt
+  (another robot stopped for a fault, docs/daemon.md) acts like ``stop``.
 - ``shutdown`` (SIGTERM/SIGINT) from any state: -> STOPPING, then STOPPED once the shell zeroed and disarmed.
 - STOPPED is terminal: the process stays up (zero torque, disarmed, reporting) until it is told to exit.
 
@@ -38,19 +44,39 @@ class State(IntEnum):
 
 @dataclass(frozen=True)
 class Transition:
+    """``commanded``: the stop came from a fleet-wide command (stop, estop, a fleet halt), which every robot
+    receives by itself; any other stop of a running robot is its own, and the shell tells the fleet."""
+
     src: State
     dst: State
     cause: str
     at_unix_s: float
+    commanded: bool = False
+
+    @property
+    def missed_start(self) -> bool:
+        return self.src is State.READY and self.dst is State.READY
+
+
+class StartRefused(ValueError):
+    """A start command for a time the state machine does not accept (in the past, too far ahead)."""
 
 
 class StateMachine:
-    def __init__(self, on_transition: Callable[[Transition], None] | None = None) -> None:
+    def __init__(
+        self,
+        on_transition: Callable[[Transition], None] | None = None,
+        *,
+        max_start_ahead_s: float = 60.0,
+        start_grace_s: float = 1.0,
+    ) -> None:
         self.state = State.BOOT
         self.start_at_unix_s: float | None = None
         self.stop_cause: str | None = None
         self.history: list[Transition] = []
         self._on_transition = on_transition
+        self.max_start_ahead_s = float(max_start_ahead_s)
+        self.start_grace_s = float(start_grace_s)
 
     # -- queries --------------------------------------------------------------------------------------------
     @property
@@ -65,21 +91,29 @@ class StateMachine:
         """Time since the fleet's t = 0 (the start command's wall time), once a start is scheduled."""
         return None if self.start_at_unix_s is None else now_unix_s - self.start_at_unix_s
 
+    def arm_wanted(self, now_unix_s: float, lead_s: float) -> bool:
+        """Whether the motor board should be armed: in RUNNING, and in READY within ``lead_s`` of a
+        scheduled start (never earlier: a start far ahead must not leave the board armed meanwhile)."""
+        if self.state is State.RUNNING:
+            return True
+        at = self.start_at_unix_s
+        return self.state is State.READY and at is not None and at - now_unix_s <= lead_s
+
     # -- events ---------------------------------------------------------------------------------------------
-    def _go(self, dst: State, cause: str, now_unix_s: float) -> Transition:
-        tr = Transition(self.state, dst, cause, now_unix_s)
+    def _go(self, dst: State, cause: str, now_unix_s: float, commanded: bool = False) -> Transition:
+        tr = Transition(self.state, dst, cause, now_unix_s, commanded)
         self.state = dst
         self.history.append(tr)
         if self._on_transition is not None:
             self._on_transition(tr)
         return tr
 
-    def _stop(self, cause: str, now_unix_s: float) -> Transition | None:
+    def _stop(self, cause: str, now_unix_s: float, commanded: bool = False) -> Transition | None:
         """A controlled stop from wherever we are."""
         if self.state in (State.STOPPING, State.STOPPED):
             return None
         self.stop_cause = cause
-        return self._go(State.STOPPING, cause, now_unix_s)
+        return self._go(State.STOPPING, cause, now_unix_s, commanded)
 
     def booted(self, now_unix_s: float, cause: str = "shell up, waiting for hello") -> Transition | None:
         if self.state is State.BOOT:
@@ -100,6 +134,16 @@ class StateMachine:
             return None
         return self._go(State.READY, f"gyro calibrated at standstill: {detail}", now_unix_s)
 
+    def mcu_refused(self, detail: str, now_unix_s: float) -> Transition | None:
+        """The motor board refused what it must run with (the Config): never arm. Latches STOPPED before
+        RUNNING; a controlled stop while running."""
+        cause = f"motor board refused: {detail}"
+        if self.state in (State.LINK, State.CALIBRATE, State.READY):
+            self.start_at_unix_s = None
+            self.stop_cause = cause
+            return self._go(State.STOPPED, cause, now_unix_s)
+        return self.fault(cause, now_unix_s)
+
     def link_lost(self, detail: str, now_unix_s: float) -> Transition | None:
         cause = f"link lost: {detail}"
         if self.state in (State.CALIBRATE, State.READY):
@@ -109,22 +153,40 @@ class StateMachine:
         return None
 
     def start_command(self, at_unix_s: float, now_unix_s: float) -> bool:
-        """Schedule the start (t = 0 at ``at_unix_s``); accepted before RUNNING only (returns whether)."""
+        """Schedule the start (t = 0 at ``at_unix_s``); accepted before RUNNING only (returns whether).
+
+        Raises :class:`StartRefused` for a time in the past or more than ``max_start_ahead_s`` ahead (a
+        pending start is left as it was)."""
         if self.state in (State.RUNNING, State.STOPPING, State.STOPPED):
             return False
+        ahead = at_unix_s - now_unix_s
+        if not ahead >= 0.0:  # NaN included
+            raise StartRefused(f"start time {at_unix_s!r} is {-ahead:.3f} s in the past")
+        if ahead > self.max_start_ahead_s:
+            raise StartRefused(
+                f"start time is {ahead:.3f} s ahead, more than failsafe.max_start_ahead_s = "
+                f"{self.max_start_ahead_s:g} s"
+            )
         self.start_at_unix_s = float(at_unix_s)
         return True
 
     def stop_command(self, reason: str, now_unix_s: float) -> Transition | None:
         if self.state is State.RUNNING:
-            return self._stop(f"stop command: {reason}", now_unix_s)
+            return self._stop(f"stop command: {reason}", now_unix_s, commanded=True)
         self.start_at_unix_s = None  # cancels a pending start
+        return None
+
+    def fleet_halt(self, cause: str, now_unix_s: float) -> Transition | None:
+        """Another robot of the fleet stopped for a fault (the fleet-wide stop policy): like ``stop``."""
+        if self.state is State.RUNNING:
+            return self._stop(f"fleet halt: {cause}", now_unix_s, commanded=True)
+        self.start_at_unix_s = None
         return None
 
     def estop(self, reason: str, now_unix_s: float) -> Transition | None:
         cause = f"emergency stop: {reason}"
         if self.state is State.RUNNING:
-            return self._stop(cause, now_unix_s)
+            return self._stop(cause, now_unix_s, commanded=True)
         if self.state in (State.STOPPING, State.STOPPED):
             return None
         self.start_at_unix_s = None
@@ -149,13 +211,19 @@ class StateMachine:
     def tick(self, now_unix_s: float, neighbour_problem: str | None) -> Transition | None:
         """Time-driven transitions, once per control tick.
 
-        neighbour_problem: why the in-neighbours are not all fresh and valid, or None when they are.
+        neighbour_problem: why the robot may not (keep) run(ning), or None when it may.
         """
         if self.state is State.READY:
             at = self.start_at_unix_s
-            if at is not None and now_unix_s >= at and neighbour_problem is None:
-                late = now_unix_s - at
+            if at is None or now_unix_s < at:
+                return None
+            late = now_unix_s - at
+            if neighbour_problem is None:
                 return self._go(State.RUNNING, f"start time reached (t = {late:.3f} s)", now_unix_s)
+            if late > self.start_grace_s:
+                self.start_at_unix_s = None
+                cause = f"start missed: not ready {late:.3f} s after the start time ({neighbour_problem})"
+                return self._go(State.READY, cause, now_unix_s)
             return None
         if self.state is State.RUNNING and neighbour_problem is not None:
             return self._stop(neighbour_problem, now_unix_s)
