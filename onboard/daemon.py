@@ -31,6 +31,7 @@ import contextlib
 import gc
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -42,6 +43,7 @@ from typing import Any, Protocol
 from firmware_protocol import (
     ACK_NAMES,
     ACK_OK,
+    ACK_REFUSED_ARMED,
     FAULT_NAMES,
     PROTOCOL_VERSION,
     SCHEMA_HASH,
@@ -60,6 +62,7 @@ from firmware_protocol import (
 )
 from onboard import __version__, wire
 from onboard import logging as olog
+from onboard.bus.commands import parse_command, printable
 from onboard.bus.config import describe_zenoh_error, session_config
 from onboard.bus.keys import Keys
 from onboard.bus.session import Bus
@@ -69,7 +72,7 @@ from onboard.core.formation import Formation
 from onboard.core.model import RobotState, WheelTorques
 from onboard.core.neighbours import NeighbourCache, NeighbourState, NeighbourView
 from onboard.core.robot import FollowerController, LeaderController, StepOutput
-from onboard.core.statemachine import State, StateMachine, Transition
+from onboard.core.statemachine import StartRefused, State, StateMachine, Transition
 from onboard.histogram import LogHistogram
 from onboard.loop import FixedRateLoop, LoopSnapshot, Overrun
 from onboard.recording import Recorder, columns
@@ -87,6 +90,8 @@ PHASE_STEP_S = 0.002
 so that its in-neighbours' states of this period (published ~1 ms after their tick, delivered in ~0.5 ms) are
 already there: neighbour ages of ~2 ms instead of anywhere in one period."""
 HOST_FIRMWARE_ID = 0x484F5354  # "HOST"
+CONFIG_RETRY_S = 0.25
+"""The Config is sent again while the board has not acknowledged it (a lost frame)."""
 
 
 # ------------------------------------------------------------------------------------------- hooks
@@ -244,10 +249,20 @@ class Daemon:
         self._mono = mono
         self.log = olog.get_logger(robot=self.rid, role=self.role)
         self.formation = Formation.from_config(cfg)
+        fs = cfg.failsafe
         self.in_neighbours = cfg.in_neighbours(self.rid)
+        # the robots that read this one; watched for the fleet-wide stop policy and for loss of the network
+        self.out_neighbours = tuple(j for j in cfg.out_neighbours(self.rid) if j not in self.in_neighbours)
+        self.fleet_stop = fs.stop_policy == "fleet"
+        kinds = {j: "out-neighbour" for j in self.out_neighbours}
         self.keys = Keys.for_fleet(cfg.zenoh.key_prefix, cfg.name)
-        self.cache = NeighbourCache(self.in_neighbours, cfg.failsafe.neighbour_timeout_s)
-        self.sm = StateMachine(on_transition=self._on_transition)
+        self.cache = NeighbourCache(self.in_neighbours + self.out_neighbours, fs.neighbour_timeout_s, kinds)
+        self.sm = StateMachine(
+            on_transition=self._on_transition,
+            max_start_ahead_s=fs.max_start_ahead_s,
+            start_grace_s=fs.start_grace_s,
+        )
+        self.boot_id = int.from_bytes(os.urandom(4), "little")  # tells receivers a restart from a seq wrap
         self.est_params = EstimatorParams.from_config(cfg)
         self.calibrator: Calibrator | None = None
         self.estimator: Estimator | None = None
@@ -267,10 +282,11 @@ class Daemon:
             zcfg,
             self.keys,
             self.rid,
-            self.in_neighbours,
+            self.in_neighbours + self.out_neighbours,
             on_state=self._on_neighbour_state,
             on_alive=self._on_neighbour_alive,
             on_command=self._on_command,
+            on_halt=self._on_halt if self.fleet_stop else None,
         )
         self.depth = _depths(self.formation)[self.rid]
         self.loop = FixedRateLoop(
@@ -297,6 +313,12 @@ class Daemon:
         self._last_disarm_mono = -math.inf
         self._stopping_since: float | None = None
         self._refused_arm = 0
+        self._config_ok = False  # the board acknowledged this session's Config
+        self._config: Config | None = None
+        self._last_config_mono = -math.inf
+        self.halts_sent = 0
+        self.halts_received = 0
+        self.commands_unreadable = 0
         # control and publication
         self._seq = 0
         self._last_out: StepOutput | None = None
@@ -323,6 +345,16 @@ class Daemon:
             self.loop.stats.reset()
         if tr.dst is State.STOPPED:
             self._halted.set()
+        own_stop = tr.src is State.RUNNING and tr.dst is State.STOPPING and not tr.commanded
+        if self.fleet_stop and (own_stop or tr.missed_start):
+            self._tell_fleet(tr.cause, tr.at_unix_s)
+
+    def _tell_fleet(self, cause: str, at_unix_s: float) -> None:
+        """Fleet-wide stop policy: this robot stopped (or missed the start) for a cause of its own."""
+        body = {"robot": self.rid, "cause": cause[:200], "at_unix_s": at_unix_s}
+        sent = self.bus.publish_halt(json.dumps(body).encode())
+        self.halts_sent += sent
+        self.log.warning("fleet halt sent" if sent else "fleet halt not sent (bus closed)", cause=cause)
 
     def _on_overrun(self, o: Overrun) -> None:
         """Each overrun in the journal with its wall-clock time, so that it can be laid against other clocks'
@@ -357,6 +389,7 @@ class Daemon:
             log("serial link down", device=self.opts.serial_device, detail=detail)
             self._mcu_status = 0
             self._mcu_hello = None
+            self._config_ok = False
             self.sm.link_lost(f"serial device {self.opts.serial_device}: {detail}", self._wall())
 
     def _on_mcu_message(self, msg: Message) -> None:
@@ -366,7 +399,9 @@ class Daemon:
         elif isinstance(msg, Hello):
             self._on_hello(msg, now)
         elif isinstance(msg, Ack):
-            if msg.status != ACK_OK:
+            if msg.acked_type == Config.TYPE:
+                self._on_config_ack(msg, now)
+            elif msg.status != ACK_OK:
                 if msg.acked_type == Arm.TYPE:
                     self._refused_arm += 1
                 self.log.warning(
@@ -393,15 +428,45 @@ class Daemon:
         )
         tr = self.sm.hello(match, detail, now)
         if tr is not None and tr.dst is State.CALIBRATE:
+            self._config_ok = False
             c = self.cfg
-            self.link.send(
-                Config(
+            try:
+                self._config = Config(
                     watchdog_ms=int(c.serial.watchdog_ms),
                     torque_limit_mnm=round(c.controller.torque_limit_nm * 1000),
                     telemetry_hz=round(c.rates.telemetry_hz),
                 )
-            )
+            except ValueError as e:  # not representable on the wire (the fleet check should have said so)
+                self._config = None
+                self.sm.mcu_refused(f"the fleet file's Config cannot be sent: {e}", now)
+                return
+            if not self._config.in_spec():  # the board would refuse it: do not even ask
+                self.sm.mcu_refused(f"{self._config} is outside the range the motor board accepts", now)
+                return
+            self._send_config(self._mono())
             self.calibrator = Calibrator(self.est_params)
+
+    def _send_config(self, now_mono: float) -> None:
+        if self._config is not None and self.link.send(self._config):
+            self._last_config_mono = now_mono
+
+    def _on_config_ack(self, msg: Ack, now: float) -> None:
+        """The board runs with the fleet file's limits only once it said so; a refusal never leads to arming:
+        out of range latches STOPPED; "refused while armed" (a board still armed from before a brief link
+        loss) is answered with a Disarm, and the Config is sent again."""
+        if msg.status == ACK_OK:
+            if not self._config_ok:
+                self.log.info("mcu config acknowledged", config=str(self._config))
+            self._config_ok = True
+            return
+        self._config_ok = False
+        status = ACK_NAMES.get(msg.status, str(msg.status))
+        if msg.status == ACK_REFUSED_ARMED:
+            self.log.warning("mcu refused the config while armed: disarming first", status=status)
+            self.link.send(Disarm())
+            return
+        self.log.error("mcu refused the config", status=status, config=str(self._config))
+        self.sm.mcu_refused(f"Config {self._config} refused ({status})", now)
 
     def _on_telemetry(self, t: Telemetry) -> None:
         self._last_tlm_mono = self._mono()
@@ -452,39 +517,45 @@ class Daemon:
         except wire.WireError as e:
             self.cache.reject(rid, e.reason)
             return
-        if self.cache.accept(msg, self._mono()) and self.sm.state is State.RUNNING:
-            self._arrival_ages.add(self._wall() - msg.sent_unix_s)
+        now = self._wall()
+        if self.cache.accept(msg, now, self._mono()) and self.sm.state is State.RUNNING:
+            self._arrival_ages.add(now - msg.sent_unix_s)
 
     def _on_neighbour_alive(self, rid: int, alive: bool) -> None:
         self.cache.set_alive(rid, alive)
         self.log.info("in-neighbour liveliness", neighbour=rid, alive=alive)
 
     def _on_command(self, name: str, payload: bytes) -> None:
+        """A fleet command. A stop or an estop stops whatever its body (parse_command never raises)."""
         now = self._wall()
-        try:
-            body = json.loads(payload.decode("utf-8")) if payload.strip() else {}
-            if not isinstance(body, dict):
-                raise ValueError("expected a JSON object")
-        except (ValueError, UnicodeDecodeError) as e:
-            self.log.warning("bad fleet command body", command=name, error=str(e))
-            if name == "start":
-                return
-            body = {"reason": "command with an unreadable body"}  # a stop is a stop all the same
-        reason = str(body.get("reason", "operator"))
-        if name == "start":
-            at = body.get("at_unix_s")
-            if isinstance(at, bool) or not isinstance(at, (int, float)) or not math.isfinite(at):
-                self.log.warning("bad fleet command", command=name, error="at_unix_s: expected a number")
-                return
-            ok = self.sm.start_command(float(at), now)
-            log = self.log.info if at >= now else self.log.warning  # a start in the past: t > 0 at once
-            log("start command", at_unix_s=at, in_s=round(at - now, 3), accepted=ok, state=self.sm.state.name)
-        elif name == "stop":
-            self.log.info("stop command", reason=reason, state=self.sm.state.name)
-            self.sm.stop_command(reason, now)
+        cmd = parse_command(name, payload)
+        if cmd.error is not None:
+            self.commands_unreadable += 1
+            self.log.warning("bad fleet command body", command=printable(name), error=cmd.error)
+        if name == "stop":
+            self.log.info("stop command", reason=cmd.reason, state=self.sm.state.name)
+            self.sm.stop_command(cmd.reason, now)
         elif name == "estop":
-            self.log.warning("emergency stop command", reason=reason, state=self.sm.state.name)
-            self.sm.estop(reason, now)
+            self.log.warning("emergency stop command", reason=cmd.reason, state=self.sm.state.name)
+            self.sm.estop(cmd.reason, now)
+        elif name == "start" and cmd.at_unix_s is not None:
+            at = cmd.at_unix_s
+            try:
+                ok = self.sm.start_command(at, now)
+            except StartRefused as e:
+                self.log.warning("start refused", at_unix_s=at, error=str(e), state=self.sm.state.name)
+                return
+            self.log.info(
+                "start command", at_unix_s=at, in_s=round(at - now, 3), accepted=ok, state=self.sm.state.name
+            )
+
+    def _on_halt(self, rid: int, payload: bytes) -> None:
+        """Robot ``rid`` (the key's id: the router's access control lets only robot ``rid`` publish there)
+        stopped for a fault of its own: the fleet-wide stop policy stops this robot too."""
+        self.halts_received += 1
+        cause = parse_command("halt", payload, default_reason="unreadable halt notice").reason
+        self.log.warning("fleet halt received", robot_from=rid, cause=cause, state=self.sm.state.name)
+        self.sm.fleet_halt(f"robot {rid}: {cause}", self._wall())
 
     # ---------------------------------------------------------------------------------- shutdown
 
@@ -512,22 +583,53 @@ class Daemon:
     def _problem(
         self, now: float, now_mono: float, own: RobotState | None, views: dict[int, NeighbourView]
     ) -> str | None:
-        """Why the robot may not (keep) run(ning), or None. ``views``: the fresh in-neighbours."""
-        p = self.cache.first_problem(now, now_mono)
+        """Why the robot may not (keep) run(ning), or None. ``views``: the fresh in-neighbours.
+
+        In-neighbours must be fresh and, to start, RUNNING (a follower never starts against a leader that
+        stands still). Out-neighbours (docs/daemon.md, "Failure policy") must be fresh and READY or RUNNING to
+        start; while running, under ``stop_policy: fleet`` each must stay fresh and be RUNNING once
+        ``start_grace_s`` has passed, under ``downstream`` the robot stops only when it has lost every one of
+        them (it is cut off from the network)."""
+        st = self.sm.state
+        p = self.cache.problem_of(self.in_neighbours, now, now_mono)
         if p is not None:
             return p
         for j, v in views.items():
-            if v.status in (State.STOPPING, State.STOPPED):
+            stopped = v.status in (State.STOPPING, State.STOPPED)
+            if stopped or (st is State.READY and v.status != State.RUNNING):
                 return f"in-neighbour {j} is {State(v.status).name}"
-        st = self.sm.state
+        p = self._out_problem(st, now, now_mono)
+        if p is not None:
+            return p
         armed = bool(self._mcu_status & STATUS_ARMED)
         if st is State.READY:
             if own is None:
                 return "no own state estimate yet"
+            if not self._config_ok:
+                return "motor board has not acknowledged the Config"
             if not armed:
                 return "MCU not armed yet"
         elif st is State.RUNNING and not armed:
             return f"MCU disarmed itself (faults: {self._fault_names(self._mcu_faults)})"
+        return None
+
+    def _out_problem(self, st: State, now: float, now_mono: float) -> str | None:
+        outs = self.out_neighbours
+        if not outs:
+            return None
+        problems = [self.cache.problem(j, now, now_mono) for j in outs]
+        if st is State.RUNNING and not self.fleet_stop:
+            return None if any(p is None for p in problems) else f"lost every out-neighbour: {problems[0]}"
+        for p in problems:
+            if p is not None:
+                return p
+        t_s = self.sm.t_s(now)
+        late = st is State.RUNNING and t_s is not None and t_s > self.cfg.failsafe.start_grace_s
+        for j, v in self.cache.fresh_views(now, now_mono, outs).items():
+            if v.status in (State.STOPPING, State.STOPPED) or (late and v.status != State.RUNNING):
+                return f"out-neighbour {j} is {State(v.status).name}"
+            if v.status not in (State.READY, State.RUNNING):
+                return f"out-neighbour {j} is {State(v.status).name}"
         return None
 
     def _phase_delay(self) -> float:
@@ -556,7 +658,7 @@ class Daemon:
             self.link.send(Hello(PROTOCOL_VERSION, HOST_FIRMWARE_ID, SCHEMA_HASH))
             self._next_hello_mono = now_mono + HELLO_PERIOD_S
         own = self.estimator.last.state if self.estimator is not None else None
-        views = self.cache.fresh_views(now, now_mono)
+        views = self.cache.fresh_views(now, now_mono, self.in_neighbours)
         problem = self._problem(now, now_mono, own, views)
         if sm.state is State.READY and sm.start_at_unix_s is not None and problem != self._last_problem:
             if problem is not None:
@@ -631,7 +733,13 @@ class Daemon:
             )
         )
         armed = bool(self._mcu_status & STATUS_ARMED)
-        want_armed = running or (sm.state is State.READY and sm.start_at_unix_s is not None)
+        if (
+            not self._config_ok
+            and sm.state in (State.CALIBRATE, State.READY)
+            and now_mono - self._last_config_mono >= CONFIG_RETRY_S
+        ):
+            self._send_config(now_mono)
+        want_armed = self._config_ok and sm.arm_wanted(now, self.cfg.failsafe.arm_lead_s)
         if want_armed and not armed and now_mono - self._last_arm_mono >= ARM_RETRY_S:
             link.send(Arm())
             self._last_arm_mono = now_mono
@@ -661,7 +769,7 @@ class Daemon:
             assert self.follower is not None
             pub = self.follower.idle(own, nbs)
         self._seq = (self._seq + 1) & 0xFFFFFFFF
-        msg = NeighbourState(self.rid, self._seq, int(now * 1e9), pub, int(self.sm.state))
+        msg = NeighbourState(self.rid, self._seq, int(now * 1e9), pub, int(self.sm.state), self.boot_id)
         try:
             payload = wire.encode(msg)
         except Exception:  # a non-finite estimate is not published (receivers would reject it anyway)
@@ -733,13 +841,16 @@ class Daemon:
             "states_rejected": self.cache.rejected_total(),
             "published": self.bus.published,
             "received": self.bus.received,
+            "halts_sent": self.halts_sent,
+            "halts_received": self.halts_received,
+            "commands_unreadable": self.commands_unreadable,
         }
 
     def status(self) -> dict[str, Any]:
         now, now_mono = self._wall(), self._mono()
         nbs: dict[str, Any] = {}
         counters = self.cache.counters()
-        for j in self.in_neighbours:
+        for j in self.in_neighbours + self.out_neighbours:
             v = self.cache.view(j, now, now_mono)
             nbs[str(j)] = {
                 "age_ms": None if v is None else round(v.age_s * 1e3, 2),
@@ -784,6 +895,7 @@ class Daemon:
                 "faults": self._fault_names(self._mcu_faults),
                 "firmware_id": None if self._mcu_hello is None else f"{self._mcu_hello.firmware_id:08x}",
                 "arm_refused": self._refused_arm,
+                "config_acknowledged": self._config_ok,
                 "rx": None if self._mcu_stats is None else self._mcu_stats.to_json(),
             },
             "estimator": None

@@ -4,6 +4,7 @@ own session logic (firmware_protocol.mcu) behind an in-memory link, a robot stan
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import dataclasses
 import json
 import random
@@ -15,7 +16,7 @@ from typing import Any
 import pytest
 import zenoh
 
-from firmware_protocol import Disarm, Message, TorqueCommand
+from firmware_protocol import ACK_OUT_OF_RANGE, Ack, Arm, Config, Disarm, Message, TorqueCommand
 from firmware_protocol.mcu import McuStateMachine
 from onboard import logging as olog
 from onboard import wire
@@ -156,6 +157,55 @@ async def until(cond: Callable[[], bool], timeout: float = 10.0) -> None:
         await asyncio.sleep(0.01)
 
 
+def neighbour_state(
+    rid: int, seq: int, x: float, y: float, status: State = State.RUNNING, t_ns: int | None = None, boot: int = 1
+) -> bytes:
+    s = RobotState(x, y, 0.0, 0.0, 0.0, 0.0, 0.0)
+    return wire.encode(NeighbourState(rid, seq, time.time_ns() if t_ns is None else t_ns, s, int(status), boot))
+
+
+class Peers:
+    """Stand-ins for the robots a daemon watches: each publishes its state at 100 Hz from its own session,
+    with a status that follows the daemon's (READY until it runs, then RUNNING) unless ``status`` is set."""
+
+    def __init__(
+        self, cfg: FleetConfig, ids: tuple[int, ...], d: Daemon, wall: Callable[[], float] = time.time
+    ) -> None:
+        self.keys = Keys.for_fleet(cfg.zenoh.key_prefix, cfg.name)
+        self.ids = ids
+        self.d = d
+        self.wall = wall
+        self.status: dict[int, State | None] = dict.fromkeys(ids)
+        self.silent: set[int] = set()
+        self.session = zenoh.open(session_config(cfg.zenoh))
+        self._task: asyncio.Task[None] | None = None
+
+    def _mirror(self) -> State:
+        return State.RUNNING if self.d.sm.state in (State.RUNNING, State.STOPPING) else State.READY
+
+    async def _run(self) -> None:
+        seq = 0
+        while True:
+            seq += 1
+            for j in self.ids:
+                if j not in self.silent:
+                    st = self.status[j] or self._mirror()
+                    t_ns = int(self.wall() * 1e9)
+                    self.session.put(self.keys.state(j), neighbour_state(j, seq, 0.0, 0.0, st, t_ns))
+            await asyncio.sleep(0.01)
+
+    def start(self) -> Peers:
+        self._task = asyncio.ensure_future(self._run())
+        return self
+
+    async def stop(self) -> None:
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+        self.session.close()
+
+
 def test_leader_boot_to_running_and_sigterm(router_ep: str, tmp_path: Any) -> None:
     cfg = fleet(router_ep, "dl")
     keys = Keys.for_fleet("formation", "dl")
@@ -164,6 +214,7 @@ def test_leader_boot_to_running_and_sigterm(router_ep: str, tmp_path: Any) -> No
 
     async def main() -> tuple[int, float]:
         task = asyncio.ensure_future(d.run())
+        peers = Peers(cfg, (1, 2), d).start()  # the leader's out-neighbours
         op = zenoh.open(session_config(cfg.zenoh))
         states: list[bytes] = []
         sub = op.declare_subscriber(keys.state(0), lambda s: states.append(s.payload.to_bytes()))
@@ -194,6 +245,7 @@ def test_leader_boot_to_running_and_sigterm(router_ep: str, tmp_path: Any) -> No
             sub.undeclare()
             sub2.undeclare()
             op.close()
+            await peers.stop()
 
     rc, took = asyncio.run(main())
     assert rc == 0 and took < 1.0
@@ -213,11 +265,6 @@ def test_leader_boot_to_running_and_sigterm(router_ep: str, tmp_path: Any) -> No
     assert any(r["0.tau_fl_nm"] != 0 for r in running) and running[0]["ref.v_mps"] == pytest.approx(0.1)
 
 
-def neighbour_state(rid: int, seq: int, x: float, y: float, status: State = State.RUNNING) -> bytes:
-    s = RobotState(x, y, 0.0, 0.0, 0.0, 0.0, 0.0)
-    return wire.encode(NeighbourState(rid, seq, time.time_ns(), s, int(status)))
-
-
 def test_follower_waits_for_fresh_neighbour_and_stops_when_it_goes_stale(router_ep: str) -> None:
     cfg = fleet(router_ep, "df", neighbour_timeout_s=0.3)
     keys = Keys.for_fleet("formation", "df")
@@ -226,6 +273,7 @@ def test_follower_waits_for_fresh_neighbour_and_stops_when_it_goes_stale(router_
     async def main() -> None:
         task = asyncio.ensure_future(d.run())
         nb = zenoh.open(session_config(cfg.zenoh))
+        peers = Peers(cfg, (3,), d).start()  # robot 3 reads robot 1
         try:
             await until(lambda: d.sm.state is State.READY)
             nb.put(keys.cmd("start"), json.dumps({"at_unix_s": time.time() + 0.2}))
@@ -257,6 +305,7 @@ def test_follower_waits_for_fresh_neighbour_and_stops_when_it_goes_stale(router_
             assert await asyncio.wait_for(task, 5) == 0
         finally:
             nb.close()
+            await peers.stop()
 
     asyncio.run(main())
     assert mcus[0].enabled_in <= {State.RUNNING}
@@ -304,13 +353,15 @@ def test_lost_link_while_running_stops(router_ep: str) -> None:
 
     async def main() -> None:
         task = asyncio.ensure_future(d.run())
+        peers = Peers(cfg, (1, 2), d).start()
         await until(lambda: d.sm.state is State.READY)
-        d.sm.start_command(time.time(), time.time())
+        d.sm.start_command(*[time.time()] * 2)
         await until(lambda: d.sm.state is State.RUNNING)
         mcus[0].connected = False  # telemetry stops, sends fail
         await until(lambda: d.sm.state is State.STOPPED, timeout=2)
         d.request_shutdown("SIGTERM")
         assert await asyncio.wait_for(task, 5) == 0
+        await peers.stop()
 
     asyncio.run(main())
     assert "link lost" in (d.sm.stop_cause or "")
@@ -325,11 +376,12 @@ def test_follower_stops_when_its_in_neighbour_stops(router_ep: str) -> None:
     async def main() -> None:
         task = asyncio.ensure_future(d.run())
         nb = zenoh.open(session_config(cfg.zenoh))
+        peers = Peers(cfg, (3,), d).start()
         try:
             await until(lambda: d.sm.state is State.READY)
-            d.sm.start_command(time.time(), time.time())
+            d.sm.start_command(*[time.time()] * 2)
             seq = 0
-            status = State.READY
+            status = State.RUNNING
             while d.sm.state is not State.STOPPED:
                 seq += 1
                 if d.sm.state is State.RUNNING and seq > 50:
@@ -341,6 +393,7 @@ def test_follower_stops_when_its_in_neighbour_stops(router_ep: str) -> None:
             assert await asyncio.wait_for(task, 5) == 0
         finally:
             nb.close()
+            await peers.stop()
 
     asyncio.run(main())
     assert d.sm.stop_cause == "in-neighbour 0 is STOPPED"
@@ -354,6 +407,7 @@ def test_onboard_process_against_the_mock_stm32(tmp_path: Any) -> None:
     import signal
     import subprocess
     import sys
+    import threading
 
     import yaml
 
@@ -421,13 +475,28 @@ def test_onboard_process_against_the_mock_stm32(tmp_path: Any) -> None:
         wait_for(lambda ev: any(e.get("event") == "zenoh session open" for e in ev))
         cfg = load_scenario(str(fleet_path))
         op = zenoh.open(session_config(cfg.zenoh))
+        keys = Keys.for_fleet("formation", "proc")
+        peer_status = [State.READY]
+        done = threading.Event()
+
+        def peers() -> None:  # the leader's out-neighbours, 1 and 2, as stand-ins
+            seq = 0
+            while not done.wait(0.01):
+                seq += 1
+                for j in (1, 2):
+                    op.put(keys.state(j), neighbour_state(j, seq, 0.0, 0.0, peer_status[0]))
+
+        feeder = threading.Thread(target=peers, daemon=True)
+        feeder.start()
         try:
-            keys = Keys.for_fleet("formation", "proc")
             assert send_command(op, keys, "start", command_payload("start", at_unix_s=time.time() + 0.3))
             wait_for(reached("RUNNING"))
+            peer_status[0] = State.RUNNING
+            time.sleep(1.0)
         finally:
+            done.set()
+            feeder.join()
             op.close()
-        time.sleep(1.0)
         t0 = time.monotonic()
         d.send_signal(signal.SIGTERM)
         rc = d.wait(5)
@@ -469,15 +538,21 @@ def test_mcu_reset_is_a_lost_link_then_hello_and_calibration_again(router_ep: st
     assert "forgot the handshake" in d.sm.history[3].cause
 
 
+def solo(cfg: FleetConfig) -> FleetConfig:
+    """The fleet's leader alone (no out-neighbours to watch)."""
+    shape = dataclasses.replace(cfg.shape, slots={0: cfg.shape.slots[0]}, edges=())
+    return dataclasses.replace(cfg, robots=(cfg.robot(0),), shape=shape)
+
+
 def test_a_wall_clock_step_while_running_does_not_move_the_fleet_time(router_ep: str) -> None:
-    cfg = fleet(router_ep, "dw")
+    cfg = solo(fleet(router_ep, "dw"))
     step = [0.0]
     d, _, _ = make(cfg, 0, wall=lambda: time.time() + step[0])
 
     async def main() -> tuple[float, float]:
         task = asyncio.ensure_future(d.run())
         await until(lambda: d.sm.state is State.READY)
-        d.sm.start_command(time.time(), time.time())
+        d.sm.start_command(*[time.time()] * 2)
         await until(lambda: d.sm.state is State.RUNNING)
         await asyncio.sleep(0.2)
         before = d._fleet_time(d._wall(), time.monotonic())
@@ -542,3 +617,226 @@ def test_overruns_are_logged_with_wall_clock_times_at_most_ten_a_second(capsys: 
     )
     assert (first["late_ms"], first["work_ms"], first["skipped"]) == (12.0, 1.0, 1)
     assert lines[-1]["skipped"] == 2 and d.summary()["overruns_not_logged"] == 2
+
+
+def running_daemon(rid: int = 0) -> Daemon:
+    """A daemon whose state machine was walked to RUNNING (no tasks run): for the command handlers."""
+    d, _, _ = make(fleet("tcp/127.0.0.1:9", "dh"), rid)
+    now = time.time()
+    d.sm.booted(now)
+    d.sm.hello(True, "", now)
+    d.sm.calibrated("", now)
+    d.sm.start_command(now, now)
+    d.sm.tick(now, None)
+    assert d.sm.state is State.RUNNING
+    return d
+
+
+HOSTILE_BODIES = [
+    b"[" * 100_000 + b"]" * 100_000,  # nested far beyond the parser's recursion limit (and the size cap)
+    b"[" * 2000 + b"]" * 2000,  # within the size cap, still too deep for the parser
+    b'{"reason": ' + b"[" * 1500 + b"]" * 1500 + b"}",
+    b'{"reason": ' + b"9" * 401 + b"}",
+    b'{"reason": "' + b"x" * 10_000 + b'"}',
+    b"\xff\xfe",
+    b"not json",
+    b"null",
+]
+
+
+@pytest.mark.parametrize("name", ["stop", "estop"])
+@pytest.mark.parametrize("body", HOSTILE_BODIES, ids=range(len(HOSTILE_BODIES)))
+def test_a_stop_or_estop_stops_a_running_robot_whatever_its_body(name: str, body: bytes) -> None:
+    """Before: a deeply nested body raised RecursionError in the handler before its "stop anyway" fallback,
+    and the robot kept RUNNING. Now parse_command never raises and the stop stands."""
+    d = running_daemon()
+    d._on_command(name, body)
+    assert d.sm.state is State.STOPPING
+    assert len(d.sm.stop_cause or "") < 300
+
+
+@pytest.mark.parametrize(
+    "body",
+    [b'{"at_unix_s": ' + b"9" * 401 + b"}", b'{"at_unix_s": 1e999}', b'{"at_unix_s": ' + b"[" * 3000 + b"}"],
+)
+def test_a_start_with_a_hostile_body_is_ignored_without_raising(body: bytes) -> None:
+    """Before: a start whose at_unix_s was a 401-digit integer raised OverflowError in the handler."""
+    d, _, _ = make(fleet("tcp/127.0.0.1:9", "dh"), 0)
+    d._on_command("start", body)
+    assert d.sm.start_at_unix_s is None and d.commands_unreadable == 1
+
+
+def test_a_start_in_the_past_or_too_far_ahead_is_refused_by_the_daemon() -> None:
+    d, _, _ = make(fleet("tcp/127.0.0.1:9", "ds"), 0)
+    now = time.time()
+    for at in (now - 30.0, now + 10 * 365 * 86400.0, now + d.cfg.failsafe.max_start_ahead_s + 5):
+        d._on_command("start", json.dumps({"at_unix_s": at}).encode())
+        assert d.sm.start_at_unix_s is None
+    d._on_command("start", json.dumps({"at_unix_s": now + 5}).encode())
+    assert d.sm.start_at_unix_s == pytest.approx(now + 5)
+
+
+def test_a_halt_from_another_robot_stops_a_running_robot_under_the_fleet_policy() -> None:
+    d = running_daemon(0)
+    d._on_halt(3, b'{"robot": 3, "cause": "\\u001b[2Jlink lost"}')
+    assert d.sm.state is State.STOPPING and d.halts_received == 1
+    assert d.sm.stop_cause == "fleet halt: robot 3: \\x1b[2Jlink lost"  # escaped, never raw
+
+
+def test_the_board_is_armed_only_just_before_the_start(router_ep: str) -> None:
+    """Before: a start 10 years ahead armed the board at once and kept it armed. Now the board is armed
+    failsafe.arm_lead_s before the start time, not earlier."""
+    cfg = fleet(router_ep, "da")
+    d, mcus, _ = make(cfg, 0)
+
+    async def main() -> None:
+        task = asyncio.ensure_future(d.run())
+        peers = Peers(cfg, (1, 2), d).start()
+        try:
+            await until(lambda: d.sm.state is State.READY and d._config_ok)
+            at = time.time() + 1.5
+            d._on_command("start", json.dumps({"at_unix_s": at}).encode())
+            await until(lambda: mcus[0].mcu.armed, timeout=3)
+            lead = at - time.time()
+            assert 0.3 < lead <= cfg.failsafe.arm_lead_s + 0.02, lead
+            await until(lambda: d.sm.state is State.RUNNING, timeout=3)
+            d.request_shutdown("SIGTERM")
+            assert await asyncio.wait_for(task, 5) == 0
+        finally:
+            await peers.stop()
+
+    asyncio.run(main())
+
+
+def refusing_fleet(ep: str, name: str, **changes: Any) -> FleetConfig:
+    """A fleet file the motor board must refuse (built past the loader's checks, as a stale file would be)."""
+    cfg = fleet(ep, name)
+    serial = dataclasses.replace(cfg.serial, **{k: v for k, v in changes.items() if k == "watchdog_ms"})
+    rates = dataclasses.replace(cfg.rates, **{k: v for k, v in changes.items() if k == "telemetry_hz"})
+    ctl = dataclasses.replace(cfg.controller, **{k: v for k, v in changes.items() if k == "torque_limit_nm"})
+    return dataclasses.replace(cfg, serial=serial, rates=rates, controller=ctl)
+
+
+@pytest.mark.parametrize(
+    "change",
+    [{"torque_limit_nm": 70.0}, {"torque_limit_nm": 40.0}, {"watchdog_ms": 5000}, {"telemetry_hz": 1500.0}],
+    ids=lambda c: next(iter(c)) + "=" + str(next(iter(c.values()))),
+)
+def test_a_config_the_board_refuses_never_leads_to_arming(router_ep: str, change: dict[str, Any]) -> None:
+    """Before: 70 N·m raised a ProtocolValueError in the Hello handler (daemon stuck in CALIBRATE); 40 N·m,
+    5 s or 1500 Hz were refused by the board and the daemon armed anyway on the board's defaults. Now the
+    daemon latches STOPPED with the cause and never sends an Arm."""
+    cfg = refusing_fleet(router_ep, "dz", **change)
+    d, mcus, _ = make(cfg, 0)
+
+    async def main() -> None:
+        task = asyncio.ensure_future(d.run())
+        await until(lambda: d.sm.state is State.STOPPED, timeout=5)
+        d._on_command("start", json.dumps({"at_unix_s": time.time() + 0.1}).encode())
+        await asyncio.sleep(0.3)
+        d.request_shutdown("SIGTERM")
+        assert await asyncio.wait_for(task, 5) == 0
+
+    asyncio.run(main())
+    assert "motor board refused" in (d.sm.stop_cause or "")
+    assert not any(isinstance(m, Arm) for m, _ in mcus[0].sent)
+    assert not any(armed for _, armed in mcus[0].sent)
+
+
+def test_a_config_refused_on_the_wire_latches_stopped(router_ep: str) -> None:
+    """The board's own refusal (its limits could differ from ours: another firmware) is honoured too."""
+    cfg = fleet(router_ep, "dy")
+    d, mcus, _ = make(cfg, 0)
+
+    def refuse(msg: Message, now_us: int, orig: Callable[..., list[Message]]) -> list[Message]:
+        if isinstance(msg, Config):
+            return [Ack(Config.TYPE, msg.seq, ACK_OUT_OF_RANGE)]
+        return orig(msg, now_us)
+
+    orig = mcus[0].mcu.on_message
+    mcus[0].mcu.on_message = lambda m, t: refuse(m, t, orig)  # type: ignore[method-assign]
+
+    async def main() -> None:
+        task = asyncio.ensure_future(d.run())
+        await until(lambda: d.sm.state is State.STOPPED, timeout=5)
+        d.request_shutdown("SIGTERM")
+        assert await asyncio.wait_for(task, 5) == 0
+
+    asyncio.run(main())
+    assert "refused" in (d.sm.stop_cause or "") and "out_of_range" in (d.sm.stop_cause or "")
+    assert not any(isinstance(m, Arm) for m, _ in mcus[0].sent)
+
+
+@pytest.mark.parametrize("policy", ["fleet", "downstream"])
+def test_the_leader_stops_when_it_loses_the_robots_that_follow_it(router_ep: str, policy: str) -> None:
+    """Before: with the router killed the followers stopped, the leader drove on alone for 12 s. Now it
+    watches its out-neighbours: under the fleet policy losing one stops it; under downstream, losing all."""
+    cfg = fleet(router_ep, f"dl{policy[0]}", neighbour_timeout_s=0.3)
+    cfg = dataclasses.replace(cfg, failsafe=dataclasses.replace(cfg.failsafe, stop_policy=policy))
+    keys = Keys.for_fleet("formation", cfg.name)
+    d, _, _ = make(cfg, 0)
+    halts: list[bytes] = []
+
+    async def main() -> float:
+        task = asyncio.ensure_future(d.run())
+        peers = Peers(cfg, (1, 2), d).start()
+        sub = peers.session.declare_subscriber(keys.halt_all, lambda s: halts.append(s.payload.to_bytes()))
+        try:
+            await until(lambda: d.sm.state is State.READY and d._config_ok)
+            d._on_command("start", json.dumps({"at_unix_s": time.time() + 0.2}).encode())
+            await until(lambda: d.sm.state is State.RUNNING)
+            await asyncio.sleep(0.5)
+            peers.silent.add(1)
+            await asyncio.sleep(0.6)
+            assert (d.sm.state is State.RUNNING) == (policy == "downstream")
+            peers.silent.add(2)  # now every robot it watches is gone (the router died)
+            t0 = time.monotonic()
+            await until(lambda: d.sm.state is State.STOPPED, timeout=3)
+            d.request_shutdown("SIGTERM")
+            assert await asyncio.wait_for(task, 5) == 0
+            await asyncio.sleep(0.1)
+            return time.monotonic() - t0
+        finally:
+            sub.undeclare()
+            await peers.stop()
+
+    took = asyncio.run(main())
+    assert "out-neighbour" in (d.sm.stop_cause or "") and "stale" in (d.sm.stop_cause or "")
+    if policy == "fleet":  # its own stop is told to the fleet; downstream tells nobody
+        assert halts and json.loads(halts[0])["robot"] == 0 and d.halts_sent == 1
+    else:
+        assert took < 1.0 and not halts and "lost every out-neighbour" in (d.sm.stop_cause or "")
+
+
+def test_a_follower_does_not_start_while_its_in_neighbour_is_only_ready_and_misses_the_start(
+    router_ep: str,
+) -> None:
+    """Before: a follower started (drove off towards its slot) while the leader it reads stood READY. Now
+    it waits for the in-neighbour to be RUNNING, and after start_grace_s it cancels and halts the fleet."""
+    cfg = fleet(router_ep, "dm")
+    keys = Keys.for_fleet("formation", "dm")
+    d, mcus, _ = make(cfg, 1)  # reads 0, read by 3
+    halts: list[bytes] = []
+
+    async def main() -> None:
+        task = asyncio.ensure_future(d.run())
+        peers = Peers(cfg, (0, 3), d).start()
+        peers.status[0] = State.READY  # the leader never starts
+        sub = peers.session.declare_subscriber(keys.halt_all, lambda s: halts.append(s.payload.to_bytes()))
+        try:
+            await until(lambda: d.sm.state is State.READY and d._config_ok)
+            d._on_command("start", json.dumps({"at_unix_s": time.time() + 0.1}).encode())
+            await until(lambda: any(t.missed_start for t in d.sm.history), timeout=4)
+            await asyncio.sleep(0.2)
+            d.request_shutdown("SIGTERM")
+            assert await asyncio.wait_for(task, 5) == 0
+        finally:
+            sub.undeclare()
+            await peers.stop()
+
+    asyncio.run(main())
+    assert State.RUNNING not in [t.dst for t in d.sm.history]
+    assert mcus[0].enabled_in == set()
+    missed = next(t for t in d.sm.history if t.missed_start)
+    assert "in-neighbour 0 is READY" in missed.cause
+    assert halts and "start missed" in json.loads(halts[0])["cause"]

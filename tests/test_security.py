@@ -333,7 +333,14 @@ def test_two_daemons_run_a_formation_through_the_secured_router(
     from onboard.core.statemachine import State
     from onboard.daemon import Daemon, DaemonOptions
 
-    cfg = dataclasses.replace(FLEET, sensors=dataclasses.replace(FLEET.sensors, calibration_s=0.5))
+    # the leader and robot 1 alone: a fleet of two (every robot a daemon watches is there)
+    shape = dataclasses.replace(FLEET.shape, slots={k: FLEET.shape.slots[k] for k in (0, 1)}, edges=((0, 1),))
+    cfg = dataclasses.replace(
+        FLEET,
+        robots=tuple(r for r in FLEET.robots if r.id in (0, 1)),
+        shape=shape,
+        sensors=dataclasses.replace(FLEET.sensors, calibration_s=0.5),
+    )
     olog.configure("json", "warning")
     daemons: dict[int, Daemon] = {}
     mcus: dict[int, FakeMcu] = {}

@@ -5,6 +5,8 @@ Prefix ``<zenoh.key_prefix>/<fleet name>`` (default ``formation/<name>``):
 - ``<prefix>/robot/<id>/state``   binary state (onboard/wire.py), ~control rate
 - ``<prefix>/robot/<id>/alive``   liveliness token
 - ``<prefix>/robot/<id>/status``  JSON, ~2 Hz (state machine state, counters, ages, formation errors)
+- ``<prefix>/robot/<id>/halt``    JSON ``{"robot": id, "cause": str, "at_unix_s": float}``: robot <id> stopped
+  for a fault of its own, or missed the start; under ``failsafe.stop_policy: fleet`` every robot stops
 - ``<prefix>/cmd/start``          JSON ``{"at_unix_s": float}``
 - ``<prefix>/cmd/stop``           JSON ``{}`` or ``{"reason": str}``
 - ``<prefix>/cmd/estop``          JSON ``{}`` or ``{"reason": str}``
@@ -44,6 +46,13 @@ class Keys:
 
     def status(self, robot_id: int) -> str:
         return f"{self.prefix}/robot/{robot_id}/status"
+
+    def halt(self, robot_id: int) -> str:
+        return f"{self.prefix}/robot/{robot_id}/halt"
+
+    @property
+    def halt_all(self) -> str:
+        return f"{self.prefix}/robot/*/halt"
 
     def cmd(self, name: str) -> str:
         return f"{self.prefix}/cmd/{name}"

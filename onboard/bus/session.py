@@ -23,6 +23,7 @@ from onboard.bus.keys import COMMANDS, Keys
 OnState = Callable[[int, bytes], None]  # (robot id from the key, payload)
 OnAlive = Callable[[int, bool], None]  # (robot id, alive)
 OnCommand = Callable[[str, bytes], None]  # (command name, payload)
+OnHalt = Callable[[int, bytes], None]  # (robot id from the key, payload)
 
 
 class Bus:
@@ -36,7 +37,11 @@ class Bus:
         on_state: OnState,
         on_alive: OnAlive,
         on_command: OnCommand,
+        on_halt: OnHalt | None = None,
     ) -> None:
+        """``in_neighbours``: the robots whose states and liveliness this robot watches (its in-neighbours,
+        and under the fleet-wide stop policy its out-neighbours too). ``on_halt``: the fleet's halt notices
+        (``<prefix>/robot/*/halt``, the own one excluded); None: not subscribed."""
         self._config = config
         self.keys = keys
         self.robot_id = robot_id
@@ -44,6 +49,8 @@ class Bus:
         self._on_state = on_state
         self._on_alive = on_alive
         self._on_command = on_command
+        self._on_halt = on_halt
+        self._halt_pub: Any = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._session: Any = None
         self._declared: list[Any] = []
@@ -83,6 +90,12 @@ class Bus:
         name = str(sample.key_expr).rsplit("/", 1)[-1]
         self._post(self._on_command, name, sample.payload.to_bytes())
 
+    def _halt_cb(self, sample: Any) -> None:
+        rid = self.keys.robot_id_of(str(sample.key_expr))
+        if rid is None or rid == self.robot_id or self._on_halt is None:
+            return
+        self._post(self._on_halt, rid, sample.payload.to_bytes())
+
     def _deliver_state(self, rid: int, payload: bytes) -> None:
         self.received += 1
         self._on_state(rid, payload)
@@ -99,13 +112,21 @@ class Bus:
             express=True,
         )
         self._status_pub = session.declare_publisher(k.status(self.robot_id))
-        d += [self._state_pub, self._status_pub]
+        self._halt_pub = session.declare_publisher(
+            k.halt(self.robot_id),
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
+        d += [self._state_pub, self._status_pub, self._halt_pub]
         d.append(session.liveliness().declare_token(k.alive(self.robot_id)))
         for j in self.in_neighbours:
             d.append(session.declare_subscriber(k.state(j), self._state_cb(j)))
             d.append(session.liveliness().declare_subscriber(k.alive(j), self._alive_cb(j), history=True))
         for name in COMMANDS:
             d.append(session.declare_subscriber(k.cmd(name), self._cmd_cb))
+        if self._on_halt is not None:
+            d.append(session.declare_subscriber(k.halt_all, self._halt_cb))
 
     def _open_thread(self, fut: asyncio.Future[None]) -> None:
         try:
@@ -169,6 +190,18 @@ class Bus:
             self.published += 1
         except Exception:
             self.publish_errors += 1
+
+    def publish_halt(self, payload: bytes) -> bool:
+        """Tell the fleet this robot stopped for a fault of its own (JSON); False if it could not be sent."""
+        pub = self._halt_pub
+        if pub is None or self._closed:
+            return False
+        try:
+            pub.put(payload, encoding=zenoh.Encoding.APPLICATION_JSON)
+        except Exception:
+            self.publish_errors += 1
+            return False
+        return True
 
     def publish_status(self, payload: bytes) -> None:
         pub = self._status_pub
