@@ -5,7 +5,10 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import os
 import re
+import subprocess
+import sys
 import typing
 from collections.abc import Callable
 from pathlib import Path
@@ -13,14 +16,27 @@ from typing import Any
 
 import pytest
 import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
+from firmware_protocol.messages import (
+    TELEMETRY_HZ_MAX,
+    TELEMETRY_HZ_MIN,
+    TORQUE_LIMIT_MNM_MAX,
+    WATCHDOG_MS_MAX,
+    WATCHDOG_MS_MIN,
+    Config,
+    ProtocolValueError,
+)
 from onboard.core.config import (
+    MAX_FLEET_FILE_BYTES,
     ControllerConfig,
     FleetConfig,
     FleetConfigError,
     ProfileSegment,
     RobotConfig,
     ShapeConfig,
+    _load_text,
     fleet_to_data,
     load_fleet,
     load_scenario,
@@ -502,6 +518,288 @@ def test_unknown_scenario() -> None:
 
 def test_error_is_a_value_error() -> None:
     assert issubclass(FleetConfigError, ValueError)
+
+
+# --- the motor board's Config ranges, checked at load (issue 10, item 3) ----------------------------------
+
+
+def _wire(torque_nm: object, watchdog_ms: object, telemetry_hz: object) -> Data:
+    data = _base()
+    data["controller"] = {"torque_limit_nm": torque_nm}
+    data["serial"] = {"watchdog_ms": watchdog_ms}
+    # a 1 ms control period and a fast plant: only the board's ranges bind
+    data["rates"] = {"control_hz": 1000, "telemetry_hz": telemetry_hz, "physics_hz": 2000}
+    return data
+
+
+@pytest.mark.parametrize(
+    ("torque_nm", "watchdog_ms", "telemetry_hz", "expected"),
+    [
+        # 70 N·m is 70000 mN·m: not even representable in the 16-bit field (a ProtocolValueError later)
+        (70, 100, 200, "controller.torque_limit_nm: expected 0.001..32.767 N·m (the motor board's Config"),
+        (
+            40,
+            100,
+            200,
+            "controller.torque_limit_nm: expected 0.001..32.767 N·m",
+        ),  # fits, but the board refuses
+        (0.0004, 100, 200, "controller.torque_limit_nm: expected 0.001..32.767 N·m"),  # rounds to 0 mN·m
+        (1e300, 100, 200, "controller.torque_limit_nm: expected 0.001..32.767 N·m"),  # x 1000 overflows
+        (
+            2.0,
+            5000,
+            200,
+            "serial.watchdog_ms: expected 10..1000 ms (the motor board's Config range), got 5000",
+        ),
+        (2.0, 5, 200, "serial.watchdog_ms: expected 10..1000 ms"),
+        (2.0, 100, 1500, "rates.telemetry_hz: expected 1..1000 Hz (the motor board's Config"),
+        (2.0, 100, 0.4, "rates.telemetry_hz: expected 1..1000 Hz"),  # rounds to 0 Hz
+    ],
+)
+def test_fleet_ranges_are_the_motor_boards(
+    torque_nm: float, watchdog_ms: int, telemetry_hz: float, expected: str
+) -> None:
+    message = _error(_wire(torque_nm, watchdog_ms, telemetry_hz))
+    assert expected in message
+    assert "\n" not in message
+
+
+def test_fleet_ranges_accept_the_motor_boards_limits() -> None:
+    cfg = parse_fleet(_wire(TORQUE_LIMIT_MNM_MAX / 1000, WATCHDOG_MS_MAX, TELEMETRY_HZ_MAX))
+    assert cfg.controller.torque_limit_nm == 32.767
+    cfg = parse_fleet(_wire(0.001, WATCHDOG_MS_MIN, TELEMETRY_HZ_MIN))
+    assert (cfg.serial.watchdog_ms, cfg.rates.telemetry_hz) == (10, 1.0)
+
+
+def _board_accepts(torque_nm: float, watchdog_ms: int, telemetry_hz: float) -> bool:
+    """What the motor board does with the Config the daemon builds from these (onboard/daemon.py): the same
+    rounding, then the codec's field ranges and the MCU's Config.in_spec; a zero limit would never move."""
+    try:
+        msg = Config(
+            watchdog_ms=int(watchdog_ms),
+            torque_limit_mnm=round(torque_nm * 1000),
+            telemetry_hz=round(telemetry_hz),
+        )
+    except (ProtocolValueError, OverflowError):
+        return False
+    return msg.in_spec() and msg.torque_limit_mnm >= 1
+
+
+_NUMBERS = st.one_of(
+    st.floats(min_value=-1.0, max_value=2000.0, allow_nan=False),
+    st.sampled_from(
+        [0.0, 0.0004, 0.0005, 0.0006, 0.5, 0.9, 1.0, 1.5, 999.4, 1000.0, 1000.5, 32.767, 32.7675]
+    ),
+)
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    torque_nm=st.one_of(st.floats(min_value=-1.0, max_value=80.0, allow_nan=False), _NUMBERS),
+    watchdog_ms=st.integers(min_value=-5, max_value=70_000),
+    telemetry_hz=_NUMBERS,
+)
+def test_the_fleet_check_accepts_exactly_what_the_board_accepts(
+    torque_nm: float, watchdog_ms: int, telemetry_hz: float
+) -> None:
+    try:
+        parse_fleet(_wire(torque_nm, watchdog_ms, telemetry_hz))
+        accepted = True
+    except FleetConfigError:
+        accepted = False
+    assert accepted == _board_accepts(torque_nm, watchdog_ms, telemetry_hz)
+
+
+# --- hostile fleet files: one FleetConfigError, bounded time and memory (issue 10, item 5) ----------------
+
+
+def _load_error(path: Path) -> str:
+    with pytest.raises(FleetConfigError) as info:
+        load_fleet(path)
+    message = str(info.value)
+    assert message.startswith(str(path)), message
+    assert "\n" not in message and len(message) < 400, message
+    return message
+
+
+def _valid_text() -> str:
+    return yaml.safe_dump(_base())
+
+
+_BOMB = "a0: &a0 [x, x, x, x, x, x, x, x, x, x]\n" + "".join(
+    f"a{k}: &a{k} [{', '.join([f'*a{k - 1}'] * 10)}]\n" for k in range(1, 9)
+)
+
+HOSTILE: list[tuple[str, str, str]] = [
+    ("nested flow", "name: " + "[" * 100_000 + "]" * 100_000 + "\n", "nested deeper than"),
+    ("nested mappings", "name: " + "{a: " * 5_000 + "1" + "}" * 5_000 + "\n", "nested deeper than"),
+    ("nested block", "".join("  " * k + "- \n" for k in range(300)), "nested deeper than"),
+    (
+        "401-digit float field",
+        _valid_text() + "duration_s: 1" + "0" * 400 + "\n",
+        "duration_s: expected a finite",
+    ),
+    ("401-digit int field", _valid_text() + "serial: {baud: 1" + "0" * 400 + "}\n", "serial.baud: expected"),
+    (
+        "401-digit odd int",
+        _valid_text() + "controller: {n_s: 1" + "0" * 399 + "1}\n",
+        "controller.n_s: expected",
+    ),
+    ("5000-digit int", "name: " + "9" * 5000 + "\n", "integer"),
+    (
+        "1000-digit slot key",
+        _valid_text().replace("slots:\n", "slots:\n    '" + "1" * 1000 + "': [3, 3]\n"),
+        "slots",
+    ),
+    ("bad timestamp", "name: 2024-13-45\n", "fleet"),
+    ("alias bomb", _BOMB + "name: x\n", "aliases"),
+    ("control characters", "name: \x1b[31mred\n", "YAML"),
+    ("escape in a key", _valid_text() + '"\\e[2J\\nevil": 1\n', "unknown key"),
+]
+
+
+@pytest.mark.timeout(60)
+@pytest.mark.parametrize(("text", "expected"), [h[1:] for h in HOSTILE], ids=[h[0] for h in HOSTILE])
+def test_hostile_fleet_file_is_one_error(tmp_path: Path, text: str, expected: str) -> None:
+    path = tmp_path / "hostile.yaml"
+    path.write_text(text, encoding="utf-8")
+    message = _load_error(path)
+    assert expected in message
+    assert "\x1b" not in message
+
+
+def test_a_key_with_escapes_is_shown_escaped() -> None:
+    data = _base()
+    data["\x1b[2J\nevil"] = 1
+    message = _error(data)
+    assert "\x1b" not in message and "\n" not in message and "unknown key" in message
+
+
+def test_huge_python_integers_are_refused() -> None:
+    for value, path in ((10**400, "duration_s"), (10**5000, "robots[0].id")):
+        data = _base()
+        if path == "duration_s":
+            data["duration_s"] = value
+        else:
+            data["robots"][0]["id"] = value
+        message = _error(data)
+        assert path in message and len(message) < 300
+
+
+def _in_a_small_process(path: str) -> subprocess.CompletedProcess[str]:
+    """load_fleet(path) in a child limited to 512 MiB of address space and 60 s: before the bounds, /dev/zero
+    was read until MemoryError (and a 50 MB file took > 20 s and > 3.8 GB)."""
+    code = (
+        "import resource, sys\n"
+        "resource.setrlimit(resource.RLIMIT_AS, (512 << 20, 512 << 20))\n"
+        "from onboard.core.config import FleetConfigError, load_fleet\n"
+        "try:\n"
+        "    load_fleet(sys.argv[1])\n"
+        "except FleetConfigError as e:\n"
+        "    print(e)\n"
+        "    sys.exit(2)\n"
+    )
+    return subprocess.run(
+        [sys.executable, "-c", code, path], capture_output=True, text=True, timeout=60, check=False
+    )
+
+
+@pytest.mark.timeout(120)
+def test_dev_zero_is_refused_without_reading_it() -> None:
+    r = _in_a_small_process("/dev/zero")
+    assert r.returncode == 2, r.stderr[-500:]
+    assert r.stdout.strip() == "/dev/zero: expected a regular file (a fleet file), got a character device"
+
+
+@pytest.mark.timeout(120)
+def test_a_pipe_is_refused_without_waiting_for_a_writer(tmp_path: Path) -> None:
+    fifo = tmp_path / "fifo.yaml"
+    os.mkfifo(fifo)
+    r = _in_a_small_process(str(fifo))
+    assert r.returncode == 2, r.stderr[-500:]
+    assert r.stdout.strip().endswith("expected a regular file (a fleet file), got a pipe")
+
+
+@pytest.mark.timeout(120)
+def test_a_large_file_is_refused_by_its_size(tmp_path: Path) -> None:
+    big = tmp_path / "big.yaml"
+    with big.open("w", encoding="utf-8") as f:
+        f.write(_valid_text() + "network:\n  seed: [")
+        f.write("0, " * (50_000_000 // 3))
+        f.write("0]\n")
+    r = _in_a_small_process(str(big))
+    assert r.returncode == 2, r.stderr[-500:]
+    size = big.stat().st_size
+    assert r.stdout.strip() == (
+        f"{big}: expected a fleet file of at most {MAX_FLEET_FILE_BYTES} bytes, got {size} bytes"
+    )
+
+
+def test_a_directory_is_refused(tmp_path: Path) -> None:
+    assert "expected a regular file" in _load_error(tmp_path)
+
+
+def test_a_file_of_the_limit_is_read(tmp_path: Path) -> None:
+    path = tmp_path / "padded.yaml"
+    text = _valid_text()
+    path.write_text(text + "#" * (MAX_FLEET_FILE_BYTES - len(text) - 1) + "\n", encoding="utf-8")
+    assert path.stat().st_size == MAX_FLEET_FILE_BYTES
+    assert load_fleet(path).name == "tri"
+
+
+def _scalars() -> st.SearchStrategy[object]:
+    return st.one_of(
+        st.none(),
+        st.booleans(),
+        st.integers(),
+        st.integers(min_value=-(10**450), max_value=10**450),
+        st.floats(),
+        st.text(max_size=20),
+        st.sampled_from(["leader", "follower", "ftppc", "piecewise", "tcp/127.0.0.1:7447", "\x1b[2J"]),
+    )
+
+
+def _trees() -> st.SearchStrategy[object]:
+    return st.recursive(
+        _scalars(),
+        lambda inner: st.one_of(
+            st.lists(inner, max_size=4),
+            st.dictionaries(st.one_of(st.text(max_size=8), st.integers()), inner, max_size=4),
+        ),
+        max_leaves=20,
+    )
+
+
+_SECTION_KEYS = [f.name for f in dataclasses.fields(FleetConfig)]
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(section=st.sampled_from(_SECTION_KEYS), value=_trees(), key=st.text(max_size=12))
+def test_fuzz_parse_fleet_raises_only_fleet_config_error(section: str, value: object, key: str) -> None:
+    data = _base()
+    if isinstance(data.get(section), dict) or section not in data:
+        data[section] = {key: value} if key and section not in ("name", "duration_s") else value
+    else:
+        data[section] = value
+    try:
+        parse_fleet(data)
+    except FleetConfigError as e:
+        assert "\n" not in str(e) and "\x1b" not in str(e)
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    text=st.one_of(
+        st.text(max_size=200),
+        st.text(alphabet="[]{}:,-&*!|>'\"#%@ \n\tab01.e", max_size=300),
+        st.builds(lambda t: _valid_text() + t, st.text(alphabet="[]{}:,-&*!?|>'\" \n01abe", max_size=200)),
+    )
+)
+def test_fuzz_yaml_text_raises_only_fleet_config_error(text: str) -> None:
+    try:
+        _load_text(text, "fuzz.yaml")
+    except FleetConfigError as e:
+        assert str(e).startswith("fuzz.yaml") and "\n" not in str(e)
 
 
 # --- the user's reference, docs/fleet-file.md ------------------------------------------------------------

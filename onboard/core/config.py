@@ -2,7 +2,12 @@
 
 Every robot gets the same file and picks its part by ``--id``. This module holds the schema as frozen
 dataclasses and the loader/validator. Invalid input raises :class:`FleetConfigError` with the field path and
-what was expected, e.g. ``robots[2].initial_pose: expected 3 numbers, got 2``.
+what was expected, e.g. ``robots[2].initial_pose: expected 3 numbers, got 2``, and nothing else: the file is
+untrusted input (at most :data:`MAX_FLEET_FILE_BYTES`, a regular file, YAML nested at most
+:data:`MAX_YAML_DEPTH` deep and of at most :data:`MAX_YAML_NODES` nodes with aliases expanded).
+
+The motor board's ranges (``controller.torque_limit_nm``, ``serial.watchdog_ms``, ``rates.telemetry_hz``) are
+the wire's, from :mod:`firmware_protocol.messages`, after the rounding the daemon applies to build its Config.
 
 YAML layout (every section but ``robots`` and ``shape`` is optional and has the defaults below)::
 
@@ -35,7 +40,9 @@ from __future__ import annotations
 
 import importlib.resources
 import math
+import os
 import re
+import stat
 import types
 from collections.abc import Callable, Hashable
 from dataclasses import MISSING, dataclass, field, fields, is_dataclass
@@ -45,6 +52,13 @@ from typing import Any, Literal, NoReturn, TypeVar, Union, get_args, get_origin,
 
 import yaml
 
+from firmware_protocol.messages import (
+    TELEMETRY_HZ_MAX,
+    TELEMETRY_HZ_MIN,
+    TORQUE_LIMIT_MNM_MAX,
+    WATCHDOG_MS_MAX,
+    WATCHDOG_MS_MIN,
+)
 from onboard.core.model import Pose, VehicleParams
 
 Role = Literal["leader", "follower"]
@@ -308,6 +322,20 @@ class FleetConfig:
 # cross-field rules follow.
 
 
+_MAX_INT = 2**63 - 1
+"""Integers beyond ±(2^63 - 1) are refused wherever they appear (no field means one; they overflow floats)."""
+SERIAL_BAUD_MIN, SERIAL_BAUD_MAX = 50, 4_000_000
+"""Line rates a serial port takes (Linux termios: B50 ... B4000000)."""
+
+MAX_FLEET_FILE_BYTES = 256 * 1024
+"""A fleet file is a few kB (1000 robots: ~110 kB); larger files are refused by their size, before reading.
+(PyYAML reads ~60 k values a second here: 1 MiB of them took 18 s.)"""
+MAX_YAML_DEPTH = 32
+"""Nesting depth of the YAML (a fleet file needs 6)."""
+MAX_YAML_NODES = 50_000
+"""YAML values (nodes) with aliases expanded: a four-robot fleet has about 200, 1000 robots about 15 000."""
+
+
 @dataclass(frozen=True)
 class _Check:
     """A per-field range rule: ``ok(value)`` must hold; ``expect`` completes "expected ..."."""
@@ -376,7 +404,14 @@ _CHECKS: dict[type, dict[str, _Check]] = {
         "shaping_budget": _Check(lambda x: 0 < x <= 1, "a value with 0 < value <= 1"),
     },
     RatesConfig: {"control_hz": _POSITIVE, "telemetry_hz": _POSITIVE, "physics_hz": _POSITIVE},
-    SerialConfig: {"device": _NON_EMPTY, "baud": _POSITIVE, "watchdog_ms": _POSITIVE},
+    SerialConfig: {
+        "device": _NON_EMPTY,
+        "baud": _Check(
+            lambda x: SERIAL_BAUD_MIN <= x <= SERIAL_BAUD_MAX,
+            f"an integer in [{SERIAL_BAUD_MIN}, {SERIAL_BAUD_MAX}] (bit/s)",
+        ),
+        "watchdog_ms": _POSITIVE,
+    },
     ZenohConfig: {"lease_ms": _POSITIVE},
     FailsafeConfig: {
         "neighbour_timeout_s": _POSITIVE,
@@ -432,10 +467,13 @@ def _fail(path: str, what: str) -> NoReturn:
 
 
 def _describe(value: object) -> str:
+    """A short, one-line, escaped description of a parsed value for an error message."""
     if value is None:
         return "null"
     if isinstance(value, bool):
         return "true" if value else "false"
+    if isinstance(value, int) and abs(value) > _MAX_INT:
+        return f"an integer of about {int(abs(value).bit_length() * math.log10(2)) + 1} digits"
     if isinstance(value, (int, float)):
         return repr(value)
     if isinstance(value, str):
@@ -453,10 +491,26 @@ def _join(path: str, key: str | int) -> str:
     return f"{path}.{key}" if path else key
 
 
+_PLAIN_KEY_RE = re.compile(r"[A-Za-z0-9_-]{1,40}")
+
+
+def _key_text(key: object) -> str:
+    """A mapping key as a path element: plain keys as they are, anything else escaped and shortened (a key
+    is untrusted text: no control characters reach a terminal)."""
+    if isinstance(key, str) and _PLAIN_KEY_RE.fullmatch(key):
+        return key
+    if isinstance(key, int) and not isinstance(key, bool) and abs(key) <= _MAX_INT:
+        return str(key)
+    return _describe(key)
+
+
 def _parse_float(value: object, path: str) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         _fail(path, f"expected a number, got {_describe(value)}")
-    x = float(value)
+    try:
+        x = float(value)
+    except OverflowError:  # an int beyond the float range
+        x = math.inf
     if not math.isfinite(x):
         _fail(path, f"expected a finite number, got {_describe(value)}")
     return x
@@ -465,12 +519,14 @@ def _parse_float(value: object, path: str) -> float:
 def _parse_int(value: object, path: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         _fail(path, f"expected an integer, got {_describe(value)}")
+    if abs(value) > _MAX_INT:
+        _fail(path, f"expected an integer within ±(2^63 - 1), got {_describe(value)}")
     return value
 
 
 def _parse_key(key: object, hint: object, path: str) -> Any:
     """Mapping keys: YAML gives ints for ``0:``; accept decimal strings too (JSON-born data)."""
-    if hint is int and isinstance(key, str) and re.fullmatch(r"-?[0-9]+", key.strip()):
+    if hint is int and isinstance(key, str) and re.fullmatch(r"-?[0-9]{1,18}", key.strip()):
         return int(key)
     return _parse_value(hint, key, path)
 
@@ -503,10 +559,10 @@ def _parse_value(hint: Any, value: object, path: str) -> Any:
             _fail(path, f"expected a mapping, got {_describe(value)}")
         out: dict[Any, Any] = {}
         for k, v in value.items():
-            key = _parse_key(k, args[0], _join(path, str(k)))
+            key = _parse_key(k, args[0], _join(path, _key_text(k)))
             if key in out:
-                _fail(_join(path, str(key)), "duplicate key")
-            out[key] = _parse_value(args[1], v, _join(path, str(key)))
+                _fail(_join(path, _key_text(key)), "duplicate key")
+            out[key] = _parse_value(args[1], v, _join(path, _key_text(key)))
         return out
     if hint is Pose:
         x_m, y_m, yaw_rad = _parse_value(tuple[float, float, float], value, path)
@@ -535,7 +591,7 @@ def _parse_dataclass(cls: type[_T], value: object, path: str) -> _T:
     names = [f.name for f in fields(cls)]  # type: ignore[arg-type]
     for key in value:
         if key not in names:
-            _fail(_join(path, str(key)), f"unknown key (expected one of {', '.join(names)})")
+            _fail(_join(path, _key_text(key)), f"unknown key (expected one of {', '.join(names)})")
     kwargs: dict[str, Any] = {}
     for f in fields(cls):  # type: ignore[arg-type]
         if f.name in value:
@@ -608,6 +664,33 @@ def _check_zenoh(z: ZenohConfig) -> None:
         _fail("zenoh.tls_private_key", "expected tls_certificate and tls_private_key together (or neither)")
 
 
+def _check_motor_board(cfg: FleetConfig) -> None:
+    """The values the daemon sends the motor board in its Config (onboard/daemon.py: torque limit
+    ``round(nm * 1000)`` mN·m, ``round(telemetry_hz)``) must be in the ranges the board accepts
+    (firmware_protocol.messages, SPEC.md): a Config the board would refuse does not pass the fleet check."""
+    nm = cfg.controller.torque_limit_nm
+    mnm = round(nm * 1000) if abs(nm) <= TORQUE_LIMIT_MNM_MAX else None  # (x 1000 may overflow)
+    if mnm is None or not 1 <= mnm <= TORQUE_LIMIT_MNM_MAX:
+        _fail(
+            "controller.torque_limit_nm",
+            f"expected 0.001..{TORQUE_LIMIT_MNM_MAX / 1000:g} N·m (the motor board's Config takes "
+            f"round(value·1000) in 1..{TORQUE_LIMIT_MNM_MAX} mN·m), got {_describe(nm)}",
+        )
+    wd = cfg.serial.watchdog_ms
+    if not WATCHDOG_MS_MIN <= wd <= WATCHDOG_MS_MAX:
+        _fail(
+            "serial.watchdog_ms",
+            f"expected {WATCHDOG_MS_MIN}..{WATCHDOG_MS_MAX} ms (the motor board's Config range), got {wd}",
+        )
+    hz = cfg.rates.telemetry_hz
+    if not TELEMETRY_HZ_MIN <= round(hz) <= TELEMETRY_HZ_MAX:
+        _fail(
+            "rates.telemetry_hz",
+            f"expected {TELEMETRY_HZ_MIN}..{TELEMETRY_HZ_MAX} Hz (the motor board's Config takes "
+            f"round(value) in {TELEMETRY_HZ_MIN}..{TELEMETRY_HZ_MAX}), got {_describe(hz)}",
+        )
+
+
 def _check_rates(cfg: FleetConfig) -> None:
     r = cfg.rates
     if r.physics_hz < r.control_hz:
@@ -650,12 +733,21 @@ def _check_shape(shape: ShapeConfig, ids: list[int], leader: int) -> None:
     for rid in ids:
         if rid not in shape.slots:
             _fail("shape.slots", f"robot {rid} has no slot")
-    slot_ids = sorted(shape.slots)
-    for a, ia in enumerate(slot_ids):
-        for ib in slot_ids[a + 1 :]:
-            (xa, ya), (xb, yb) = shape.slots[ia], shape.slots[ib]
-            if math.hypot(xa - xb, ya - yb) < _MIN_SLOT_DISTANCE_M:
-                _fail(f"shape.slots.{ib}", f"coincides with the slot of robot {ia} (slots must be distinct)")
+    # Slots closer than _MIN_SLOT_DISTANCE_M are in the same or adjacent grid cells of that size: linear time.
+    cells: dict[tuple[int, int], list[int]] = {}
+    for ib in sorted(shape.slots):
+        xb, yb = shape.slots[ib]
+        cx, cy = _cell(xb), _cell(yb)
+        for dx in (-1, 0, 1):
+            for dy in (-1, 0, 1):
+                for ia in cells.get((cx + dx, cy + dy), ()):
+                    xa, ya = shape.slots[ia]
+                    if math.hypot(xa - xb, ya - yb) < _MIN_SLOT_DISTANCE_M:
+                        _fail(
+                            f"shape.slots.{ib}",
+                            f"coincides with the slot of robot {ia} (slots must be distinct)",
+                        )
+        cells.setdefault((cx, cy), []).append(ib)
     seen: set[tuple[int, int]] = set()
     for k, (j, i) in enumerate(shape.edges):
         for end in (j, i):
@@ -683,6 +775,11 @@ def _check_shape(shape: ShapeConfig, ids: list[int], leader: int) -> None:
         _fail("shape.edges", f"cycle {' -> '.join(str(c) for c in cycle)} (the graph must be acyclic)")
     # Now every follower is reachable from the leader: walking in-edges backwards from any robot cannot
     # revisit a robot (acyclic) and can only stop at one without in-neighbours, which is the leader.
+
+
+def _cell(x: float) -> int:
+    """The grid cell of a slot coordinate (finite; beyond ±1e300 m all in one cell, compared exactly)."""
+    return math.floor(max(-1e300, min(1e300, x / _MIN_SLOT_DISTANCE_M)))
 
 
 def _find_cycle(ids: list[int], out_nb: dict[int, list[int]]) -> list[int]:
@@ -734,6 +831,7 @@ def _validate(data: object) -> FleetConfig:
     _check_funnel(cfg.funnel)
     _check_leader(cfg.leader)
     _check_zenoh(cfg.zenoh)
+    _check_motor_board(cfg)
     _check_rates(cfg)
     _check_failsafe(cfg.failsafe)
     return cfg
@@ -750,7 +848,61 @@ def _check_failsafe(fs: FailsafeConfig) -> None:
 
 class _Loader(yaml.SafeLoader):
     """yaml.SafeLoader (no object construction) that rejects duplicate keys and reads ``1e-3`` as a float
-    (YAML 1.1, and so PyYAML, wants ``1.0e-3``)."""
+    (YAML 1.1, and so PyYAML, wants ``1.0e-3``).
+
+    Untrusted text: nesting deeper than :data:`MAX_YAML_DEPTH` (PyYAML's composer recurses: RecursionError)
+    and more than :data:`MAX_YAML_NODES` nodes with aliases expanded ("billion laughs") are refused while
+    composing; a scalar that does not convert (an integer of 5000 digits, the date 2024-13-45) is a marked
+    error, not a ValueError."""
+
+    _depth: int = 0
+    _total: int = 0  # nodes so far, aliases expanded
+    _sizes: dict[int, int] | None = None  # id(node) -> its size, aliases expanded
+
+    def compose_node(self, parent: yaml.Node | None, index: int) -> yaml.Node | None:
+        if self._depth >= MAX_YAML_DEPTH:
+            raise yaml.composer.ComposerError(
+                None,
+                None,
+                f"nested deeper than {MAX_YAML_DEPTH} levels (a fleet file needs 6)",
+                self.peek_event().start_mark,  # type: ignore[no-untyped-call]
+            )
+        self._depth += 1
+        try:
+            node = super().compose_node(parent, index)  # type: ignore[no-untyped-call]
+        finally:
+            self._depth -= 1
+        if node is None:
+            return None
+        sizes = self._sizes if self._sizes is not None else {}
+        self._sizes = sizes
+        if id(node) in sizes:  # an alias: its anchor's node once more, all of it
+            self._total += sizes[id(node)]
+        else:  # a new node (its children are counted already)
+            size = 1
+            if isinstance(node, yaml.SequenceNode):
+                size += sum(sizes.get(id(c), 1) for c in node.value)
+            elif isinstance(node, yaml.MappingNode):
+                size += sum(sizes.get(id(k), 1) + sizes.get(id(v), 1) for k, v in node.value)
+            sizes[id(node)] = size
+            self._total += 1
+        if self._total > MAX_YAML_NODES:
+            raise yaml.composer.ComposerError(
+                None,
+                None,
+                f"more than {MAX_YAML_NODES} values, aliases expanded (a fleet file has hundreds)",
+                node.start_mark,
+            )
+        return node
+
+    def construct_object(self, node: yaml.Node, deep: bool = False) -> Any:
+        try:
+            return super().construct_object(node, deep=deep)
+        except (ValueError, OverflowError) as e:
+            what = " ".join(str(e).split())[:120]
+            raise yaml.constructor.ConstructorError(
+                None, None, f"cannot read the value: {what}", node.start_mark
+            ) from None
 
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
         keys: set[Any] = set()
@@ -772,48 +924,100 @@ _Loader.add_implicit_resolver(
 )
 
 
-def _parse_yaml(text: str, source: str) -> object:
+def _parse_yaml(text: str, source: str) -> tuple[object, yaml.Node | None]:
+    """The data and its node tree (for the lines of errors), composed once."""
+    loader: _Loader | None = None
     try:
-        return yaml.load(text, Loader=_Loader)  # a SafeLoader subclass
+        loader = _Loader(text)  # a SafeLoader subclass; it checks the characters at once
+        node: yaml.Node | None = loader.get_single_node()  # type: ignore[no-untyped-call]
+        data = None if node is None else loader.construct_document(node)  # type: ignore[no-untyped-call]
+        return data, node
     except yaml.MarkedYAMLError as e:
         mark = e.problem_mark or e.context_mark
         where = f"{source}:{mark.line + 1}:{mark.column + 1}" if mark else source
-        what = " ".join(str(s) for s in (e.context, e.problem) if s)
+        what = " ".join(" ".join(str(s).split()) for s in (e.context, e.problem) if s)
         raise FleetConfigError(f"{where}: YAML syntax error: {what}") from None
-    except yaml.YAMLError as e:
-        raise FleetConfigError(f"{source}: YAML error: {e}") from None
+    except yaml.YAMLError as e:  # e.g. a ReaderError: a control character
+        raise FleetConfigError(f"{source}: YAML error: {' '.join(str(e).split())}") from None
+    except RecursionError:  # not expected (the depth is bounded): a last line of defence
+        raise FleetConfigError(f"{source}: YAML nested too deeply") from None
+    finally:
+        if loader is not None:
+            loader.dispose()  # type: ignore[no-untyped-call]
+
+
+_FILE_KINDS = (
+    (stat.S_ISDIR, "a directory"),
+    (stat.S_ISCHR, "a character device"),
+    (stat.S_ISBLK, "a block device"),
+    (stat.S_ISFIFO, "a pipe"),
+    (stat.S_ISSOCK, "a socket"),
+)
+
+
+def _read_fleet_file(p: Path) -> str:
+    """The text of a regular file of at most MAX_FLEET_FILE_BYTES, UTF-8; else a FleetConfigError. Opened
+    without blocking (a FIFO would wait for a writer) and checked before reading (/dev/zero never ends)."""
+    try:
+        fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_NOCTTY", 0))
+    except OSError as e:
+        raise FleetConfigError(f"{p}: cannot read the fleet file: {e.strerror or e}") from None
+    try:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = next((k for test, k in _FILE_KINDS if test(st.st_mode)), "not a file")
+            raise FleetConfigError(f"{p}: expected a regular file (a fleet file), got {kind}")
+        if st.st_size > MAX_FLEET_FILE_BYTES:
+            raise FleetConfigError(
+                f"{p}: expected a fleet file of at most {MAX_FLEET_FILE_BYTES} bytes, got {st.st_size} bytes"
+            )
+        chunks: list[bytes] = []
+        left = MAX_FLEET_FILE_BYTES + 1
+        while left > 0:
+            chunk = os.read(fd, left)
+            if not chunk:
+                break
+            chunks.append(chunk)
+            left -= len(chunk)
+    except OSError as e:
+        raise FleetConfigError(f"{p}: cannot read the fleet file: {e.strerror or e}") from None
+    finally:
+        os.close(fd)
+    data = b"".join(chunks)
+    if len(data) > MAX_FLEET_FILE_BYTES:  # it grew while being read
+        raise FleetConfigError(f"{p}: expected a fleet file of at most {MAX_FLEET_FILE_BYTES} bytes")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise FleetConfigError(
+            f"{p}: cannot read the fleet file: not UTF-8 text ({e.reason} at byte {e.start})"
+        ) from None
 
 
 def load_fleet(path: str | Path) -> FleetConfig:
-    """Read and validate a fleet file."""
+    """Read and validate a fleet file (untrusted: only :class:`FleetConfigError` is raised)."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except (OSError, UnicodeDecodeError) as e:
-        raise FleetConfigError(
-            f"{p}: cannot read the fleet file: {getattr(e, 'strerror', None) or e}"
-        ) from None
-    return _load_text(text, str(p))
+    return _load_text(_read_fleet_file(p), str(p))
 
 
 def _load_text(text: str, source: str) -> FleetConfig:
     """YAML text to a fleet; errors as parse_fleet's, with the line of the offending field when it is found:
     ``<source>:<line>: <field path>: <what was expected>``."""
-    data = _parse_yaml(text, source)
+    data, root = _parse_yaml(text, source)
     try:
         return _validate(data)
     except _FieldError as e:
-        line = _line_of(text, e.path)
+        line = _line_of(root, e.path)
         where = f"{source}:{line}" if line else source
         raise FleetConfigError(f"{where}: {e}") from None
 
 
-def _line_of(text: str, path: str) -> int | None:
+def _line_of(root: yaml.Node | None, path: str) -> int | None:
     """The 1-based line of the YAML node at a field path like ``robots[2].initial_pose`` (or of the deepest
     node on the way there: a missing key is reported at its parent)."""
     if not path:
         return None
-    node: yaml.Node | None = yaml.compose(text, Loader=_Loader)
+    node = root
     line = None
     for token in re.findall(r"[^.\[\]]+|\[\d+\]", path):
         if isinstance(node, yaml.SequenceNode) and token.startswith("["):
