@@ -16,6 +16,11 @@ configuration (``onboard-deploy`` renders it); only the operator's certificate m
 
 Errors of the command line, the fleet file or the Zenoh configuration: one line, exit code 2. The router
 cannot be reached: one line, exit code 1.
+
+A robot's status is untrusted input (:func:`read_status`): at most :data:`MAX_STATUS_BYTES`, UTF-8, a JSON
+object nested at most :data:`MAX_STATUS_DEPTH` deep with finite numbers of at most 20 digits; anything else
+shows that robot as UNREADABLE (the others as usual), with one line on stderr and exit code 1. Every string
+from the network is escaped before it reaches the terminal (:func:`printable`).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import math
 import sys
 import threading
 import time
@@ -35,6 +41,15 @@ from onboard.cli import OneLineParser, config_error, load_fleet_or_exit
 from onboard.entry import run as run_entry
 
 CONNECT_TIMEOUT_S = 5.0
+MAX_STATUS_BYTES = 64 * 1024
+"""A daemon's status is about 1 kB; a larger payload is not read."""
+MAX_STATUS_DEPTH = 32
+"""Nesting depth of a status (the daemon's is 3)."""
+_MAX_NUMBER_DIGITS = 20  # a u64 counter; more overflows the float arithmetic of the table
+
+
+class StatusError(ValueError):
+    """A robot's status payload that is not a readable status; the message says why, in one line."""
 
 
 @dataclass
@@ -47,6 +62,97 @@ class RobotView:
     status: dict[str, Any] | None = None
     received_mono: float | None = None
     raw: bytes | None = None  # the last status payload, decoded off the Zenoh thread
+    unreadable: str | None = None  # why the last status could not be read (then status is None)
+
+
+def _json_depth_ok(text: str) -> bool:
+    """Whether the brackets of a JSON text nest at most MAX_STATUS_DEPTH deep (strings skipped): json.loads
+    recurses per level and raises RecursionError far below the size cap."""
+    depth = 0
+    in_string = escaped = False
+    for c in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif c == "\\":
+                escaped = True
+            elif c == '"':
+                in_string = False
+        elif c == '"':
+            in_string = True
+        elif c in "[{":
+            depth += 1
+            if depth > MAX_STATUS_DEPTH:
+                return False
+        elif c in "]}":
+            depth -= 1
+    return True
+
+
+def _parse_int(text: str) -> int:
+    if len(text.lstrip("-")) > _MAX_NUMBER_DIGITS:
+        raise StatusError(f"a number of {len(text.lstrip('-'))} digits (at most {_MAX_NUMBER_DIGITS})")
+    return int(text)
+
+
+def _parse_float(text: str) -> float:
+    x = float(text)
+    if not math.isfinite(x) or len(text) > 64:
+        raise StatusError(f"a number out of range ({printable(text, 24)})")
+    return x
+
+
+def _parse_constant(text: str) -> float:
+    raise StatusError(f"a number out of range ({text})")
+
+
+def read_status(raw: bytes) -> dict[str, Any]:
+    """A robot's status payload as a JSON object; anything else raises :class:`StatusError` (and nothing
+    else does: no RecursionError, OverflowError or a ValueError from a 5000-digit number)."""
+    if len(raw) > MAX_STATUS_BYTES:
+        raise StatusError(f"status of more than {MAX_STATUS_BYTES} bytes")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        raise StatusError(f"status is not UTF-8 ({e.reason} at byte {e.start})") from None
+    if not _json_depth_ok(text):
+        raise StatusError(f"status nested deeper than {MAX_STATUS_DEPTH} levels")
+    try:
+        obj = json.loads(text, parse_int=_parse_int, parse_float=_parse_float, parse_constant=_parse_constant)
+    except StatusError as e:
+        raise StatusError(f"status with {e}") from None
+    except (ValueError, RecursionError) as e:  # JSONDecodeError is a ValueError
+        raise StatusError(f"status is not JSON ({printable(str(e), 60)})") from None
+    if not isinstance(obj, dict):
+        raise StatusError(f"status is not a JSON object (a {type(obj).__name__})")
+    return obj
+
+
+def printable(value: object, limit: int = 60) -> str:
+    """``str(value)`` for a terminal: at most ``limit`` characters, every non-printable character (ANSI
+    escapes, other C0/C1 controls, bidirectional overrides, line breaks) written as ``\\xNN``/``\\uNNNN``."""
+    text = value if isinstance(value, str) else _short_str(value, limit)
+    out: list[str] = []
+    n = 0
+    for c in text:
+        if c.isprintable():
+            piece = c
+        else:
+            o = ord(c)
+            piece = f"\\x{o:02x}" if o < 0x100 else f"\\u{o:04x}" if o < 0x10000 else f"\\U{o:08x}"
+        if n + len(piece) > limit:
+            out.append("…")
+            break
+        out.append(piece)
+        n += len(piece)
+    return "".join(out)
+
+
+def _short_str(value: object, limit: int) -> str:
+    try:
+        return str(value)[: limit + 1]
+    except (ValueError, RecursionError):  # a 5000-digit int, a very deep list: not from read_status
+        return "?"
 
 
 def parse_at(text: str, now: float) -> float:
@@ -80,7 +186,8 @@ def _neighbour_ages(status: dict[str, Any]) -> str:
     out = []
     for j, nb in nbs.items():
         age = nb.get("age_ms") if isinstance(nb, dict) else None
-        out.append(f"{j}:{age:.0f}ms" if isinstance(age, (int, float)) else f"{j}:-")
+        ok = isinstance(age, (int, float)) and math.isfinite(age) and abs(age) < 1e15
+        out.append(f"{printable(j, 12)}:{age:.0f}ms" if ok else f"{printable(j, 12)}:-")
     return " ".join(out)
 
 
@@ -89,11 +196,14 @@ def _formation_error(status: dict[str, Any]) -> str:
     f = status.get("formation")
     if not isinstance(f, dict):
         return "-"
-    try:
-        eta = f"eta ({f['eta_x_m']:+.3f}, {f['eta_y_m']:+.3f}) m"
-        return f"{eta}, rho {f['rho_m']:.3f} m, margin {f['margin']:.2f}"
-    except (KeyError, TypeError, ValueError):
-        return "?"
+    values: list[float] = []
+    for key in ("eta_x_m", "eta_y_m", "rho_m", "margin"):
+        x = f.get(key)
+        if not isinstance(x, (int, float)) or isinstance(x, bool):
+            return "?"
+        values.append(float(x))  # (read_status: at most 20 digits, finite)
+    ex, ey, rho, margin = values
+    return f"eta ({ex:+.3f}, {ey:+.3f}) m, rho {rho:.3f} m, margin {margin:.2f}"
 
 
 def status_age(view: RobotView, now_wall: float, now_mono: float) -> float | None:
@@ -103,30 +213,59 @@ def status_age(view: RobotView, now_wall: float, now_mono: float) -> float | Non
         return None
     sent = view.status.get("unix_s")
     if isinstance(sent, (int, float)) and not isinstance(sent, bool):
-        return max(0.0, now_wall - float(sent))
+        try:
+            age = now_wall - float(sent)
+        except OverflowError:  # an integer beyond the floats (read_status refuses those)
+            return None
+        return max(0.0, age) if math.isfinite(age) else None
     return None if view.received_mono is None else now_mono - view.received_mono
 
 
 def status_table(views: Sequence[RobotView], now_wall: float, now_mono: float) -> str:
-    rows = [("robot", "role", "alive", "state", "status age", "neighbour ages", "formation error")]
+    """The operator's table; every cell is :func:`printable` (the statuses come from the network)."""
+    rows: list[tuple[str, ...]] = [
+        ("robot", "role", "alive", "state", "status age", "neighbour ages", "formation error")
+    ]
     for v in views:
         s = v.status or {}
-        state = str(s.get("state") or "-")
+        if v.unreadable is not None:
+            state = f"UNREADABLE ({printable(v.unreadable)})"
+        else:
+            state = printable(s.get("state") or "-", 24)
         if s.get("stop_cause") and state in ("STOPPING", "STOPPED"):
-            state += f" ({s['stop_cause']})"
-        rows.append(
-            (
-                str(v.id),
-                v.role,
-                "yes" if v.alive else "NO",
-                state,
-                _fmt_age(status_age(v, now_wall, now_mono)),
-                _neighbour_ages(s),
-                _formation_error(s),
-            )
+            state += f" ({printable(s['stop_cause'])})"
+        cells = (
+            str(v.id),
+            v.role,
+            "yes" if v.alive else "NO",
+            state,
+            _fmt_age(status_age(v, now_wall, now_mono)),
+            _neighbour_ages(s),
+            _formation_error(s),
         )
+        rows.append(tuple(printable(c, 200) for c in cells))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths, strict=True)).rstrip() for r in rows)
+
+
+def status_document(
+    fleet_name: str, views: Sequence[RobotView], now_wall: float, now_mono: float
+) -> dict[str, Any]:
+    """``status --json``: the statuses as received (json.dumps escapes their control characters)."""
+    return {
+        "fleet": fleet_name,
+        "robots": [
+            {
+                "id": v.id,
+                "role": v.role,
+                "alive": v.alive,
+                "status_age_s": status_age(v, now_wall, now_mono),
+                "status": v.status,
+                **({"unreadable": v.unreadable} if v.unreadable is not None else {}),
+            }
+            for v in views
+        ],
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -196,8 +335,9 @@ def collect(session: Any, fleet: Any, keys: Any, wait_s: float) -> list[RobotVie
     def on_status(sample: Any) -> None:  # Zenoh thread: store and return
         rid = keys.robot_id_of(str(sample.key_expr))
         if rid in views:
+            raw = sample.payload.to_bytes()
             with lock:
-                views[rid].raw = sample.payload.to_bytes()
+                views[rid].raw = raw[: MAX_STATUS_BYTES + 1]  # (more is refused by read_status anyway)
                 views[rid].received_mono = time.monotonic()
 
     def on_alive(sample: Any) -> None:
@@ -222,10 +362,9 @@ def collect(session: Any, fleet: Any, keys: Any, wait_s: float) -> list[RobotVie
     for v in out:
         if v.raw is not None:
             try:
-                decoded = json.loads(v.raw)
-                v.status = decoded if isinstance(decoded, dict) else {"value": decoded}
-            except (ValueError, UnicodeDecodeError):
-                v.status = {"state": "?", "error": "status is not JSON"}
+                v.status = read_status(v.raw)
+            except StatusError as e:
+                v.status, v.unreadable = None, str(e)
     return out
 
 
@@ -263,7 +402,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         session = _open(fleet, args)
     except Exception as e:  # zenoh.ZError: a bad key/file, or no router within the timeout
-        text = " ".join(str(e).split())
+        text = printable(" ".join(str(e).split()), 300)
         if "connect" in text.lower() or "timeout" in text.lower():
             print(f"onboard-ctl: error: cannot reach the router: {text}", file=sys.stderr)
             return 1
@@ -273,23 +412,19 @@ def main(argv: Sequence[str] | None = None) -> int:
             views = collect(session, fleet, keys, args.wait)
             now_wall, now_mono = time.time(), time.monotonic()
             if args.json:
-                doc = {
-                    "fleet": fleet.name,
-                    "robots": [
-                        {
-                            "id": v.id,
-                            "role": v.role,
-                            "alive": v.alive,
-                            "status_age_s": status_age(v, now_wall, now_mono),
-                            "status": v.status,
-                        }
-                        for v in views
-                    ],
-                }
-                print(json.dumps(doc, sort_keys=True))
+                doc = status_document(fleet.name, views, now_wall, now_mono)
+                print(json.dumps(doc, sort_keys=True, allow_nan=False))
             else:
                 print(status_table(views, now_wall, now_mono))
-            return 0 if all(v.alive for v in views) else 1
+            bad = [v for v in views if v.unreadable is not None]
+            if bad:
+                which = ", ".join(str(v.id) for v in bad)
+                print(
+                    f"onboard-ctl: error: unreadable status from robot {which} "
+                    f"({printable(bad[0].unreadable)})",
+                    file=sys.stderr,
+                )
+            return 0 if all(v.alive for v in views) and not bad else 1
         alive = _alive_ids(session, keys, 1.0)
         missing = sorted({r.id for r in fleet.robots} - alive)
         if args.command == "start":
