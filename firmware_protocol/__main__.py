@@ -4,6 +4,9 @@ python -m firmware_protocol decode [FILE|-]     raw bytes -> JSON lines, then {"
 python -m firmware_protocol encode [FILE|-]     JSON lines (as decode prints them) -> frames on stdout
 python -m firmware_protocol vectors [DIR]       rewrite the golden vectors
 python -m firmware_protocol schema              print the schema text and its hash
+
+Bad input (a line that is not JSON, too long or too deeply nested, a wrong field, a value out of range; a
+path that cannot be read or written) is one line on stderr naming the line or the field, and exit code 2.
 """
 
 from __future__ import annotations
@@ -11,10 +14,110 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-from typing import BinaryIO
+from collections.abc import Iterator
+from typing import BinaryIO, NoReturn
 
 from firmware_protocol.codec import Decoder, encode
 from firmware_protocol.messages import SCHEMA_HASH, ProtocolValueError, message_from_json, schema_text
+
+MAX_LINE_BYTES = 64 * 1024
+"""One JSON line of ``encode`` (a message's line is under 300 bytes)."""
+MAX_INPUT_BYTES = 64 << 20
+"""All of ``encode``'s input (its frames are kept until every line is good)."""
+MAX_JSON_DEPTH = 8
+"""Nesting of a JSON line (a message's is 2)."""
+_MAX_MESSAGE_CHARS = 200
+
+
+class EncodeInputError(ValueError):
+    """One line ``encode`` cannot turn into a frame; the message names the field (one line, escaped)."""
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse with a one-line error (no usage block), exit code 2."""
+
+    def error(self, message: str) -> NoReturn:
+        print(f"{self.prog}: error: {message} (see --help)", file=sys.stderr)
+        sys.exit(2)
+
+
+def _printable(text: str) -> str:
+    """One line for a terminal: control characters escaped, at most _MAX_MESSAGE_CHARS characters."""
+    out = "".join(c if c.isprintable() else c.encode("unicode_escape").decode("ascii") for c in text)
+    return out if len(out) <= _MAX_MESSAGE_CHARS else out[: _MAX_MESSAGE_CHARS - 1] + "…"
+
+
+def _depth_ok(text: str) -> bool:
+    """Brackets nested at most MAX_JSON_DEPTH deep (strings skipped): json.loads recurses per level."""
+    depth = 0
+    in_string = escaped = False
+    for c in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif c == "\\":
+                escaped = True
+            elif c == '"':
+                in_string = False
+        elif c == '"':
+            in_string = True
+        elif c in "[{":
+            depth += 1
+            if depth > MAX_JSON_DEPTH:
+                return False
+        elif c in "]}":
+            depth -= 1
+    return True
+
+
+def _parse_int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:  # more digits than Python converts (4300)
+        raise EncodeInputError(f"a number of {len(text)} digits") from None
+
+
+def encode_line(raw: bytes) -> bytes | None:
+    """One line of ``encode``'s input as a frame; None for a blank line, a comment or decode's summary.
+    Raises :class:`EncodeInputError` (only) for anything else."""
+    if len(raw) > MAX_LINE_BYTES:
+        raise EncodeInputError(f"longer than {MAX_LINE_BYTES} bytes")
+    try:
+        text = raw.decode("utf-8").strip()
+    except UnicodeDecodeError as e:
+        raise EncodeInputError(f"not UTF-8 ({e.reason} at byte {e.start})") from None
+    if not text or text.startswith("#"):
+        return None
+    if not _depth_ok(text):
+        raise EncodeInputError(f"nested deeper than {MAX_JSON_DEPTH} levels")
+    try:
+        obj = json.loads(text, parse_int=_parse_int)
+    except EncodeInputError:
+        raise
+    except (ValueError, RecursionError) as e:  # json.JSONDecodeError is a ValueError
+        raise EncodeInputError(f"not JSON: {_printable(str(e))}") from None
+    if isinstance(obj, dict) and "summary" in obj:
+        return None
+    try:
+        return encode(message_from_json(obj))
+    except (ProtocolValueError, TypeError, OverflowError) as e:
+        raise EncodeInputError(_printable(str(e))) from None
+
+
+def _lines(f: BinaryIO) -> Iterator[bytes]:
+    """The lines of ``f`` without their line ends; a longer line than MAX_LINE_BYTES is cut to one byte more
+    (encode_line refuses it), and the input ends with an error after MAX_INPUT_BYTES."""
+    total = 0
+    while True:
+        line = f.readline(MAX_LINE_BYTES + 2)
+        if not line:
+            return
+        total += len(line)
+        if total > MAX_INPUT_BYTES:
+            raise EncodeInputError(f"the input is longer than {MAX_INPUT_BYTES} bytes")
+        yield line.rstrip(b"\r\n")
+        if len(line) > MAX_LINE_BYTES and not line.endswith(b"\n"):
+            return  # cut: encode_line has refused it
 
 
 def _open_in(path: str) -> BinaryIO:
@@ -39,31 +142,24 @@ def cmd_decode(path: str) -> int:
 
 def cmd_encode(path: str) -> int:
     frames = bytearray()
+    lineno = 0
     with _open_in(path) as f:
-        for lineno, line in enumerate(f, 1):
-            text = line.strip()
-            if not text or text.startswith(b"#"):
-                continue
-            try:
-                obj = json.loads(text)
-            except json.JSONDecodeError as e:
-                print(f"line {lineno}: not JSON: {e}", file=sys.stderr)
-                return 2
-            if isinstance(obj, dict) and "summary" in obj:
-                continue
-            try:
-                frames += encode(message_from_json(obj))
-            except ProtocolValueError as e:
-                print(f"line {lineno}: {e}", file=sys.stderr)
-                return 2
+        try:
+            for lineno, line in enumerate(_lines(f), 1):  # noqa: B007 (lineno is reported below)
+                frame = encode_line(line)
+                if frame is not None:
+                    frames += frame
+        except EncodeInputError as e:
+            print(f"line {max(lineno, 1)}: {e}", file=sys.stderr)
+            return 2
     sys.stdout.buffer.write(frames)
     sys.stdout.buffer.flush()
     return 0
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m firmware_protocol", description=__doc__.split("\n")[0])
-    sub = p.add_subparsers(dest="cmd", required=True)
+    p = _OneLineParser(prog="python -m firmware_protocol", description=__doc__.split("\n")[0])
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_OneLineParser)
     pd = sub.add_parser("decode", help="decode a raw byte capture to JSON lines")
     pd.add_argument("file", nargs="?", default="-")
     pe = sub.add_parser("encode", help="encode JSON lines to frames")
@@ -77,17 +173,18 @@ def main(argv: list[str] | None = None) -> int:
             return cmd_decode(a.file)
         if a.cmd == "encode":
             return cmd_encode(a.file)
+        if a.cmd == "vectors":
+            from pathlib import Path
+
+            from firmware_protocol.golden import VECTOR_DIR, write_vectors
+
+            for path in write_vectors(Path(a.dir) if a.dir else VECTOR_DIR):
+                print(path)
+            return 0
     except OSError as e:
-        print(f"{e.filename or a.file}: {e.strerror or e}", file=sys.stderr)
+        where = e.filename or (a.dir if a.cmd == "vectors" else a.file)
+        print(_printable(f"{where}: {e.strerror or e}"), file=sys.stderr)
         return 2
-    if a.cmd == "vectors":
-        from pathlib import Path
-
-        from firmware_protocol.golden import VECTOR_DIR, write_vectors
-
-        for path in write_vectors(Path(a.dir) if a.dir else VECTOR_DIR):
-            print(path)
-        return 0
     print(schema_text(), end="")
     print(f"schema_hash 0x{SCHEMA_HASH:08x}")
     return 0
