@@ -73,7 +73,8 @@ def bench_codec(n: int) -> None:
 
 def bench_sizes() -> None:
     print(
-        "\n2. Wire bytes per frame (header 5 + CRC 2 + COBS 1 + two 0x00 delimiters = 10 bytes of overhead)"
+        "\n2. Wire bytes per frame (header 5 + CRC-32C 4 + COBS 1 + two 0x00 delimiters = 12 bytes of"
+        "\n   overhead; Hello: CRC-16, 10)"
     )
     print(f"   {'message':<14} {'payload':>7} {'wire':>5} {'overhead %':>10}")
     seen = set()

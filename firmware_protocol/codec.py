@@ -1,4 +1,5 @@
-"""Framing (SPEC.md §3-4): header, CRC-16/CCITT-FALSE, COBS, 0x00 delimiters; the encoder and the decoder.
+"""Framing (SPEC.md §3-4): header, frame check (CRC-32C; CRC-16 for Hello), COBS, 0x00 delimiters; the encoder
+and the decoder.
 
 Sans-I/O: :func:`encode` turns a message into the bytes to write; :class:`Decoder` takes whatever bytes the
 line delivered and returns the messages it could verify. The decoder never raises on input; what it drops is
@@ -10,26 +11,69 @@ from __future__ import annotations
 import binascii
 import dataclasses
 from dataclasses import dataclass
+from typing import ClassVar
 
 from firmware_protocol.messages import BY_TYPE, PROTOCOL_VERSION, Hello, Message, ProtocolValueError
 
 HEADER_LEN = 5
 """version u8, type u8, payload length u8, seq u16."""
-CRC_LEN = 2
+CRC_LEN = 4
+"""Frame check bytes of every frame but Hello: CRC-32C (SPEC.md §3.1)."""
+HELLO_CRC_LEN = 2
+"""Frame check bytes of a Hello frame: CRC-16/CCITT-FALSE, frozen with Hello's layout (SPEC.md §3.1, §8)."""
 MAX_PAYLOAD = 64
 """No payload is longer (the longest, Telemetry, has 38 bytes)."""
 MAX_RAW = HEADER_LEN + MAX_PAYLOAD + CRC_LEN
-"""71: longest frame before COBS."""
+"""73: longest frame before COBS."""
 MAX_ENCODED = MAX_RAW + 1
-"""72: longest COBS-encoded frame (one code byte per 254 raw bytes, MAX_RAW < 254)."""
-MIN_RAW = HEADER_LEN + CRC_LEN
+"""74: longest COBS-encoded frame (one code byte per 254 raw bytes, MAX_RAW < 254)."""
+MIN_RAW = HEADER_LEN + HELLO_CRC_LEN
+"""7: the shortest raw frame that can pass the frame check (a Hello check is 2 bytes; any other, 4)."""
 
 
 def crc16(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
-    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final XOR.
+    """CRC-16/CCITT-FALSE: poly 0x1021, init 0xFFFF, no reflection, no final XOR (the check of Hello frames).
 
     Check value: crc16(b"123456789") == 0x29B1."""
     return binascii.crc_hqx(data, crc)
+
+
+def _crc32c_table() -> tuple[int, ...]:
+    table = []
+    for n in range(256):
+        c = n
+        for _ in range(8):
+            c = (c >> 1) ^ (0x82F63B78 if c & 1 else 0)
+        table.append(c)
+    return tuple(table)
+
+
+_CRC32C_TABLE = _crc32c_table()
+
+
+def crc32c(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
+    """CRC-32C (Castagnoli): poly 0x1EDC6F41 reflected (0x82F63B78), init and final XOR 0xFFFFFFFF.
+
+    ``crc`` is a previous result to continue from (as :func:`zlib.crc32`). Check value:
+    crc32c(b"123456789") == 0xE3069283."""
+    t = _CRC32C_TABLE
+    c = crc ^ 0xFFFF_FFFF
+    for b in bytes(data):
+        c = t[(c ^ b) & 0xFF] ^ (c >> 8)
+    return c ^ 0xFFFF_FFFF
+
+
+def frame_check(body: bytes) -> bytes:
+    """The check bytes appended to ``body`` (header + payload): CRC-32C little-endian, or for a Hello frame
+    (``body[1]`` == 0x01) CRC-16/CCITT-FALSE little-endian (SPEC.md §3.1)."""
+    if body[1] == Hello.TYPE:
+        return binascii.crc_hqx(body, 0xFFFF).to_bytes(2, "little")
+    return crc32c(body).to_bytes(4, "little")
+
+
+def check_len(type_id: int) -> int:
+    """Frame check bytes of a frame of this type id: 2 for Hello, 4 for every other."""
+    return HELLO_CRC_LEN if type_id == Hello.TYPE else CRC_LEN
 
 
 def cobs_encode(data: bytes | bytearray) -> bytes:
@@ -82,14 +126,13 @@ def cobs_decode(data: bytes | bytearray) -> bytes | None:
 
 def encode_raw(type_id: int, payload: bytes, seq: int, version: int = PROTOCOL_VERSION) -> bytes:
     """Frame arbitrary header values and payload (for tests and vectors: no checks beyond the byte ranges)."""
-    header = bytes((version, type_id, len(payload), seq & 0xFF, seq >> 8))
-    body = header + payload
-    crc = crc16(body)
-    return b"\x00" + cobs_encode(body + bytes((crc & 0xFF, crc >> 8))) + b"\x00"
+    body = bytes((version, type_id, len(payload), seq & 0xFF, seq >> 8)) + payload
+    return b"\x00" + cobs_encode(body + frame_check(body)) + b"\x00"
 
 
 def encode(message: Message) -> bytes:
-    """The wire bytes of one message: ``0x00 COBS(header payload crc16_le) 0x00``; seq = ``message.seq``."""
+    """The wire bytes of one message: ``0x00 COBS(header payload check) 0x00`` with the check of
+    :func:`frame_check`; seq = ``message.seq``."""
     if not isinstance(message, Message):
         raise ProtocolValueError(f"not a protocol message: {message!r}")
     return encode_raw(message.TYPE, message.pack_payload(), message.seq)
@@ -149,7 +192,12 @@ class Decoder:
 
     ``accept_versions``: header versions accepted for every type (Hello is accepted from any version, so a
     mismatch can be reported).
+
+    The frame check is :meth:`_check_len` and :meth:`_check_ok`; a subclass may replace them (and
+    ``MAX_ENCODED``) to decode another framing with the same rules, as ``bench/bench_frame_check.py`` does.
     """
+
+    MAX_ENCODED: ClassVar[int] = MAX_ENCODED
 
     def __init__(self, accept_versions: tuple[int, ...] = (PROTOCOL_VERSION,)) -> None:
         self.counters = DecoderCounters()
@@ -188,7 +236,7 @@ class Decoder:
                 chunk = part
             if not chunk:
                 continue  # idle delimiters
-            if len(chunk) > MAX_ENCODED:
+            if len(chunk) > self.MAX_ENCODED:
                 c.length_errors += 1
                 self._drop(len(chunk))
                 continue
@@ -200,7 +248,7 @@ class Decoder:
                 c.bytes_dropped += len(last)
             else:
                 self._buf += last
-                if len(self._buf) > MAX_ENCODED:
+                if len(self._buf) > self.MAX_ENCODED:
                     c.length_errors += 1
                     self._drop(len(self._buf))
                     self._buf.clear()
@@ -218,16 +266,21 @@ class Decoder:
             c.framing_errors += 1
             self._drop(len(chunk))
             return None
-        if len(raw) < MIN_RAW or len(raw) > MAX_RAW:
+        if len(raw) < MIN_RAW or len(raw) > self.MAX_ENCODED - 1:
             c.length_errors += 1
             self._drop(len(chunk))
             return None
-        if not _crc_ok(raw):
+        n_check = self._check_len(raw)
+        if len(raw) < HEADER_LEN + n_check:
+            c.length_errors += 1
+            self._drop(len(chunk))
+            return None
+        if not self._check_ok(raw, n_check):
             c.crc_errors += 1
             self._drop(len(chunk))
             return None
         version, type_id, length = raw[0], raw[1], raw[2]
-        if length != len(raw) - MIN_RAW:
+        if length != len(raw) - HEADER_LEN - n_check:
             c.length_errors += 1
             self._drop(len(chunk))
             return None
@@ -255,9 +308,18 @@ class Decoder:
         c.frames += 1
         return msg
 
+    @staticmethod
+    def _check_len(raw: bytes) -> int:
+        """Check bytes of a decoded raw frame (at least MIN_RAW bytes), chosen by its type byte."""
+        return check_len(raw[1])
 
-def _crc_ok(raw: bytes) -> bool:
-    return crc16(raw[:-2]) == (raw[-2] | (raw[-1] << 8))
+    @staticmethod
+    def _check_ok(raw: bytes, n_check: int) -> bool:
+        """The frame check over ``raw[:-n_check]`` equals the last ``n_check`` bytes."""
+        body = raw[:-n_check]
+        if n_check == HELLO_CRC_LEN:
+            return crc16(body) == int.from_bytes(raw[-n_check:], "little")
+        return crc32c(body) == int.from_bytes(raw[-n_check:], "little")
 
 
 def decode_frame(frame: bytes) -> Message:

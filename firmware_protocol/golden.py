@@ -10,7 +10,16 @@ import json
 from pathlib import Path
 from typing import Any
 
-from firmware_protocol.codec import MAX_ENCODED, Decoder, cobs_encode, crc16, encode, encode_raw
+from firmware_protocol.codec import (
+    MAX_ENCODED,
+    Decoder,
+    cobs_encode,
+    crc16,
+    crc32c,
+    encode,
+    encode_raw,
+    frame_check,
+)
 from firmware_protocol.messages import (
     _RANGES,
     MESSAGE_TYPES,
@@ -88,9 +97,15 @@ def build_vectors() -> dict[str, Any]:
     body = good_t[1:-1]
     flipped = bytearray(good_t)
     flipped[10] ^= 0x01
-    raw_bad_crc = bytearray(b"\x01\x10\x09\x05\x00" + bytes(9))
-    crc = crc16(raw_bad_crc) ^ 0x0001
-    bad_crc_frame = b"\x00" + cobs_encode(bytes(raw_bad_crc) + bytes((crc & 0xFF, crc >> 8))) + b"\x00"
+    raw_bad_crc = bytes((PROTOCOL_VERSION, 0x10, 0x09, 0x05, 0x00)) + bytes(9)
+    bad_check = bytearray(frame_check(raw_bad_crc))
+    bad_check[0] ^= 0x01
+    bad_crc_frame = b"\x00" + cobs_encode(raw_bad_crc + bytes(bad_check)) + b"\x00"
+    # a TorqueCommand and a Hello framed as in protocol version 1 (CRC-16 on every frame)
+    v1_body = bytes((1, 0x10, 0x09, 0x06, 0x00)) + bytes(9)
+    v1_torque = b"\x00" + cobs_encode(v1_body + crc16(v1_body).to_bytes(2, "little")) + b"\x00"
+    hello_body = bytes((PROTOCOL_VERSION, Hello.TYPE, 9, 8, 0)) + bytes([PROTOCOL_VERSION]) + bytes(8)
+    hello_crc32c = b"\x00" + cobs_encode(hello_body + crc32c(hello_body).to_bytes(4, "little")) + b"\x00"
 
     def case(name: str, stream: bytes, note: str) -> dict[str, Any]:
         d = Decoder()
@@ -115,7 +130,17 @@ def build_vectors() -> dict[str, Any]:
             "noise is dropped, frame decodes",
         ),
         case("bit_flip", bytes(flipped) + good_c, "one flipped bit: CRC error, the next frame decodes"),
-        case("bad_crc", bad_crc_frame + good_c, "valid COBS, wrong CRC"),
+        case("bad_crc", bad_crc_frame + good_c, "valid COBS, wrong CRC-32C"),
+        case(
+            "v1_frame_check",
+            v1_torque + good_c,
+            "a TorqueCommand with the CRC-16 of protocol version 1 fails the CRC-32C check",
+        ),
+        case(
+            "hello_with_crc32c",
+            hello_crc32c + good_c,
+            "a Hello is checked with CRC-16 (frozen): one with a CRC-32C fails the check",
+        ),
         case(
             "lost_byte",
             good_t[:20] + good_t[21:] + good_c,
@@ -139,8 +164,9 @@ def build_vectors() -> dict[str, Any]:
         ),
         case(
             "hello_other_version",
-            encode_raw(Hello.TYPE, bytes([2]) + bytes(8), 7, version=2),
-            "a Hello from another version is decoded so the mismatch can be reported",
+            encode_raw(Hello.TYPE, bytes([1]) + bytes(8), 7, version=1),
+            "a Hello from another version (here 1, CRC-16 as every Hello) is decoded so the mismatch can be "
+            "reported",
         ),
         case("unknown_type", encode_raw(0x7F, b"\x01\x02", 1) + good_c, "an unknown type id"),
         case(
@@ -179,11 +205,23 @@ def build_vectors() -> dict[str, Any]:
             "cases": streams,
         },
         "crc.json": {
-            "description": "CRC-16/CCITT-FALSE check values.",
+            "description": "Check values: `cases` CRC-16/CCITT-FALSE (the check of Hello frames), "
+            "`crc32c_cases` CRC-32C (the check of every other frame).",
             "cases": [
                 {"data_hex": b"123456789".hex(), "crc": 0x29B1},
                 {"data_hex": "", "crc": 0xFFFF},
                 {"data_hex": body.hex(), "crc": crc16(body), "note": "a COBS-encoded Telemetry (just bytes)"},
+            ],
+            "crc32c_cases": [
+                {"data_hex": b"123456789".hex(), "crc": crc32c(b"123456789")},
+                {"data_hex": "", "crc": crc32c(b"")},
+                {"data_hex": "00" * 32, "crc": crc32c(bytes(32))},
+                {"data_hex": "ff" * 32, "crc": crc32c(b"\xff" * 32)},
+                {
+                    "data_hex": body.hex(),
+                    "crc": crc32c(body),
+                    "note": "a COBS-encoded Telemetry (just bytes)",
+                },
             ],
         },
     }
@@ -193,10 +231,10 @@ def _frame_with_len_byte(frame: bytes, length: int) -> bytes:
     from firmware_protocol.codec import cobs_decode
 
     raw = bytearray(cobs_decode(frame[1:-1]) or b"")
+    n_check = len(frame_check(bytes(raw[:5])))
     raw[2] = length
-    crc = crc16(bytes(raw[:-2]))
-    raw[-2:] = bytes((crc & 0xFF, crc >> 8))
-    return b"\x00" + cobs_encode(bytes(raw)) + b"\x00"
+    body = bytes(raw[:-n_check])
+    return b"\x00" + cobs_encode(body + frame_check(body)) + b"\x00"
 
 
 def write_vectors(directory: Path = VECTOR_DIR) -> list[Path]:

@@ -14,8 +14,9 @@ import zlib
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
-PROTOCOL_VERSION = 1
-"""Header byte 0 of every frame and the ``protocol_version`` of :class:`Hello`."""
+PROTOCOL_VERSION = 2
+"""Header byte 0 of every frame and the ``protocol_version`` of :class:`Hello`. Version 2: CRC-32C frame check
+(SPEC.md §3.1); version 1 had CRC-16 on every frame."""
 
 
 class ProtocolValueError(ValueError):

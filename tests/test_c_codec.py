@@ -165,6 +165,35 @@ def test_noisy_streams_decode_identically(tool: Path, seed: int) -> None:
     assert py[-1]["summary"]["frames"] > 50  # type: ignore[index]
 
 
+def test_wire_bit_errors_decode_identically(tool: Path) -> None:
+    # the frame check on corrupted wire frames: every 1- and 2-bit error of a worst-case TorqueCommand (many
+    # COBS code bytes), random 3-bit errors of it and of a Telemetry, and the 3-bit errors protocol version 1
+    # missed: C and Python deliver and count the same, and neither delivers another frame
+    tc = fp.TorqueCommand((-32768, -32768, -32768, -32768), True, seq=0x8000)
+    tel = edge_messages()[-1]
+    rng = random.Random(3)
+    stream = bytearray()
+    for msg in (tc, tel):
+        frame = fp.encode(msg)
+        nbits = len(frame) * 8
+        patterns: list[tuple[int, ...]] = [(a,) for a in range(nbits)]
+        if msg is tc:
+            patterns += [(a, b) for a in range(nbits) for b in range(a + 1, nbits)]
+            patterns += [(42, 69, 78), (58, 85, 94), (58, 125, 129)]
+        patterns += [tuple(rng.sample(range(nbits), 3)) for _ in range(3000)]
+        for bits in patterns:
+            f = bytearray(frame)
+            for bit in bits:
+                f[bit // 8] ^= 1 << (bit % 8)
+            stream += b"\x00" + f
+        stream += frame
+    data = bytes(stream)
+    c = _c_decode(tool, data)
+    assert c == _py_decode(data)
+    assert all(m in (tc.to_json(), tel.to_json()) for m in c[:-1])
+    assert c[-1]["summary"]["crc_errors"] > 5000  # type: ignore[index]
+
+
 # -- the MCU logic: the same script through C (fp_tool mcu) and Python (McuStateMachine) ---
 
 

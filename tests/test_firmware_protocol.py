@@ -7,6 +7,7 @@ import json
 import random
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -14,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import firmware_protocol as fp
+from firmware_protocol.codec import check_len, crc32c
 from firmware_protocol.golden import VECTOR_DIR, build_vectors, edge_messages
 
 EDGE = edge_messages()
@@ -23,6 +25,11 @@ STREAM = b"".join(fp.encode(m) for m in EDGE)
 def test_crc_check_value() -> None:
     assert fp.crc16(b"123456789") == 0x29B1
     assert fp.crc16(b"") == 0xFFFF
+    assert crc32c(b"123456789") == 0xE3069283
+    assert crc32c(b"") == 0
+    assert crc32c(bytes(32)) == 0x8A9136AA  # RFC 3720 B.4
+    assert crc32c(b"\xff" * 32) == 0x62A8AB43
+    assert crc32c(b"6789", crc32c(b"12345")) == 0xE3069283
 
 
 def test_cobs_round_trip_and_no_zero() -> None:
@@ -50,7 +57,8 @@ def test_every_type_has_edge_vectors_and_distinct_ids() -> None:
 def test_round_trip_edge(msg: fp.Message) -> None:
     frame = fp.encode(msg)
     assert frame[0] == 0 and frame[-1] == 0 and 0 not in frame[1:-1]
-    assert len(frame) == msg.PAYLOAD_LEN + 10
+    assert len(frame) == msg.PAYLOAD_LEN + 5 + check_len(msg.TYPE) + 3  # header, check, COBS, delimiters
+    assert len(frame) == msg.PAYLOAD_LEN + (10 if isinstance(msg, fp.Hello) else 12)
     assert len(frame) <= fp.MAX_ENCODED + 2
     assert fp.decode_frame(frame) == msg
     assert fp.message_from_json(json.loads(json.dumps(msg.to_json()))) == msg
@@ -165,6 +173,49 @@ def test_three_bit_errors_in_payload_exhaustive_sample() -> None:
         _assert_detected(frame, bits, msg)
 
 
+# Worst cases on the wire: many zero bytes, so many COBS code bytes, whose corruption moves the implied zeros
+WIRE_WORST = [
+    fp.TorqueCommand((-32768, -32768, -32768, -32768), True, seq=0x8000),
+    fp.Telemetry(0, (-(2**31),) * 4, (-32768,) * 3, (-32768,) * 3, 0, 0, 0, seq=0),  # type: ignore[arg-type]
+]
+# 3-bit errors (bit = 8 * byte + bit in byte, byte 0 the leading 0x00) that protocol version 1 (CRC-16) let
+# through on the wire frame of WIRE_WORST[0]: each delivered another valid TorqueCommand, with torques
+# (-24574, -32702, -32768, -32768), (-32768, -24574, -32702, -32768) and (-32768, -32766, -32766, -32768).
+# Found exhaustively by bench/bench_frame_check.py: 3 of the frame's 573 800 3-bit patterns.
+V1_UNDETECTED_3BIT = [(42, 69, 78), (58, 85, 94), (58, 125, 129)]
+
+
+def _stream_of_corruptions(frame: bytes, patterns: list[tuple[int, ...]]) -> list[fp.Message]:
+    """The corrupted copies, each after a clean 0x00 (the closing delimiter of a previous frame on the line),
+    decoded as one byte stream in 4 KiB reads: the decoder cuts them out at 0x00 as on the line."""
+    stream = b"".join(b"\x00" + _flip(frame, bits) for bits in patterns) + b"\x00" + frame
+    d = fp.Decoder()
+    out: list[fp.Message] = []
+    for i in range(0, len(stream), 4096):
+        out += d.feed(stream[i : i + 4096])
+    return out
+
+
+@pytest.mark.parametrize("msg", WIRE_WORST, ids=lambda m: type(m).__name__)
+def test_wire_bit_errors_never_deliver_another_frame(msg: fp.Message) -> None:
+    # every 1- and 2-bit error of the wire frame (delimiters included), 4000 random 3-bit errors, and the
+    # 3-bit errors version 1 missed: the decoder delivers the sent message or nothing, never another one
+    frame = fp.encode(msg)
+    nbits = len(frame) * 8
+    rng = random.Random(10)
+    patterns: list[tuple[int, ...]] = [
+        *itertools.combinations(range(nbits), 1),
+        *itertools.combinations(range(nbits), 2),
+        *(tuple(rng.sample(range(nbits), 3)) for _ in range(4000)),
+    ]
+    if isinstance(msg, fp.TorqueCommand):
+        patterns += V1_UNDETECTED_3BIT
+    out = _stream_of_corruptions(frame, patterns)
+    assert out[-1:] == [msg]  # the clean frame at the end
+    wrong = [m for m in out if m != msg]
+    assert not wrong, f"{len(wrong)} other frames delivered, e.g. {wrong[0]}"
+
+
 def test_counters_classify_drops() -> None:
     vec = build_vectors()["streams.json"]["cases"]
     for case in vec:
@@ -182,7 +233,10 @@ def test_counters_classify_drops() -> None:
     assert by["length_mismatch_type"]["counters"]["length_errors"] == 1
     assert by["length_byte_wrong"]["counters"]["length_errors"] == 1
     assert by["seq_gap"]["counters"]["seq_lost"] == 2
-    assert by["hello_other_version"]["messages"][0]["protocol_version"] == 2
+    assert by["hello_other_version"]["messages"][0]["protocol_version"] == 1 != fp.PROTOCOL_VERSION
+    assert by["v1_frame_check"]["counters"]["crc_errors"] == 1
+    assert by["hello_with_crc32c"]["counters"]["crc_errors"] == 1
+    assert len(by["v1_frame_check"]["messages"]) == len(by["hello_with_crc32c"]["messages"]) == 1
     assert by["reserved_bits"]["messages"][0]["enable"] is False
     assert len(by["lost_byte"]["messages"]) == 1 and len(by["two_frames"]["messages"]) == 2
 
@@ -239,7 +293,7 @@ def test_encoder_stamps_and_wraps() -> None:
     out = d.feed(b"".join(enc.encode(fp.Arm()) for _ in range(4)))
     assert [m.seq for m in out] == [0xFFFE, 0xFFFF, 0, 1]
     assert d.counters.seq_lost == 0
-    assert enc.frames == 4 and enc.bytes == 40
+    assert enc.frames == 4 and enc.bytes == 48
 
 
 def test_decoder_reset_drops_partial() -> None:
@@ -272,19 +326,19 @@ def test_package_imports_no_io_modules() -> None:
     assert r.returncode == 0, r.stdout + r.stderr
 
 
-def _crc_min_undetected_weight(data_len: int) -> int:
-    """Smallest number of bit errors in a raw frame of data_len bytes + CRC that the CRC cannot detect.
+def _crc_min_undetected_weight(data_len: int, crc: Callable[[bytes], int], width: int) -> int:
+    """Smallest number of bit errors in a raw frame of data_len bytes + its check that the check cannot
+    detect, or 5 if there is none of 4 bits or fewer.
 
-    By linearity, an error pattern e is undetected iff crc16_init0(e_data) == e_crc; so with s(p) the syndrome
-    of a single error at bit p, weight w is undetected iff w syndromes XOR to zero."""
-    import binascii
-
+    By linearity, an error pattern e is undetected iff the CRC's change for e_data equals e_crc; so with s(p)
+    the syndrome of a single error at bit p, weight w is undetected iff w syndromes XOR to zero."""
+    zero = crc(bytes(data_len))
     syn = []
     for p in range(data_len * 8):
         e = bytearray(data_len)
         e[p // 8] = 0x80 >> (p % 8)
-        syn.append(binascii.crc_hqx(bytes(e), 0))
-    syn += [1 << b for b in range(16)]
+        syn.append(crc(bytes(e)) ^ zero)
+    syn += [1 << b for b in range(width)]
     if 0 in syn:
         return 1
     if len(set(syn)) < len(syn):
@@ -301,8 +355,11 @@ def _crc_min_undetected_weight(data_len: int) -> int:
     return 4 if weight4 else 5
 
 
-def test_crc_hamming_distance() -> None:
-    # header (5) + the shortest and the longest payload of this protocol, and MAX_PAYLOAD
+def test_crc_hamming_distance_on_the_raw_frame() -> None:
+    # Before COBS only (on the wire see the tests above and bench/bench_frame_check.py). CRC-32C: header (5)
+    # + the shortest and the longest payload of this protocol, and MAX_PAYLOAD: no error of 4 bits or fewer
+    # is undetected (HD >= 5; 6 at these lengths, SPEC.md §3.1). CRC-16 of a Hello frame: HD 4.
     longest = max(c.PAYLOAD_LEN for c in fp.MESSAGE_TYPES)
     for data_len in (5, 5 + 9, 5 + longest, 5 + fp.MAX_PAYLOAD):
-        assert _crc_min_undetected_weight(data_len) == 4, data_len
+        assert _crc_min_undetected_weight(data_len, crc32c, 32) == 5, data_len
+    assert _crc_min_undetected_weight(5 + fp.Hello.PAYLOAD_LEN, fp.crc16, 16) == 4

@@ -47,6 +47,27 @@ uint16_t fp_crc16(uint16_t crc, const uint8_t *data, size_t len)
     return crc;
 }
 
+/* CRC-32C, reflected, four bits at a time: crc32c_nibble[n] is the remainder of nibble n. */
+static const uint32_t crc32c_nibble[16] = {
+    0x00000000ul, 0x105EC76Ful, 0x20BD8EDEul, 0x30E349B1ul, 0x417B1DBCul, 0x5125DAD3ul, 0x61C69362ul, 0x7198540Dul,
+    0x82F63B78ul, 0x92A8FC17ul, 0xA24BB5A6ul, 0xB21572C9ul, 0xC38D26C4ul, 0xD3D3E1ABul, 0xE330A81Aul, 0xF36E6F75ul,
+};
+
+uint32_t fp_crc32c(uint32_t crc, const uint8_t *data, size_t len)
+{
+    size_t i;
+    crc ^= 0xFFFFFFFFul;
+    for (i = 0; i < len; i++) {
+        crc ^= data[i];
+        crc = (crc >> 4) ^ crc32c_nibble[crc & 0x0Fu];
+        crc = (crc >> 4) ^ crc32c_nibble[crc & 0x0Fu];
+    }
+    return crc ^ 0xFFFFFFFFul;
+}
+
+/* Check bytes of a frame of this type: CRC-16 for Hello (frozen), CRC-32C for every other type. */
+static size_t check_len(uint8_t type) { return type == FP_HELLO ? FP_HELLO_CRC_LEN : FP_CRC_LEN; }
+
 size_t fp_cobs_encode(const uint8_t *in, size_t len, uint8_t *out)
 {
     size_t code_pos = 0, o = 1, i;
@@ -248,17 +269,19 @@ size_t fp_encode(const fp_msg_t *msg, uint8_t *out, size_t cap)
 {
     uint8_t raw[FP_MAX_RAW];
     int plen = fp_payload_len(msg->type);
-    size_t n;
-    uint16_t crc;
-    if (plen < 0 || cap < (size_t)plen + FP_HEADER_LEN + FP_CRC_LEN + 3u) return 0;
+    size_t n, nc = check_len(msg->type);
+    if (plen < 0 || cap < (size_t)plen + FP_HEADER_LEN + nc + 3u) return 0;
     raw[0] = (uint8_t)FP_PROTOCOL_VERSION;
     raw[1] = msg->type;
     raw[2] = (uint8_t)plen;
     put16(raw + 3, msg->seq);
     n = FP_HEADER_LEN + pack_payload(msg, raw + FP_HEADER_LEN);
-    crc = fp_crc16(0xFFFFu, raw, n);
-    put16(raw + n, crc);
-    n += FP_CRC_LEN;
+    if (nc == FP_HELLO_CRC_LEN) {
+        put16(raw + n, fp_crc16(0xFFFFu, raw, n));
+    } else {
+        put32(raw + n, fp_crc32c(0u, raw, n));
+    }
+    n += nc;
     out[0] = 0;
     n = 1u + fp_cobs_encode(raw, n, out + 1);
     out[n++] = 0;
@@ -307,24 +330,36 @@ static int finish(fp_decoder_t *d, fp_msg_t *out)
     fp_counters_t *c = &d->counters;
     const uint8_t *r = d->buf;
     uint8_t n = d->n;
-    int plen;
+    int plen, check_ok;
+    size_t nc;
     uint16_t seq;
     if (d->block_left != 0) { /* the last block is cut short: invalid COBS */
         c->framing_errors++;
         drop(d);
         return 0;
     }
-    if (n < FP_HEADER_LEN + FP_CRC_LEN) {
+    if (n < FP_HEADER_LEN + FP_HELLO_CRC_LEN) {
         c->length_errors++;
         drop(d);
         return 0;
     }
-    if (fp_crc16(0xFFFFu, r, (size_t)n - FP_CRC_LEN) != get16(r + n - FP_CRC_LEN)) {
+    nc = check_len(r[1]); /* the check is chosen by the type byte */
+    if (n < FP_HEADER_LEN + nc) {
+        c->length_errors++;
+        drop(d);
+        return 0;
+    }
+    if (nc == FP_HELLO_CRC_LEN) {
+        check_ok = fp_crc16(0xFFFFu, r, (size_t)n - nc) == get16(r + n - nc);
+    } else {
+        check_ok = fp_crc32c(0u, r, (size_t)n - nc) == get32(r + n - nc);
+    }
+    if (!check_ok) {
         c->crc_errors++;
         drop(d);
         return 0;
     }
-    if (r[2] != n - FP_HEADER_LEN - FP_CRC_LEN) {
+    if ((size_t)r[2] != (size_t)n - FP_HEADER_LEN - nc) {
         c->length_errors++;
         drop(d);
         return 0;

@@ -1,9 +1,11 @@
 /*
  * fp_protocol.h - the Jetson <-> STM32 serial protocol (firmware_protocol/SPEC.md), C99.
  *
- * Frame on the wire: 0x00 | COBS( header(5) | payload(N) | crc16_le(2) ) | 0x00
+ * Frame on the wire: 0x00 | COBS( header(5) | payload(N) | check ) | 0x00
  *   header: version u8, type u8, payload length u8, seq u16 (little-endian)
- *   crc16:  CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor) over header+payload
+ *   check:  CRC-32C (Castagnoli, reflected poly 0x82F63B78, init and final xor 0xFFFFFFFF) over
+ *           header+payload, u32 little-endian; a Hello frame (type 0x01, frozen for all versions) has
+ *           CRC-16/CCITT-FALSE (poly 0x1021, init 0xFFFF, no reflection, no final xor), u16 little-endian.
  *
  * No malloc, no floating point, no library calls beyond <stdint.h>/<stddef.h>/<string.h>.
  * The decoder takes one byte at a time (UART RX ISR or a DMA ring-buffer drain loop); all its state,
@@ -19,16 +21,17 @@
 extern "C" {
 #endif
 
-#define FP_PROTOCOL_VERSION 1u
+#define FP_PROTOCOL_VERSION 2u
 /* CRC-32 (zlib) of the schema text (python -m firmware_protocol schema); carried in Hello. */
-#define FP_SCHEMA_HASH 0x7917A379ul
+#define FP_SCHEMA_HASH 0xAE385576ul
 
 #define FP_HEADER_LEN 5u
-#define FP_CRC_LEN 2u
+#define FP_CRC_LEN 4u       /* CRC-32C: every frame but Hello */
+#define FP_HELLO_CRC_LEN 2u /* CRC-16: Hello frames */
 #define FP_MAX_PAYLOAD 64u
-#define FP_MAX_RAW (FP_HEADER_LEN + FP_MAX_PAYLOAD + FP_CRC_LEN) /* 71 */
-#define FP_MAX_ENCODED (FP_MAX_RAW + 1u)                      /* 72: COBS adds one byte below 254 */
-#define FP_MAX_FRAME (FP_MAX_ENCODED + 2u)                    /* 74: with both 0x00 delimiters */
+#define FP_MAX_RAW (FP_HEADER_LEN + FP_MAX_PAYLOAD + FP_CRC_LEN) /* 73 */
+#define FP_MAX_ENCODED (FP_MAX_RAW + 1u)                      /* 74: COBS adds one byte below 254 */
+#define FP_MAX_FRAME (FP_MAX_ENCODED + 2u)                    /* 76: with both 0x00 delimiters */
 
 /* Message type ids (SPEC.md section 5) */
 enum {
@@ -180,8 +183,12 @@ typedef struct {
     } u;
 } fp_msg_t;
 
-/* CRC-16/CCITT-FALSE; fp_crc16(0xFFFF, "123456789", 9) == 0x29B1 */
+/* CRC-16/CCITT-FALSE (the check of Hello frames); fp_crc16(0xFFFF, "123456789", 9) == 0x29B1 */
 uint16_t fp_crc16(uint16_t crc, const uint8_t *data, size_t len);
+
+/* CRC-32C (the check of every other frame); crc: 0 to start, or a previous result to continue.
+ * fp_crc32c(0, "123456789", 9) == 0xE3069283. A 64-byte table, two lookups per byte. */
+uint32_t fp_crc32c(uint32_t crc, const uint8_t *data, size_t len);
 
 /* COBS-encode len bytes (len <= 253) into out (len + 1 bytes, no 0x00). Returns the encoded length. */
 size_t fp_cobs_encode(const uint8_t *in, size_t len, uint8_t *out);

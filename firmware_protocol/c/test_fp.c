@@ -16,6 +16,7 @@ static int failures, checks;
     } while (0)
 
 static fp_decoder_t dec;
+static fp_msg_t torque(int16_t t, uint8_t enable, uint16_t seq);
 
 static int feed(fp_decoder_t *d, const uint8_t *b, size_t n, fp_msg_t *last)
 {
@@ -71,8 +72,16 @@ static void test_crc_cobs(void)
     const uint8_t check[] = "123456789";
     uint8_t out[8];
     const uint8_t in1[] = {0x11, 0x22, 0x00, 0x33};
+    static const uint8_t zeros[32] = {0};
+    uint8_t ones[32];
+    memset(ones, 0xFF, sizeof ones);
     CHECK(fp_crc16(0xFFFFu, check, 9) == 0x29B1u);
     CHECK(fp_crc16(0xFFFFu, check, 0) == 0xFFFFu);
+    CHECK(fp_crc32c(0u, check, 9) == 0xE3069283ul);
+    CHECK(fp_crc32c(0u, check, 0) == 0u);
+    CHECK(fp_crc32c(fp_crc32c(0u, check, 4), check + 4, 5) == 0xE3069283ul); /* continued */
+    CHECK(fp_crc32c(0u, zeros, 32) == 0x8A9136AAul);                        /* RFC 3720 B.4 */
+    CHECK(fp_crc32c(0u, ones, 32) == 0x62A8AB43ul);
     CHECK(fp_cobs_encode(in1, 4, out) == 5);
     CHECK(out[0] == 3 && out[1] == 0x11 && out[2] == 0x22 && out[3] == 2 && out[4] == 0x33);
     CHECK(fp_cobs_encode(in1, 0, out) == 1 && out[0] == 1);
@@ -83,7 +92,7 @@ static void test_round_trip(void)
     fp_msg_t m = sample_telemetry(), r;
     uint8_t f[FP_MAX_FRAME];
     size_t n = fp_encode(&m, f, sizeof f), i;
-    CHECK(n == 48);
+    CHECK(n == 50);
     CHECK(f[0] == 0 && f[n - 1] == 0);
     for (i = 1; i + 1 < n; i++) CHECK(f[i] != 0);
     fp_decoder_init(&dec);
@@ -91,9 +100,18 @@ static void test_round_trip(void)
     CHECK(r.type == FP_TELEMETRY && r.seq == 0xFFFF && r.version == FP_PROTOCOL_VERSION);
     CHECK(telemetry_equal(&r.u.telemetry, &m.u.telemetry));
     CHECK(dec.counters.frames == 1 && dec.counters.bytes_dropped == 0 && dec.counters.bytes_in == n);
-    CHECK(fp_encode(&m, f, 47) == 0); /* too small */
+    CHECK(fp_encode(&m, f, 49) == 0); /* too small */
     m.type = 0x7F;
     CHECK(fp_encode(&m, f, sizeof f) == 0); /* unknown type */
+    /* Hello keeps the CRC-16 of every protocol version: 9 + 5 + 2 raw bytes, 19 on the wire */
+    memset(&m, 0, sizeof m);
+    m.type = FP_HELLO;
+    m.u.hello.protocol_version = 1;
+    m.u.hello.schema_hash = 0x7917A379ul;
+    n = fp_encode(&m, f, sizeof f);
+    CHECK(n == 19);
+    fp_decoder_init(&dec);
+    CHECK(feed(&dec, f, n, &r) == 1 && r.type == FP_HELLO && r.u.hello.protocol_version == 1);
 }
 
 static void test_noise_then_frame(void)
@@ -124,11 +142,11 @@ static void test_noise_then_frame(void)
     CHECK(feed(&dec, f, n, &r) == 1);
 }
 
-static void test_bit_errors(void)
+/* every 1- and 2-bit error of the wire frame (delimiters included) is detected */
+static int undetected_1_2_bit(const fp_msg_t *m)
 {
-    fp_msg_t m = sample_telemetry();
     uint8_t f[FP_MAX_FRAME], g[FP_MAX_FRAME];
-    size_t n = fp_encode(&m, f, sizeof f), a, b;
+    size_t n = fp_encode(m, f, sizeof f), a, b;
     int undetected = 0;
     for (a = 0; a < n * 8; a++) {
         for (b = a; b < n * 8; b++) {
@@ -139,7 +157,17 @@ static void test_bit_errors(void)
             undetected += feed(&dec, g, n, NULL);
         }
     }
-    CHECK(undetected == 0);
+    return undetected;
+}
+
+static void test_bit_errors(void)
+{
+    fp_msg_t m = sample_telemetry();
+    int k;
+    CHECK(undetected_1_2_bit(&m) == 0);
+    m = torque(0, 1, 0x8000u); /* four torques of -32768: many zero bytes, many COBS code bytes */
+    for (k = 0; k < 4; k++) m.u.torque_command.torque_mnm[k] = -32768;
+    CHECK(undetected_1_2_bit(&m) == 0);
 }
 
 static void test_sequence(void)
