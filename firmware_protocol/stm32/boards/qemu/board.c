@@ -1,0 +1,263 @@
+/*
+ * board.c (qemu) - the board layer for QEMU's stm32vldiscovery machine.
+ *
+ * QEMU models the USARTs (at the F1 addresses; no baud rate: BRR is ignored) and SysTick, but no RCC, GPIO,
+ * I2C, DMA, timers or IWDG: nothing here waits for a ready bit or touches those blocks. The host link is
+ * USART1, interrupt driven on receive (RXNE into a ring), transmitting from a ring (see usart_isr); the
+ * plant bridge (bridge.h) is USART2, the same way. Encoder counters, the MPU6050's registers and the supply
+ * voltage arrive in Sensors frames from hil_mock, each the answer to a Sample request sent at the sampling
+ * instant; the PWM duties leave in Drive frames. Between interrupts the CPU sleeps (WFI).
+ */
+#include <string.h>
+
+#include "board.h"
+#include "bridge.h"
+#include "motor.h"
+#include "mpu6050.h"
+#include "regs.h"
+
+#define LINK_RX_RING 256u
+#define LINK_TX_RING 512u
+#define BR_RX_RING 128u
+#define BR_TX_RING 256u
+
+typedef struct {
+    uint8_t *buf;
+    uint16_t size;
+    volatile uint16_t head, tail;
+} ring_t;
+
+static uint8_t link_rx_buf[LINK_RX_RING], link_tx_buf[LINK_TX_RING], br_rx_buf[BR_RX_RING], br_tx_buf[BR_TX_RING];
+static ring_t link_rx = {link_rx_buf, LINK_RX_RING, 0, 0}, link_tx = {link_tx_buf, LINK_TX_RING, 0, 0};
+static ring_t br_rx = {br_rx_buf, BR_RX_RING, 0, 0}, br_tx = {br_tx_buf, BR_TX_RING, 0, 0};
+static volatile uint8_t rx_overrun;
+static volatile uint32_t ms_count, ticks_pending;
+
+static br_decoder_t br_dec;
+static uint16_t br_seq;
+static uint16_t enc_cnt[4];
+static uint8_t mpu[MPU6050_BURST_LEN];
+static uint32_t supply_mv;
+static uint8_t imu_ok, have_sensors;
+static uint32_t sensors_us, drive_us, boot_us, request_us;
+static volatile uint8_t sample_pending;
+static int16_t last_duty[4];
+static uint8_t last_enable = 0xFFu;
+
+static uint16_t ring_used(const ring_t *r) { return (uint16_t)((r->head + r->size - r->tail) % r->size); }
+
+static int ring_put_all(ring_t *r, const uint8_t *data, size_t n)
+{
+    size_t k;
+    if (n > (size_t)(r->size - 1u - ring_used(r))) return 0;
+    for (k = 0; k < n; k++) {
+        r->buf[r->head] = data[k];
+        r->head = (uint16_t)((r->head + 1u) % r->size);
+    }
+    return 1;
+}
+
+static int ring_get(ring_t *r, uint8_t *b)
+{
+    if (r->head == r->tail) return 0;
+    *b = r->buf[r->tail];
+    r->tail = (uint16_t)((r->tail + 1u) % r->size);
+    return 1;
+}
+
+/* -- time: SysTick on the 24 MHz core clock (PM0056 §4.5) ---------------------------------------------- */
+
+void systick_handler(void)
+{
+    ms_count++;
+    ticks_pending++;
+}
+
+uint32_t board_micros(void)
+{
+    uint32_t m1, m2, val;
+    do {
+        m1 = ms_count;
+        val = SYSTICK->CVR;
+        m2 = ms_count;
+    } while (m1 != m2);
+    return m1 * 1000u + (SYSTICK->RVR - val) / (BOARD_SYSCLK_HZ / 1000000u);
+}
+
+int board_take_tick(void)
+{
+    if (ticks_pending == 0u) return 0;
+    cpu_irq_disable();
+    ticks_pending = 0;
+    cpu_irq_enable();
+    return 1;
+}
+
+void board_idle(void)
+{
+    if (link_rx.head == link_rx.tail && br_rx.head == br_rx.tail && ticks_pending == 0u) cpu_wfi();
+}
+
+/* -- USARTs (RM0008 §27.6; QEMU: TXE is always set, one received byte at a time) ------------------------ */
+
+/* RX is interrupt driven: each received byte raises RXNE (a new edge: reading DR lowers the line). TX is not:
+ * QEMU completes every DR write at once and keeps TXE set, so a TXE interrupt would hold the level-sensitive
+ * line high and the NVIC model takes it only once (measured: the link stalled after a few bytes). The ring
+ * is drained while TXE is set, right after each write and from the main loop. */
+static void usart_isr(usart_t *u, ring_t *rx, int is_link)
+{
+    uint8_t byte = (uint8_t)u->DR; /* RXNE is the only enabled source; each SR or DR read costs QEMU a re-poll */
+    if (!ring_put_all(rx, &byte, 1u) && is_link) rx_overrun = 1;
+}
+
+void usart1_handler(void) { usart_isr(USART1, &link_rx, 1); }
+void usart2_handler(void) { usart_isr(USART2, &br_rx, 0); }
+
+static void usart_drain(usart_t *u, ring_t *tx)
+{
+    uint8_t b;
+    (void)u;
+    while (ring_get(tx, &b)) u->DR = b; /* QEMU: TXE is always set (no SR read: it would cost a re-poll) */
+}
+
+static int usart_write(usart_t *u, ring_t *tx, const uint8_t *data, size_t n)
+{
+    int ok = ring_put_all(tx, data, n);
+    usart_drain(u, tx);
+    return ok;
+}
+
+static void usart_init(usart_t *u)
+{
+    u->BRR = (BOARD_SYSCLK_HZ + BOARD_LINK_BAUD / 2u) / BOARD_LINK_BAUD; /* ignored by QEMU */
+    u->CR1 = USART_CR1_UE | USART_CR1_TE | USART_CR1_RE | USART_CR1_RXNEIE;
+}
+
+int board_link_getc(uint8_t *b) { return ring_get(&link_rx, b); }
+int board_link_write(const uint8_t *data, size_t n) { return usart_write(USART1, &link_tx, data, n); }
+int board_link_overrun(void)
+{
+    int r = rx_overrun;
+    rx_overrun = 0;
+    return r;
+}
+
+/* -- the plant bridge ------------------------------------------------------------------------------------ */
+
+static void bridge_send(uint8_t type, const uint8_t *payload, uint8_t len)
+{
+    uint8_t frame[BR_MAX_FRAME];
+    size_t n = br_encode(type, br_seq, payload, len, frame, sizeof frame);
+    if (n != 0u && usart_write(USART2, &br_tx, frame, n)) br_seq++;
+}
+
+static void send_boot(void)
+{
+    uint8_t p[BR_LEN_BOOT];
+    br_put32(&p[0], FIRMWARE_ID);
+    br_put32(&p[4], (uint32_t)(MOTOR_KT_NM_PER_A * 1e6f + 0.5f));
+    br_put32(&p[8], (uint32_t)(MOTOR_R_OHM * 1e3f + 0.5f));
+    br_put16(&p[12], (uint16_t)(MOTOR_GEAR_RATIO * 100.0f + 0.5f));
+    br_put16(&p[14], (uint16_t)ENCODER_COUNTS_PER_REV);
+    br_put16(&p[16], (uint16_t)MOTOR_DUTY_MAX);
+    bridge_send(BR_BOOT, p, BR_LEN_BOOT);
+    boot_us = board_micros();
+}
+
+static void send_drive(const int16_t duty[4], int enable)
+{
+    uint8_t p[BR_LEN_DRIVE];
+    int k;
+    for (k = 0; k < 4; k++) br_put16(&p[2 * k], (uint16_t)duty[k]);
+    p[8] = enable ? 1u : 0u;
+    bridge_send(BR_DRIVE, p, BR_LEN_DRIVE);
+    drive_us = board_micros();
+}
+
+void board_poll(void)
+{
+    uint8_t b;
+    br_frame_t f;
+    usart_drain(USART1, &link_tx);
+    usart_drain(USART2, &br_tx);
+    while (ring_get(&br_rx, &b)) {
+        if (!br_decoder_push(&br_dec, b, &f) || f.type != BR_SENSORS) continue;
+        for (b = 0; b < 4u; b++) enc_cnt[b] = br_get16(&f.payload[2u * b]);
+        memcpy(mpu, &f.payload[8], MPU6050_BURST_LEN);
+        supply_mv = br_get16(&f.payload[22]);
+        imu_ok = f.payload[24] & 1u;
+        have_sensors = 1;
+        sample_pending = 0;
+        sensors_us = board_micros();
+    }
+    if ((uint32_t)(board_micros() - boot_us) >= BRIDGE_BOOT_PERIOD_US) send_boot();
+    /* the encoders feed the back-EMF estimate: sample at least every BRIDGE_SAMPLE_PERIOD_US */
+    if ((uint32_t)(board_micros() - request_us) >= BRIDGE_SAMPLE_PERIOD_US) board_sample_request();
+}
+
+void board_sample_request(void)
+{
+    sample_pending = 1;
+    request_us = board_micros();
+    bridge_send(BR_SAMPLE, NULL, 0);
+}
+
+int board_sample_ready(void) { return !sample_pending; }
+
+static int plant_alive(void) { return have_sensors && (uint32_t)(board_micros() - sensors_us) <= BRIDGE_TIMEOUT_US; }
+
+uint16_t board_encoder_raw(int k) { return enc_cnt[k & 3]; }
+uint32_t board_supply_mv(void) { return plant_alive() ? supply_mv : 0u; }
+
+int board_imu_write(uint8_t reg, uint8_t value)
+{
+    uint8_t p[BR_LEN_I2C_WRITE];
+    if (!plant_alive() || !imu_ok) return 1;
+    p[0] = MPU6050_I2C_ADDR;
+    p[1] = reg;
+    p[2] = value;
+    bridge_send(BR_I2C_WRITE, p, BR_LEN_I2C_WRITE);
+    return 0;
+}
+
+int board_imu_read(uint8_t reg, uint8_t *buf, size_t n)
+{
+    if (!plant_alive() || !imu_ok) return 1;
+    if (reg == MPU6050_WHO_AM_I && n == 1u) {
+        buf[0] = MPU6050_WHO_AM_I_VALUE;
+        return 0;
+    }
+    if (reg == MPU6050_ACCEL_XOUT_H && n == MPU6050_BURST_LEN) {
+        memcpy(buf, mpu, n);
+        return 0;
+    }
+    return 2;
+}
+
+void board_set_outputs(const int16_t duty[4], int enable)
+{
+    int16_t d[4] = {0, 0, 0, 0};
+    int k, changed = (last_enable != (enable ? 1u : 0u));
+    if (enable) memcpy(d, duty, sizeof d);
+    for (k = 0; k < 4; k++) changed |= d[k] != last_duty[k];
+    if (!changed && (uint32_t)(board_micros() - drive_us) < BRIDGE_DRIVE_PERIOD_US) return;
+    memcpy(last_duty, d, sizeof d);
+    last_enable = enable ? 1u : 0u;
+    send_drive(d, enable);
+}
+
+void board_feed_watchdog(void) {} /* no IWDG model in QEMU */
+
+int board_init(void)
+{
+    br_decoder_init(&br_dec);
+    SYSTICK->RVR = BOARD_SYSCLK_HZ / 1000u - 1u;
+    SYSTICK->CVR = 0;
+    SYSTICK->CSR = SYST_CSR_CLKSOURCE_CPU | SYST_CSR_TICKINT | SYST_CSR_ENABLE;
+    usart_init(USART1);
+    usart_init(USART2);
+    nvic_enable(IRQ_USART1);
+    nvic_enable(IRQ_USART2);
+    send_boot();
+    return 0;
+}

@@ -1,0 +1,24 @@
+/*
+ * board_config.h (qemu) - QEMU 7.2's stm32vldiscovery machine (STM32F100RB: Cortex-M3 at 24 MHz, 128 KB
+ * flash, 8 KB RAM) standing in for the robot's board in processor-in-the-loop runs. It emulates the same
+ * robot: motor, encoder, IMU and supply constants are those of boards/f103rc/board_config.h; only the
+ * clocks and the I/O differ (USART1 = host link, USART2 = plant bridge, see board.c).
+ */
+#ifndef FW_BOARD_CONFIG_QEMU_H
+#define FW_BOARD_CONFIG_QEMU_H
+
+#include "../f103rc/board_config.h"
+
+#undef BOARD_NAME
+#define BOARD_NAME "qemu"
+#undef BOARD_SYSCLK_HZ
+#define BOARD_SYSCLK_HZ 24000000u /* the machine's fixed SYSCLK; QEMU has no RCC model */
+#undef MOTOR_DUTY_MAX
+#define MOTOR_DUTY_MAX 9800
+
+#define BRIDGE_TIMEOUT_US 50000u  /* no Sensors frame this long: the plant (and so the IMU) is gone */
+#define BRIDGE_DRIVE_PERIOD_US 10000u /* Drive is sent on every change and at least this often */
+#define BRIDGE_BOOT_PERIOD_US 1000000u
+#define BRIDGE_SAMPLE_PERIOD_US 5000u /* sensors at least at 200 Hz (the back-EMF estimate), more with Telemetry */
+
+#endif /* FW_BOARD_CONFIG_QEMU_H */

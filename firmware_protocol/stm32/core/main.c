@@ -1,0 +1,26 @@
+/* main.c - the main loop, shared by every board: drain the link, run the 1 kHz tick, feed the watchdog only
+ * from a healthy loop, sleep until the next interrupt. */
+#include "app.h"
+#include "board.h"
+
+static app_t app;
+
+int main(void)
+{
+    if (board_init() != 0) {
+        for (;;) board_idle(); /* no clock: pins stay inputs, the drivers' enable stays pulled low */
+    }
+    app_init(&app, board_micros());
+    for (;;) {
+        uint8_t b;
+        while (board_link_getc(&b)) app_rx_byte(&app, b, board_micros());
+        board_poll();
+        app_poll(&app, board_micros());
+        if (board_take_tick()) {
+            uint32_t now = board_micros();
+            app_tick(&app, now);
+            if (app_healthy(&app, board_micros())) board_feed_watchdog();
+        }
+        board_idle();
+    }
+}
