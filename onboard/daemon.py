@@ -64,7 +64,7 @@ from onboard import __version__, wire
 from onboard import logging as olog
 from onboard.bus.commands import parse_command, printable
 from onboard.bus.config import describe_zenoh_error, session_config
-from onboard.bus.keys import Keys
+from onboard.bus.keys import HEARTBEAT_HZ, Keys
 from onboard.bus.session import Bus
 from onboard.core.config import FleetConfig
 from onboard.core.estimator import CalibrationError, Calibrator, Estimator, EstimatorParams
@@ -282,13 +282,15 @@ class Daemon:
             zcfg,
             self.keys,
             self.rid,
-            self.in_neighbours + self.out_neighbours,
+            self.in_neighbours,
             on_state=self._on_neighbour_state,
             on_alive=self._on_neighbour_alive,
             on_command=self._on_command,
             on_halt=self._on_halt if self.fleet_stop else None,
+            watched=self.out_neighbours,
         )
         self.depth = _depths(self.formation)[self.rid]
+        self._beat_every = max(1, round(cfg.rates.control_hz / HEARTBEAT_HZ))
         self.loop = FixedRateLoop(
             cfg.rates.control_hz,
             self._tick,
@@ -518,7 +520,8 @@ class Daemon:
             self.cache.reject(rid, e.reason)
             return
         now = self._wall()
-        if self.cache.accept(msg, now, self._mono()) and self.sm.state is State.RUNNING:
+        accepted = self.cache.accept(msg, now, self._mono())
+        if accepted and self.sm.state is State.RUNNING and rid in self.in_neighbours:
             self._arrival_ages.add(now - msg.sent_unix_s)
 
     def _on_neighbour_alive(self, rid: int, alive: bool) -> None:
@@ -708,7 +711,7 @@ class Daemon:
             out = self.follower.step(t_s, dt, own, nbs, ages)  # robust mode extrapolates by the ages
         margin = self.cfg.failsafe.funnel_margin
         if t_s >= self.cfg.duration_s:
-            sm.fault(f"scenario duration {self.cfg.duration_s:g} s reached", now)
+            sm.finished(f"scenario duration {self.cfg.duration_s:g} s reached", now)
         elif not out.ok or not _finite_torques(out.torques):
             sm.fault("controller output not finite", now)
         elif out.margin < -margin:
@@ -774,7 +777,7 @@ class Daemon:
             payload = wire.encode(msg)
         except Exception:  # a non-finite estimate is not published (receivers would reject it anyway)
             return
-        self.bus.publish_state(payload)
+        self.bus.publish_state(payload, heartbeat=self._seq % self._beat_every == 0)
 
     def _record(
         self,

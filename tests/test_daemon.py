@@ -158,10 +158,18 @@ async def until(cond: Callable[[], bool], timeout: float = 10.0) -> None:
 
 
 def neighbour_state(
-    rid: int, seq: int, x: float, y: float, status: State = State.RUNNING, t_ns: int | None = None, boot: int = 1
+    rid: int,
+    seq: int,
+    x: float,
+    y: float,
+    status: State = State.RUNNING,
+    t_ns: int | None = None,
+    boot: int = 1,
 ) -> bytes:
     s = RobotState(x, y, 0.0, 0.0, 0.0, 0.0, 0.0)
-    return wire.encode(NeighbourState(rid, seq, time.time_ns() if t_ns is None else t_ns, s, int(status), boot))
+    return wire.encode(
+        NeighbourState(rid, seq, time.time_ns() if t_ns is None else t_ns, s, int(status), boot)
+    )
 
 
 class Peers:
@@ -191,7 +199,10 @@ class Peers:
                 if j not in self.silent:
                     st = self.status[j] or self._mirror()
                     t_ns = int(self.wall() * 1e9)
-                    self.session.put(self.keys.state(j), neighbour_state(j, seq, 0.0, 0.0, st, t_ns))
+                    payload = neighbour_state(j, seq, 0.0, 0.0, st, t_ns)
+                    self.session.put(self.keys.state(j), payload)
+                    if seq % 10 == 0:  # as a daemon does: its heartbeat, for those that only watch it
+                        self.session.put(self.keys.heartbeat(j), payload)
             await asyncio.sleep(0.01)
 
     def start(self) -> Peers:
@@ -211,6 +222,7 @@ def test_leader_boot_to_running_and_sigterm(router_ep: str, tmp_path: Any) -> No
     keys = Keys.for_fleet("formation", "dl")
     d, mcus, notifier = make(cfg, 0, tmp_path)
     seen: list[State] = []
+    beats: list[bytes] = []  # the heartbeat: every 10th state, for the robots that only watch this one
 
     async def main() -> tuple[int, float]:
         task = asyncio.ensure_future(d.run())
@@ -220,6 +232,7 @@ def test_leader_boot_to_running_and_sigterm(router_ep: str, tmp_path: Any) -> No
         sub = op.declare_subscriber(keys.state(0), lambda s: states.append(s.payload.to_bytes()))
         status: list[bytes] = []
         sub2 = op.declare_subscriber(keys.status(0), lambda s: status.append(s.payload.to_bytes()))
+        sub3 = op.declare_subscriber(keys.heartbeat(0), lambda s: beats.append(s.payload.to_bytes()))
         try:
             await until(lambda: d.sm.state is State.READY)
             seen.extend(t.dst for t in d.sm.history)
@@ -244,11 +257,13 @@ def test_leader_boot_to_running_and_sigterm(router_ep: str, tmp_path: Any) -> No
         finally:
             sub.undeclare()
             sub2.undeclare()
+            sub3.undeclare()
             op.close()
             await peers.stop()
 
     rc, took = asyncio.run(main())
     assert rc == 0 and took < 1.0
+    assert beats and all(wire.decode(b, expected_id=0).seq % 10 == 0 for b in beats)
     assert seen == [State.LINK, State.CALIBRATE, State.READY]
     assert d.sm.state is State.STOPPED
     m = mcus[0]
@@ -481,10 +496,10 @@ def test_onboard_process_against_the_mock_stm32(tmp_path: Any) -> None:
 
         def peers() -> None:  # the leader's out-neighbours, 1 and 2, as stand-ins
             seq = 0
-            while not done.wait(0.01):
+            while not done.wait(0.1):
                 seq += 1
                 for j in (1, 2):
-                    op.put(keys.state(j), neighbour_state(j, seq, 0.0, 0.0, peer_status[0]))
+                    op.put(keys.heartbeat(j), neighbour_state(j, seq, 0.0, 0.0, peer_status[0]))
 
         feeder = threading.Thread(target=peers, daemon=True)
         feeder.start()

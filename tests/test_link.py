@@ -366,7 +366,9 @@ def test_link_counters_include_every_decoder_counter() -> None:
     import dataclasses
 
     link = SerialLink("unused")
-    link._decoder.feed(b"\x00\x01\x02\x00" + fp.encode(fp.Arm()))
+    frame = fp.encode(fp.Arm())
+    link._decoder.feed(b"\x00\x01\x02\x00" + frame)
     c = link.counters.as_dict()
     assert set(c) == {f.name for f in dataclasses.fields(LinkCounters)}
-    assert c["frames_in"] == 1 and c["framing_errors"] == 1 and c["bytes_in"] == 14 and c["resyncs"] == 1
+    assert c["frames_in"] == 1 and c["framing_errors"] == 1 and c["resyncs"] == 1
+    assert c["bytes_in"] == 4 + len(frame)  # the bad frame's 4 bytes and the good one

@@ -215,6 +215,7 @@ def test_commanded_stops_are_marked_and_own_stops_are_not() -> None:
         (lambda m: m.stop_command("op", 12.0), True),
         (lambda m: m.estop("op", 12.0), True),
         (lambda m: m.fleet_halt("robot 2: link lost", 12.0), True),
+        (lambda m: m.finished("duration reached", 12.0), True),
         (lambda m: m.fault("funnel breach", 12.0), False),
         (lambda m: m.link_lost("unplugged", 12.0), False),
         (lambda m: m.shutdown("SIGTERM", 12.0), False),

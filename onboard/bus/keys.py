@@ -4,6 +4,8 @@ Prefix ``<zenoh.key_prefix>/<fleet name>`` (default ``formation/<name>``):
 
 - ``<prefix>/robot/<id>/state``   binary state (onboard/wire.py), ~control rate
 - ``<prefix>/robot/<id>/alive``   liveliness token
+- ``<prefix>/robot/<id>/heartbeat`` the same binary state, every :data:`HEARTBEAT_EVERY`-th tick (~10 Hz):
+  what the robots that only watch robot <id> (those it reads) subscribe to
 - ``<prefix>/robot/<id>/status``  JSON, ~2 Hz (state machine state, counters, ages, formation errors)
 - ``<prefix>/robot/<id>/halt``    JSON ``{"robot": id, "cause": str, "at_unix_s": float}``: robot <id> stopped
   for a fault of its own, or missed the start; under ``failsafe.stop_policy: fleet`` every robot stops
@@ -18,6 +20,11 @@ from dataclasses import dataclass
 
 _FORBIDDEN = set("*$?#/ ")
 COMMANDS = ("start", "stop", "estop")
+HEARTBEAT_HZ = 10.0
+"""Rate of the heartbeat key: 5 samples in a 0.5 s neighbour timeout. Measured (two 100 Hz state streams
+into one client session, 10 s): 2.0-2.2 % of a core for the full streams, 1.5-1.8 % with Zenoh's ingress
+downsampling to 10 Hz (the receive work is in Zenoh's own threads), 0.1 % with no subscription: watching a
+robot at the control rate would cost its watchers that much per stream, and its heartbeat costs a tenth."""
 
 
 def _check_chunk(what: str, value: str) -> None:
@@ -40,6 +47,9 @@ class Keys:
 
     def state(self, robot_id: int) -> str:
         return f"{self.prefix}/robot/{robot_id}/state"
+
+    def heartbeat(self, robot_id: int) -> str:
+        return f"{self.prefix}/robot/{robot_id}/heartbeat"
 
     def alive(self, robot_id: int) -> str:
         return f"{self.prefix}/robot/{robot_id}/alive"

@@ -38,9 +38,11 @@ class Bus:
         on_alive: OnAlive,
         on_command: OnCommand,
         on_halt: OnHalt | None = None,
+        watched: tuple[int, ...] = (),
     ) -> None:
-        """``in_neighbours``: the robots whose states and liveliness this robot watches (its in-neighbours,
-        and under the fleet-wide stop policy its out-neighbours too). ``on_halt``: the fleet's halt notices
+        """``in_neighbours``: the robots whose states and liveliness this robot reads. ``watched``: robots it
+        only watches (its out-neighbours): their heartbeats (the state at ~10 Hz) and liveliness, handed to
+        ``on_state`` and ``on_alive`` like the others. ``on_halt``: the fleet's halt notices
         (``<prefix>/robot/*/halt``, the own one excluded); None: not subscribed."""
         self._config = config
         self.keys = keys
@@ -51,6 +53,8 @@ class Bus:
         self._on_command = on_command
         self._on_halt = on_halt
         self._halt_pub: Any = None
+        self._beat_pub: Any = None
+        self.watched = tuple(j for j in watched if j not in self.in_neighbours)
         self._loop: asyncio.AbstractEventLoop | None = None
         self._session: Any = None
         self._declared: list[Any] = []
@@ -112,16 +116,23 @@ class Bus:
             express=True,
         )
         self._status_pub = session.declare_publisher(k.status(self.robot_id))
+        self._beat_pub = session.declare_publisher(
+            k.heartbeat(self.robot_id),
+            congestion_control=zenoh.CongestionControl.DROP,
+            priority=zenoh.Priority.REAL_TIME,
+            express=True,
+        )
         self._halt_pub = session.declare_publisher(
             k.halt(self.robot_id),
             congestion_control=zenoh.CongestionControl.BLOCK,
             priority=zenoh.Priority.REAL_TIME,
             express=True,
         )
-        d += [self._state_pub, self._status_pub, self._halt_pub]
+        d += [self._state_pub, self._status_pub, self._beat_pub, self._halt_pub]
         d.append(session.liveliness().declare_token(k.alive(self.robot_id)))
-        for j in self.in_neighbours:
-            d.append(session.declare_subscriber(k.state(j), self._state_cb(j)))
+        for j in self.in_neighbours + self.watched:
+            key = k.state(j) if j in self.in_neighbours else k.heartbeat(j)
+            d.append(session.declare_subscriber(key, self._state_cb(j)))
             d.append(session.liveliness().declare_subscriber(k.alive(j), self._alive_cb(j), history=True))
         for name in COMMANDS:
             d.append(session.declare_subscriber(k.cmd(name), self._cmd_cb))
@@ -181,13 +192,16 @@ class Bus:
                 session.close()
 
     # -- publishing (loop thread) ----------------------------------------------------------------------------
-    def publish_state(self, payload: bytes) -> None:
+    def publish_state(self, payload: bytes, heartbeat: bool = False) -> None:
+        """The state, every tick; also on the heartbeat key when ``heartbeat`` (every HEARTBEAT_EVERY-th)."""
         pub = self._state_pub
         if pub is None or self._closed:
             return
         try:
             pub.put(payload)
             self.published += 1
+            if heartbeat and self._beat_pub is not None:
+                self._beat_pub.put(payload)
         except Exception:
             self.publish_errors += 1
 

@@ -44,8 +44,8 @@ class State(IntEnum):
 
 @dataclass(frozen=True)
 class Transition:
-    """``commanded``: the stop came from a fleet-wide command (stop, estop, a fleet halt), which every robot
-    receives by itself; any other stop of a running robot is its own, and the shell tells the fleet."""
+    """``commanded``: a stop every robot comes to by itself (a stop or estop command, a fleet halt, the end
+    of the scenario); any other stop of a running robot is its own, and the shell tells the fleet."""
 
     src: State
     dst: State
@@ -197,6 +197,12 @@ class StateMachine:
         """Anything the shell judges unsafe while running (funnel breach, MCU fault, duration over, ...)."""
         if self.state is State.RUNNING:
             return self._stop(cause, now_unix_s)
+        return None
+
+    def finished(self, cause: str, now_unix_s: float) -> Transition | None:
+        """The scenario's duration is over (every robot reaches it on its own clock)."""
+        if self.state is State.RUNNING:
+            return self._stop(cause, now_unix_s, commanded=True)
         return None
 
     def shutdown(self, cause: str, now_unix_s: float) -> Transition | None:
