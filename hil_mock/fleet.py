@@ -74,14 +74,19 @@ class FleetError(RuntimeError):
     """The fleet could not be brought up (a process died, nothing became ready, ...)."""
 
 
+ROUTER = -1
+"""The id in ``FleetOptions.kill`` that stands for the Zenoh router (``hil-mock fleet --kill router@S``)."""
+
+
 @dataclass
 class FleetOptions:
     """duration_s: seconds after the start (default the fleet file's). run_dir: where everything goes (default
     a temporary directory, removed afterwards unless ``keep``). record_dir: also record every tick of every
     daemon (``--record``) and keep the mocks' traces there. kill: (robot id, t after the start) pairs:
-    SIGKILL that robot's daemon then (fault injection). faults: (robot id, t after the start, command)
-    triples: send that control command (hil_mock.stm32 fault switches, docs/hil.md) to the robot's mock then.
-    mock_args: extra ``hil-mock stm32`` arguments per robot id."""
+    SIGKILL that robot's daemon then (fault injection); the id :data:`ROUTER` kills the Zenoh router.
+    faults: (robot id, t after the start, command) triples: send that control command (hil_mock.stm32 fault
+    switches, docs/hil.md) to the robot's mock then. mock_args: extra ``hil-mock stm32`` arguments per robot
+    id."""
 
     duration_s: float | None = None
     run_dir: Path | None = None
@@ -885,7 +890,9 @@ class FleetRun:
         return {rid: str(s.get("state", "?")) for rid, s in st.items()}
 
     def _check_alive(self, allow_dead: Iterable[int] = ()) -> None:
-        for c in [*self.mocks.values(), *([self.router] if self.router else [])]:
+        allow_dead = set(allow_dead)
+        router = [self.router] if self.router and ROUTER not in allow_dead else []
+        for c in [*self.mocks.values(), *router]:
             if not c.alive():
                 raise FleetError(f"{c.name} exited with {c.popen.returncode}: see {c.log_path}")
         for rid, c in self.daemons.items():
@@ -961,7 +968,12 @@ class FleetRun:
                 break
             while kills and t >= kills[0][1]:
                 rid, _ = kills.pop(0)
-                if rid in self.daemons:
+                if rid == ROUTER and self.router is not None:
+                    self.router.sample()
+                    self.events.append({"event": "kill", "robot": "router", "t_s": t, "unix_s": time.time()})
+                    self.router.kill()
+                    killed.add(rid)
+                elif rid in self.daemons:
                     self.daemons[rid].sample()
                     self.events.append({"event": "kill", "robot": rid, "t_s": t, "unix_s": time.time()})
                     self.daemons[rid].kill()
@@ -1257,7 +1269,7 @@ def run_fleet(cfg: FleetConfig, opts: FleetOptions | None = None) -> FleetResult
         raise
     run.shutdown()
     report, trace = run.report()
-    killed = {f"daemon-{rid}" for rid, _ in opts.kill}
+    killed = {"router" if rid == ROUTER else f"daemon-{rid}" for rid, _ in opts.kill}
     unclean = [c for c in run.children() if c.name not in killed and c.stats.exit_code != 0]
     report["clean_exit"] = not unclean
     kept = not run.temporary or opts.keep or bool(unclean)  # the logs of a failed run are evidence

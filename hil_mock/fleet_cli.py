@@ -20,17 +20,22 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from hil_mock.options import DURATION_S, READY_TIMEOUT_S
 from onboard.core.config import FleetConfigError, load_scenario
 
 
 def _kill_spec(text: str) -> tuple[int, float]:
+    from hil_mock.fleet import ROUTER
+
     rid, sep, at = text.partition("@")
     try:
         if not sep:
             raise ValueError
-        return int(rid), float(at)
+        return (ROUTER if rid == "router" else int(rid)), float(at)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected ID@SECONDS (e.g. 1@20), got {text!r}") from None
+        raise argparse.ArgumentTypeError(
+            f"expected ID@SECONDS or router@SECONDS (e.g. 1@20), got {text!r}"
+        ) from None
 
 
 def _fault_spec(text: str) -> tuple[int, float, dict[str, Any]]:
@@ -58,7 +63,7 @@ def register(sub: Any) -> None:
         "--scenario", required=True, metavar="NAME|FILE", help="a shipped scenario or a fleet file"
     )
     p.add_argument(
-        "--duration", type=float, metavar="S", help="seconds after the start (default: the file's)"
+        "--duration", type=DURATION_S, metavar="S", help="seconds after the start (default: the file's)"
     )
     p.add_argument("--json", type=Path, metavar="OUT", help="write the JSON report here")
     p.add_argument("--plot", type=Path, metavar="DIR", help="write PNG plots into DIR (needs matplotlib)")
@@ -81,7 +86,8 @@ def register(sub: Any) -> None:
         action="append",
         default=[],
         metavar="ID@S",
-        help="SIGKILL robot ID's daemon S seconds after the start (repeatable)",
+        help="SIGKILL robot ID's daemon (or, with 'router', the Zenoh router) S seconds after the start "
+        "(repeatable)",
     )
     p.add_argument(
         "--fault",
@@ -94,7 +100,7 @@ def register(sub: Any) -> None:
     )
     p.add_argument(
         "--ready-timeout",
-        type=float,
+        type=READY_TIMEOUT_S,
         default=60.0,
         metavar="S",
         help="give up if the daemons are not READY after S seconds (default 60)",
@@ -116,7 +122,7 @@ def register(sub: Any) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from hil_mock.fleet import FleetError, FleetOptions, run_fleet
+    from hil_mock.fleet import ROUTER, FleetError, FleetOptions, run_fleet
     from hil_mock.report import format_table
 
     if args.plot is not None:
@@ -127,7 +133,8 @@ def run(args: argparse.Namespace) -> int:
     try:
         cfg = load_scenario(args.scenario)
         for rid, *_ in (*args.kill, *args.fault):
-            cfg.robot(rid)
+            if rid != ROUTER:
+                cfg.robot(rid)
     except FleetConfigError as e:
         print(f"hil-mock fleet: {e}", file=sys.stderr)
         return 2

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import signal
 import subprocess
 import sys
@@ -72,8 +73,9 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
     rc, r, err = _run(tmp_path, timeout_s=240)
     assert rc == 0, (err[-3000:], r.get("processes"))
     assert r["sim_s"] == pytest.approx(EXPERIMENT.duration_s, abs=0.2)
+    causes = {rid: (rb["stop_cause"], rb["stopped_at_unix_s"]) for rid, rb in r["robots"].items()}
     # the paper's claims, on the plants' true states
-    assert r["funnel_held"], r["axes"]
+    assert r["funnel_held"], (causes, r["axes"])
     for key, axis in r["axes"].items():
         assert axis["min_funnel_margin"] > 0.0, key
         assert axis["max_abs_eta_last10s_m"] < 0.03 * SIDE_M, (key, axis)
@@ -182,7 +184,8 @@ def test_sigterm_mid_run_stops_every_process_cleanly_with_zero_torque_last(tmp_p
     _assert_clean(r)
     for rid, robot in r["robots"].items():
         assert robot["exit_code"] == 0, rid
-        assert robot["stop_cause"] == "SIGTERM", robot["stop_cause"]
+        # its own SIGTERM, or the halt of a robot that got its SIGTERM first (the fleet-wide stop policy)
+        assert re.fullmatch(r"(fleet halt: robot \d: )?SIGTERM", robot["stop_cause"]), robot["stop_cause"]
         assert robot["stopped_at_unix_s"] - t_term < 1.0, rid  # the daemon's own budget: within a second
     for rid, m in r["mocks"].items():
         last = m["last_command"]
@@ -200,7 +203,7 @@ def test_a_killed_neighbour_stops_its_followers_within_the_timeout(tmp_path: Pat
     timeout_s = EXPERIMENT.failsafe.neighbour_timeout_s
     followers = [i for i in (1, 2, 3) if leader in EXPERIMENT.in_neighbours(i)]
     assert followers == [1, 2]
-    for i in followers:
+    for i in (1, 2, 3):  # its followers see it go; robot 3 by their halts, or by their states' status
         robot = r["robots"][str(i)]
         assert robot["stopped_at_unix_s"] is not None, i
         assert 0.0 <= robot["stopped_at_unix_s"] - kill["unix_s"] <= timeout_s, (i, robot)
@@ -226,15 +229,38 @@ def test_an_unplugged_board_stops_its_robot_and_the_board_stops_the_motors(tmp_p
     robot = r["robots"]["1"]
     assert "link" in robot["stop_cause"], robot["stop_cause"]
     assert 0.0 <= robot["stopped_at_unix_s"] - fault["unix_s"] <= EXPERIMENT.failsafe.link_timeout_s
-    assert r["robots"]["3"]["stopped_at_unix_s"] - fault["unix_s"] <= EXPERIMENT.failsafe.neighbour_timeout_s
-    # robot 2 does not read robot 1: it runs to the end (where it may see the leader stop first)
-    assert r["robots"]["2"]["stopped_at_unix_s"] >= r["start_at_unix_s"] + 10.0 - 0.1
+    # the fleet-wide stop policy: robot 1's halt stops the rest, the leader and robot 2 (which does not read
+    # robot 1) included, within a few ms of robot 1's own stop
+    for i in (0, 2, 3):
+        other = r["robots"][str(i)]
+        assert 0.0 <= other["stopped_at_unix_s"] - robot["stopped_at_unix_s"] <= 0.1, (i, other)
+        assert i == 3 or other["stop_cause"].startswith("fleet halt: robot 1: link lost"), (i, other)
     # the host is gone: the board's watchdog zeroes the torque and latches
     board = r["mocks"]["1"]
     assert board["watchdog_trips"] == 1 and "watchdog" in board["faults"]
     _, rows = read_truth(tmp_path / "rec" / "truth1.jsonl")
     driven = [row[0] for row in rows if any(abs(x) > 0 for x in row[6])]
     assert driven[-1] - fault["unix_s"] <= EXPERIMENT.serial.watchdog_ms / 1000 + 0.02
+
+
+@pytest.mark.hil
+def test_a_killed_router_stops_every_robot_the_leader_included(tmp_path: Path) -> None:
+    """Before: with the router killed the followers stopped within ~50 ms and the leader drove on alone for
+    12 s. Now every robot watches the robots it reads and those that read it: all four stop, each within the
+    neighbour timeout, and no plant is driven after that."""
+    rc, r, err = _run(tmp_path, "--duration", "9", "--kill", "router@4", timeout_s=150)
+    assert rc == 0, (err[-3000:], r.get("processes"))
+    _assert_clean(r, killed=("router",))
+    (kill,) = [e for e in r["events"] if e["event"] == "kill"]
+    assert kill["robot"] == "router"
+    timeout_s = EXPERIMENT.failsafe.neighbour_timeout_s
+    for i in (0, 1, 2, 3):
+        robot = r["robots"][str(i)]
+        assert 0.0 <= robot["stopped_at_unix_s"] - kill["unix_s"] <= timeout_s, (i, robot)
+        _, rows = read_truth(tmp_path / "rec" / f"truth{i}.jsonl")
+        driven = [row[0] for row in rows if any(abs(x) > 0 for x in row[6])]
+        assert driven and driven[-1] - kill["unix_s"] <= timeout_s + 0.02, i
+    assert "out-neighbour" in r["robots"]["0"]["stop_cause"], r["robots"]["0"]
 
 
 # ------------------------------------------------------------------------------------------------------------
