@@ -11,9 +11,10 @@ import argparse
 import os
 import sys
 from collections.abc import Callable, Sequence
-from typing import NoReturn
+from typing import NoReturn, cast
 
 from hil_mock import fleet_cli, matrix, plot_cli, sim_cli, stm32_cli
+from onboard.cli import OneLineParser
 from onboard.entry import run as run_entry
 
 Register = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
@@ -28,11 +29,14 @@ SUBCOMMANDS: tuple[Register, ...] = (
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(
+    parser = OneLineParser(  # a usage error is one line and exit code 2
         prog="hil-mock",
         description="Hardware-in-the-loop mock of the formation fleet: simulator, mock STM32, fleet runner.",
     )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub = cast(
+        "argparse._SubParsersAction[argparse.ArgumentParser]",
+        parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser),
+    )
     sub.required = True
     for register in SUBCOMMANDS:
         register(sub)

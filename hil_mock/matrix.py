@@ -30,10 +30,11 @@ from collections.abc import Iterable, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, get_type_hints
 
+from hil_mock import options as o
 from hil_mock.sim import SimOptions, Simulator
-from onboard.core.config import FleetConfig, load_scenario
+from onboard.core.config import ControllerConfig, FleetConfig, fleet_to_data, load_scenario, parse_fleet
 from onboard.core.formation import formation_error
 from onboard.core.model import RobotState
 from onboard.core.robust import residual
@@ -287,9 +288,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--conditions", default=",".join(DEFAULT_CONDITIONS), metavar="C,D", help=", ".join(CONDITIONS)
     )
     p.add_argument("--seeds", default="0", metavar="0,1,2", help="seeds of the sensors and the network")
-    p.add_argument("--rate", type=float, default=100.0, metavar="HZ", help="control rate (default 100)")
-    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: each file's)")
-    p.add_argument("--workers", type=int, default=2, metavar="N", help="worker processes (default 2)")
+    p.add_argument(
+        "--rate", type=o.CONTROL_HZ, default=100.0, metavar="HZ", help="control rate, 1..1000 (default 100)"
+    )
+    p.add_argument(
+        "--duration", type=o.DURATION_S, metavar="S", help="simulated seconds (default: each file's)"
+    )
+    p.add_argument("--workers", type=o.WORKERS, default=2, metavar="N", help="worker processes (default 2)")
     p.add_argument(
         "--set",
         action="append",
@@ -306,20 +311,50 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(func=run_cli)
 
 
+def _override(text: str) -> tuple[str, float]:
+    """``--set KEY=VALUE``: a numeric ControllerConfig field and a finite number (an integer for an integer
+    field); the resulting fleet is validated by run_cli."""
+    key, sep, value = (part.strip() for part in text.partition("="))
+    hints = get_type_hints(ControllerConfig)
+    try:
+        x = float(value) if sep else math.nan
+    except ValueError:
+        x = math.nan
+    if hints.get(key) not in (int, float):
+        numeric = ", ".join(k for k, h in hints.items() if h in (int, float))
+        raise ValueError(f"--set {text!r}: expected KEY=VALUE with KEY one of {numeric}")
+    if not math.isfinite(x):
+        raise ValueError(f"--set {text!r}: expected a finite number for {key}")
+    if hints[key] is int:
+        if not x.is_integer():
+            raise ValueError(f"--set {text!r}: expected an integer for {key}")
+        return key, int(x)
+    return key, x
+
+
+def _seed(text: str) -> int:
+    try:
+        return int(o.SEED(text))
+    except argparse.ArgumentTypeError as e:
+        raise ValueError(f"--seeds: {e}") from None
+
+
 def run_cli(args: argparse.Namespace) -> int:
     try:
-        overrides = tuple((k, float(v)) for k, v in (kv.split("=", 1) for kv in args.set))
+        overrides = tuple(_override(kv) for kv in args.set)
         todo = cases(
             _csv(args.scenarios),
             _csv(args.modes),
             _csv(args.conditions),
-            [int(x) for x in _csv(args.seeds)],
+            [_seed(x) for x in _csv(args.seeds)],
             rate_hz=args.rate,
             duration_s=args.duration,
             overrides=overrides,
         )
         for c in {c.scenario for c in todo}:
             load_scenario(c)
+        for cell in {replace(c, condition="", seed=0) for c in todo}:  # the fleets the workers will run
+            parse_fleet(fleet_to_data(case_config(cell)), f"{cell.scenario} ({cell.mode}, --set)")
     except ValueError as e:  # FleetConfigError is one
         print(f"hil-mock matrix: {e}", file=sys.stderr)
         return 2

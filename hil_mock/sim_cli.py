@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from hil_mock import options as o
 from onboard.core.config import FleetConfigError, load_scenario
 
 if TYPE_CHECKING:
@@ -26,20 +27,28 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument(
         "--scenario", required=True, metavar="NAME|FILE", help="a shipped scenario or a fleet file"
     )
-    p.add_argument("--rate", type=float, metavar="HZ", help="control rate (default: the fleet file's)")
     p.add_argument(
-        "--physics-hz", type=float, metavar="HZ", help="physics rate, >= 1000 (default: the file's)"
+        "--rate", type=o.CONTROL_HZ, metavar="HZ", help="control rate, 1..1000 (default: the fleet file's)"
     )
-    p.add_argument("--duration", type=float, metavar="S", help="simulated seconds (default: the file's)")
+    p.add_argument(
+        "--physics-hz", type=o.PHYSICS_HZ, metavar="HZ", help="physics rate, >= 1000 (default: the file's)"
+    )
+    p.add_argument(
+        "--duration", type=o.DURATION_S, metavar="S", help="simulated seconds (default: the file's)"
+    )
     p.add_argument("--controller", choices=("ftppc", "ft"), help="FT-PPC (paper) or the comparison law (47)")
     p.add_argument(
         "--mode", choices=("paper", "robust"), help="the law as printed, or robust (default: the file's)"
     )
-    p.add_argument("--delay", type=float, metavar="S", help="neighbour-exchange delay")
-    p.add_argument("--jitter", type=float, metavar="S", help="extra uniform random delay in [0, S)")
-    p.add_argument("--loss", type=float, metavar="P", help="neighbour-message loss probability in [0, 1)")
-    p.add_argument("--seed", type=int, metavar="N", help="seed of the network impairment and the disturbance")
-    p.add_argument("--disturbance", type=float, metavar="NM", help="bounded disturbance per side, N·m")
+    p.add_argument("--delay", type=o.DELAY_S, metavar="S", help="neighbour-exchange delay")
+    p.add_argument("--jitter", type=o.DELAY_S, metavar="S", help="extra uniform random delay in [0, S)")
+    p.add_argument("--loss", type=o.LOSS, metavar="P", help="neighbour-message loss probability in [0, 1)")
+    p.add_argument(
+        "--seed", type=o.SEED, metavar="N", help="seed of the network impairment and the disturbance"
+    )
+    p.add_argument(
+        "--disturbance", type=o.DISTURBANCE_NM, metavar="NM", help="bounded disturbance per side, N·m"
+    )
     p.add_argument(
         "--sensors", action="store_true", help="control on estimates from encoder + MPU6050 models (sensing)"
     )

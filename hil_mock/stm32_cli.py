@@ -89,9 +89,18 @@ def run_stm32(args: argparse.Namespace) -> int:
     except FleetConfigError as e:
         print(f"hil-mock stm32: {e}", file=sys.stderr)
         return 2
-    if not args.time_scale > 0:
-        print("hil-mock stm32: --time-scale must be > 0", file=sys.stderr)
-        return 2
+    from hil_mock import options as o
+
+    for problem in (
+        o.BAUD.problem("--baud", args.baud),
+        o.TRACE_HZ.problem("--trace-hz", args.trace_hz),
+        o.TIME_SCALE.problem("--time-scale", args.time_scale),
+        o.DURATION_S.problem("--duration", args.duration),
+        o.SEED.problem("--seed", args.seed),
+    ):
+        if problem is not None:
+            print(f"hil-mock stm32: {problem}", file=sys.stderr)
+            return 2
     switches = FaultSwitches(**{n: getattr(args, n) for n in _SWITCHES}, silent=args.silent)
     schedule = list(args.at)
     if args.duration is not None:

@@ -139,8 +139,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error("the following arguments are required: --role")
     if args.id is None:
         p.error("the following arguments are required: --id")
-    if args.baud is not None and args.baud <= 0:
-        p.error(f"argument --baud: expected a positive integer, got {args.baud}")
+    from onboard.core.config import SERIAL_BAUD_MAX, SERIAL_BAUD_MIN
+
+    if args.baud is not None and not SERIAL_BAUD_MIN <= args.baud <= SERIAL_BAUD_MAX:
+        p.error(
+            f"argument --baud: expected an integer in [{SERIAL_BAUD_MIN}, {SERIAL_BAUD_MAX}], got {args.baud}"
+        )
     cfg = load_fleet_or_exit(args.config)
     source = args.config or f"the embedded {DEFAULT_SCENARIO} fleet"
     ids = [r.id for r in cfg.robots]

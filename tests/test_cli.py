@@ -65,6 +65,11 @@ def test_version_and_help() -> None:
         (("--role", "boss", "--id", "0"), "argument --role: invalid choice"),
         (("--role", "leader", "--id", "x"), "argument --id: invalid int value"),
         (("--role", "leader", "--id", "0", "--baud", "-5"), "--baud"),
+        (("--role", "leader", "--id", "0", "--baud", "0"), "--baud: expected an integer in [50, 4000000]"),
+        (
+            ("--role", "leader", "--id", "0", "--baud", "4000001"),
+            "--baud: expected an integer in [50, 4000000]",
+        ),
         (("--role", "leader", "--id", "0", "--log-format", "xml"), "--log-format"),
         (("--role", "leader", "--id", "0", "--frobnicate"), "unrecognized arguments: --frobnicate"),
         (("--role", "follower", "--id", "0"), "--role follower does not match"),
@@ -107,6 +112,22 @@ def _unknown_key(d: dict) -> None:  # type: ignore[type-arg]
     d["zenoh"]["colour"] = "blue"
 
 
+def _torque(nm: float) -> object:
+    def edit(d: dict) -> None:  # type: ignore[type-arg]
+        d["controller"]["torque_limit_nm"] = nm
+
+    return edit
+
+
+def _watchdog_5000(d: dict) -> None:  # type: ignore[type-arg]
+    d["serial"]["watchdog_ms"] = 5000
+
+
+def _telemetry_1500(d: dict) -> None:  # type: ignore[type-arg]
+    d["rates"]["telemetry_hz"] = 1500
+    d["rates"]["physics_hz"] = 2000
+
+
 @pytest.mark.parametrize(
     "edit,needle",
     [
@@ -115,6 +136,14 @@ def _unknown_key(d: dict) -> None:  # type: ignore[type-arg]
         (_bad_rate, "rates.control_hz"),
         (_two_leaders, "leader"),
         (_unknown_key, "colour"),
+        # issue 10, item 3: what the motor board refuses fails the check (70 N·m gave a traceback at run time)
+        (_torque(70), "controller.torque_limit_nm: expected 0.001..32.767 N·m"),
+        (_torque(40), "controller.torque_limit_nm: expected 0.001..32.767 N·m"),
+        (
+            _watchdog_5000,
+            "serial.watchdog_ms: expected 10..1000 ms (the motor board's Config range), got 5000",
+        ),
+        (_telemetry_1500, "rates.telemetry_hz: expected 1..1000 Hz"),
     ],
 )
 def test_fleet_file_errors(tmp_path: Path, edit: object, needle: str) -> None:
@@ -145,3 +174,70 @@ def test_check_config_summary(tmp_path: Path) -> None:
     assert "fleet 'paper-experiment' is valid" in r.stdout
     assert "robot 3: follower, in-neighbours [1, 2]" in r.stdout
     assert "zenoh: client" in r.stdout
+
+
+# --- hostile fleet files, in every command that loads one (issue 10, item 5) -----------------------------
+
+
+def _hostile_files(tmp_path: Path) -> dict[str, str]:
+    good = yaml.safe_dump(fleet_to_data(load_scenario("paper-experiment")))
+    files = {
+        "nested": "name: " + "[" * 100_000 + "]" * 100_000 + "\n",  # RecursionError
+        "401 digits": good + "duration_s: 1" + "0" * 400 + "\n",  # OverflowError
+        "5000 digits": "name: " + "9" * 5000 + "\n",  # ValueError
+        "large": good + "#" * 400_000 + "\n",  # refused by its size (50 MB took > 20 s, > 3.8 GB)
+    }
+    out = {}
+    for name, text in files.items():
+        f = tmp_path / f"{name.replace(' ', '-')}.yaml"
+        f.write_text(text)
+        out[name] = str(f)
+    out["/dev/zero"] = "/dev/zero"  # was read until MemoryError
+    return out
+
+
+def _limited() -> None:
+    import resource
+
+    resource.setrlimit(resource.RLIMIT_AS, (2 << 30, 2 << 30))  # bounded memory (zenoh reserves ~1 GiB)
+
+
+FLEET_COMMANDS: dict[str, list[str]] = {
+    "onboard --check-config": ["onboard.cli", "--check-config", "{f}"],
+    "onboard": ["onboard.cli", "--role", "leader", "--id", "0", "--config", "{f}"],
+    "onboard-ctl": ["onboard.ctl", "--config", "{f}", "--timeout", "1", "status"],
+    "onboard-router": ["onboard.router", "--config", "{f}"],
+    "onboard-deploy": [
+        "deploy.provision",
+        "render",
+        "--fleet",
+        "{f}",
+        "--inventory",
+        "i",
+        "--pki",
+        "p",
+        "--root",
+        "r",
+    ],
+    "onboard-certs": ["deploy.certs", "--fleet", "{f}", "--out", "{tmp}/pki"],
+    "hil-mock sim": ["hil_mock.cli", "sim", "--scenario", "{f}"],
+    "hil-mock fleet": ["hil_mock.cli", "fleet", "--scenario", "{f}"],
+    "hil-mock matrix": ["hil_mock.cli", "matrix", "--scenarios", "{f}"],
+    "hil-mock stm32": ["hil_mock.cli", "stm32", "--config", "{f}", "--id", "0"],
+}
+CASES = [("onboard --check-config", k) for k in ("nested", "401 digits", "5000 digits", "large", "/dev/zero")]
+CASES += [(cmd, k) for cmd in list(FLEET_COMMANDS)[1:] for k in ("nested", "/dev/zero")]
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(("command", "kind"), CASES, ids=[f"{c}:{k}" for c, k in CASES])
+def test_hostile_fleet_file_is_one_line_in_every_command(tmp_path: Path, command: str, kind: str) -> None:
+    path = _hostile_files(tmp_path)[kind]
+    argv = [a.format(f=path, tmp=tmp_path) for a in FLEET_COMMANDS[command]]
+    r = subprocess.run(
+        [sys.executable, "-m", *argv], capture_output=True, text=True, timeout=60, preexec_fn=_limited
+    )
+    assert r.returncode == 2, (r.returncode, r.stderr[-500:])
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and len(lines[0]) < 400, r.stderr[-500:]
+    assert path in lines[0] and "Traceback" not in r.stderr

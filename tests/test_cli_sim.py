@@ -81,8 +81,10 @@ def test_check_fails_when_a_claim_is_false(tmp_path: Path) -> None:
 def test_sim_rejects_bad_input(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     assert main(["sim", "--scenario", "no-such-scenario"]) == 2
     assert "neither a shipped scenario" in capsys.readouterr().err
-    assert main(["sim", "--scenario", "paper-experiment", "--loss", "1.5", "--duration", "1"]) == 2
-    assert "loss" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as info:  # a usage error of the parser (hil_mock/options.py)
+        main(["sim", "--scenario", "paper-experiment", "--loss", "1.5", "--duration", "1"])
+    assert info.value.code == 2
+    assert "--loss: expected a number with 0 <= value < 1" in capsys.readouterr().err
     bad = tmp_path / "bad.yaml"
     bad.write_text("name: x\nrobots: 3\n")
     assert main(["sim", "--scenario", str(bad)]) == 2
@@ -180,3 +182,72 @@ def test_the_core_does_not_import_matplotlib() -> None:
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True
     )
     assert proc.stdout.strip() == "False"
+
+
+# --- every numeric option is finite and in a stated range (issue 10, item 5) -----------------------------
+
+BAD_SIM_OPTIONS: list[tuple[str, str, str]] = [
+    ("--duration", "inf", "0 < value <= 100000"),  # raised OverflowError
+    ("--duration", "-1", "0 < value <= 100000"),  # exited 0 with "funnel held: True" after no tick
+    ("--duration", "0", "0 < value <= 100000"),
+    ("--duration", "nan", "0 < value <= 100000"),
+    ("--duration", "1e6", "0 < value <= 100000"),
+    ("--rate", "1e9", "1 <= value <= 1000"),  # ran for ever
+    ("--rate", "0", "1 <= value <= 1000"),
+    ("--rate", "-inf", "1 <= value <= 1000"),
+    ("--physics-hz", "10", "1000 <= value <= 100000"),
+    ("--physics-hz", "1e12", "1000 <= value <= 100000"),
+    ("--delay", "-1", "0 <= value <= 10"),
+    ("--delay", "inf", "0 <= value <= 10"),
+    ("--jitter", "nan", "0 <= value <= 10"),
+    ("--loss", "1", "0 <= value < 1"),
+    ("--loss", "-0.1", "0 <= value < 1"),
+    ("--seed", "-1", "0 <= value <= 9223372036854775807"),
+    ("--seed", "1" + "0" * 5000, "0 <= value <= 9223372036854775807"),
+    ("--seed", "1.5", "an integer"),
+    ("--disturbance", "inf", "0 <= value <= 1000"),
+    ("--disturbance", "-1", "0 <= value <= 1000"),
+]
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(
+    ("option", "value", "expected"), BAD_SIM_OPTIONS, ids=[f"{o}={v[:8]}" for o, v, _ in BAD_SIM_OPTIONS]
+)
+def test_sim_numeric_options_are_bounded(
+    option: str, value: str, expected: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["sim", "--scenario", "paper-experiment", "--duration", "1", "--quiet", f"{option}={value}"])
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert err.startswith(f"hil-mock sim: error: argument {option}: expected "), err
+    assert expected in err and len(err) < 300
+
+
+@pytest.mark.timeout(120)
+def test_sim_bad_option_from_the_shell_is_one_line() -> None:
+    proc = subprocess.run(
+        [sys.executable, "-m", "hil_mock.cli", "sim", "--scenario", "paper-experiment", "--rate", "1e9"],
+        capture_output=True,
+        text=True,
+        timeout=60,
+        check=False,
+    )
+    assert proc.returncode == 2
+    assert proc.stderr.strip() == (
+        "hil-mock sim: error: argument --rate: expected a number with 1 <= value <= 1000 "
+        "(Hz: the control loop's rates), got '1e9' (see --help)"
+    )
+    assert proc.stdout == ""
+
+
+def test_sim_options_at_their_limits_run(tmp_path: Path) -> None:
+    out = tmp_path / "r.json"
+    argv = ["sim", "--scenario", "paper-experiment", "--duration", "0.05", "--rate", "1000"]
+    assert (
+        main([*argv, "--physics-hz", "1000", "--loss", "0", "--seed", "0", "--json", str(out), "--quiet"])
+        == 0
+    )
+    assert json.loads(out.read_text())["control_hz"] == 1000.0

@@ -131,3 +131,36 @@ def test_paper_mode_on_the_library_is_reported(library_runs: list[CellResult]) -
     paper = [r for r in library_runs if r.case.mode == "paper"]
     assert len(paper) == len(LIBRARY)
     print("\n" + format_matrix(paper))
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(
+    ("option", "value"),
+    [("--rate", "1e9"), ("--rate", "0"), ("--duration", "inf"), ("--duration", "-1"), ("--workers", "0"),
+     ("--workers", "100000")],
+)  # fmt: skip
+def test_matrix_numeric_options_are_bounded(
+    option: str, value: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as info:
+        main(["matrix", "--scenarios", "chain-4", "--conditions", "ideal", option, value])
+    assert info.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(
+        f"hil-mock matrix: error: argument {option}: expected"
+    )
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(
+    ("args", "what"),
+    [(("--seeds", "-1"), "--seeds"), (("--seeds", "1e3"), "--seeds"), (("--set", "k_s=inf"), "--set"),
+     (("--set", "k_s"), "--set"), (("--set", "bogus=1"), "--set"), (("--set", "m_s=9.5"), "--set"),
+     (("--set", "k_s=5"), "controller.k_s: expected a value with 0 < value < 1")],
+)  # fmt: skip
+def test_matrix_list_options_are_checked(
+    args: tuple[str, str], what: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["matrix", "--scenarios", "chain-4", "--conditions", "ideal", *args]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and what in err, err

@@ -427,3 +427,34 @@ def test_cli_ctl(tmp_path: Path) -> None:
     finally:
         p.kill()
         p.communicate()
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize(
+    ("option", "value", "expected"),
+    [
+        ("--baud", "0", "--baud: expected an integer with 50 <= value <= 4000000"),  # ran, exit 0
+        ("--baud", "-9600", "--baud: expected an integer with 50 <= value <= 4000000"),
+        ("--baud", "4000001", "--baud: expected an integer with 50 <= value <= 4000000"),
+        ("--trace-hz", "0", "--trace-hz: expected"),
+        ("--trace-hz", "inf", "--trace-hz: expected"),
+        ("--time-scale", "inf", "--time-scale: expected"),
+        ("--time-scale", "nan", "--time-scale: expected"),
+        ("--duration", "-1", "--duration: expected"),
+        ("--duration", "inf", "--duration: expected"),
+        ("--seed", "-1", "--seed: expected"),
+    ],
+)
+def test_cli_numeric_options_are_refused_in_one_line(option: str, value: str, expected: str) -> None:
+    # (--duration 1: before the check, a bad --baud ran the board and exited 0 after a second)
+    duration = [] if option == "--duration" else ["--duration", "1"]
+    r = subprocess.run(
+        [*_hil_mock(), "stm32", "--id", "1", *duration, option, value],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert r.returncode == 2, (r.returncode, r.stderr[-300:])
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert r.stderr.startswith("hil-mock stm32: ") and expected in r.stderr, r.stderr
+    assert r.stdout == ""
