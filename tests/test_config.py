@@ -645,7 +645,7 @@ HOSTILE: list[tuple[str, str, str]] = [
         _valid_text() + "controller: {n_s: 1" + "0" * 399 + "1}\n",
         "controller.n_s: expected",
     ),
-    ("5000-digit int", "name: " + "9" * 5000 + "\n", "integer"),
+    ("5000-digit int", "name: " + "9" * 5000 + "\n", "value has 5000 digits"),
     (
         "1000-digit slot key",
         _valid_text().replace("slots:\n", "slots:\n    '" + "1" * 1000 + "': [3, 3]\n"),

@@ -899,7 +899,7 @@ class _Loader(yaml.SafeLoader):
         try:
             return super().construct_object(node, deep=deep)
         except (ValueError, OverflowError) as e:
-            what = " ".join(str(e).split())[:120]
+            what = " ".join(str(e).split(";")[0].split())[:120]  # (not the advice to raise the limit)
             raise yaml.constructor.ConstructorError(
                 None, None, f"cannot read the value: {what}", node.start_mark
             ) from None
