@@ -1,4 +1,4 @@
-"""The plant bridge of the emulated motor board (firmware_protocol/stm32/core/bridge.h): sensors in, duties out.
+"""The plant bridge of the emulated motor board (firmware_protocol/stm32/core/bridge.h): sensors in, duty out.
 
 The firmware's ``qemu`` board talks to the plant on its USART2 with frames of the host protocol's header and
 framing (SPEC.md §3-§4: version, type, length, seq, payload, check, COBS between 0x00 delimiters), checked
@@ -11,7 +11,8 @@ not host-protocol messages; they never travel on the link to the daemon.
     I2cWrite 0x32 MCU -> plant  u8 device, u8 register, u8 value
     Sample   0x34 MCU -> plant  no payload: sample the sensors now, answer with Sensors
     Boot     0x33 MCU -> plant  u32 firmware_id, u32 kt (µN·m/A), u32 resistance (mΩ), u16 gear x100,
-                                u16 encoder counts per wheel revolution, u16 duty_max
+                                u16 encoder counts per wheel revolution, u16 duty_max, u8 motor_neg,
+                                u8 encoder_neg (bit k set: wheel k's motor / encoder is wired reversed)
 
 :class:`MotorModel` is the inverse of the firmware's torque-to-duty mapping (core/motor.h): the torque a wheel
 gets from a duty at a wheel speed.
@@ -103,21 +104,31 @@ class Boot:
     gear_x100: int
     counts_per_rev: int
     duty_max: int
+    motor_neg: int = 0
+    encoder_neg: int = 0
 
     def pack(self) -> bytes:
         return struct.pack(
-            "<IIIHHH",
+            "<IIIHHHBB",
             self.firmware_id,
             self.kt_unm_per_a,
             self.resistance_mohm,
             self.gear_x100,
             self.counts_per_rev,
             self.duty_max,
+            self.motor_neg,
+            self.encoder_neg,
         )
 
     @classmethod
     def unpack(cls, p: bytes) -> Boot:
-        return cls(*struct.unpack_from("<IIIHHH", p, 0))
+        return cls(*struct.unpack_from("<IIIHHHBB", p, 0))
+
+    def motor_sign(self, k: int) -> int:
+        return -1 if self.motor_neg >> k & 1 else 1
+
+    def encoder_sign(self, k: int) -> int:
+        return -1 if self.encoder_neg >> k & 1 else 1
 
     def motor(self) -> MotorModel:
         return MotorModel(
@@ -146,7 +157,7 @@ _TYPES: dict[int, tuple[type[Sensors] | type[Drive] | type[I2cWrite] | type[Boot
     Sensors.TYPE: (Sensors, 25),
     Drive.TYPE: (Drive, 9),
     I2cWrite.TYPE: (I2cWrite, 3),
-    Boot.TYPE: (Boot, 18),
+    Boot.TYPE: (Boot, 20),
     Sample.TYPE: (Sample, 0),
 }
 

@@ -70,6 +70,9 @@ def add_stm32_arguments(p: argparse.ArgumentParser) -> None:
             help=f"fault switch {name}: per-byte probability",
         )
     p.add_argument("--silent", action="store_true", help="start silent (not answering)")
+    from hil_mock import qemu_cli
+
+    qemu_cli.add_arguments(p)
     p.add_argument(
         "--at",
         type=_at,
@@ -82,6 +85,11 @@ def add_stm32_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_stm32(args: argparse.Namespace) -> int:
     from hil_mock.stm32 import FaultSwitches, MockOptions, MockStm32, install_signal_handlers, json_logger
+
+    if args.firmware:
+        from hil_mock import qemu_cli
+
+        return qemu_cli.run(args)
 
     try:
         cfg = load_scenario(args.config or args.scenario or "paper-experiment")

@@ -71,25 +71,28 @@ static void update_counts(app_t *a)
     }
 }
 
-static void read_encoders(app_t *a)
+static void read_encoders(app_t *a, uint32_t now_us)
 {
     int k;
     uint8_t oldest;
+    uint32_t span_us;
     update_counts(a);
-    /* speed and edge rate over the window */
+    /* speed and edge rate over the window, divided by the time it really spans (ticks can be late) */
     a->hist_i = (uint8_t)((a->hist_i + 1u) % (APP_SPEED_WINDOW_MS + 1u));
     memcpy(a->hist[a->hist_i], a->counts, sizeof a->counts);
+    a->hist_us[a->hist_i] = now_us;
     if (a->hist_n < APP_SPEED_WINDOW_MS + 1u) a->hist_n++;
     if (a->hist_n < APP_SPEED_WINDOW_MS + 1u) return;
     oldest = (uint8_t)((a->hist_i + 1u) % (APP_SPEED_WINDOW_MS + 1u));
+    span_us = now_us - a->hist_us[oldest];
+    if (span_us == 0u) return;
     a->encoder_bad = 0;
     for (k = 0; k < 4; k++) {
         int32_t delta = (int32_t)((uint32_t)a->counts[k] - (uint32_t)a->hist[oldest][k]);
-        int32_t mag = delta < 0 ? -delta : delta;
-        if ((uint32_t)mag > (uint32_t)ENCODER_MAX_COUNTS_PER_S / (1000u / APP_SPEED_WINDOW_MS))
-            a->encoder_bad = 1;
-        a->wheel_radps[k] =
-            (float)delta * (TWO_PI_F * 1000.0f / ((float)ENCODER_COUNTS_PER_REV * (float)APP_SPEED_WINDOW_MS));
+        uint32_t mag = (uint32_t)(delta < 0 ? -delta : delta);
+        /* mag / span > max counts per second, without overflow: span <= ~100 ms, mag < 2^16 in practice */
+        if ((uint64_t)mag * 1000000u > (uint64_t)ENCODER_MAX_COUNTS_PER_S * span_us) a->encoder_bad = 1;
+        a->wheel_radps[k] = (float)delta * (TWO_PI_F * 1e6f / ((float)ENCODER_COUNTS_PER_REV * (float)span_us));
     }
 }
 
@@ -171,7 +174,7 @@ void app_tick(app_t *a, uint32_t now_us)
 
     a->ticks++;
     a->last_tick_us = now_us;
-    read_encoders(a);
+    read_encoders(a, now_us);
     check_supply(a);
     if (!a->imu_ready && time_reached(now_us, a->imu_next_setup_us)) {
         uint32_t err = (uint32_t)imu_setup();

@@ -32,6 +32,7 @@ typedef struct {
     uint32_t enc_ext[4];                          /* 32-bit extension of the raw counters (wrapping) */
     int32_t counts[4];                            /* signed: forward motion counts up */
     int32_t hist[APP_SPEED_WINDOW_MS + 1u][4];    /* counts at the last ticks (ring) */
+    uint32_t hist_us[APP_SPEED_WINDOW_MS + 1u];    /* when (a late tick must not look like a fast wheel) */
     uint8_t hist_i, hist_n;
     float wheel_radps[4];
     /* IMU */

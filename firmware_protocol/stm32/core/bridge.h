@@ -14,8 +14,9 @@
  *                               (bit 0: drivers enabled)
  *   0x32 I2cWrite MCU -> plant   3 B: u8 device address, u8 register, u8 value
  *   0x34 Sample   MCU -> plant   0 B: sample the sensors now and answer with Sensors
- *   0x33 Boot     MCU -> plant  18 B: u32 firmware_id, u32 kt (µN·m/A), u32 winding resistance (mΩ),
- *                               u16 gear ratio x100, u16 encoder counts per wheel revolution, u16 duty_max
+ *   0x33 Boot     MCU -> plant  20 B: u32 firmware_id, u32 kt (µN·m/A), u32 winding resistance (mΩ),
+ *                               u16 gear ratio x100, u16 encoder counts per wheel revolution, u16 duty_max,
+ *                               u8 motor_neg (bit k: MOTOR_SIGN[k] is -1), u8 encoder_neg (ENCODER_SIGN)
  */
 #ifndef FW_BRIDGE_H
 #define FW_BRIDGE_H
@@ -33,7 +34,7 @@
 #define BR_LEN_SENSORS 25u
 #define BR_LEN_DRIVE 9u
 #define BR_LEN_I2C_WRITE 3u
-#define BR_LEN_BOOT 18u
+#define BR_LEN_BOOT 20u
 #define BR_LEN_SAMPLE 0u
 #define BR_MAX_PAYLOAD 25u
 #define BR_CHECK_LEN 2u

@@ -151,15 +151,23 @@ static void bridge_send(uint8_t type, const uint8_t *payload, uint8_t len)
     if (n != 0u && usart_write(USART2, &br_tx, frame, n)) br_seq++;
 }
 
+static const int8_t motor_sign[4] = MOTOR_SIGN, enc_sign[4] = ENCODER_SIGN;
+
 static void send_boot(void)
 {
     uint8_t p[BR_LEN_BOOT];
+    int k;
     br_put32(&p[0], FIRMWARE_ID);
     br_put32(&p[4], (uint32_t)(MOTOR_KT_NM_PER_A * 1e6f + 0.5f));
     br_put32(&p[8], (uint32_t)(MOTOR_R_OHM * 1e3f + 0.5f));
     br_put16(&p[12], (uint16_t)(MOTOR_GEAR_RATIO * 100.0f + 0.5f));
     br_put16(&p[14], (uint16_t)ENCODER_COUNTS_PER_REV);
     br_put16(&p[16], (uint16_t)MOTOR_DUTY_MAX);
+    p[18] = p[19] = 0;
+    for (k = 0; k < 4; k++) {
+        if (motor_sign[k] < 0) p[18] |= (uint8_t)(1u << k);
+        if (enc_sign[k] < 0) p[19] |= (uint8_t)(1u << k);
+    }
     bridge_send(BR_BOOT, p, BR_LEN_BOOT);
     boot_us = board_micros();
 }

@@ -1,0 +1,100 @@
+"""``hil-mock stm32 --firmware ELF``: the motor board as the real firmware under QEMU (qemu_stm32.py).
+
+Same arguments, outputs and control socket as the Python mock (docs/hil.md); the first stdout line is the
+device to open. ``--firmware build`` builds the ``qemu`` board first (make: only when missing or stale).
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+from pathlib import Path
+
+from onboard.core.config import FleetConfigError, load_scenario
+
+_SWITCHES = ("tx_drop", "tx_corrupt", "rx_drop", "rx_corrupt")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--firmware",
+        metavar="ELF",
+        help="run this firmware (board qemu) under QEMU instead of the Python mock; 'build' builds it first",
+    )
+    p.add_argument("--qemu", default="qemu-system-arm", help="the QEMU binary (default qemu-system-arm)")
+
+
+def firmware_path(spec: str) -> Path:
+    """The ELF for ``--firmware`` (``build``: build the qemu board now). Raises FirmwareError."""
+    if spec == "build":
+        from hil_mock.firmware import build
+
+        return build("qemu")
+    return Path(spec)
+
+
+def run(args: argparse.Namespace) -> int:
+    from hil_mock.firmware import FirmwareError
+    from hil_mock.qemu_stm32 import QemuError, QemuStm32, qemu_missing
+    from hil_mock.stm32 import FaultSwitches, MockOptions, json_logger
+
+    try:
+        cfg = load_scenario(args.config or args.scenario or "paper-experiment")
+        cfg.robot(args.id)
+    except FleetConfigError as e:
+        print(f"hil-mock stm32: {e}", file=sys.stderr)
+        return 2
+    if args.time_scale != 1.0:
+        print("hil-mock stm32: --firmware runs on QEMU's clock: --time-scale must be 1", file=sys.stderr)
+        return 2
+    missing = qemu_missing(args.qemu)
+    if missing is not None:
+        print(f"hil-mock stm32: {missing}", file=sys.stderr)
+        return 2
+    try:
+        elf = firmware_path(args.firmware)
+    except FirmwareError as e:
+        print(f"hil-mock stm32: {e}", file=sys.stderr)
+        return 2
+    if not elf.is_file():
+        print(f"hil-mock stm32: --firmware {elf}: no such file", file=sys.stderr)
+        return 2
+    schedule = list(args.at)
+    if args.duration is not None:
+        schedule.append((args.duration, {"stop": True}))
+    opts = MockOptions(
+        robot_id=args.id,
+        link=args.link,
+        baud=args.baud,
+        throttle=not args.no_throttle,
+        trace=args.trace,
+        trace_hz=args.trace_hz,
+        summary=args.summary,
+        control=args.control,
+        seed=args.seed,
+        faults=FaultSwitches(**{n: getattr(args, n) for n in _SWITCHES}, silent=args.silent),
+        schedule=tuple(schedule),
+    )
+    try:
+        board = QemuStm32(cfg, opts, elf, qemu=args.qemu, log=json_logger(args.id))
+    except (OSError, ValueError, QemuError) as e:
+        print(f"hil-mock stm32: {e}", file=sys.stderr)
+        return 2
+
+    def _stop(signum: int, frame: object) -> None:
+        board.stop()
+
+    def _reset(signum: int, frame: object) -> None:
+        board.request({"reset": True})
+
+    def _silent(signum: int, frame: object) -> None:
+        board.request({"silent": not board.faults.silent})
+
+    signal.signal(signal.SIGTERM, _stop)
+    signal.signal(signal.SIGINT, _stop)
+    signal.signal(signal.SIGUSR1, _reset)
+    signal.signal(signal.SIGUSR2, _silent)
+    print(board.pty.path, flush=True)
+    board.run()
+    return 0

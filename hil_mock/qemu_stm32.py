@@ -1,0 +1,732 @@
+"""The motor board as the real firmware under QEMU: the processor in the loop.
+
+:class:`QemuStm32` runs ``qemu-system-arm -M stm32vldiscovery -kernel ELF`` with the firmware's ``qemu`` board
+(firmware_protocol/stm32) and puts the Python mock's plant and sensor models behind its plant bridge:
+
+- **USART1** (the link) goes to a UNIX socket of ours and on to a
+  :class:`~hil_mock.pty_throttle.ThrottledPty`: the same pseudo-terminal, at the configured baud rate, as
+  :class:`hil_mock.stm32.MockStm32` gives the daemon (QEMU's USARTs have no baud rate). The fault switches
+  (drop, corrupt, silent, unplug) act on this path.
+- **USART2** (the plant bridge, :mod:`hil_mock.bridge`): the firmware asks for a sample (Sample) and gets the
+  encoder counters (16-bit, as wired) and the MPU6050's register image from
+  :class:`~hil_mock.sensors.SensorSuite` on the true state at that instant, plus the supply voltage; it sends
+  its PWM duties (Drive). The wheels get ``MotorModel.torque_nm(duty, supply, true wheel speed)`` with the
+  motor constants the firmware reports at boot (Boot), recomputed at every physics step: the daemon's torque
+  reaches the wheels only through the firmware's duty and the motor model. No Drive for 50 ms, drivers
+  disabled, or no Boot yet: zero torque.
+
+``reset`` restarts QEMU (a power cycle of the MCU: clock, session and counters start over; the plant keeps
+moving with its wheels unpowered). The summary and status mirror the Python mock's, read from the firmware's
+own frames on the link (Telemetry status and faults, McuStats), plus QEMU's CPU time.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import dataclasses
+import json
+import math
+import os
+import random
+import selectors
+import shutil
+import signal
+import socket
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import IO, Any
+
+from firmware_protocol import (
+    FAULT_NAMES,
+    STATUS_ARMED,
+    STATUS_ENABLED,
+    STATUS_HELLO_OK,
+    Decoder,
+    McuStats,
+    Telemetry,
+    TorqueCommand,
+)
+from hil_mock import bridge as br
+from hil_mock.plant import Plant
+from hil_mock.pty_throttle import ThrottledPty
+from hil_mock.sensors import SensorSuite
+from hil_mock.stm32 import FaultSwitches, MockOptions, impair
+from onboard.core.config import FleetConfig
+from onboard.core.model import WheelTorques
+
+__all__ = ["DRIVE_TIMEOUT_S", "QemuCounters", "QemuError", "QemuStm32", "qemu_missing"]
+
+QEMU = "qemu-system-arm"
+DRIVE_TIMEOUT_S = 0.05
+"""No Drive frame for this long (QEMU stopped, the firmware hung): the wheels get no torque."""
+SUPPLY_MV = 12000
+UNDERVOLTAGE_MV = 9000
+_ENCODER_GLITCH = 20000  # counts added per sample while the "encoder" fault is on: an implausible edge rate
+_MPU_CONFIG = {
+    0x19: "SMPLRT_DIV",
+    0x1A: "CONFIG",
+    0x1B: "GYRO_CONFIG",
+    0x1C: "ACCEL_CONFIG",
+    0x6B: "PWR_MGMT_1",
+}
+_GYRO_FS = {250: 0, 500: 1, 1000: 2, 2000: 3}
+_ACCEL_FS = {2: 0, 4: 1, 8: 2, 16: 3}
+_QEMU_FAULTS = ("imu", "undervoltage", "encoder")
+_SWITCH_KEYS = ("tx_drop", "tx_corrupt", "rx_drop", "rx_corrupt", "silent")
+_CONTROL_KEYS = (*_SWITCH_KEYS, "unplug", "plug", "reset")
+_CONTROL_KEYS_ALL = (*_CONTROL_KEYS, "fault", "clear_fault", "status", "stop")
+
+
+class QemuError(RuntimeError):
+    """QEMU could not be started or did not connect (one line)."""
+
+
+def qemu_missing(binary: str = QEMU) -> str | None:
+    """A one-line reason when QEMU is not installed, else None."""
+    if shutil.which(binary) is None:
+        return f"{binary} not found: apt-get install --no-install-recommends qemu-system-arm"
+    return None
+
+
+def _die_with_parent() -> None:
+    with contextlib.suppress(OSError, AttributeError):
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG: QEMU ends with us
+
+
+def _proc_cpu_s(pid: int) -> float | None:
+    try:
+        with open(f"/proc/{pid}/stat", encoding="ascii") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+@dataclasses.dataclass
+class QemuCounters:
+    starts: int = 0
+    resets: int = 0
+    frames_tx: int = 0  # firmware frames seen on the link
+    telemetry: int = 0
+    commands: int = 0
+    samples: int = 0  # Sensors frames answered
+    drives: int = 0
+    bridge_errors: int = 0
+    drive_timeouts: int = 0
+    physics_steps: int = 0
+    bytes_dropped_tx: int = 0
+    bytes_corrupted_tx: int = 0
+    bytes_dropped_rx: int = 0
+    bytes_corrupted_rx: int = 0
+    bytes_ignored_silent: int = 0
+    first_torque_wall_s: float | None = None
+
+
+class QemuStm32:
+    """One emulated motor board (see the module docstring): ``run()`` blocks until stopped."""
+
+    def __init__(
+        self,
+        cfg: FleetConfig,
+        opts: MockOptions,
+        firmware: Path,
+        qemu: str = QEMU,
+        log: Callable[[dict[str, Any]], None] | None = None,
+    ) -> None:
+        if not opts.time_scale == 1.0:
+            raise ValueError("the firmware runs on QEMU's clock: --time-scale must be 1")
+        if not firmware.is_file():
+            raise FileNotFoundError(f"firmware {firmware}: no such file")
+        missing = qemu_missing(qemu)
+        if missing is not None:
+            raise QemuError(missing)
+        self.cfg, self.opts, self.firmware, self.qemu_bin = cfg, opts, firmware, qemu
+        self.robot_id = opts.robot_id
+        cfg.robot(opts.robot_id)
+        rest = dataclasses.replace(
+            cfg,
+            robots=tuple(
+                dataclasses.replace(r, initial_v_mps=0.0, initial_omega_radps=0.0) for r in cfg.robots
+            ),
+        )
+        self.plant = Plant.from_config(rest, opts.robot_id)
+        self.vehicle = cfg.plant.vehicle or cfg.vehicle
+        self.faults: FaultSwitches = opts.faults
+        self.hw_faults: set[str] = set()
+        self.counters = QemuCounters()
+        self._log = log or (lambda rec: None)
+        self._rng = random.Random(f"qemu-faults:{opts.seed}:{opts.robot_id}")
+        self.pty = ThrottledPty(opts.baud or cfg.serial.baud, opts.link, throttle=opts.throttle)
+        self._dt = 1.0 / cfg.rates.physics_hz
+        self._trace_every = max(1, round(cfg.rates.physics_hz / opts.trace_hz)) if opts.trace_hz > 0 else 0
+        self._trace_file: IO[str] | None = None
+        if opts.trace:
+            self._trace_file = open(opts.trace, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
+        self._mono0 = time.monotonic()
+        self._wall0 = time.time()
+        self._steps = 0
+        self._stop = False
+        self._replug_at: float | None = None
+        self._schedule = sorted(opts.schedule, key=lambda s: s[0])
+        self._sel = selectors.DefaultSelector()
+        self._registered_pty: int | None = None
+        self._tmp = Path(tempfile.mkdtemp(prefix="hil-qemu-"))
+        self._proc: subprocess.Popen[bytes] | None = None
+        self._link: socket.socket | None = None
+        self._bridge: socket.socket | None = None
+        self._link_out = bytearray()  # host bytes QEMU has not taken yet
+        self._bridge_out = bytearray()
+        self._qemu_cpu_done_s = 0.0
+        self._qemu_started_mono = 0.0
+        self._qemu_wall_s = 0.0
+        self.last_cmd: TorqueCommand | None = None
+        self.last_cmd_wall_s: float | None = None
+        self.telemetry: Telemetry | None = None
+        self.stats: McuStats | None = None
+        self.mpu_config: dict[str, int] = {}
+        self.mpu_config_errors: list[str] = []
+        self._seen_status = 0
+        self._seen_faults = 0
+        self._ctl_sock: socket.socket | None = None
+        if opts.control:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(opts.control)
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.bind(opts.control)
+            s.listen(4)
+            s.setblocking(False)
+            self._ctl_sock = s
+            self._sel.register(s, selectors.EVENT_READ, "ctl")
+        self._watch_pty()
+        if self._trace_file:
+            header = {
+                "robot_id": self.robot_id,
+                "head_offset_m": self.vehicle.head_offset_m,
+                "physics_hz": cfg.rates.physics_hz,
+                "trace_hz": cfg.rates.physics_hz / max(1, self._trace_every),
+                "wall0_s": self._wall0,
+                "time_scale": 1.0,
+                "fields": ["wall_s", "x_m", "y_m", "yaw_rad", "v_mps", "omega_radps", "tau_nm", "armed"],
+                "mcu": "qemu",
+                "firmware": str(firmware),
+            }
+            self._trace_file.write(json.dumps(header) + "\n")
+            self._trace_sample()
+        self._start_qemu(self._mono0)
+
+    # -- QEMU ---------------------------------------------------------------------------------------------
+    def _start_qemu(self, mono: float) -> None:
+        """Power-on (or a reset): a fresh QEMU; the plant keeps its state, its wheels unpowered."""
+        listeners = []
+        paths = []
+        for name in ("link", "bridge"):
+            path = self._tmp / f"{name}{self.counters.starts}.sock"
+            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            s.bind(str(path))
+            s.listen(1)
+            s.settimeout(10.0)
+            listeners.append(s)
+            paths.append(path)
+        argv = [
+            self.qemu_bin,
+            "-M",
+            "stm32vldiscovery",
+            "-kernel",
+            str(self.firmware),
+            "-nographic",
+            "-monitor",
+            "none",
+            "-serial",
+            f"unix:{paths[0]}",
+            "-serial",
+            f"unix:{paths[1]}",
+        ]
+        log_path = self._tmp / "qemu.log"
+        with open(log_path, "ab") as qlog:
+            self._proc = subprocess.Popen(
+                argv, stdin=subprocess.DEVNULL, stdout=qlog, stderr=qlog, preexec_fn=_die_with_parent
+            )
+        try:
+            conns = [s.accept()[0] for s in listeners]
+        except OSError as e:
+            self._kill_qemu()
+            tail = log_path.read_text(errors="replace").strip().splitlines()[-1:] if log_path.exists() else []
+            raise QemuError(f"QEMU did not connect its serial ports ({e}): {' '.join(tail)}") from None
+        finally:
+            for s in listeners:
+                s.close()
+            for p in paths:
+                with contextlib.suppress(OSError):
+                    p.unlink()
+        self._link, self._bridge = conns
+        for c in conns:
+            c.setblocking(False)
+        self._sel.register(self._link, selectors.EVENT_READ, "link")
+        self._sel.register(self._bridge, selectors.EVENT_READ, "bridge")
+        self._qemu_started_mono = mono
+        self.counters.starts += 1
+        self._boot_mono = mono
+        self._link_out.clear()
+        self._bridge_out.clear()
+        self._bridge_dec = br.BridgeDecoder()
+        self._bridge_seq = 0
+        self._host_dec = Decoder()  # what the daemon sends (observed)
+        self._mcu_dec = Decoder()  # what the firmware sends (observed)
+        seed = self.opts.seed * 1000 + self.robot_id + 7919 * self.counters.resets
+        self.sensors = SensorSuite(self.cfg.sensors, self.vehicle, seed=seed)
+        self.boot: br.Boot | None = None
+        self.motor: br.MotorModel | None = None
+        self.drive = br.Drive((0, 0, 0, 0), False)
+        self._drive_mono = -math.inf
+        self._encoder_glitch = 0
+        self._applied: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 0.0)
+        self.plant.set_torques(WheelTorques.zero())
+
+    def _kill_qemu(self) -> None:
+        for c in (self._link, self._bridge):
+            if c is not None:
+                with contextlib.suppress(KeyError, ValueError):
+                    self._sel.unregister(c)
+                c.close()
+        self._link = self._bridge = None
+        p = self._proc
+        if p is None:
+            return
+        cpu = _proc_cpu_s(p.pid)
+        if cpu is not None:
+            self._qemu_cpu_done_s += cpu
+            self._qemu_wall_s += time.monotonic() - self._qemu_started_mono
+        p.terminate()
+        try:
+            p.wait(2.0)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            p.wait(2.0)
+        self._proc = None
+
+    @property
+    def qemu_pid(self) -> int | None:
+        return None if self._proc is None else self._proc.pid
+
+    def qemu_cpu_percent(self) -> float | None:
+        """QEMU's user + system time over its wall time, over every start (100 = one core)."""
+        cpu, wall = self._qemu_cpu_done_s, self._qemu_wall_s
+        if self._proc is not None:
+            now_cpu = _proc_cpu_s(self._proc.pid)
+            if now_cpu is not None:
+                cpu += now_cpu
+                wall += time.monotonic() - self._qemu_started_mono
+        return 100.0 * cpu / wall if wall > 0 else None
+
+    # -- time ---------------------------------------------------------------------------------------------
+    def _wall(self, mono: float) -> float:
+        return self._wall0 + (mono - self._mono0)
+
+    def stop(self) -> None:
+        self._stop = True
+
+    def request(self, cmd: dict[str, Any]) -> None:
+        self._schedule.insert(0, (0.0, cmd))
+
+    # -- physics: duty -> torque through the motor model, per physics step ---------------------------------
+    def _torques(self, mono: float) -> tuple[float, float, float, float]:
+        d, m, b = self.drive, self.motor, self.boot
+        if m is None or b is None or not d.enabled or mono - self._drive_mono > DRIVE_TIMEOUT_S:
+            return (0.0, 0.0, 0.0, 0.0)
+        p = self.plant
+        v, w = p.v_mps, p.omega_radps
+        r, ll = self.plant.params.wheel_radius_m, self.plant.params.half_track_m
+        wl, wr = (v - ll * w) / r, (v + ll * w) / r
+        supply_v = self._supply_mv() / 1000.0
+        speeds = (wl, wl, wr, wr)
+        return (
+            m.torque_nm(b.motor_sign(0) * d.duty[0] / br.DUTY_FULL, supply_v, speeds[0]),
+            m.torque_nm(b.motor_sign(1) * d.duty[1] / br.DUTY_FULL, supply_v, speeds[1]),
+            m.torque_nm(b.motor_sign(2) * d.duty[2] / br.DUTY_FULL, supply_v, speeds[2]),
+            m.torque_nm(b.motor_sign(3) * d.duty[3] / br.DUTY_FULL, supply_v, speeds[3]),
+        )
+
+    def _advance(self, mono: float) -> None:
+        target = int((mono - self._mono0) / self._dt)
+        if target <= self._steps:
+            return
+        if self.drive.enabled and mono - self._drive_mono > DRIVE_TIMEOUT_S:
+            self.counters.drive_timeouts += 1
+            self.drive = br.Drive((0, 0, 0, 0), False)
+        every = self._trace_every
+        self.counters.physics_steps += target - self._steps
+        while self._steps < target:
+            step_mono = self._mono0 + self._steps * self._dt
+            t = self._torques(step_mono)
+            if t != self._applied:
+                self._applied = t
+                self.plant.set_torques(WheelTorques(*t))
+                if self.counters.first_torque_wall_s is None and any(t):
+                    self.counters.first_torque_wall_s = self._wall(step_mono)
+            self.plant.advance(self._dt)
+            self._steps += 1
+            if every and self._steps % every == 0:
+                self._trace_sample()
+
+    def _trace_sample(self) -> None:
+        if self._trace_file is None:
+            return
+        p = self.plant
+        pose = p.pose
+        tau = p.applied_torques
+        wall = self._wall0 + self._steps * self._dt
+        armed = int(bool(self._seen_status & STATUS_ARMED))
+        self._trace_file.write(
+            f"[{wall:.6f},{pose.x_m:.6f},{pose.y_m:.6f},{pose.yaw_rad:.6f},{p.v_mps:.6f},{p.omega_radps:.6f},"
+            f"[{tau.fl_nm:.4f},{tau.rl_nm:.4f},{tau.fr_nm:.4f},{tau.rr_nm:.4f}],{armed}]\n"
+        )
+
+    def _supply_mv(self) -> int:
+        return UNDERVOLTAGE_MV if "undervoltage" in self.hw_faults else SUPPLY_MV
+
+    # -- the plant bridge -----------------------------------------------------------------------------------
+    def _bridge_send(self, msg: br.BridgeMessage) -> None:
+        self._bridge_out += br.encode(msg, self._bridge_seq)
+        self._bridge_seq = (self._bridge_seq + 1) & 0xFFFF
+        self._flush(self._bridge, self._bridge_out)
+
+    def _on_bridge(self, data: bytes, mono: float) -> None:
+        before = self._bridge_dec.errors
+        for msg in self._bridge_dec.feed(data):
+            if isinstance(msg, br.Sample):
+                self._answer_sample(mono)
+            elif isinstance(msg, br.Drive):
+                self._advance(mono)
+                self.drive = msg
+                self._drive_mono = mono
+                self.counters.drives += 1
+            elif isinstance(msg, br.Boot):
+                if self.boot != msg:
+                    self._check_boot(msg)
+                self.boot, self.motor = msg, msg.motor()
+            elif isinstance(msg, br.I2cWrite):
+                self._on_i2c(msg)
+        self.counters.bridge_errors += self._bridge_dec.errors - before
+
+    def _answer_sample(self, mono: float) -> None:
+        self._advance(mono)
+        s = self.sensors.sample(mono - self._boot_mono, self.plant.state)
+        b = self.boot
+        if "encoder" in self.hw_faults:
+            self._encoder_glitch += _ENCODER_GLITCH
+        raw = tuple(
+            ((b.encoder_sign(k) if b else 1) * (c + self._encoder_glitch)) & 0xFFFF
+            for k, c in enumerate(s.encoder_counts)
+        )
+        self._bridge_send(
+            br.Sensors(
+                (raw[0], raw[1], raw[2], raw[3]),
+                br.mpu_registers(s.gyro_raw, s.accel_raw),
+                self._supply_mv(),
+                imu_ok="imu" not in self.hw_faults,
+            )
+        )
+        self.counters.samples += 1
+
+    def _check_boot(self, b: br.Boot) -> None:
+        self._log({"event": "firmware_boot", "firmware_id": f"{b.firmware_id:08x}", **dataclasses.asdict(b)})
+        cpr = self.cfg.sensors.encoder_counts_per_rev
+        if b.counts_per_rev != cpr:
+            self._log(
+                {
+                    "event": "config_mismatch",
+                    "what": f"firmware encoder counts per rev {b.counts_per_rev}, fleet file {cpr}",
+                }
+            )
+
+    def _on_i2c(self, w: br.I2cWrite) -> None:
+        name = _MPU_CONFIG.get(w.register, f"0x{w.register:02x}")
+        self.mpu_config[name] = w.value
+        s = self.cfg.sensors
+        want = {
+            "CONFIG": s.dlpf,
+            "GYRO_CONFIG": _GYRO_FS.get(int(s.gyro_full_scale_dps), -1) << 3,
+            "ACCEL_CONFIG": _ACCEL_FS.get(int(s.accel_full_scale_g), -1) << 3,
+        }
+        if name in want and want[name] != w.value:
+            what = (
+                f"firmware writes MPU6050 {name} = 0x{w.value:02x}, "
+                f"the fleet file's sensors need 0x{want[name]:02x}"
+            )
+            self.mpu_config_errors.append(what)
+            self._log({"event": "config_mismatch", "what": what})
+
+    # -- the link -------------------------------------------------------------------------------------------
+    def _flush(self, sock: socket.socket | None, buf: bytearray) -> None:
+        if sock is None or not buf:
+            return
+        try:
+            n = sock.send(buf)
+        except BlockingIOError:
+            return
+        except OSError:
+            buf.clear()
+            return
+        del buf[:n]
+
+    def _on_link(self, data: bytes, mono: float) -> None:
+        """Firmware -> host."""
+        msgs = self._mcu_dec.feed(data)
+        self.counters.frames_tx += len(msgs)
+        for m in msgs:
+            if isinstance(m, Telemetry):
+                self.telemetry = m
+                self.counters.telemetry += 1
+                self._note_status(m.status, m.faults, mono)
+            elif isinstance(m, McuStats):
+                self.stats = m
+        if self.faults.silent or not self.pty.plugged:
+            return
+        data, d, c = impair(data, self.faults.tx_drop, self.faults.tx_corrupt, self._rng)
+        self.counters.bytes_dropped_tx += d
+        self.counters.bytes_corrupted_tx += c
+        self.pty.write(data)
+
+    def _note_status(self, status: int, faults: int, mono: float) -> None:
+        if (status ^ self._seen_status) & STATUS_ARMED:
+            self._log({"event": "armed" if status & STATUS_ARMED else "disarmed", "wall_s": self._wall(mono)})
+        raised = faults & ~self._seen_faults
+        if raised:
+            names = [n for b, n in FAULT_NAMES.items() if raised & b]
+            self._log({"event": "fault", "faults": names, "wall_s": self._wall(mono)})
+        self._seen_status, self._seen_faults = status, faults
+
+    def _on_host(self, data: bytes, mono: float) -> None:
+        """Host -> firmware."""
+        if self.faults.silent:
+            self.counters.bytes_ignored_silent += len(data)
+            return
+        data, d, c = impair(data, self.faults.rx_drop, self.faults.rx_corrupt, self._rng)
+        self.counters.bytes_dropped_rx += d
+        self.counters.bytes_corrupted_rx += c
+        for m in self._host_dec.feed(data):
+            if isinstance(m, TorqueCommand):
+                self.counters.commands += 1
+                self.last_cmd, self.last_cmd_wall_s = m, self._wall(mono)
+        self._link_out += data
+        self._flush(self._link, self._link_out)
+
+    def _watch_pty(self) -> None:
+        fd = self.pty.fd
+        if fd == self._registered_pty:
+            return
+        if self._registered_pty is not None:
+            with contextlib.suppress(KeyError, ValueError):
+                self._sel.unregister(self._registered_pty)
+        self._registered_pty = fd
+        if fd is not None:
+            self._sel.register(fd, selectors.EVENT_READ, "pty")
+
+    def _plug(self) -> None:
+        self._replug_at = None
+        dev = self.pty.plug()
+        self._watch_pty()
+        self._log({"event": "plugged", "device": dev})
+
+    # -- control --------------------------------------------------------------------------------------------
+    def control(self, cmd: dict[str, Any]) -> dict[str, Any]:
+        """Fault switches (as hil_mock.stm32) plus ``fault``/``clear_fault`` of ``imu``, ``undervoltage`` and
+        ``encoder`` (the sensors misbehave; the firmware detects it) and ``reset`` (QEMU restarted)."""
+        unknown = [k for k in cmd if k not in _CONTROL_KEYS_ALL]
+        if unknown:
+            raise ValueError(f"unknown command key(s) {unknown}; known: {', '.join(_CONTROL_KEYS_ALL)}")
+        self.faults.update(
+            {
+                k: v
+                for k, v in cmd.items()
+                if k in ("tx_drop", "tx_corrupt", "rx_drop", "rx_corrupt", "silent")
+            }
+        )
+        for key in ("fault", "clear_fault"):
+            if key in cmd and cmd[key] not in _QEMU_FAULTS:
+                raise ValueError(f"{key}: expected one of {', '.join(_QEMU_FAULTS)}, got {cmd[key]!r}")
+        mono = time.monotonic()
+        if "fault" in cmd:
+            self.hw_faults.add(cmd["fault"])
+        if "clear_fault" in cmd:
+            self.hw_faults.discard(cmd["clear_fault"])
+            if cmd["clear_fault"] == "encoder":
+                self._encoder_glitch = 0
+        if "unplug" in cmd:
+            unplug_s = cmd["unplug"]
+            self.pty.unplug()
+            self._watch_pty()
+            self._replug_at = None if not unplug_s else mono + float(unplug_s)
+            self._log({"event": "unplugged", "for_s": unplug_s})
+        if cmd.get("plug"):
+            self._plug()
+        if cmd.get("reset"):
+            self.reset(mono)
+        if cmd.get("stop"):
+            self.stop()
+        return self.status()
+
+    def reset(self, mono: float | None = None) -> None:
+        """Power-cycle the MCU: QEMU is restarted with the same firmware."""
+        mono = time.monotonic() if mono is None else mono
+        self._advance(mono)
+        self.counters.resets += 1
+        self._kill_qemu()
+        self._start_qemu(time.monotonic())
+        self._log({"event": "reset", "wall_s": self._wall(mono)})
+
+    def status(self) -> dict[str, Any]:
+        t, last, st = self.telemetry, self.last_cmd, self.stats
+        status = t.status if t else 0
+        return {
+            "robot_id": self.robot_id,
+            "mcu": "qemu",
+            "firmware": str(self.firmware),
+            "firmware_id": None if self.boot is None else f"{self.boot.firmware_id:08x}",
+            "device": self.pty.device if self.pty.plugged else None,
+            "link": self.opts.link,
+            "plugged": self.pty.plugged,
+            "armed": bool(status & STATUS_ARMED),
+            "enabled": bool(status & STATUS_ENABLED),
+            "hello_ok": bool(status & STATUS_HELLO_OK),
+            "faults": [n for b, n in FAULT_NAMES.items() if (t.faults if t else 0) & b],
+            "hw_faults": sorted(self.hw_faults),
+            "duty": list(self.drive.duty),
+            "drivers_enabled": self.drive.enabled,
+            "wheel_torque_nm": list(self._applied),
+            "last_command": None
+            if last is None
+            else {
+                "seq": last.seq,
+                "torque_mnm": list(last.torque_mnm),
+                "enable": last.enable,
+                "wall_s": self.last_cmd_wall_s,
+            },
+            "watchdog_trips": None if st is None else st.watchdog_trips,
+            "mcu_stats": None if st is None else dataclasses.asdict(st),
+            "decoder": self._mcu_dec.counters.as_dict(),
+            "mpu_config": self.mpu_config,
+            "mpu_config_errors": self.mpu_config_errors,
+            "switches": dataclasses.asdict(self.faults),
+            "sim_s": self._steps * self._dt,
+            "qemu_pid": self.qemu_pid,
+            "qemu_cpu_percent": self.qemu_cpu_percent(),
+            "board": dataclasses.asdict(self.counters),
+            "pty": dataclasses.asdict(self.pty.counters),
+        }
+
+    def _serve_control(self) -> None:
+        assert self._ctl_sock is not None
+        try:
+            conn, _ = self._ctl_sock.accept()
+        except BlockingIOError:
+            return
+        with conn:
+            conn.settimeout(1.0)
+            buf = b""
+            try:
+                while not buf.endswith(b"\n"):
+                    chunk = conn.recv(4096)
+                    if not chunk:
+                        break
+                    buf += chunk
+                try:
+                    reply: dict[str, Any] = {"ok": True, **self.control(json.loads(buf or b"{}"))}
+                except (ValueError, TypeError) as e:
+                    reply = {"ok": False, "error": str(e)}
+                conn.sendall(json.dumps(reply).encode() + b"\n")
+            except OSError:
+                pass
+
+    # -- the loop -------------------------------------------------------------------------------------------
+    def run_once(self, timeout_s: float = 0.02) -> None:
+        now = time.monotonic()
+        deadlines = [now + timeout_s]
+        d = self.pty.next_deadline(now)
+        if d is not None:
+            deadlines.append(d)
+        if self._replug_at is not None:
+            deadlines.append(self._replug_at)
+        if self._schedule:
+            deadlines.append(self._mono0 + self._schedule[0][0])
+        for key, _ in self._sel.select(max(0.0, min(deadlines) - now)):
+            mono = time.monotonic()
+            if key.data == "pty":
+                if not self.pty.read_ready():
+                    self.pty.unplug()
+                    self._watch_pty()
+            elif key.data == "ctl":
+                self._serve_control()
+            elif key.data in ("link", "bridge"):
+                sock = self._link if key.data == "link" else self._bridge
+                if sock is None:
+                    continue
+                try:
+                    data = sock.recv(65536)
+                except BlockingIOError:
+                    continue
+                except OSError:
+                    data = b""
+                if not data:
+                    self._log(
+                        {"event": "qemu_exited", "code": None if self._proc is None else self._proc.poll()}
+                    )
+                    self._kill_qemu()
+                    self._start_qemu(time.monotonic())
+                    continue
+                if key.data == "link":
+                    self._on_link(data, mono)
+                else:
+                    self._on_bridge(data, mono)
+        mono = time.monotonic()
+        self._advance(mono)
+        while self._schedule and mono >= self._mono0 + self._schedule[0][0]:
+            _, cmd = self._schedule.pop(0)
+            self._log({"event": "command", "command": cmd})
+            self.control(cmd)
+        if self._replug_at is not None and mono >= self._replug_at:
+            self._plug()
+        data = self.pty.pump(mono)
+        if data:
+            self._on_host(data, mono)
+        self._flush(self._link, self._link_out)
+        self._flush(self._bridge, self._bridge_out)
+        self.pty.pump(mono)
+
+    def run(self) -> None:
+        try:
+            while not self._stop:
+                self.run_once()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        mono = time.monotonic()
+        self._advance(mono)
+        summary = self.status()
+        self._kill_qemu()
+        summary["qemu_cpu_percent"] = self.qemu_cpu_percent()
+        summary["qemu_pid"] = None
+        if self._trace_file is not None:
+            self._trace_sample()
+            self._trace_file.close()
+            self._trace_file = None
+        if self.opts.summary:
+            tmp = self.opts.summary + ".tmp"
+            with open(tmp, "w", encoding="utf-8") as f:
+                json.dump(summary, f, indent=1)
+            os.replace(tmp, self.opts.summary)
+        self.pty.close()
+        if self._ctl_sock is not None:
+            self._ctl_sock.close()
+            self._ctl_sock = None
+            if self.opts.control:
+                with contextlib.suppress(OSError):
+                    os.unlink(self.opts.control)
+        self._sel.close()
+        shutil.rmtree(self._tmp, ignore_errors=True)
