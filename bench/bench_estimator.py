@@ -23,10 +23,10 @@ import sys
 import time
 from dataclasses import replace
 
-from hil_mock.sensors import SensorSample, SensorSuite, kinematic_states
+from hil_mock.sensors import SensorSuite, kinematic_states
 from onboard.core.config import SensorsConfig
 from onboard.core.estimator import Calibrator, Estimator, EstimatorParams
-from onboard.core.model import Pose, VehicleParams
+from onboard.core.model import Pose, RawSensorFrame, VehicleParams
 
 VEH = VehicleParams()
 POSE0 = Pose(0.52, -0.3, 0.0)
@@ -79,11 +79,11 @@ def record(cfg: SensorsConfig, seed: int, motion=EXPERIMENT):  # type: ignore[no
     return cal, run
 
 
-def calibrated(cfg: SensorsConfig, fusion: str, cal: list[SensorSample], v0: float = 0.1) -> Estimator:
+def calibrated(cfg: SensorsConfig, fusion: str, cal: list[RawSensorFrame], v0: float = 0.1) -> Estimator:
     par = params(cfg, fusion)
     c = Calibrator(par)
     for s in cal:
-        c.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+        c.add(s)
     return Estimator(par, POSE0, c.result(), initial_v_mps=v0)
 
 
@@ -143,7 +143,7 @@ def bench_cost(repeats: int) -> None:
     c = Calibrator(params(cfg, "kalman"))
     t0 = time.perf_counter()
     for s in cal:
-        c.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+        c.add(s)
     print(f"{'Calibrator.add':34s} {(time.perf_counter() - t0) / len(cal) * 1e6:9.2f}")
 
 
@@ -169,7 +169,7 @@ def bench_accuracy(seeds: int, motion=EXPERIMENT) -> None:  # type: ignore[no-un
                 est = calibrated(cfg, fusion, cal, motion[1])
                 w = 0.0
                 for st, s in run:
-                    o = est.update(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+                    o = est.update(s)
                     w = max(w, abs(o.yaw_rad - st.yaw_rad))
                 fin_th.append(abs(o.yaw_rad - st.yaw_rad) * 1e3)
                 worst_th.append(w * 1e3)

@@ -30,7 +30,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Callable, Iterator, Mapping
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -39,9 +39,9 @@ from hil_mock.plant import Plant, PlantState
 from onboard.core.config import FleetConfig, SensorsConfig
 from onboard.core.estimator import Calibrator, Estimator, EstimatorParams
 from onboard.core.imu import GRAVITY_MPS2, ImuScale, dlpf_setting
-from onboard.core.model import Pose, RobotState, VehicleParams, WheelTorques
+from onboard.core.model import Pose, RawSensorFrame, RobotState, VehicleParams, WheelTorques
 
-__all__ = ["FleetSensing", "SensorSample", "SensorSuite", "TrueState", "kinematic_states"]
+__all__ = ["FleetSensing", "SensorSuite", "TrueState", "kinematic_states"]
 
 _UINT32 = 1 << 32
 _INT32_HALF = 1 << 31
@@ -62,16 +62,6 @@ class TrueState(Protocol):
     def accel_long_mps2(self) -> float: ...
     @property
     def accel_lat_mps2(self) -> float: ...
-
-
-@dataclass(frozen=True)
-class SensorSample:
-    """One telemetry frame's sensor content (the fields of firmware_protocol's Telemetry)."""
-
-    mcu_time_us: int
-    encoder_counts: tuple[int, int, int, int]
-    gyro_raw: tuple[int, int, int]
-    accel_raw: tuple[int, int, int]
 
 
 def _wrap_int32(n: int) -> int:
@@ -205,7 +195,7 @@ class SensorSuite:
         self._k = math.floor(t_s / self._ts + 1e-9) + 1
         self._started = True
 
-    def sample(self, t_s: float, state: TrueState) -> SensorSample:
+    def sample(self, t_s: float, state: TrueState) -> RawSensorFrame:
         """The telemetry content at time t_s (non-decreasing between calls) for the true ``state``."""
         w, a_long, a_lat = state.omega_radps, state.accel_long_mps2, state.accel_lat_mps2
         if not self._started:
@@ -237,7 +227,7 @@ class SensorSuite:
         )
         sc = self.scale
         out = self._out
-        return SensorSample(
+        return RawSensorFrame(
             mcu_time_us=(self._time_start_us + round(t_s * 1e6)) % _UINT32,
             encoder_counts=counts,
             gyro_raw=(sc.gyro_to_raw(out[0]), sc.gyro_to_raw(out[1]), sc.gyro_to_raw(out[2])),
@@ -312,7 +302,7 @@ class FleetSensing:
             cal = Calibrator(self.params)
             for j in range(n_cal):
                 s = suite.sample(j * self.period_s, still)
-                cal.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+                cal.add(s)
             self.suites[k] = suite
             est = Estimator(self.params, plant.pose, cal.result(), initial_v_mps=plant.v_mps)
             self.estimators[k] = est
@@ -322,7 +312,7 @@ class FleetSensing:
 
     def _sample(self, k: int, plant: Plant, t_s: float) -> None:
         s = self.suites[k].sample(self.t_cal_s + t_s, plant.state)
-        o = self.estimators[k].update(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+        o = self.estimators[k].update(s)
         hx, hy = plant.head_xy()
         ep = math.hypot(o.x_m - hx, o.y_m - hy)
         eth = abs(math.remainder(o.yaw_rad - plant.pose.yaw_rad, 2.0 * math.pi))

@@ -69,7 +69,7 @@ from onboard.bus.session import Bus
 from onboard.core.config import FleetConfig
 from onboard.core.estimator import CalibrationError, Calibrator, Estimator, EstimatorParams
 from onboard.core.formation import Formation
-from onboard.core.model import RobotState, WheelTorques
+from onboard.core.model import RawSensorFrame, RobotState, WheelTorques
 from onboard.core.neighbours import NeighbourCache, NeighbourState, NeighbourView
 from onboard.core.robot import FollowerController, LeaderController, StepOutput
 from onboard.core.statemachine import StartRefused, State, StateMachine, Transition
@@ -184,6 +184,11 @@ def _depths(formation: Formation) -> dict[int, int]:
         nbs = formation.in_neighbours(k)
         depth[k] = 0 if k == formation.leader_id or not nbs else 1 + max(depth[j] for j in nbs)
     return depth
+
+
+def raw_frame(t: Telemetry) -> RawSensorFrame:
+    """The sensor content of a Telemetry frame, as the core takes it."""
+    return RawSensorFrame(t.mcu_time_us, t.encoder_counts, t.gyro_raw, t.accel_raw)
 
 
 def _finite_torques(t: WheelTorques) -> bool:
@@ -485,7 +490,7 @@ class Daemon:
             cal = self.calibrator
             if cal is None:
                 return
-            cal.add(t.mcu_time_us, t.encoder_counts, t.gyro_raw, t.accel_raw)
+            cal.add(raw_frame(t))
             if cal.duration_s >= self.est_params.calibration_s:
                 try:
                     res = cal.result()
@@ -497,7 +502,7 @@ class Daemon:
                 if self.estimator is not None:  # recalibration after a lost link: keep the pose
                     pose = self.estimator.last.pose
                 self.estimator = Estimator(self.est_params, pose, res)
-                self.estimator.update(t.mcu_time_us, t.encoder_counts, t.gyro_raw, t.accel_raw)
+                self.estimator.update(raw_frame(t))
                 detail = (
                     f"gyro z bias {res.gyro_bias_radps[2]:.5f} rad/s over {res.duration_s:.2f} s "
                     f"({res.n_samples} frames)"
@@ -511,7 +516,7 @@ class Daemon:
             State.STOPPING,
             State.STOPPED,
         ):
-            self.estimator.update(t.mcu_time_us, t.encoder_counts, t.gyro_raw, t.accel_raw)
+            self.estimator.update(raw_frame(t))
 
     def _on_neighbour_state(self, rid: int, payload: bytes) -> None:
         try:

@@ -9,7 +9,7 @@ from dataclasses import replace
 
 import pytest
 
-from hil_mock.sensors import SensorSample, SensorSuite, kinematic_states
+from hil_mock.sensors import SensorSuite, kinematic_states
 from onboard.core.config import SensorsConfig
 from onboard.core.estimator import (
     CalibrationError,
@@ -19,7 +19,7 @@ from onboard.core.estimator import (
     Estimator,
     EstimatorParams,
 )
-from onboard.core.model import Pose, VehicleParams
+from onboard.core.model import Pose, RawSensorFrame, VehicleParams
 
 VEH = VehicleParams()
 POSE0 = Pose(0.52, -0.3, 0.0)  # the experiment's leader
@@ -61,7 +61,7 @@ def calibrate(suite: SensorSuite, par: EstimatorParams, seconds: float = T_CAL) 
     cal = Calibrator(par)
     for st in kinematic_states(lambda t: 0.0, lambda t: 0.0, seconds, RATE, VEH, POSE0, substeps=1):
         s = suite.sample(st.t_s, st)
-        cal.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+        cal.add(s)
     return cal.result()
 
 
@@ -73,8 +73,8 @@ def leader_stream(
         yield st, suite.sample(T_CAL + 1.0 / RATE + st.t_s, st)
 
 
-def feed(est: Estimator, s: SensorSample) -> EstimateOut:
-    return est.update(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+def feed(est: Estimator, s: RawSensorFrame) -> EstimateOut:
+    return est.update(s)
 
 
 def run(
@@ -318,7 +318,7 @@ def test_invalid_inputs_are_rejected_and_counted() -> None:
         ((t, (c[0] + 100_000, c[1], c[2], c[3]), g, a), "implausible"),
     ]
     for args, reason in bad:
-        o = est.update(*args)  # type: ignore[arg-type]
+        o = est.update(RawSensorFrame(*args))  # type: ignore[arg-type]
         assert not o.accepted and o.reject_reason == reason, (args, reason)
         assert (o.pose, o.v_mps, o.omega_radps) == (good.pose, good.v_mps, good.omega_radps)
     c2 = est.counters
@@ -350,7 +350,7 @@ def test_mcu_reset_resyncs_without_moving_the_estimate(reset: str) -> None:
             offs, t_reset = s.encoder_counts, s.mcu_time_us
         counts = tuple(ci - oi for ci, oi in zip(s.encoder_counts, offs, strict=True))
         t = s.mcu_time_us if reset == "counters" else (s.mcu_time_us - t_reset + 1000) % 2**32
-        o = est.update(t, counts, s.gyro_raw, s.accel_raw)
+        o = est.update(RawSensorFrame(t, counts, s.gyro_raw, s.accel_raw))  # type: ignore[arg-type]
     c = est.counters
     assert c.resyncs == 1 and c.rejected == 3
     assert (c.rejected_implausible if reset == "counters" else c.rejected_time) == 3
@@ -365,7 +365,7 @@ def test_gyro_saturation_falls_back_to_encoders() -> None:
         if k > 2000:
             break
         g = s.gyro_raw if not 1000 <= k < 1010 else (s.gyro_raw[0], s.gyro_raw[1], 32767)
-        o = est.update(s.mcu_time_us, s.encoder_counts, g, s.accel_raw)
+        o = est.update(RawSensorFrame(s.mcu_time_us, s.encoder_counts, g, s.accel_raw))  # type: ignore[arg-type]
     assert est.counters.gyro_saturated == 10
     assert abs(o.omega_radps) < 0.2
 
@@ -396,7 +396,7 @@ def _calibrate_with(
     cal = Calibrator(params(cfg))
     for st in kinematic_states(v, w, T_CAL, RATE, VEH, POSE0, substeps=1):
         s = suite.sample(st.t_s, replace(st, **kw) if kw else st)
-        cal.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+        cal.add(s)
     return cal.result()
 
 
@@ -415,15 +415,15 @@ def test_calibration_refuses_rocking_and_short_records() -> None:
         # Wheels still, but the body rocks at 1 Hz with 3 °/s: someone is holding the robot.
         rock = replace(st, omega_radps=3 * D2R * math.sin(2 * math.pi * st.t_s))
         s = suite.sample(st.t_s, rock)
-        cal.add(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw)
+        cal.add(s)
     with pytest.raises(CalibrationError, match="gyro z std"):
         cal.result()
     short = Calibrator(params(cfg))
     for k in range(10):
-        short.add(k * 5000, (0, 0, 0, 0), (0, 0, 0), (0, 0, 16384))
+        short.add(RawSensorFrame(k * 5000, (0, 0, 0, 0), (0, 0, 0), (0, 0, 16384)))
     with pytest.raises(CalibrationError, match="needs"):
         short.result()
-    assert not short.add(45_000, (0, 0, 0, 0), (math.nan, 0, 0), (0, 0, 16384))  # type: ignore[arg-type]
+    assert not short.add(RawSensorFrame(45_000, (0, 0, 0, 0), (math.nan, 0, 0), (0, 0, 16384)))  # type: ignore[arg-type]
     assert short.rejected == 1
 
 

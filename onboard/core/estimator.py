@@ -38,7 +38,7 @@ from typing import Literal
 
 from onboard.core.config import FleetConfig
 from onboard.core.imu import GRAVITY_MPS2, INT16_MAX, INT16_MIN, ImuScale, dlpf_setting
-from onboard.core.model import Pose, RobotState
+from onboard.core.model import Pose, RawSensorFrame, RobotState
 
 __all__ = [
     "CalibrationError",
@@ -178,12 +178,14 @@ def _as_ints(values: tuple[object, ...], lo: int, hi: int) -> tuple[int, ...] | 
     return tuple(out)
 
 
-def _check_frame(
-    mcu_time_us: object,
-    encoder_counts: tuple[object, ...],
-    gyro_raw: tuple[object, ...],
-    accel_raw: tuple[object, ...],
-) -> tuple[int, tuple[int, ...], tuple[int, ...], tuple[int, ...]] | str:
+def _check_frame(f: RawSensorFrame) -> tuple[int, tuple[int, ...], tuple[int, ...], tuple[int, ...]] | str:
+    """The frame's fields range-checked (a frame from the wire always fits; one built by hand may not)."""
+    mcu_time_us, encoder_counts, gyro_raw, accel_raw = (
+        f.mcu_time_us,
+        f.encoder_counts,
+        f.gyro_raw,
+        f.accel_raw,
+    )
     if len(encoder_counts) != 4 or len(gyro_raw) != 3 or len(accel_raw) != 3:
         return "range"
     t = _as_ints((mcu_time_us,), 0, _UINT32 - 1)
@@ -238,15 +240,9 @@ class Calibrator:
     def duration_s(self) -> float:
         return self._elapsed_us * 1e-6
 
-    def add(
-        self,
-        mcu_time_us: int,
-        encoder_counts: tuple[int, ...],
-        gyro_raw: tuple[int, ...],
-        accel_raw: tuple[int, ...],
-    ) -> bool:
+    def add(self, frame: RawSensorFrame) -> bool:
         """Add one frame; False (and counted in ``rejected``) if the frame itself is invalid."""
-        chk = _check_frame(mcu_time_us, encoder_counts, gyro_raw, accel_raw)
+        chk = _check_frame(frame)
         if isinstance(chk, str):
             self.rejected += 1
             return False
@@ -495,15 +491,9 @@ class Estimator:
 
     # ------------------------------------------------------------------ the update
 
-    def update(
-        self,
-        mcu_time_us: int,
-        encoder_counts: tuple[int, ...],
-        gyro_raw: tuple[int, ...],
-        accel_raw: tuple[int, ...],
-    ) -> EstimateOut:
+    def update(self, frame: RawSensorFrame) -> EstimateOut:
         """Use one telemetry frame (raw fields as received); returns the new estimate (or the held one)."""
-        chk = _check_frame(mcu_time_us, encoder_counts, gyro_raw, accel_raw)
+        chk = _check_frame(frame)
         if isinstance(chk, str):
             return self._reject(chk)
         t, c, g, a = chk

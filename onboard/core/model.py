@@ -87,6 +87,19 @@ class RobotState:
 
 
 @dataclass(frozen=True)
+class RawSensorFrame:
+    """One telemetry frame's sensor content as the motor board sends it (firmware_protocol's Telemetry):
+    the MCU's µs clock (u32, wraps), the four wheels' cumulative quadrature counts (int32, wrap; front-left,
+    rear-left, front-right, rear-right) and the MPU6050's raw gyro and accelerometer words (int16, x y z).
+    What the hardware component reads, the estimator takes and the virtual sensors produce."""
+
+    mcu_time_us: int
+    encoder_counts: tuple[int, int, int, int]
+    gyro_raw: tuple[int, int, int]
+    accel_raw: tuple[int, int, int]
+
+
+@dataclass(frozen=True)
 class WheelTorques:
     """Torques of the four wheels, N·m (front-left, rear-left, front-right, rear-right)."""
 
@@ -108,3 +121,7 @@ class WheelTorques:
     @staticmethod
     def zero() -> WheelTorques:
         return WheelTorques(0.0, 0.0, 0.0, 0.0)
+
+
+WHEELS = ("fl", "rl", "fr", "rr")
+"""The wheels in :class:`WheelTorques`' field order (``<w>_nm``), as they name the torque columns of a trace."""
