@@ -1,12 +1,15 @@
 """The onboard daemon: one asyncio program per robot (DESIGN.md §3, §7; docs/daemon.md).
 
-Concurrent tasks in one task group: the serial link to the motor board (telemetry feeds the calibrator, then
-the estimator), the Zenoh session (opened off the loop), the fixed-rate control loop (state machine,
-controller, torque command, state publication, recording), the status publisher (~2 Hz) and the shutdown
-supervisor.
+Concurrent tasks in one task group: the motor board's serial link (:class:`onboard.hardware.MotorBoard`,
+which owns the protocol: handshake, Config, arming, telemetry in, torques out), the Zenoh session (opened
+off the loop), the fixed-rate control loop (state machine, controller, torque command, state publication,
+recording), the status publisher (~2 Hz) and the shutdown supervisor. The daemon wires them, owns the tick
+and the clocks, and maps the board's events onto the state machine.
 
 The control tick, in order:
 
+0. the board's raw sensor frames since the last tick: the standstill calibrator, then the estimator; the
+   board configured (Hello, Config) while the state machine waits for it;
 1. health: the link (connected, telemetry younger than ``failsafe.link_timeout_s``), the in-neighbours (fresh
    and valid: :class:`~onboard.core.neighbours.NeighbourCache`), the MCU (armed when it must be);
 2. the state machine's time-driven transitions (READY -> RUNNING at the start time; RUNNING -> STOPPING on a
@@ -38,28 +41,8 @@ import time
 from collections import deque
 from collections.abc import Callable, Coroutine
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
-from firmware_protocol import (
-    ACK_NAMES,
-    ACK_OK,
-    ACK_REFUSED_ARMED,
-    FAULT_NAMES,
-    PROTOCOL_VERSION,
-    SCHEMA_HASH,
-    STATUS_ARMED,
-    STATUS_HELLO_OK,
-    Ack,
-    Arm,
-    Config,
-    Disarm,
-    FaultReport,
-    Hello,
-    McuStats,
-    Message,
-    Telemetry,
-    TorqueCommand,
-)
 from onboard import __version__, wire
 from onboard import logging as olog
 from onboard.bus.commands import parse_command, printable
@@ -73,12 +56,11 @@ from onboard.core.model import RawSensorFrame, RobotState, WheelTorques
 from onboard.core.neighbours import NeighbourCache, NeighbourState, NeighbourView
 from onboard.core.robot import FollowerController, LeaderController, StepOutput
 from onboard.core.statemachine import StartRefused, State, StateMachine, Transition
+from onboard.hardware import BoardEvent, BoardLimits, LinkFactory, MotorBoard, fault_names
 from onboard.histogram import LogHistogram
 from onboard.loop import FixedRateLoop, LoopSnapshot, Overrun
 from onboard.recording import Recorder, columns
 
-HELLO_PERIOD_S = 0.5
-ARM_RETRY_S = 0.25
 STOP_CONFIRM_S = 0.3
 SHUTDOWN_BUDGET_S = 0.6
 STATUS_PERIOD_S = 0.5
@@ -89,9 +71,6 @@ PHASE_STEP_S = 0.002
 """Tick phase per graph hop: robot at depth d ticks at wall-clock phase d·PHASE_STEP_S of the control period,
 so that its in-neighbours' states of this period (published ~1 ms after their tick, delivered in ~0.5 ms) are
 already there: neighbour ages of ~2 ms instead of anywhere in one period."""
-HOST_FIRMWARE_ID = 0x484F5354  # "HOST"
-CONFIG_RETRY_S = 0.25
-"""The Config is sent again while the board has not acknowledged it (a lost frame)."""
 
 
 # ------------------------------------------------------------------------------------------- hooks
@@ -111,55 +90,6 @@ class Notifier:
 
     def stopping(self, status: str | None = None) -> Any:
         return None
-
-
-class McuLink(Protocol):
-    """What the daemon needs of the serial link (onboard/link's SerialLink, adapted by serial_link())."""
-
-    @property
-    def connected(self) -> bool: ...
-
-    def counters(self) -> dict[str, Any]: ...
-
-    async def run(self) -> None: ...
-
-    def send(self, msg: Message) -> bool: ...
-
-    async def close(self) -> None: ...
-
-
-LinkFactory = Callable[[str, int, Callable[[Message], None], Callable[[bool, str], None]], McuLink]
-"""(device, baud, on_message(msg), on_connection(connected, detail)) -> McuLink."""
-
-
-def serial_link(
-    device: str, baud: int, on_message: Callable[[Message], None], on_connection: Callable[[bool, str], None]
-) -> McuLink:
-    """The real link: onboard.link.SerialLink (a tty or a pseudo-terminal; reopens by itself)."""
-    from onboard.link import SerialLink
-
-    return _SerialLinkAdapter(SerialLink(device, baud, on_message, on_state=on_connection))
-
-
-class _SerialLinkAdapter:
-    def __init__(self, link: Any) -> None:
-        self._link = link
-
-    @property
-    def connected(self) -> bool:
-        return bool(self._link.connected)
-
-    def counters(self) -> dict[str, Any]:
-        return dict(self._link.counters.as_dict())
-
-    async def run(self) -> None:
-        await self._link.run()
-
-    def send(self, msg: Message) -> bool:
-        return self._link.send(msg) is not None
-
-    async def close(self) -> None:
-        await self._link.close()
 
 
 # ------------------------------------------------------------------------------------------- options
@@ -184,11 +114,6 @@ def _depths(formation: Formation) -> dict[int, int]:
         nbs = formation.in_neighbours(k)
         depth[k] = 0 if k == formation.leader_id or not nbs else 1 + max(depth[j] for j in nbs)
     return depth
-
-
-def raw_frame(t: Telemetry) -> RawSensorFrame:
-    """The sensor content of a Telemetry frame, as the core takes it."""
-    return RawSensorFrame(t.mcu_time_us, t.encoder_counts, t.gyro_raw, t.accel_raw)
 
 
 def _finite_torques(t: WheelTorques) -> bool:
@@ -278,8 +203,14 @@ class Daemon:
             self.leader = LeaderController(cfg)
         else:
             self.follower = FollowerController(cfg, self.formation, self.rid)
-        factory = link_factory or serial_link
-        self.link = factory(opts.serial_device, opts.baud, self._on_mcu_message, self._on_link_connection)
+        self.board = MotorBoard(
+            opts.serial_device,
+            opts.baud,
+            BoardLimits(cfg.serial.watchdog_ms, cfg.controller.torque_limit_nm, cfg.rates.telemetry_hz),
+            link_factory=link_factory,
+            clock=mono,
+            on_event=self._on_board_event,
+        )
         zcfg = zenoh_config
         if zcfg is None:
             zcfg = session_config(cfg.zenoh, file=opts.zenoh_config_file)
@@ -308,21 +239,7 @@ class Daemon:
         self._overrun_logged: deque[float] = deque(maxlen=OVERRUN_LOGS_PER_S)
         self.overruns_not_logged = 0
         self.recorder: Recorder | None = None
-        # MCU and link state
-        self._mcu_hello: Hello | None = None
-        self._mcu_status = 0
-        self._mcu_faults = 0
-        self._mcu_stats: McuStats | None = None
-        self._last_tlm_mono = -math.inf
-        self._telemetry_frames = 0
-        self._next_hello_mono = -math.inf
-        self._last_arm_mono = -math.inf
-        self._last_disarm_mono = -math.inf
         self._stopping_since: float | None = None
-        self._refused_arm = 0
-        self._config_ok = False  # the board acknowledged this session's Config
-        self._config: Config | None = None
-        self._last_config_mono = -math.inf
         self.halts_sent = 0
         self.halts_received = 0
         self.commands_unreadable = 0
@@ -387,110 +304,37 @@ class Daemon:
 
     # ---------------------------------------------------------------------------------- inputs
 
-    def _on_link_connection(self, connected: bool, detail: str) -> None:
-        if connected:
-            self.log.info("serial link up", device=self.opts.serial_device, detail=detail)
-            self._next_hello_mono = -math.inf
-        else:
-            log = self.log.info if self._shutdown_cause is not None else self.log.warning
-            log("serial link down", device=self.opts.serial_device, detail=detail)
-            self._mcu_status = 0
-            self._mcu_hello = None
-            self._config_ok = False
-            self.sm.link_lost(f"serial device {self.opts.serial_device}: {detail}", self._wall())
-
-    def _on_mcu_message(self, msg: Message) -> None:
+    def _on_board_event(self, ev: BoardEvent) -> None:
+        """What the motor board reports (onboard/hardware): the state machine's link and MCU events."""
         now = self._wall()
-        if isinstance(msg, Telemetry):
-            self._on_telemetry(msg)
-        elif isinstance(msg, Hello):
-            self._on_hello(msg, now)
-        elif isinstance(msg, Ack):
-            if msg.acked_type == Config.TYPE:
-                self._on_config_ack(msg, now)
-            elif msg.status != ACK_OK:
-                if msg.acked_type == Arm.TYPE:
-                    self._refused_arm += 1
-                self.log.warning(
-                    "mcu refused", acked_type=msg.acked_type, status=ACK_NAMES.get(msg.status, msg.status)
-                )
-        elif isinstance(msg, FaultReport):
-            names = self._fault_names(msg.faults)
-            self.log.warning("mcu fault", fault=FAULT_NAMES.get(msg.fault, msg.fault), faults=names)
-            self._mcu_faults = msg.faults
-            self.sm.fault(f"MCU fault {FAULT_NAMES.get(msg.fault, msg.fault)} (latched: {names})", now)
-        elif isinstance(msg, McuStats):
-            self._mcu_stats = msg
+        kind = ev.kind
+        if kind == "link_up":
+            self.log.info("serial link up", device=self.opts.serial_device, detail=ev.detail)
+        elif kind == "link_down":
+            log = self.log.info if self._shutdown_cause is not None else self.log.warning
+            log("serial link down", device=self.opts.serial_device, detail=ev.detail)
+            self.sm.link_lost(f"serial device {self.opts.serial_device}: {ev.detail}", now)
+        elif kind == "reset":
+            self.sm.link_lost(ev.detail, now)
+        elif kind in ("hello", "mismatch"):
+            tr = self.sm.hello(kind == "hello", ev.detail, now)
+            if tr is not None and tr.dst is State.CALIBRATE:
+                self.calibrator = Calibrator(self.est_params)
+        elif kind == "refused":
+            self.log.error("mcu refused the config", detail=ev.detail)
+            self.sm.mcu_refused(ev.detail, now)
+        elif kind == "fault":
+            self.log.warning("mcu fault", detail=ev.detail)
+            self.sm.fault(ev.detail, now)
 
-    @staticmethod
-    def _fault_names(bits: int) -> str:
-        return ",".join(n for b, n in FAULT_NAMES.items() if bits & b) or "none"
-
-    def _on_hello(self, msg: Hello, now: float) -> None:
-        self._mcu_hello = msg
-        match = msg.protocol_version == PROTOCOL_VERSION and msg.schema_hash == SCHEMA_HASH
-        detail = (
-            f"MCU protocol {msg.protocol_version} schema {msg.schema_hash:08x} "
-            f"firmware {msg.firmware_id:08x}, host protocol {PROTOCOL_VERSION} schema {SCHEMA_HASH:08x}"
-        )
-        tr = self.sm.hello(match, detail, now)
-        if tr is not None and tr.dst is State.CALIBRATE:
-            self._config_ok = False
-            c = self.cfg
-            try:
-                self._config = Config(
-                    watchdog_ms=int(c.serial.watchdog_ms),
-                    torque_limit_mnm=round(c.controller.torque_limit_nm * 1000),
-                    telemetry_hz=round(c.rates.telemetry_hz),
-                )
-            except ValueError as e:  # not representable on the wire (the fleet check should have said so)
-                self._config = None
-                self.sm.mcu_refused(f"the fleet file's Config cannot be sent: {e}", now)
-                return
-            if not self._config.in_spec():  # the board would refuse it: do not even ask
-                self.sm.mcu_refused(f"{self._config} is outside the range the motor board accepts", now)
-                return
-            self._send_config(self._mono())
-            self.calibrator = Calibrator(self.est_params)
-
-    def _send_config(self, now_mono: float) -> None:
-        if self._config is not None and self.link.send(self._config):
-            self._last_config_mono = now_mono
-
-    def _on_config_ack(self, msg: Ack, now: float) -> None:
-        """The board runs with the fleet file's limits only once it said so; a refusal never leads to arming:
-        out of range latches STOPPED; "refused while armed" (a board still armed from before a brief link
-        loss) is answered with a Disarm, and the Config is sent again."""
-        if msg.status == ACK_OK:
-            if not self._config_ok:
-                self.log.info("mcu config acknowledged", config=str(self._config))
-            self._config_ok = True
-            return
-        self._config_ok = False
-        status = ACK_NAMES.get(msg.status, str(msg.status))
-        if msg.status == ACK_REFUSED_ARMED:
-            self.log.warning("mcu refused the config while armed: disarming first", status=status)
-            self.link.send(Disarm())
-            return
-        self.log.error("mcu refused the config", status=status, config=str(self._config))
-        self.sm.mcu_refused(f"Config {self._config} refused ({status})", now)
-
-    def _on_telemetry(self, t: Telemetry) -> None:
-        self._last_tlm_mono = self._mono()
-        self._telemetry_frames += 1
-        self._mcu_status = t.status
-        self._mcu_faults = t.faults
+    def _on_frame(self, f: RawSensorFrame) -> None:
+        """One telemetry frame's sensors: the calibration at standstill, then the estimator."""
         state = self.sm.state
-        if state in (State.CALIBRATE, State.READY, State.RUNNING) and not t.status & STATUS_HELLO_OK:
-            self._mcu_hello = None
-            self._next_hello_mono = -math.inf
-            self.sm.link_lost("the MCU forgot the handshake (reset?)", self._wall())
-            return
         if state is State.CALIBRATE:
             cal = self.calibrator
             if cal is None:
                 return
-            cal.add(raw_frame(t))
+            cal.add(f)
             if cal.duration_s >= self.est_params.calibration_s:
                 try:
                     res = cal.result()
@@ -502,7 +346,7 @@ class Daemon:
                 if self.estimator is not None:  # recalibration after a lost link: keep the pose
                     pose = self.estimator.last.pose
                 self.estimator = Estimator(self.est_params, pose, res)
-                self.estimator.update(raw_frame(t))
+                self.estimator.update(f)
                 detail = (
                     f"gyro z bias {res.gyro_bias_radps[2]:.5f} rad/s over {res.duration_s:.2f} s "
                     f"({res.n_samples} frames)"
@@ -516,7 +360,7 @@ class Daemon:
             State.STOPPING,
             State.STOPPED,
         ):
-            self.estimator.update(raw_frame(t))
+            self.estimator.update(f)
 
     def _on_neighbour_state(self, rid: int, payload: bytes) -> None:
         try:
@@ -581,9 +425,9 @@ class Daemon:
     def _health(self, now: float, now_mono: float) -> None:
         st = self.sm.state
         if st in (State.CALIBRATE, State.READY, State.RUNNING):
-            age = now_mono - self._last_tlm_mono
+            age = self.board.telemetry_age_s(now_mono)
             timeout = self.cfg.failsafe.link_timeout_s
-            if not self.link.connected:
+            if not self.board.connected:
                 self.sm.link_lost("serial link down", now)
             elif age > timeout:
                 self.sm.link_lost(f"no telemetry for {age:.3f} s > {timeout:g} s", now)
@@ -609,16 +453,16 @@ class Daemon:
         p = self._out_problem(st, now, now_mono)
         if p is not None:
             return p
-        armed = bool(self._mcu_status & STATUS_ARMED)
+        board = self.board
         if st is State.READY:
             if own is None:
                 return "no own state estimate yet"
-            if not self._config_ok:
+            if not board.configured:
                 return "motor board has not acknowledged the Config"
-            if not armed:
+            if not board.armed:
                 return "MCU not armed yet"
-        elif st is State.RUNNING and not armed:
-            return f"MCU disarmed itself (faults: {self._fault_names(self._mcu_faults)})"
+        elif st is State.RUNNING and not board.armed:
+            return f"MCU disarmed itself (faults: {fault_names(board.faults)})"
         return None
 
     def _out_problem(self, st: State, now: float, now_mono: float) -> str | None:
@@ -661,10 +505,11 @@ class Daemon:
     def _tick(self, now_mono: float, dt: float, lateness: float) -> None:
         now = self._wall()
         sm = self.sm
+        for f in self.board.read(now_mono):
+            self._on_frame(f)
         self._health(now, now_mono)
-        if sm.state is State.LINK and self.link.connected and now_mono >= self._next_hello_mono:
-            self.link.send(Hello(PROTOCOL_VERSION, HOST_FIRMWARE_ID, SCHEMA_HASH))
-            self._next_hello_mono = now_mono + HELLO_PERIOD_S
+        if sm.state in (State.LINK, State.CALIBRATE, State.READY):
+            self.board.configure(now_mono)
         own = self.estimator.last.state if self.estimator is not None else None
         views = self.cache.fresh_views(now, now_mono, self.in_neighbours)
         problem = self._problem(now, now_mono, own, views)
@@ -728,41 +573,28 @@ class Daemon:
         return out if sm.state is State.RUNNING else None
 
     def _command(self, torques: WheelTorques, now_mono: float, now: float) -> None:
+        """Torques to the board (``enable`` only in RUNNING), and its arming reconciled with the state
+        machine: armed from ``arm_lead_s`` before the start, disarmed otherwise; STOPPING ends once the board
+        is disarmed (or after STOP_CONFIRM_S, or at once when the link is down: its watchdog zeroes it)."""
         sm = self.sm
-        link = self.link
-        if not link.connected or self._mcu_hello is None:
+        board = self.board
+        if not board.write(now_mono, torques, enable=sm.state is State.RUNNING):
             if sm.state is State.STOPPING:
                 sm.halted("link down: the MCU's watchdog zeroes the torque", now)
             return
-        running = sm.state is State.RUNNING
-        link.send(
-            TorqueCommand.from_nm(
-                (torques.fl_nm, torques.rl_nm, torques.fr_nm, torques.rr_nm), enable=running
-            )
-        )
-        armed = bool(self._mcu_status & STATUS_ARMED)
-        if (
-            not self._config_ok
-            and sm.state in (State.CALIBRATE, State.READY)
-            and now_mono - self._last_config_mono >= CONFIG_RETRY_S
-        ):
-            self._send_config(now_mono)
-        want_armed = self._config_ok and sm.arm_wanted(now, self.cfg.failsafe.arm_lead_s)
-        if want_armed and not armed and now_mono - self._last_arm_mono >= ARM_RETRY_S:
-            link.send(Arm())
-            self._last_arm_mono = now_mono
-        elif not want_armed and armed and now_mono - self._last_disarm_mono >= ARM_RETRY_S:
-            link.send(Disarm())
-            self._last_disarm_mono = now_mono
         if sm.state is State.STOPPING:
-            if self._stopping_since is None:
+            first = self._stopping_since is None
+            if first:
                 self._stopping_since = now_mono
-                link.send(Disarm())
-                self._last_disarm_mono = now_mono
-            if not armed:
+            disarmed = board.deactivate(now_mono, at_once=first)
+            if disarmed:
                 sm.halted("zero torque sent, MCU disarmed", now)
-            elif now_mono - self._stopping_since > STOP_CONFIRM_S:
+            elif self._stopping_since is not None and now_mono - self._stopping_since > STOP_CONFIRM_S:
                 sm.halted(f"zero torque sent, disarm not confirmed within {STOP_CONFIRM_S:g} s", now)
+        elif sm.arm_wanted(now, self.cfg.failsafe.arm_lead_s):
+            board.activate(now_mono)
+        else:
+            board.deactivate(now_mono)
 
     def _publish(
         self, own: RobotState | None, out: StepOutput | None, nbs: dict[int, RobotState], now: float
@@ -838,7 +670,7 @@ class Daemon:
 
     def summary(self) -> dict[str, Any]:
         """The run's figures (logged at exit as the ``stopped`` event)."""
-        link = self.link.counters()
+        link = self.board.counters()
         return {
             **self.loop.stats.snapshot().as_dict(),
             "overruns_not_logged": self.overruns_not_logged,
@@ -891,20 +723,22 @@ class Daemon:
             "neighbours": nbs,
             "formation": formation,
             "link": {
-                "connected": self.link.connected,
+                "connected": self.board.connected,
                 "telemetry_age_ms": None
-                if math.isinf(self._last_tlm_mono)
-                else round((now_mono - self._last_tlm_mono) * 1e3, 2),
-                "telemetry_frames": self._telemetry_frames,
-                **self.link.counters(),
+                if math.isinf(tlm_age := self.board.telemetry_age_s(now_mono))
+                else round(tlm_age * 1e3, 2),
+                "telemetry_frames": self.board.telemetry_frames,
+                "frames_dropped": self.board.frames_dropped,
+                **self.board.counters(),
             },
             "mcu": {
-                "armed": bool(self._mcu_status & STATUS_ARMED),
-                "faults": self._fault_names(self._mcu_faults),
-                "firmware_id": None if self._mcu_hello is None else f"{self._mcu_hello.firmware_id:08x}",
-                "arm_refused": self._refused_arm,
-                "config_acknowledged": self._config_ok,
-                "rx": None if self._mcu_stats is None else self._mcu_stats.to_json(),
+                "state": self.board.state.value,
+                "armed": self.board.armed,
+                "faults": fault_names(self.board.faults),
+                "firmware_id": None if self.board.hello is None else f"{self.board.hello.firmware_id:08x}",
+                "arm_refused": self.board.arm_refused,
+                "config_acknowledged": self.board.configured,
+                "rx": None if self.board.stats is None else self.board.stats.to_json(),
             },
             "estimator": None
             if est is None
@@ -945,7 +779,7 @@ class Daemon:
         self.log.info("zenoh session open")
 
     async def _link_task(self) -> None:
-        await self.link.run()
+        await self.board.run()
 
     async def _supervisor(self, tasks: list[asyncio.Task[Any]]) -> None:
         await self._shutdown.wait()
@@ -1006,7 +840,7 @@ class Daemon:
             self._safe_off()
             self.notifier.stopping(f"STOPPED: {self.sm.stop_cause or self._shutdown_cause}")
             with contextlib.suppress(Exception):
-                await asyncio.wait_for(self.link.close(), 0.2)
+                await asyncio.wait_for(self.board.close(), 0.2)
             self.bus.close()
             if self.recorder is not None:
                 self.recorder.close()
@@ -1024,10 +858,8 @@ class Daemon:
 
     def _safe_off(self) -> None:
         """Last words to the MCU: zero torque, disarm (best effort)."""
-        if self.link.connected:
-            with contextlib.suppress(Exception):
-                self.link.send(TorqueCommand(torque_mnm=(0, 0, 0, 0), enable=False))
-                self.link.send(Disarm())
+        with contextlib.suppress(Exception):
+            self.board.safe_off()
         now = self._wall()
         self.sm.shutdown(self._shutdown_cause or "exit", now)
         self.sm.halted("exit: zero torque sent, disarm sent", now)

@@ -708,7 +708,7 @@ def test_the_board_is_armed_only_just_before_the_start(router_ep: str) -> None:
         task = asyncio.ensure_future(d.run())
         peers = Peers(cfg, (1, 2), d).start()
         try:
-            await until(lambda: d.sm.state is State.READY and d._config_ok)
+            await until(lambda: d.sm.state is State.READY and d.board.configured)
             at = time.time() + 1.5
             d._on_command("start", json.dumps({"at_unix_s": at}).encode())
             await until(lambda: mcus[0].mcu.armed, timeout=3)
@@ -797,7 +797,7 @@ def test_the_leader_stops_when_it_loses_the_robots_that_follow_it(router_ep: str
         peers = Peers(cfg, (1, 2), d).start()
         sub = peers.session.declare_subscriber(keys.halt_all, lambda s: halts.append(s.payload.to_bytes()))
         try:
-            await until(lambda: d.sm.state is State.READY and d._config_ok)
+            await until(lambda: d.sm.state is State.READY and d.board.configured)
             d._on_command("start", json.dumps({"at_unix_s": time.time() + 0.2}).encode())
             await until(lambda: d.sm.state is State.RUNNING)
             await asyncio.sleep(0.5)
@@ -839,7 +839,7 @@ def test_a_follower_does_not_start_while_its_in_neighbour_is_only_ready_and_miss
         peers.status[0] = State.READY  # the leader never starts
         sub = peers.session.declare_subscriber(keys.halt_all, lambda s: halts.append(s.payload.to_bytes()))
         try:
-            await until(lambda: d.sm.state is State.READY and d._config_ok)
+            await until(lambda: d.sm.state is State.READY and d.board.configured)
             d._on_command("start", json.dumps({"at_unix_s": time.time() + 0.1}).encode())
             await until(lambda: any(t.missed_start for t in d.sm.history), timeout=4)
             await asyncio.sleep(0.2)
