@@ -34,6 +34,19 @@ def firmware_path(spec: str) -> Path:
     return Path(spec)
 
 
+def fleet_mock_args(robot_ids: list[int]) -> dict[int, list[str]]:
+    """``hil-mock fleet --mcu qemu``: every robot's board on the firmware, built now if missing or stale.
+    Raises RuntimeError (FirmwareError, QemuError) with a one-line reason."""
+    from hil_mock.firmware import build
+    from hil_mock.qemu_stm32 import QemuError, qemu_missing
+
+    missing = qemu_missing()
+    if missing is not None:
+        raise QemuError(missing)
+    elf = str(build("qemu"))
+    return {rid: ["--firmware", elf] for rid in robot_ids}
+
+
 def run(args: argparse.Namespace) -> int:
     from hil_mock.firmware import FirmwareError
     from hil_mock.qemu_stm32 import QemuError, QemuStm32, qemu_missing

@@ -92,10 +92,21 @@ def qemu_missing(binary: str = QEMU) -> str | None:
     return None
 
 
-def _die_with_parent() -> None:
+QEMU_NICE = -10
+"""The emulated MCU stands for hardware of its own: where the host permits it, QEMU and the plant bridge run
+at this nice value, so that the machine's other work does not stall the firmware's clock."""
+
+
+def _raise_priority() -> None:
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, QEMU_NICE)
+
+
+def _qemu_child() -> None:
     with contextlib.suppress(OSError, AttributeError):
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(1, signal.SIGKILL, 0, 0, 0)  # PR_SET_PDEATHSIG: QEMU ends with us
+    _raise_priority()
 
 
 def _proc_cpu_s(pid: int) -> float | None:
@@ -217,6 +228,7 @@ class QemuStm32:
             }
             self._trace_file.write(json.dumps(header) + "\n")
             self._trace_sample()
+        _raise_priority()
         self._start_qemu(self._mono0)
 
     # -- QEMU ---------------------------------------------------------------------------------------------
@@ -249,7 +261,7 @@ class QemuStm32:
         log_path = self._tmp / "qemu.log"
         with open(log_path, "ab") as qlog:
             self._proc = subprocess.Popen(
-                argv, stdin=subprocess.DEVNULL, stdout=qlog, stderr=qlog, preexec_fn=_die_with_parent
+                argv, stdin=subprocess.DEVNULL, stdout=qlog, stderr=qlog, preexec_fn=_qemu_child
             )
         try:
             conns = [s.accept()[0] for s in listeners]

@@ -1,0 +1,98 @@
+"""The plant bridge's codec: the firmware's (core/bridge.c) and hil_mock/bridge.py produce the same frames and
+accept each other's."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+from pathlib import Path
+
+import pytest
+
+from hil_mock import bridge as br
+from hil_mock.firmware import SOURCE_DIR
+
+CC = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler")
+_LEN = {br.Sensors.TYPE: 25, br.Drive.TYPE: 9, br.I2cWrite.TYPE: 3, br.Boot.TYPE: 20, br.Sample.TYPE: 0}
+
+
+@pytest.fixture(scope="module")
+def tool(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    assert CC is not None
+    out = tmp_path_factory.mktemp("fw") / "bridge_vectors"
+    r = subprocess.run(
+        [
+            CC,
+            "-std=c99",
+            "-Wall",
+            "-Wextra",
+            "-Werror",
+            f"-I{SOURCE_DIR / 'core'}",
+            f"-I{SOURCE_DIR.parent / 'c'}",
+            "-o",
+            str(out),
+            str(SOURCE_DIR / "test" / "bridge_vectors.c"),
+            str(SOURCE_DIR / "core" / "bridge.c"),
+            str(SOURCE_DIR.parent / "c" / "fp_protocol.c"),
+        ],
+        capture_output=True,
+        text=True,
+    )
+    assert r.returncode == 0, r.stderr
+    return out
+
+
+def _payload(type_id: int) -> bytes:
+    p = bytearray((k * 37 + 1) & 0xFF for k in range(32))
+    p[24] = 1  # the Sensors flags
+    if type_id != br.Sensors.TYPE:
+        p[0] = 0
+        p[8] = 1  # the Drive flags
+    return bytes(p[: _LEN[type_id]])
+
+
+def _message(type_id: int) -> br.BridgeMessage:
+    p = _payload(type_id)
+    kinds: dict[
+        int, type[br.Sensors] | type[br.Drive] | type[br.I2cWrite] | type[br.Boot] | type[br.Sample]
+    ] = {
+        br.Sensors.TYPE: br.Sensors,
+        br.Drive.TYPE: br.Drive,
+        br.I2cWrite.TYPE: br.I2cWrite,
+        br.Boot.TYPE: br.Boot,
+        br.Sample.TYPE: br.Sample,
+    }
+    return kinds[type_id].unpack(p)
+
+
+def test_c_frames_equal_python_frames(tool: Path) -> None:
+    out = subprocess.run([str(tool)], capture_output=True, text=True, check=True).stdout.split("\n")
+    lines = [ln.split() for ln in out if ln]
+    assert {int(t) for t, _, _ in lines} == set(_LEN)
+    for t, seq, hexframe in lines:
+        msg = _message(int(t))
+        assert msg.pack() == _payload(int(t))
+        assert br.encode(msg, int(seq)).hex() == hexframe
+        assert br.BridgeDecoder().feed(bytes.fromhex(hexframe)) == [msg]
+
+
+def test_c_decodes_python_frames_and_drops_bad_ones(tool: Path) -> None:
+    frames = [br.encode(_message(t), 40000 + t) for t in _LEN]
+    bad = bytearray(frames[0])
+    bad[5] ^= 0x10
+    stdin = "\n".join(f.hex() for f in [*frames, bytes(bad)]) + "\n"
+    out = subprocess.run(
+        [str(tool), "decode"], input=stdin, capture_output=True, text=True, check=True
+    ).stdout.splitlines()
+    for line, t in zip(out, _LEN, strict=False):
+        assert line.split() == ["ok", str(t), str(40000 + t), *([_payload(t).hex()] if _LEN[t] else [])]
+    assert out[-1] == "bad"
+
+
+def test_python_decoder_survives_noise() -> None:
+    d = br.BridgeDecoder()
+    good = br.encode(br.Drive((100, -100, 0, 9800), True), 3)
+    assert d.feed(b"\x01\x02\xff" * 40 + good[:5]) == []
+    assert d.feed(good[5:] + good) == [br.Drive((100, -100, 0, 9800), True)] * 2  # the noise costs nothing
+    assert d.errors >= 1
