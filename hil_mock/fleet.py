@@ -1101,6 +1101,10 @@ class FleetRun:
             "stall_probe": self._stall_probe_summary(t_end),
         }
         rep["mocks"] = {str(rid): self._mock_summary(rid) for rid in self.ids}
+        for rid, m in rep["mocks"].items():  # --mcu qemu: QEMU is the mock's child, not ours
+            if m and m.get("qemu_cpu_percent") is not None:
+                rep["robots"][rid]["qemu_cpu_percent"] = round(m["qemu_cpu_percent"], 1)
+                rep["cpu_percent_total"] = round(rep["cpu_percent_total"] + m["qemu_cpu_percent"], 1)
         rep["overruns_total"] = sum(int(r.get("overruns") or 0) for r in rep["robots"].values())
         rep["overruns_unexplained_total"] = sum(
             int(r.get("overruns_unexplained") or 0) for r in rep["robots"].values()
@@ -1174,6 +1178,8 @@ class FleetRun:
             "faults": data.get("faults"),
             "rx": data.get("decoder"),
             "telemetry_frames": data.get("board", {}).get("telemetry"),
+            "mcu": data.get("mcu", "python"),
+            "qemu_cpu_percent": data.get("qemu_cpu_percent"),
         }
 
     def _robot_metrics(self, rid: int, truth: list[list[Any]]) -> dict[str, Any]:

@@ -117,6 +117,13 @@ def register(sub: Any) -> None:
         help="run the daemons SCHED_FIFO 50 as systemd/onboard-realtime.conf does on the robots "
         "(auto: when the host permits it; default auto)",
     )
+    p.add_argument(
+        "--mcu",
+        choices=("python", "qemu"),
+        default="python",
+        help="the motor boards: the Python mock (default) or the firmware under QEMU (builds it when missing "
+        "or stale; needs gcc-arm-none-eabi, libnewlib-arm-none-eabi, qemu-system-arm)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress line and no table")
     p.set_defaults(func=run)
 
@@ -141,6 +148,16 @@ def run(args: argparse.Namespace) -> int:
     if args.duration is not None and not args.duration > 0:
         print("hil-mock fleet: --duration must be > 0", file=sys.stderr)
         return 2
+
+    mock_args: dict[int, list[str]] = {}
+    if args.mcu == "qemu":
+        from hil_mock.qemu_cli import fleet_mock_args
+
+        try:
+            mock_args = fleet_mock_args([r.id for r in cfg.robots])
+        except RuntimeError as e:
+            print(f"hil-mock fleet: {e}", file=sys.stderr)
+            return 2
 
     stop = threading.Event()
     caught: list[int] = []
@@ -170,6 +187,7 @@ def run(args: argparse.Namespace) -> int:
         progress=None if args.quiet else progress,
         stop_event=stop,
         realtime=args.realtime,
+        mock_args=mock_args,
     )
     try:
         result = run_fleet(cfg, opts)
@@ -228,6 +246,7 @@ def _robots_table(report: dict[str, Any]) -> str:
         ("crc_errors", "crc", "d"),
         ("resyncs", "resync", "d"),
         ("cpu_percent", "cpu %", ".1f"),
+        ("qemu_cpu_percent", "qemu %", ".1f"),
         ("rss_mb", "rss MB", ".0f"),
     ]
     lines = ["robot " + " ".join(f"{h:>11}" for _, h, _ in cols)]
