@@ -17,8 +17,8 @@ from dataclasses import replace
 
 from onboard.core.config import load_scenario
 from onboard.core.formation import Formation, formation_error, formation_frame, initial_states
-from onboard.core.ft import controller
 from onboard.core.ftppc import FtppcParams
+from onboard.core.laws import follower_law
 
 
 def _trivial(x: float) -> float:
@@ -54,7 +54,8 @@ def main() -> None:
     for kind in ("ftppc", "ft"):
         for mode in ("paper", "robust"):
             p = replace(FtppcParams.from_config(cfg), kind=kind, mode=mode)
-            init, step = controller(p)
+            law = follower_law(kind)
+            init, step = law.init, law.step
             e0 = formation_error(f, i, own, sts)
             st = init(p, 0.0, e0)
 

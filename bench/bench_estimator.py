@@ -24,8 +24,9 @@ import time
 from dataclasses import replace
 
 from hil_mock.sensors import SensorSuite, kinematic_states
-from onboard.core.config import SensorsConfig
+from onboard.core.config import LeaderConfig, SensorsConfig
 from onboard.core.estimator import Calibrator, Estimator, EstimatorParams
+from onboard.core.leader import leader_reference
 from onboard.core.model import Pose, RawSensorFrame, VehicleParams
 
 VEH = VehicleParams()
@@ -33,18 +34,18 @@ POSE0 = Pose(0.52, -0.3, 0.0)
 RATE = 200.0
 
 
+EXPERIMENT_LEADER = LeaderConfig(profile="paper-experiment")
+SIMULATION_LEADER = LeaderConfig(profile="paper-simulation")
+
+
 def omega_eq45(t: float) -> float:
-    if t < 5.0:
-        return 0.0
-    if t < 25.0:
-        return 0.00129 * math.pi * (t - 5.0)
-    if t < 45.0:
-        return 0.00129 * math.pi * (45.0 - t)
-    return 0.0
+    """ω_L of the experiment, eq. (45) (onboard.core.leader)."""
+    return leader_reference(EXPERIMENT_LEADER, t).omega_radps
 
 
 def omega_eq43(t: float) -> float:
-    return 0.0 if t < 20.0 else 6.98e-5 * (min(t, 320.0) - 20.0)
+    """ω_L of the simulation, eq. (43) (onboard.core.leader)."""
+    return leader_reference(SIMULATION_LEADER, t).omega_radps
 
 
 # Leader motions: (label, v, ω(t), duration)

@@ -13,8 +13,6 @@ from pathlib import Path
 from typing import Any
 
 from hil_mock.report import (
-    AXES,
-    WHEELS,
     Trace,
     angles_at,
     axis_k_s,
@@ -24,6 +22,8 @@ from hil_mock.report import (
     rho,
 )
 from onboard.core.config import FleetConfig
+from onboard.core.formation import AXES
+from onboard.core.model import WHEELS
 
 __all__ = ["matplotlib_missing", "plot_trace", "require_matplotlib"]
 

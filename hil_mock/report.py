@@ -41,6 +41,8 @@ from pathlib import Path
 from typing import Any
 
 from onboard.core.config import FleetConfig, load_scenario, parse_fleet
+from onboard.core.formation import AXES
+from onboard.core.model import WHEELS
 
 __all__ = [
     "TURN_THRESHOLD_RADPS",
@@ -59,8 +61,6 @@ SETTLE_BAND_FRACTION = 0.01  # settled: |η| within 1% of the shortest desired d
 CONVERGED_REL = 0.01  # claim "shape converged": every final pair error < 1% of its desired distance ...
 CONVERGED_DEG = 1.0  # ... and every final interior-angle error < 1 degree
 RIGID_TURN_REL = 0.02  # claim "rigid while turning": every pair error while turning < 2% of its distance
-AXES = ("x", "y")
-WHEELS = ("fl", "rl", "fr", "rr")
 NAN = float("nan")
 
 

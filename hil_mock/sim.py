@@ -29,12 +29,13 @@ from typing import Any, Literal, Protocol, TypeVar
 
 from hil_mock.network import Network
 from hil_mock.plant import Plant
-from hil_mock.report import AXES, WHEELS, Trace, build_report
+from hil_mock.report import Trace, build_report
 from hil_mock.sensors import FleetSensing
 from onboard.core.config import FleetConfig, fleet_to_data
-from onboard.core.formation import Formation, build_formation, initial_states
+from onboard.core.formation import AXES, Formation, build_formation, initial_states
 from onboard.core.ftppc import FtppcState
-from onboard.core.model import RobotState, VehicleParams
+from onboard.core.laws import RECORDED_COLUMNS, follower_law
+from onboard.core.model import WHEELS, RobotState, VehicleParams
 from onboard.core.robot import FollowerController, LeaderController, StepOutput
 
 __all__ = [
@@ -187,6 +188,8 @@ class Simulator:
         self.sensing = FleetSensing(cfg, self.plants) if self.options.sensors else None
         self.network: Network[RobotState] = Network.from_config(cfg.shape.edges, cfg.network)
         self.frame = cfg.controller.frame
+        # the per-axis quantities of the law's trace columns (onboard.core.laws), StepOutput field names
+        self.recorded = follower_law(cfg.controller.kind).recorded
         # Initial published states: every robot knows the others' initial states (formation frame = leader's).
         self.published: dict[int, RobotState] = initial_states(cfg, self.formation)
         for k in self.order:
@@ -213,8 +216,9 @@ class Simulator:
             cols += [f"{k}.{n}" for n in ("x_m", "y_m", "yaw_rad", "v_mps", "omega_radps")]
             cols += [f"{k}.tau_{w}_nm" for w in WHEELS]
         for i in self.followers:
-            for q in ("eta_{a}_m", "S_{a}", "xi_{a}", "delta_hat_{a}", "u_{a}", "margin_{a}"):
-                cols += [f"{i}." + q.format(a=a) for a in AXES]
+            for q in self.recorded:
+                cols += [f"{i}." + RECORDED_COLUMNS[q].format(a=a) for a in AXES]
+            cols += [f"{i}.margin_{a}" for a in AXES]
         cfg = self.cfg
         self.trace = Trace(
             cols,
@@ -326,7 +330,8 @@ class Simulator:
             vals += [hx, hy, pose.yaw_rad, p.v_mps, p.omega_radps, tq.fl_nm, tq.rl_nm, tq.fr_nm, tq.rr_nm]
         for i in self.followers:
             o = fouts[i]
-            vals += [*o.eta, *o.s, *o.xi, *o.delta_hat, *o.u]
+            for q in self.recorded:
+                vals += getattr(o, q)
             for a in AXES:
                 key = f"{i}{a}"
                 vals.append(self._margin_since_row[key])

@@ -34,8 +34,9 @@ from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import IO, Any
 
-AXES = ("x", "y")
-WHEELS = ("fl", "rl", "fr", "rr")
+from onboard.core.formation import AXES
+from onboard.core.laws import FOLLOWER_RECORDED, RECORDED_COLUMNS
+from onboard.core.model import WHEELS
 
 
 def columns(robot_id: int, role: str, in_neighbours: Sequence[int]) -> list[str]:
@@ -46,8 +47,8 @@ def columns(robot_id: int, role: str, in_neighbours: Sequence[int]) -> list[str]
     if role == "leader":
         cols += ["ref.v_mps", "ref.omega_radps"]
     else:
-        for q in ("eta_{a}_m", "S_{a}", "xi_{a}", "delta_hat_{a}", "u_{a}"):
-            cols += [f"{k}." + q.format(a=a) for a in AXES]
+        for q in FOLLOWER_RECORDED:  # the daemon writes StepOutput's eta, s, xi, delta_hat, u in this order
+            cols += [f"{k}." + RECORDED_COLUMNS[q].format(a=a) for a in AXES]
         cols.append(f"{k}.rho_m")
     cols += [f"{k}.age_{j}_s" for j in in_neighbours]
     cols += [f"{k}.lateness_us", f"{k}.dt_s"]

@@ -1,5 +1,6 @@
-"""The robust mode's pieces (onboard.core.robust, docs/robustness.md): the adaptive law, the feed-forward's
-residual, and the paper's guarantees kept in the noise-free case."""
+"""The adaptive law of the follower laws (onboard.core.adaptation, docs/robustness.md): Lemma 3's sat, (20)'s
+robust modification (dead-zone, leakage, projection, anti-windup), and the paper's guarantees kept by the
+robust mode in the noise-free case."""
 
 from __future__ import annotations
 
@@ -11,11 +12,11 @@ from pathlib import Path
 
 import pytest
 
-from hil_mock.matrix import Case, measure_residual, run_case
+from hil_mock.matrix import Case, run_case
 from hil_mock.sim import SimOptions, run_sim
+from onboard.core.adaptation import adapt, adapt_paper, adapt_robust, dead_zone_weight, sat
 from onboard.core.config import load_scenario
 from onboard.core.ftppc import FtppcParams, FtppcState, ftppc_step
-from onboard.core.robust import adapt_robust, dead_zone_weight
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_ftppc import err_of, realised  # the double-integrator helpers of the law's tests
@@ -24,6 +25,41 @@ from test_ftppc import err_of, realised  # the double-integrator helpers of the 
 def params(mode: str = "robust", **kw: object) -> FtppcParams:
     p = FtppcParams.from_config(load_scenario("paper-experiment"))
     return replace(p, mode=mode, **kw)  # type: ignore[arg-type]
+
+
+def test_sat_lemma3() -> None:
+    p = params(k_sat=2.0)
+    assert sat(p, 0.1) == pytest.approx(0.2)
+    assert sat(p, -0.4) == pytest.approx(-0.8)
+    assert sat(p, 0.5) == 1.0
+    assert sat(p, -3.0) == -1.0
+    for z in (-2.0, -0.3, 0.0, 0.2, 0.49, 7.0):
+        assert 0.0 <= z * (math.copysign(1.0, z) - sat(p, z)) <= 1.0 / p.k_sat + 1e-15
+
+
+def test_adapt_paper_is_eq20_with_the_exact_cubic_decay_and_the_cap() -> None:
+    p = params("paper", kappa2=0.05)
+    dt = 0.01
+    x = 0.2 + dt * p.kappa1 * 0.5 * sat(p, 0.5)
+    assert adapt_paper(p, 0.2, 0.5, dt) == pytest.approx(x / math.sqrt(1 + 2 * 0.05 * x * x * dt), rel=1e-15)
+    assert adapt_paper(p, 0.2, -0.5, dt) == adapt_paper(p, 0.2, 0.5, dt)  # ζ sat(ζ) ≥ 0: noise only adds
+    assert adapt_paper(replace(p, kappa2=0.0), 2e6, 0.0, dt) == p.delta_hat_cap
+
+
+def test_adapt_dispatches_on_the_mode() -> None:
+    for mode in ("paper", "robust"):
+        p = params(mode)
+        for dhat, zeta, xi, frozen in (
+            (0.05, 0.4, 0.7, False),
+            (0.05, 0.4, 0.7, True),
+            (0.0, -2.0, 0.1, False),
+        ):
+            want = (
+                adapt_robust(p, dhat, zeta, xi, 0.01, frozen)
+                if mode == "robust"
+                else adapt_paper(p, dhat, zeta, 0.01)
+            )
+            assert adapt(p, dhat, zeta, 0.01, frozen, xi) == want
 
 
 def test_dead_zone_weight() -> None:
@@ -112,17 +148,6 @@ def test_dead_zone_keeps_the_funnel_under_a_constant_disturbance(scenario: str) 
         ]
     assert s.xi_clips == 0
     assert abs(x[0]) < 0.5 * p.rho_inf_m and abs(x[1]) < 0.5 * p.rho_inf_m
-
-
-def test_feedforward_removes_the_residual_of_a_turn_step() -> None:
-    """δ_i = η̈ - g - J τ at the (shaped) step of the chain's turn rate, from the true states: without the
-    neighbours' accelerations and the frame's angular acceleration in g it grows along the chain; with them
-    it is two orders of magnitude smaller (what is left: one tick of zero-order hold)."""
-    res = measure_residual("chain-4", 13.5, 16.0)
-    without = [res[i]["peak_without_ff"] for i in (1, 2, 3)]
-    with_ff = [res[i]["peak_with_ff"] for i in (1, 2, 3)]
-    assert without[0] < without[1] < without[2] and without[0] > 0.03
-    assert all(w < 0.02 * wo for w, wo in zip(with_ff, without, strict=True)), res
 
 
 # --- the paper's guarantees in the noise-free case, robust mode ------------------------------------------

@@ -10,7 +10,7 @@ from dataclasses import replace
 import pytest
 
 from hil_mock.sensors import SensorSuite, kinematic_states
-from onboard.core.config import SensorsConfig
+from onboard.core.config import LeaderConfig, SensorsConfig
 from onboard.core.estimator import (
     CalibrationError,
     CalibrationResult,
@@ -19,6 +19,7 @@ from onboard.core.estimator import (
     Estimator,
     EstimatorParams,
 )
+from onboard.core.leader import leader_reference
 from onboard.core.model import Pose, RawSensorFrame, VehicleParams
 
 VEH = VehicleParams()
@@ -28,15 +29,12 @@ T_CAL = 2.0
 D2R = math.pi / 180.0
 
 
+EXPERIMENT_LEADER = LeaderConfig(profile="paper-experiment")
+
+
 def omega_eq45(t: float) -> float:
-    """The experiment's leader turn rate, eq. (45)."""
-    if t < 5.0:
-        return 0.0
-    if t < 25.0:
-        return 0.00129 * math.pi * (t - 5.0)
-    if t < 45.0:
-        return 0.00129 * math.pi * (45.0 - t)
-    return 0.0
+    """The experiment's leader turn rate, eq. (45) (onboard.core.leader)."""
+    return leader_reference(EXPERIMENT_LEADER, t).omega_radps
 
 
 DEFAULT = SensorsConfig()

@@ -18,11 +18,13 @@ from hypothesis import strategies as st
 
 from onboard.core.config import FleetConfigError, ShapeConfig
 from onboard.core.formation import (
+    FormationError,
     build_formation,
     formation_error,
     formation_frame,
     formation_frame_alpha,
     head_acceleration,
+    residual,
 )
 from onboard.core.model import RobotState, VehicleParams
 
@@ -349,6 +351,31 @@ def test_feedforward_removes_the_neighbours_accelerations_from_delta() -> None:
         abs(ddx - (e0.g_x + e0.j_xl * tl + e0.j_xr * tr)) > 1e-2
         or abs(ddy - (e0.g_y + e0.j_yl * tl + e0.j_yr * tr)) > 1e-2
     )
+
+
+def test_residual_is_what_eq7_leaves_out() -> None:
+    """residual: (η̇(t + dt) - η̇(t)) / dt - g - J τ, i.e. δ of eq. (7) over one step."""
+    j = (0.5, 0.4, -0.3, 0.7)
+    before = FormationError(0.1, -0.2, 0.03, -0.04, 0.2, -0.1, *j, 0.0, 0.0)
+    tl, tr, dt = 0.6, -0.2, 0.01
+    delta = (0.05, -0.07)
+    acc = (0.2 + j[0] * tl + j[1] * tr + delta[0], -0.1 + j[2] * tl + j[3] * tr + delta[1])
+    after = replace(before, eta_dot_x=0.03 + dt * acc[0], eta_dot_y=-0.04 + dt * acc[1])
+    assert residual(before, after, dt, tl, tr) == pytest.approx(delta, abs=1e-12)
+
+
+def test_feedforward_removes_the_residual_of_a_turn_step() -> None:
+    """δ_i = η̈ - g - J τ at the (shaped) step of the chain's turn rate, from the true states of the closed
+    loop (hil_mock.matrix.measure_residual): without the neighbours' accelerations and the frame's angular
+    acceleration in g it grows along the chain; with them it is two orders of magnitude smaller (what is
+    left: one tick of zero-order hold)."""
+    from hil_mock.matrix import measure_residual
+
+    res = measure_residual("chain-4", 13.5, 16.0)
+    without = [res[i]["peak_without_ff"] for i in (1, 2, 3)]
+    with_ff = [res[i]["peak_with_ff"] for i in (1, 2, 3)]
+    assert without[0] < without[1] < without[2] and without[0] > 0.03
+    assert all(w < 0.02 * wo for w, wo in zip(with_ff, without, strict=True)), res
 
 
 # --- a rigid formation in a steady turn -------------------------------------------------------------------

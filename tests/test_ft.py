@@ -11,8 +11,8 @@ from hypothesis import strategies as st
 from test_ftppc import G, _rk4, err_of, jacobian, params, realised
 
 from onboard.core.formation import FormationError
-from onboard.core.ft import controller, ft_step, init_ft
-from onboard.core.ftppc import FtppcState, ftppc_step, init_ftppc, sliding_variable
+from onboard.core.ft import ft_step, init_ft
+from onboard.core.ftppc import FtppcState, sliding_variable
 
 
 def test_s_follows_the_fixed_time_reaching_law() -> None:
@@ -58,11 +58,6 @@ def test_funnel_values_are_reported_but_not_used() -> None:
     e_far = err_of((3.0, -0.2, 0.0, 0.0))
     _, o_far = ft_step(p, init_ft(p, 0.0, e_far), 0.0, 0.01, e_far)
     assert o_far.xi_x > 1.0 and not o_far.xi_clipped
-
-
-def test_controller_dispatch() -> None:
-    assert controller(params(kind="ft")) == (init_ft, ft_step)
-    assert controller(params(kind="ftppc")) == (init_ftppc, ftppc_step)
 
 
 @settings(max_examples=300, deadline=None)

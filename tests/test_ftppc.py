@@ -14,6 +14,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from onboard.core.adaptation import sat
 from onboard.core.config import FleetConfig, load_scenario
 from onboard.core.formation import Formation, FormationError, formation_error, initial_states
 from onboard.core.ftppc import (
@@ -23,7 +24,6 @@ from onboard.core.ftppc import (
     ftppc_step,
     funnel,
     init_ftppc,
-    sat,
     sliding_variable,
 )
 from onboard.core.model import VehicleParams
@@ -104,16 +104,6 @@ def test_funnel_eq10() -> None:
     assert rho == pytest.approx(0.63 * math.exp(-0.6) + 0.07)
     assert drho == pytest.approx(-0.06 * 0.63 * math.exp(-0.6))
     assert funnel(p, 0.0, 5.0)[0] == pytest.approx(0.7)  # before the start: ρ0
-
-
-def test_sat_lemma3() -> None:
-    p = params(k_sat=2.0)
-    assert sat(p, 0.1) == pytest.approx(0.2)
-    assert sat(p, -0.4) == pytest.approx(-0.8)
-    assert sat(p, 0.5) == 1.0
-    assert sat(p, -3.0) == -1.0
-    for z in (-2.0, -0.3, 0.0, 0.2, 0.49, 7.0):
-        assert 0.0 <= z * (math.copysign(1.0, z) - sat(p, z)) <= 1.0 / p.k_sat + 1e-15
 
 
 def test_sliding_variable_is_sign_aware() -> None:
@@ -373,7 +363,7 @@ def test_discrete_closed_loop_stays_in_the_funnel_with_a_disturbance(
 
     Robust mode without its dead-zone and with a wide projection bound here (leakage, projection,
     anti-windup); the defaults (dead-zone 0.3, δ̂ ≤ 0.1) trade this steady-state accuracy for noise
-    robustness and are tested in tests/test_robust.py."""
+    robustness and are tested in tests/test_adaptation.py."""
     p = params(scenario, mode=mode, dead_zone_xi=0.0, delta_hat_max=1.0)
     x = list(x0)
     dt = 0.01

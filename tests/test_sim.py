@@ -176,3 +176,24 @@ def test_the_leader_follows_its_reference_on_the_plant() -> None:
     turned = sum(0.5 * (w_ref[k] + w_ref[k + 1]) * (t[k + 1] - t[k]) for k in range(n - 1))
     assert turned > 1.5  # eq. (45) turns by about 93 degrees
     assert yaw[n - 1] - yaw[0] == pytest.approx(turned, rel=0.01)
+
+
+def test_the_trace_records_what_the_law_names(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The follower columns are the registered law's recorded quantities (onboard.core.laws), in its order."""
+    from onboard.core import laws
+    from onboard.core.ftppc import ftppc_step, init_ftppc
+
+    full = Simulator(EXPERIMENT, SimOptions(duration_s=0.1)).trace.names
+    assert full[-12:] == [
+        *("3.eta_x_m", "3.eta_y_m", "3.S_x", "3.S_y", "3.xi_x", "3.xi_y"),
+        *("3.delta_hat_x", "3.delta_hat_y", "3.u_x", "3.u_y", "3.margin_x", "3.margin_y"),
+    ]
+    monkeypatch.setattr(laws, "_LAWS", dict(laws._LAWS))
+    laws.register(laws.Law("mine", init_ftppc, ftppc_step, recorded=("u", "eta")))
+    cfg = replace(EXPERIMENT, controller=replace(EXPERIMENT.controller, kind="mine"))  # type: ignore[arg-type]
+    sim = Simulator(cfg, SimOptions(duration_s=0.1))
+    sim.tick()
+    names = [n for n in sim.trace.names if n.startswith("3.") and "tau" not in n]
+    assert names[-6:] == ["3.u_x", "3.u_y", "3.eta_x_m", "3.eta_y_m", "3.margin_x", "3.margin_y"]
+    row = sim.trace.row(0)
+    assert math.isfinite(row["3.eta_x_m"]) and math.isfinite(row["3.u_y"])

@@ -42,6 +42,9 @@ if TYPE_CHECKING:
 
 Frame = Literal["formation", "literal"]
 
+AXES = ("x", "y")
+"""The world axes of η (eq. 6), as they suffix every per-axis quantity (η_x, ``eta_x_m``, ``<i>.S_y``)."""
+
 
 @dataclass(frozen=True)
 class Edge:
@@ -334,4 +337,21 @@ def head_acceleration(err: FormationError, tau_l_nm: float, tau_r_nm: float) -> 
     return (
         err.f_x + err.j_xl * tau_l_nm + err.j_xr * tau_r_nm,
         err.f_y + err.j_yl * tau_l_nm + err.j_yr * tau_r_nm,
+    )
+
+
+def residual(
+    before: FormationError, after: FormationError, dt_s: float, tau_l_nm: float, tau_r_nm: float
+) -> tuple[float, float]:
+    """The disturbance δ of eq. (7) over one step: (η̇(t + dt) - η̇(t)) / dt - g(t) - J(t) τ.
+
+    ``before``/``after``: the formation error of the same follower at t and t + dt (from true states), τ the
+    side torques applied in between. What g leaves out (the neighbours' accelerations, the frame's angular
+    acceleration) shows here; with feed-forward it is removed (docs/robustness.md).
+    """
+    gx = before.g_x + before.j_xl * tau_l_nm + before.j_xr * tau_r_nm
+    gy = before.g_y + before.j_yl * tau_l_nm + before.j_yr * tau_r_nm
+    return (
+        (after.eta_dot_x - before.eta_dot_x) / dt_s - gx,
+        (after.eta_dot_y - before.eta_dot_y) / dt_s - gy,
     )

@@ -13,10 +13,13 @@ on the same manifold (15) and with the same adaptive term as the FT-PPC:
     u   = -ψ^(-1) (c1 + c2 + c3)
     δ̂̇  = κ1 ζ sat(ζ) - κ2 δ̂³
 
-with μ of (18) and sat of Lemma 3. In closed loop with δ = δ̂ = 0 and μ = 1 this gives the fixed-time
-reaching law Ṡ = -α_f S^(m_f/n_f) - β_f S^(p_f/q_f) (m_f/n_f > 1 > p_f/q_f, odd ratios, sign-aware powers).
+with μ of (18) and sat of Lemma 3 (:mod:`.adaptation`). In closed loop with δ = δ̂ = 0 and μ = 1 this gives
+the fixed-time reaching law Ṡ = -α_f S^(m_f/n_f) - β_f S^(p_f/q_f) (m_f/n_f > 1 > p_f/q_f, odd ratios,
+sign-aware powers).
 α_f, β_f, m_f/n_f, p_f/q_f are not given by the paper: defaults 0.3, 0.3, 9/7, 5/7 (FtppcParams.ft_*).
-The singularity at η̇ = 0 is removed as in :mod:`.ftppc`. Mode ``robust`` applies the same δ̂ modification.
+The singularity at η̇ = 0 is removed as in :mod:`.ftppc`. δ̂ is advanced by the same adaptive law as the
+FT-PPC's, (20) or in mode ``robust`` its robust modification (:mod:`.adaptation`, through
+:func:`.ftppc.finish_step`). Registered as the follower law ``ft`` (:mod:`.laws`).
 
 The funnel values (ρ, ρ̇, ξ = S/(ρ k_s) with the configured k_s, not clipped) are computed only for the
 report: the FT law does not use them.
@@ -25,23 +28,10 @@ report: the FT law does not use them.
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 
+from onboard.core.adaptation import sat
 from onboard.core.formation import FormationError
-from onboard.core.ftppc import (
-    AxisResult,
-    ControlOutput,
-    FtppcParams,
-    FtppcState,
-    finish_step,
-    ftppc_step,
-    funnel,
-    init_ftppc,
-    sat,
-)
-
-Step = Callable[[FtppcParams, FtppcState, float, float, FormationError], tuple[FtppcState, ControlOutput]]
-Init = Callable[[FtppcParams, float, FormationError], FtppcState]
+from onboard.core.ftppc import AxisResult, ControlOutput, FtppcParams, FtppcState, finish_step, funnel
 
 
 def _ft_axis(
@@ -88,10 +78,3 @@ def ft_step(
     rx = _ft_axis(params, err.eta_x, err.eta_dot_x, err.g_x, state.delta_hat_x, state.k_s_x, rho)
     ry = _ft_axis(params, err.eta_y, err.eta_dot_y, err.g_y, state.delta_hat_y, state.k_s_y, rho)
     return finish_step(params, state, t_s, dt_s, err, rho, rho_dot, rx, ry)
-
-
-def controller(params: FtppcParams) -> tuple[Init, Step]:
-    """(init, step) for ``params.kind``: FT-PPC (``ftppc``) or this comparison law (``ft``)."""
-    if params.kind == "ft":
-        return init_ft, ft_step
-    return init_ftppc, ftppc_step

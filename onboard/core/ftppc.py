@@ -27,9 +27,9 @@ Numerics:
   which is exactly (18): 1/|η̇|^(q/p-1) outside the σ-region, 1/σ inside.
 - ξ is clipped to [-k_η + ε, 1 - ε] (ε = ``xi_margin``); every clip is counted in the state and flagged in
   the output (the funnel's barrier was reached: the paper's guarantee no longer holds).
-- δ̂ (20) is integrated over dt by an Euler step of the κ1 term followed by the exact solution of
-  δ̂̇ = -κ2 δ̂³ (δ̂ ← δ̂ / sqrt(1 + 2 κ2 δ̂² dt)): stable for any dt and never below 0 when δ̂(0) ≥ 0. A numeric
-  cap ``delta_hat_cap`` (far above anything physical) keeps the state finite even after a barrier hit.
+- δ̂ (20) and sat (Lemma 3) are :mod:`.adaptation`'s (shared with :mod:`.ft`): an Euler step of the κ1
+  term followed by the exact solution of δ̂̇ = -κ2 δ̂³, stable for any dt and never below 0 when δ̂(0) ≥ 0;
+  a numeric cap ``delta_hat_cap`` (far above anything physical) keeps the state finite after a barrier hit.
 - Non-finite inputs give zero torque and ``ok = False``; the state is then left unchanged.
 
 Modes (ControllerConfig.mode):
@@ -37,7 +37,7 @@ Modes (ControllerConfig.mode):
 - ``robust`` (DESIGN.md §4.8): the adaptive law becomes δ̂̇ = κ1 ζ2 sat(ζ2) - κ2 δ̂³ - λ δ̂ (leakage λ =
   ``leakage_per_s``), δ̂ is projected onto [0, ``delta_hat_max``], and δ̂ does not grow while the torques are
   saturated (conditional integration, an anti-windup), with an optional dead-zone on ξ (``dead_zone_xi``):
-  :mod:`onboard.core.robust`. The follower step adds feed-forward and neighbour extrapolation
+  :mod:`onboard.core.adaptation`. The follower step adds feed-forward and neighbour extrapolation
   (:mod:`onboard.core.robot`); the law itself is otherwise as in ``paper``.
 
 Initial conditions (Remark 5, DESIGN.md §4.6): :func:`init_ftppc` computes ξ(0) per axis; where it is outside
@@ -52,11 +52,11 @@ import math
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, Literal
 
+from onboard.core.adaptation import adapt, sat
 from onboard.core.allocation import saturate, split_sides
 from onboard.core.formation import FormationError
 from onboard.core.model import WheelTorques
 from onboard.core.powers import is_odd_function, odd_ratio, spow
-from onboard.core.robust import adapt_robust
 
 if TYPE_CHECKING:
     from onboard.core.config import FleetConfig
@@ -292,14 +292,6 @@ def funnel(params: FtppcParams, t_s: float, t0_s: float) -> tuple[float, float]:
     return a + params.rho_inf_m, -params.k_rho_per_s * a
 
 
-def sat(params: FtppcParams, z: float) -> float:
-    """sat(z) of Lemma 3."""
-    k = params.k_sat
-    if -1.0 < k * z < 1.0:
-        return k * z
-    return 1.0 if z > 0.0 else -1.0
-
-
 def sliding_variable(params: FtppcParams, eta: float, eta_dot: float, alpha: float, beta: float) -> float:
     """S = η + (ψ η̇)^(q/p), ψ = (α |η|^(m/n-p/q) + β)^(-1) (eq. 15)."""
     psi = 1.0 / (alpha * abs(eta) ** params.e_c + beta)
@@ -342,17 +334,6 @@ def _ppc_axis(
     zeta = P.e_qp * apd**P.e_r * psi * k_eta * k_eta * xi * (k_eta + xi * xi) / (b * b * b * k_s * rho)
     u = -(g + dhat * sat(P, zeta)) - (u2 + u3) / psi
     return u, s, xi, zeta, mu, clipped
-
-
-def _adapt(P: FtppcParams, dhat: float, zeta: float, dt: float, saturated: bool, xi: float = 0.0) -> float:
-    """One step of (20) (+ the robust modification in mode ``robust``: :func:`.robust.adapt_robust`)."""
-    if P.mode == "robust":
-        return adapt_robust(P, dhat, zeta, xi, dt, saturated)
-    drive = P.kappa1 * zeta * sat(P, zeta)  # ≥ 0
-    x = dhat + dt * drive
-    if P.kappa2 > 0.0:
-        x = x / math.sqrt(1.0 + 2.0 * P.kappa2 * x * x * dt)
-    return min(x, P.delta_hat_cap)
 
 
 def init_ftppc(params: FtppcParams, t_s: float, err: FormationError) -> FtppcState:
@@ -417,8 +398,8 @@ def finish_step(
     tl, tr, saturated = saturate(tl_raw, tr_raw, params.torque_limit_nm)
     if ok:
         new_state = FtppcState(
-            delta_hat_x=_adapt(params, state.delta_hat_x, zx, dt_s, saturated, xix),
-            delta_hat_y=_adapt(params, state.delta_hat_y, zy, dt_s, saturated, xiy),
+            delta_hat_x=adapt(params, state.delta_hat_x, zx, dt_s, saturated, xix),
+            delta_hat_y=adapt(params, state.delta_hat_y, zy, dt_s, saturated, xiy),
             k_s_x=state.k_s_x,
             k_s_y=state.k_s_y,
             initialised=state.initialised,

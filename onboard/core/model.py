@@ -124,4 +124,4 @@ class WheelTorques:
 
 
 WHEELS = ("fl", "rl", "fr", "rr")
-"""The wheels in :class:`WheelTorques`' field order (``<w>_nm``), as they name the torque columns of a trace."""
+"""The wheels in :class:`WheelTorques`' field order (``<w>_nm``): the names of a trace's torque columns."""

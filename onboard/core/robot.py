@@ -1,20 +1,24 @@
-"""One robot's control step, as the daemon runs it each tick (pure: time and states are parameters).
+"""One robot's control step, as the daemon runs it each tick (time and states are parameters; no I/O).
 
-The same decisions as the lockstep simulator's controllers (hil_mock/sim.py ``VelocityTrackerLeader`` and
-``CoreFollower``), so that a fleet run and a simulated run compute the same thing:
+The daemon (onboard/daemon.py) and the lockstep simulator (hil_mock/sim.py) both run these two controllers,
+so that a fleet run and a simulated run compute the same thing:
 
-- the leader follows :func:`onboard.core.leader.leader_reference` with the computed-torque velocity tracker
-  :func:`onboard.core.leader.leader_torques`, and publishes its commanded head-point acceleration
-  p̈ = R(θ) [v̇ - h ω², v ω + h ω̇] and ω̇ (feed-forward, DESIGN.md §4.10);
-- a follower takes its formation frame (θ_F, ω_F) from its in-neighbours (:func:`formation_frame`), then
-  :func:`formation_error` and the FT-PPC step (or the comparison law with ``controller.kind: ft``), and
-  publishes its commanded head-point acceleration and the frame's angular acceleration.
+- :class:`LeaderController` follows :func:`onboard.core.leader.leader_reference` with the computed-torque
+  velocity tracker :func:`onboard.core.leader.leader_torques`, and publishes its commanded head-point
+  acceleration p̈ = R(θ) [v̇ - h ω², v ω + h ω̇] and ω̇ (feed-forward, DESIGN.md §4.10);
+- :class:`FollowerController` takes its formation frame (θ_F, ω_F) from its in-neighbours
+  (:func:`formation_frame`), then :func:`formation_error` and one step of the follower law that
+  ``controller.kind`` names in the registry :mod:`onboard.core.laws` (``ftppc``: the FT-PPC; ``ft``: the
+  comparison law), and publishes its commanded head-point acceleration and the frame's angular acceleration.
 
 Mode ``robust`` (docs/robustness.md) adds: the leader's reference is shaped (:mod:`onboard.core.shaping`);
 the follower uses the neighbours' published accelerations in g (feed-forward) and extrapolates each neighbour
-by its age (:mod:`onboard.core.extrapolate`); the adaptive law is :mod:`onboard.core.robust`'s.
+by its age (:mod:`onboard.core.extrapolate`); the law's adaptive law is the robust one
+(:mod:`onboard.core.adaptation`).
 
-:meth:`FollowerController.start` initialises the controller from the states at the fleet's t = 0 (Remark 5).
+:meth:`FollowerController.start` initialises the law from the states at the fleet's t = 0 (Remark 5). Both
+controllers are stateful objects (the shaper's filter; the law's state, ``stale_ticks``), changed only by
+their own methods.
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ from onboard.core.allocation import split_sides
 from onboard.core.config import FleetConfig
 from onboard.core.extrapolate import neighbours_at
 from onboard.core.formation import Formation, formation_error, formation_frame, formation_frame_alpha
-from onboard.core.ftppc import FtppcParams, FtppcState, ftppc_step, init_ftppc
+from onboard.core.ftppc import FtppcParams, FtppcState
+from onboard.core.laws import FollowerLaw, follower_law
 from onboard.core.leader import leader_reference, leader_torques
 from onboard.core.model import RobotState, WheelTorques
 from onboard.core.shaping import ReferenceShaper
@@ -104,12 +109,8 @@ class FollowerController:
         self.feedforward = cfg.controller.mode == "robust"
         self.horizon_s = cfg.controller.extrapolation_horizon_s
         self.stale_ticks = 0  # ticks on which an in-neighbour was older than the extrapolation horizon
-        if cfg.controller.kind == "ft":
-            from onboard.core.ft import ft_step, init_ft
-
-            self._init, self._step = init_ft, ft_step
-        else:
-            self._init, self._step = init_ftppc, ftppc_step
+        # the follower law of controller.kind (ValueError naming the registered ones if there is none)
+        self.law: FollowerLaw = follower_law(self.params.kind)
         self.state: FtppcState | None = None
 
     def framed(self, own: RobotState, neighbours: Mapping[int, RobotState]) -> RobotState:
@@ -129,7 +130,7 @@ class FollowerController:
         err = formation_error(
             self.formation, self.i, own, neighbours, self.frame, feedforward=self.feedforward
         )
-        self.state = self._init(self.params, t_s, err)
+        self.state = self.law.init(self.params, t_s, err)
         return self.state.notes
 
     def step(
@@ -155,7 +156,7 @@ class FollowerController:
         err = formation_error(
             self.formation, self.i, own, neighbours, self.frame, feedforward=self.feedforward
         )
-        self.state, out = self._step(self.params, self.state, t_s, dt_s, err)
+        self.state, out = self.law.step(self.params, self.state, t_s, dt_s, err)
         alpha_f = formation_frame_alpha(self.formation, self.i, 0.0, neighbours)
         pub = replace(own, ax_mps2=out.ax_cmd, ay_mps2=out.ay_cmd, frame_alpha_radps2=alpha_f)
         k_eta = self.params.k_eta
