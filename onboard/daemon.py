@@ -269,6 +269,8 @@ class Daemon:
             self.loop.stats.reset()
         if tr.dst is State.STOPPED:
             self._halted.set()
+        if tr.dst is State.LINK and tr.src is not State.BOOT:  # lost: the board must show itself again
+            self.board.restart()
         own_stop = tr.src is State.RUNNING and tr.dst is State.STOPPING and not tr.commanded
         if self.fleet_stop and (own_stop or tr.missed_start):
             self._tell_fleet(tr.cause, tr.at_unix_s)

@@ -228,6 +228,18 @@ def test_a_board_reset_is_reported_and_the_handshake_starts_again() -> None:
     assert r.board.configured and r.kinds()[-1] == "hello"
 
 
+def test_restart_does_the_handshake_and_the_config_again() -> None:
+    r = configured_rig()
+    r.board.restart()
+    assert r.board.state is BoardState.HANDSHAKE and r.board.hello is None
+    r.step(0.01)
+    r.board.configure(r.t)
+    assert r.board.configured and len(r.sent(Hello)) == 2 and len(r.sent(Config)) == 2
+    r.link.unplug()
+    r.board.restart()  # nothing to talk to: stays disconnected
+    assert r.board.state is BoardState.DISCONNECTED
+
+
 def test_unplug_forgets_everything_and_a_fault_report_is_an_event() -> None:
     r = configured_rig()
     r.board.activate(r.t)

@@ -17,7 +17,7 @@ States (:class:`BoardState`)::
     DISCONNECTED --link up--> HANDSHAKE --matching Hello--> CONFIGURING --Config acknowledged--> INACTIVE
     INACTIVE --armed--> ACTIVE --disarmed (asked, watchdog, fault)--> INACTIVE
     HANDSHAKE --versions differ--> MISMATCH      CONFIGURING --Config refused--> REFUSED
-    any --link down--> DISCONNECTED
+    any --link down--> DISCONNECTED              any but DISCONNECTED --restart()--> HANDSHAKE
     CONFIGURING, INACTIVE, ACTIVE, REFUSED --telemetry without the handshake bit (a reset)--> HANDSHAKE
 
 MISMATCH and REFUSED hold until the link drops (a new board or firmware). What the daemon must react to
@@ -260,6 +260,12 @@ class MotorBoard:
             return False
         tq = (torques.fl_nm, torques.rl_nm, torques.fr_nm, torques.rr_nm)
         return self.link.send(TorqueCommand.from_nm(tq, enable=enable))
+
+    def restart(self) -> None:
+        """Do the handshake and the Config again (the manager judged the link lost, e.g. telemetry stopped
+        for longer than its timeout while the device stayed open: the board may have reset or changed)."""
+        if self.link.connected and self.state is not BoardState.HANDSHAKE:
+            self._forget(BoardState.HANDSHAKE)
 
     def safe_off(self) -> None:
         """Last words: zero torque and disarm, best effort (at exit)."""
