@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from deploy.certs import OPERATOR_CN, robot_cn
+from onboard.bus.config import client_config_data, tls_section
 from onboard.bus.keys import Keys
 from onboard.core.config import FleetConfig
 
@@ -96,16 +97,6 @@ def render_acl(fleet: FleetConfig) -> dict[str, Any]:
     }
 
 
-def _tls(root_ca: str, cert: str, key: str, *, listen: bool) -> dict[str, Any]:
-    side = "listen" if listen else "connect"
-    return {
-        "root_ca_certificate": root_ca,
-        f"{side}_certificate": cert,
-        f"{side}_private_key": key,
-        "enable_mtls": True,
-    }
-
-
 def router_config(
     fleet: FleetConfig,
     *,
@@ -122,7 +113,7 @@ def router_config(
         "transport": {
             "link": {
                 "protocols": ["tls"],
-                "tls": _tls(root_ca, certificate, private_key, listen=True),
+                "tls": tls_section(root_ca, certificate, private_key, side="listen"),
                 "tx": {"lease": fleet.zenoh.lease_ms},
             },
         },
@@ -138,18 +129,17 @@ def client_config(
     certificate: str,
     private_key: str,
 ) -> dict[str, Any]:
-    """A robot's or the operator's Zenoh configuration: a client of the router over mutual TLS."""
-    return {
-        "mode": "client",
-        "connect": {"endpoints": list(connect)},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {
-            "link": {
-                "tls": _tls(root_ca, certificate, private_key, listen=False),
-                "tx": {"lease": fleet.zenoh.lease_ms},
-            },
-        },
-    }
+    """A robot's or the operator's Zenoh configuration: a client of the router over mutual TLS. The
+    daemon's own configuration builder (onboard.bus.config.client_config_data) with the TLS files."""
+    return client_config_data(
+        fleet.zenoh,
+        mode="client",
+        connect=connect,
+        listen=(),
+        root_ca=root_ca,
+        certificate=certificate,
+        private_key=private_key,
+    )
 
 
 def dumps(config: dict[str, Any]) -> str:

@@ -53,6 +53,7 @@ import yaml
 from hil_mock.report import Trace, build_report
 from hil_mock.stallprobe import ProbeJournal, Stall, overlapping, read_probe_journal
 from hil_mock.stm32 import send_control
+from onboard.bus.config import client_config_data
 from onboard.core.config import FleetConfig, fleet_to_data, load_fleet
 from onboard.core.formation import Formation, formation_error
 from onboard.core.leader import leader_reference
@@ -522,14 +523,9 @@ def fleet_file_for_run(cfg: FleetConfig, endpoint: str, duration_s: float, path:
 
 
 def zenoh_client_config(cfg: FleetConfig, endpoint: str) -> dict[str, Any]:
-    """The daemons' ``--zenoh-config`` (what provisioning renders per robot), for this run's router."""
-    return {
-        "mode": "client",
-        "connect": {"endpoints": [endpoint], "timeout_ms": -1},
-        "listen": {"endpoints": []},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"tx": {"lease": int(cfg.zenoh.lease_ms)}}},
-    }
+    """The daemons' ``--zenoh-config``, for this run's router: the configuration deploy renders for a
+    robot (onboard.bus.config.client_config_data), without TLS."""
+    return client_config_data(cfg.zenoh, mode="client", connect=[endpoint], listen=())
 
 
 def read_truth(path: Path) -> tuple[dict[str, Any], list[list[Any]]]:

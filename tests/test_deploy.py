@@ -9,6 +9,7 @@ import stat
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
 
 import pytest
 import yaml
@@ -162,6 +163,39 @@ def test_rendered_zenoh_configs_load_and_are_mutual_tls(tmp_path: Path, pki: Pki
         "operator/zenoh.json5",
     ):
         zenoh.Config.from_file(str(tmp_path / path))  # zenoh accepts every key
+
+
+def test_the_robots_and_the_hil_fleet_run_one_zenoh_client_configuration(tmp_path: Path, pki: Pki) -> None:
+    """Before: deploy, the daemon and the HIL runner each built the client configuration, and the rendered
+    one lacked ``connect/timeout_ms: -1``, so the HIL tests did not run what the robots run. Now all three
+    come from onboard.bus.config.client_config_data and differ only in the endpoints and the TLS files."""
+    import json
+
+    from hil_mock.fleet import zenoh_client_config
+    from onboard.bus.config import client_config_data, session_config
+
+    apply(tmp_path, render(FLEET, inventory(), Sources(FLEET_FILE.read_bytes(), pki)))
+    robot = json.loads((tmp_path / "robot-2/etc/onboard/zenoh.json5").read_text())
+    hil = zenoh_client_config(FLEET, "tcp/127.0.0.1:7999")
+
+    def without_site(c: dict[str, Any]) -> dict[str, Any]:
+        c = json.loads(json.dumps(c))
+        c["connect"]["endpoints"] = ["*"]
+        c["transport"]["link"].pop("tls", None)
+        return c
+
+    assert robot["connect"]["timeout_ms"] == -1 and hil["connect"]["timeout_ms"] == -1
+    assert without_site(robot) == without_site(hil) == without_site(client_config_data(FLEET.zenoh))
+    assert "tls" in robot["transport"]["link"] and "tls" not in hil["transport"]["link"]
+    daemon = session_config(FLEET.zenoh)  # what the daemon opens without --zenoh-config
+    for key in ("mode", "connect/timeout_ms", "listen/endpoints", "scouting/multicast/enabled"):
+        assert json.loads(daemon.get_json(key)) == json.loads(json.dumps(_get(hil, key))), key
+
+
+def _get(data: dict[str, Any], key: str) -> Any:
+    for part in key.split("/"):
+        data = data[part]
+    return data
 
 
 def test_second_render_changes_nothing(tmp_path: Path, pki: Pki) -> None:

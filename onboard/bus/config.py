@@ -24,14 +24,60 @@ def _insert(cfg: Any, key: str, value: object) -> None:
     cfg.insert_json5(key, json.dumps(value))
 
 
-def _tls(cfg: Any, z: ZenohConfig, *, side: str) -> None:
-    if z.tls_root_ca:
-        _insert(cfg, "transport/link/tls/root_ca_certificate", z.tls_root_ca)
-    if z.tls_certificate and z.tls_private_key:
-        _insert(cfg, f"transport/link/tls/{side}_certificate", z.tls_certificate)
-        _insert(cfg, f"transport/link/tls/{side}_private_key", z.tls_private_key)
-        if z.tls_root_ca:
-            _insert(cfg, "transport/link/tls/enable_mtls", True)
+def tls_section(
+    root_ca: str | None, certificate: str | None, private_key: str | None, *, side: str
+) -> dict[str, Any]:
+    """``transport/link/tls`` for one side (``connect`` or ``listen``): the CA to check the peer with, this
+    end's certificate and key, and mutual TLS when there are both."""
+    out: dict[str, Any] = {}
+    if root_ca:
+        out["root_ca_certificate"] = root_ca
+    if certificate and private_key:
+        out[f"{side}_certificate"] = certificate
+        out[f"{side}_private_key"] = private_key
+        if root_ca:
+            out["enable_mtls"] = True
+    return out
+
+
+def client_config_data(
+    z: ZenohConfig,
+    *,
+    mode: str | None = None,
+    connect: Sequence[str] | None = None,
+    listen: Sequence[str] | None = None,
+    root_ca: str | None = None,
+    certificate: str | None = None,
+    private_key: str | None = None,
+) -> dict[str, Any]:
+    """The one Zenoh configuration of a robot's (or the operator's) session, as plain JSON5 data: what the
+    daemon opens from the fleet file, what the HIL fleet runner writes for its daemons and what deploy
+    renders for each robot; they differ only in the endpoints and the TLS files.
+
+    Client (default) or peer; endpoints from ``zenoh.connect``/``zenoh.listen`` unless given; a client keeps
+    trying until the router answers (``connect/timeout_ms`` -1: it may come up after the robot; ``open()``
+    runs off the loop); multicast scouting off; the transport lease from ``zenoh.lease_ms``; TLS files from
+    the arguments, else from ``zenoh.tls_*``."""
+    m = mode or z.mode
+    lst = list(z.listen if listen is None else listen)
+    connect_section: dict[str, Any] = {"endpoints": list(z.connect if connect is None else connect)}
+    if m == "client":
+        connect_section["timeout_ms"] = -1
+    data: dict[str, Any] = {"mode": m, "connect": connect_section}
+    if lst or m == "client":
+        data["listen"] = {"endpoints": lst}
+    data["scouting"] = {"multicast": {"enabled": False}}
+    link: dict[str, Any] = {"tx": {"lease": int(z.lease_ms)}}
+    tls = tls_section(
+        root_ca if root_ca is not None else z.tls_root_ca,
+        certificate if certificate is not None else z.tls_certificate,
+        private_key if private_key is not None else z.tls_private_key,
+        side="connect",
+    )
+    if tls:
+        link["tls"] = tls
+    data["transport"] = {"link": link}
+    return data
 
 
 def session_config(
@@ -42,25 +88,12 @@ def session_config(
     listen: Sequence[str] | None = None,
     file: str | None = None,
 ) -> Any:
-    """The configuration of a robot's (or the operator's) session: client (default) or peer."""
+    """The zenoh.Config of a robot's (or the operator's) session: :func:`client_config_data`, or ``file``
+    as it is (a configuration rendered by deploy)."""
     if file is not None:
         return zenoh.Config.from_file(file)
-    cfg = zenoh.Config()
-    m = mode or z.mode
-    _insert(cfg, "mode", m)
-    _insert(cfg, "connect/endpoints", list(z.connect if connect is None else connect))
-    lst = list(z.listen if listen is None else listen)
-    if lst:
-        _insert(cfg, "listen/endpoints", lst)
-    elif m == "client":
-        _insert(cfg, "listen/endpoints", [])
-    if m == "client":
-        # Keep trying until the router answers (it may come up after the robot); open() runs off the loop.
-        _insert(cfg, "connect/timeout_ms", -1)
-    _insert(cfg, "scouting/multicast/enabled", False)
-    _insert(cfg, "transport/link/tx/lease", int(z.lease_ms))
-    _tls(cfg, z, side="connect")
-    return cfg
+    data = client_config_data(z, mode=mode, connect=connect, listen=listen)
+    return zenoh.Config.from_json5(json.dumps(data))
 
 
 def router_config(z: ZenohConfig, *, listen: Sequence[str] | None = None, file: str | None = None) -> Any:
@@ -78,7 +111,9 @@ def router_config(z: ZenohConfig, *, listen: Sequence[str] | None = None, file: 
     _insert(cfg, "scouting/multicast/enabled", False)
     _insert(cfg, "scouting/delay", 0)
     _insert(cfg, "transport/link/tx/lease", int(z.lease_ms))
-    _tls(cfg, z, side="listen")
+    tls = tls_section(z.tls_root_ca, z.tls_certificate, z.tls_private_key, side="listen")
+    if tls:
+        _insert(cfg, "transport/link/tls", tls)
     return cfg
 
 
