@@ -1,0 +1,249 @@
+"""Processor in the loop: the firmware's qemu build under QEMU with the mock's plant behind its bridge.
+
+The paper's experiment with all four robots on firmware, the MCU watchdog against a frozen host, a schema
+mismatch, and a reset of the emulated MCU (QEMU restarted). Marked ``hil`` like the other fleet tests (tens of
+seconds each); skipped with the reason when QEMU or the ARM toolchain is missing (.ci/run installs both).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+import tty
+import warnings
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+import firmware_protocol as fp
+from hil_mock.firmware import build, toolchain_missing
+from hil_mock.qemu_stm32 import qemu_missing
+from hil_mock.stm32 import send_control
+from onboard.core.config import load_scenario
+
+MISSING = toolchain_missing() or qemu_missing()
+pytestmark = [
+    pytest.mark.hil,
+    pytest.mark.skipif(MISSING is not None, reason=f"{MISSING} (.ci/run installs it; in CI this test runs)"),
+]
+EXPERIMENT = load_scenario("paper-experiment")
+SIDE_M = 0.9
+QUIET_OTHER_CPU_PERCENT = 25.0
+
+
+@pytest.fixture(scope="module")
+def elf() -> Path:
+    return build("qemu")
+
+
+def _fleet(tmp_path: Path, *args: str, timeout_s: float) -> tuple[int, dict[str, Any], str]:
+    out = tmp_path / "fleet.json"
+    r = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "hil_mock.cli",
+            "fleet",
+            "--scenario",
+            "paper-experiment",
+            "--mcu",
+            "qemu",
+            "--json",
+            str(out),
+            "--run-dir",
+            str(tmp_path / "run"),
+            *args,
+        ],
+        capture_output=True,
+        text=True,
+        timeout=timeout_s,
+    )
+    report = json.loads(out.read_text()) if out.exists() else {}
+    return r.returncode, report, r.stderr
+
+
+def test_paper_experiment_on_firmware(tmp_path: Path, elf: Path) -> None:
+    rc, r, err = _fleet(tmp_path, timeout_s=400)
+    assert r, err[-3000:]
+    table = {
+        rid: (rb["cpu_percent"], rb.get("qemu_cpu_percent"), rb["overruns"], rb["overruns_unexplained"])
+        for rid, rb in r["robots"].items()
+    }
+    print(f"robot: (daemon cpu %, qemu cpu %, overruns, of them ours): {table}")
+    assert rc == 0, (err[-3000:], r.get("processes"))
+    for m in r["mocks"].values():
+        assert m["mcu"] == "qemu" and m["qemu_cpu_percent"] is not None
+    # the paper's claims on the true states, with the Python mock run's bounds (tests/test_fleet.py)
+    assert r["funnel_held"], r["axes"]
+    for key, edge in r["edges"].items():
+        assert edge["final_error_m"] < 0.03 * SIDE_M, (key, edge)
+        assert edge["max_error_rotation_m"] is not None and edge["max_error_rotation_m"] < 0.05 * SIDE_M, key
+    assert r["leader_in_front"]
+    assert r["max_wheel_torque_nm"] > 0.0  # the torque did reach the wheels, through the firmware's duty
+    other = r["host"]["other_cpu_percent"]
+    for rid, robot in r["robots"].items():
+        assert not robot["torque_before_start"], rid
+        if other is not None and other < QUIET_OTHER_CPU_PERCENT:
+            assert robot["overruns_unexplained"] == 0, (rid, robot["overrun_events"], r["host"])
+        else:
+            warnings.warn(f"not a quiet host: {r['host']}", stacklevel=1)
+
+
+_HOST = textwrap.dedent(
+    """
+    import os, sys, time, tty
+    import firmware_protocol as fp
+    fd = os.open(sys.argv[1], os.O_RDWR | os.O_NOCTTY)
+    tty.setraw(fd)
+    enc = fp.Encoder()
+    os.write(fd, enc.encode(fp.Hello(protocol_version=fp.PROTOCOL_VERSION, firmware_id=0,
+                                     schema_hash=fp.SCHEMA_HASH)))
+    time.sleep(0.3)
+    os.write(fd, enc.encode(fp.Arm()))
+    print("armed", flush=True)
+    while True:  # the daemon's 100 Hz commands, forever (the test freezes this process)
+        os.write(fd, enc.encode(fp.TorqueCommand(torque_mnm=(300, 300, 300, 300), enable=True)))
+        time.sleep(0.01)
+    """
+)
+
+
+def _board(tmp_path: Path, elf: Path) -> tuple[subprocess.Popen[str], str, str]:
+    ctl = str(tmp_path / "board.sock")
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "hil_mock.cli",
+            "stm32",
+            "--firmware",
+            str(elf),
+            "--id",
+            "1",
+            "--control",
+            ctl,
+        ],
+        stdout=subprocess.PIPE,
+        stderr=open(tmp_path / "board.log", "w"),  # noqa: SIM115 (closed with the process)
+        text=True,
+    )
+    assert p.stdout is not None
+    dev = p.stdout.readline().strip()
+    assert dev, (tmp_path / "board.log").read_text()
+    return p, dev, ctl
+
+
+def _wait(ctl: str, pred: Any, timeout_s: float) -> dict[str, Any]:
+    end = time.monotonic() + timeout_s
+    st = send_control(ctl, {"status": True})
+    while not pred(st) and time.monotonic() < end:
+        time.sleep(0.02)
+        st = send_control(ctl, {"status": True})
+    return st
+
+
+def test_mcu_watchdog_zeroes_duty_when_the_host_freezes_and_stays_disarmed(tmp_path: Path, elf: Path) -> None:
+    board, dev, ctl = _board(tmp_path, elf)
+    script = tmp_path / "host.py"
+    script.write_text(_HOST)
+    host = subprocess.Popen([sys.executable, str(script), dev], stdout=subprocess.PIPE, text=True)
+    try:
+        assert host.stdout is not None and host.stdout.readline().strip() == "armed"
+        st = _wait(ctl, lambda s: s["drivers_enabled"] and any(s["duty"]), 5.0)
+        assert st["armed"] and st["drivers_enabled"] and any(st["duty"]), st
+        assert any(t > 0 for t in st["wheel_torque_nm"]), st
+        host.send_signal(signal.SIGSTOP)  # the daemon frozen
+        frozen_at = time.monotonic()
+        st = _wait(ctl, lambda s: not s["drivers_enabled"], 5.0)
+        print(f"duty zero seen {1e3 * (time.monotonic() - frozen_at):.0f} ms after SIGSTOP (watchdog 100 ms)")
+        assert not st["drivers_enabled"] and not any(st["duty"]) and st["wheel_torque_nm"] == [0.0] * 4, st
+        st = _wait(ctl, lambda s: "watchdog" in s["faults"], 2.0)
+        assert "watchdog" in st["faults"] and not st["armed"], st
+        host.send_signal(signal.SIGCONT)  # commands again, but no Arm: the motors stay off
+        time.sleep(1.0)
+        st = send_control(ctl, {"status": True})
+        assert st["last_command"] is not None and st["last_command"]["enable"], st
+        assert not st["armed"] and not st["drivers_enabled"] and not any(st["duty"]), st
+    finally:
+        host.kill()
+        host.wait()
+        board.send_signal(signal.SIGTERM)
+        board.wait(10)
+    assert board.returncode == 0
+
+
+def _read_until(fd: int, dec: fp.Decoder, want: type[fp.Message], timeout_s: float) -> list[fp.Message]:
+    out: list[fp.Message] = []
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not any(isinstance(m, want) for m in out):
+        try:
+            out += dec.feed(os.read(fd, 4096))
+        except BlockingIOError:
+            time.sleep(0.005)
+    return out
+
+
+def test_schema_hash_mismatch_refuses_to_arm(tmp_path: Path, elf: Path) -> None:
+    board, dev, ctl = _board(tmp_path, elf)
+    fd = os.open(dev, os.O_RDWR | os.O_NOCTTY)
+    try:
+        tty.setraw(fd)
+        os.set_blocking(fd, False)
+        enc, dec = fp.Encoder(), fp.Decoder()
+        bad = fp.SCHEMA_HASH ^ 0x1
+        os.write(
+            fd, enc.encode(fp.Hello(protocol_version=fp.PROTOCOL_VERSION, firmware_id=0, schema_hash=bad))
+        )
+        msgs = _read_until(fd, dec, fp.FaultReport, 3.0)
+        hellos = [m for m in msgs if isinstance(m, fp.Hello)]
+        assert hellos and hellos[0].schema_hash == fp.SCHEMA_HASH  # the firmware says what it is
+        reports = [m for m in msgs if isinstance(m, fp.FaultReport)]
+        assert reports and reports[0].fault == fp.FAULT_VERSION and reports[0].detail == bad
+        os.write(fd, enc.encode(fp.Arm()))
+        acks = [m for m in _read_until(fd, dec, fp.Ack, 2.0) if isinstance(m, fp.Ack)]
+        assert acks and acks[0].status == fp.ACK_REFUSED_VERSION
+        for _ in range(20):
+            os.write(fd, enc.encode(fp.TorqueCommand(torque_mnm=(500, 500, 500, 500), enable=True)))
+            time.sleep(0.01)
+        st = send_control(ctl, {"status": True})
+        assert not st["armed"] and not st["drivers_enabled"] and "version" in st["faults"], st
+    finally:
+        os.close(fd)
+        board.send_signal(signal.SIGTERM)
+        board.wait(10)
+
+
+def test_qemu_restart_is_noticed_and_the_robot_rearms_only_on_command(tmp_path: Path, elf: Path) -> None:
+    """QEMU restarted 4 s into the run (the MCU's reset): the daemon sees the handshake forgotten, goes back
+    through the handshake and the calibration, and the board is never armed again in this run (no new start
+    command)."""
+    _rc, _report, err = _fleet(tmp_path, "--duration", "12", "--fault", '1@4:{"reset": true}', timeout_s=240)
+    run = tmp_path / "run"
+    assert (run / "daemon1.log").exists(), err[-3000:]
+    journal = [json.loads(ln) for ln in (run / "daemon1.log").read_text().splitlines() if ln.startswith("{")]
+    causes = [
+        (j.get("src"), j.get("dst"), j.get("cause", "")) for j in journal if j.get("event") == "transition"
+    ]
+    reset_at = next(
+        (k for k, (_, _, c) in enumerate(causes) if "handshake" in c or "reset" in c),
+        None,
+    )
+    assert reset_at is not None, causes
+    assert any(dst == "CALIBRATE" for _, dst, _ in causes[reset_at:]), causes  # recalibrates
+    summary = json.loads((run / "mock1.json").read_text())
+    assert summary["board"]["resets"] == 1 and summary["board"]["starts"] == 2, summary["board"]
+    rows = [json.loads(ln) for ln in (run / "truth1.jsonl").read_text().splitlines()[1:]]
+    reset_wall = next(
+        j["ts"]
+        for j in map(json.loads, (run / "mock1.log").read_text().splitlines())
+        if j.get("event") == "reset"
+    )
+    after = [row for row in rows if row[0] > reset_wall + 0.5]
+    assert after and all(row[7] == 0 for row in after), "armed again without a start command"
+    assert all(tau == 0.0 for row in after for tau in row[6]), "torque after the reset"
