@@ -87,7 +87,7 @@ def main() -> None:
     # the status message's neighbour-age quantiles, 70 s into a run of a follower with two in-neighbours
     import random
 
-    from onboard.histogram import LogHistogram
+    from onboard.core.stats import LogHistogram
 
     ages = [random.lognormvariate(-6.2, 0.6) for _ in range(14_000)]
     hist = LogHistogram()

@@ -32,7 +32,7 @@ from hil_mock.fleet import DAEMON_RT_PRIORITY, free_port, realtime_permitted
 from onboard import wire
 from onboard.bus.config import router_config, session_config
 from onboard.core.config import ZenohConfig
-from onboard.loop import percentile
+from onboard.core.stats import percentile
 
 PUBLISHER = textwrap.dedent(
     """

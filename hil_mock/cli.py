@@ -14,8 +14,7 @@ from collections.abc import Callable, Sequence
 from typing import NoReturn, cast
 
 from hil_mock import fleet_cli, matrix, plot_cli, sim_cli, stm32_cli
-from onboard.cli import OneLineParser
-from onboard.entry import run as run_entry
+from onboard.cli import OneLineParser, run_entry
 
 Register = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
 

@@ -59,6 +59,7 @@ from onboard.core.formation import Formation, formation_error
 from onboard.core.leader import leader_reference
 from onboard.core.model import Pose, RobotState
 from onboard.core.statemachine import State
+from onboard.core.stats import percentile
 
 __all__ = ["FleetOptions", "FleetResult", "ProcessStats", "run_fleet", "truth_trace"]
 
@@ -648,10 +649,8 @@ def _journal(path: Path) -> list[dict[str, Any]]:
 
 
 def _percentile(values: Sequence[float], q: float) -> float | None:
-    if not values:
-        return None
-    s = sorted(values)
-    return s[min(len(s) - 1, max(0, round(q * (len(s) - 1))))]
+    """onboard.core.stats.percentile of unsorted values; None for none."""
+    return percentile(sorted(values), q) if values else None
 
 
 def recording_stats(

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 from types import FrameType
 from typing import Any
 
-from onboard.histogram import LogHistogram
+from onboard.core.stats import LogHistogram
 
 PERIOD_S = 0.001
 INTERVAL_S = 1.0

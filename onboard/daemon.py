@@ -57,7 +57,7 @@ from onboard.core.neighbours import NeighbourCache, NeighbourState, NeighbourVie
 from onboard.core.robot import FollowerController, LeaderController, StepOutput
 from onboard.core.statemachine import StartRefused, State, StateMachine, Transition
 from onboard.hardware import BoardEvent, BoardLimits, LinkFactory, MotorBoard, fault_names
-from onboard.histogram import LogHistogram
+from onboard.core.stats import LogHistogram
 from onboard.loop import FixedRateLoop, LoopSnapshot, Overrun
 from onboard.recording import Recorder, columns
 

@@ -17,6 +17,8 @@ from collections import deque
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
 
+from onboard.core.stats import percentile
+
 
 @dataclass(frozen=True)
 class LoopSnapshot:
@@ -40,14 +42,6 @@ class LoopSnapshot:
             "lateness_max_us": round(self.lateness_max_us, 1),
             "dt_max_ms": round(self.dt_max_ms, 3),
         }
-
-
-def percentile(sorted_values: list[float], q: float) -> float:
-    """The q-quantile (nearest rank) of already sorted values; 0 for none."""
-    if not sorted_values:
-        return 0.0
-    k = min(len(sorted_values) - 1, max(0, round(q * (len(sorted_values) - 1))))
-    return sorted_values[k]
 
 
 class LoopStats:

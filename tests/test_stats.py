@@ -1,4 +1,4 @@
-"""onboard.histogram: quantiles within the bucket resolution of exact ones, in fixed memory."""
+"""onboard.core.stats: quantiles within the bucket resolution of exact ones, in fixed memory."""
 
 from __future__ import annotations
 
@@ -7,8 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from onboard.histogram import LogHistogram
-from onboard.loop import percentile
+from onboard.core.stats import LogHistogram, percentile
 
 
 def test_quantiles_match_exact_nearest_rank_within_the_bucket_resolution() -> None:

@@ -1,4 +1,5 @@
-"""A log-bucketed histogram for latency quantiles over a whole run: O(1) to add, fixed memory.
+"""Quantiles of latency figures: :func:`percentile` of sorted values, and :class:`LogHistogram`, a
+log-bucketed histogram for quantiles over a whole run (O(1) to add, fixed memory). Pure: no I/O, no clocks.
 
 Why not a sorted window: the daemon reported neighbour-age percentiles by sorting every age it had seen (up
 to 50,000 per kind) on the loop thread every 0.5 s, for the status message. Late in a 70 s run that took
@@ -8,15 +9,23 @@ run's early values silently.
 
 Bucket k ≥ 1 holds values in [lo·r^(k-1), lo·r^k); bucket 0 everything below ``lo`` (negative values
 included: a wall-clock age may be slightly negative between hosts); the last bucket everything from ``hi``
-on. A quantile (nearest rank, as :func:`onboard.loop.percentile`) is the geometric middle of its bucket,
+on. A quantile (nearest rank, as :func:`percentile`) is the geometric middle of its bucket,
 clamped to the smallest and largest values seen, so its relative error is at most about (r - 1) / 2.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from itertools import accumulate
+
+
+def percentile(sorted_values: Sequence[float], q: float) -> float:
+    """The q-quantile (nearest rank) of already sorted values; 0 for none."""
+    if not sorted_values:
+        return 0.0
+    k = min(len(sorted_values) - 1, max(0, round(q * (len(sorted_values) - 1))))
+    return sorted_values[k]
 
 
 class LogHistogram:
