@@ -29,9 +29,17 @@ DEFAULT_SCENARIO = "paper-experiment"
 EXIT_CONFIG = 2
 
 
-__all__ = ["OneLineParser", "build_parser", "config_error", "entry", "load_fleet_or_exit", "main", "run_entry"]
+__all__ = [
+    "OneLineParser",
+    "build_parser",
+    "config_error",
+    "entry",
+    "load_fleet_or_exit",
+    "main",
+    "run_entry",
+]
 """onboard.cli is also the shell's public API for the other command-line programs (hil_mock's): the
-one-line argument parser and ``run_entry`` (onboard/entry.py: leave without the interpreter's finalization)."""
+one-line argument parser and ``run_entry`` (onboard/entry.py: exit without the interpreter's finalization)."""
 
 
 class OneLineParser(argparse.ArgumentParser):

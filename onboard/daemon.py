@@ -56,8 +56,8 @@ from onboard.core.model import RawSensorFrame, RobotState, WheelTorques
 from onboard.core.neighbours import NeighbourCache, NeighbourState, NeighbourView
 from onboard.core.robot import FollowerController, LeaderController, StepOutput
 from onboard.core.statemachine import StartRefused, State, StateMachine, Transition
-from onboard.hardware import BoardEvent, BoardLimits, LinkFactory, MotorBoard, fault_names
 from onboard.core.stats import LogHistogram
+from onboard.hardware import BoardEvent, BoardLimits, LinkFactory, MotorBoard, fault_names
 from onboard.loop import FixedRateLoop, LoopSnapshot, Overrun
 from onboard.recording import Recorder, columns
 
