@@ -24,7 +24,7 @@ import time
 from dataclasses import replace
 
 from hil_mock.sensors import SensorSuite, kinematic_states
-from onboard.core.config import LeaderConfig, SensorsConfig
+from onboard.core.config import LeaderConfig, RatesConfig, SensorsConfig
 from onboard.core.estimator import Calibrator, Estimator, EstimatorParams
 from onboard.core.leader import leader_reference
 from onboard.core.model import Pose, RawSensorFrame, VehicleParams
@@ -54,15 +54,7 @@ SIMULATION = ("the simulation's 470 s leader motion (eq. 43, 1 m/s)", 1.0, omega
 
 
 def params(cfg: SensorsConfig, fusion: str) -> EstimatorParams:
-    return EstimatorParams(
-        wheel_radius_m=VEH.wheel_radius_m,
-        half_track_m=VEH.half_track_m,
-        head_offset_m=VEH.head_offset_m,
-        counts_per_rev=cfg.encoder_counts_per_rev,
-        gyro_noise_radps_per_sqrt_hz=math.radians(cfg.gyro_noise_dps_per_sqrt_hz),
-        gyro_bias_walk_radps_per_sqrt_s=math.radians(cfg.gyro_bias_walk_dps_per_sqrt_s),
-        fusion=fusion,  # type: ignore[arg-type]
-    )
+    return replace(EstimatorParams.from_sections(VEH, cfg, RatesConfig()), fusion=fusion)
 
 
 def record(cfg: SensorsConfig, seed: int, motion=EXPERIMENT):  # type: ignore[no-untyped-def]

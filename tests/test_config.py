@@ -288,6 +288,37 @@ CASES: list[tuple[str, Callable[[Data], None], str]] = [
     ("eq15 ratio", _set(["controller", "m_s"], 7), "controller.m_s: expected m_s/n_s - p_s/q_s > 1 (eq. 15)"),
     ("alpha", _set(["controller", "alpha"], 0), "controller.alpha: expected a value > 0"),
     ("sigma", _set(["controller", "sigma"], -0.01), "controller.sigma: expected a value > 0"),
+    ("kappa1", _set(["controller", "kappa1"], -0.1), "controller.kappa1: expected a value >= 0, got -0.1"),
+    (
+        "xi0_target",
+        _set(["controller", "xi0_target"], 1.0),
+        "controller.xi0_target: expected a value with 0 <",
+    ),
+    (
+        "ft_alpha_f",
+        _set(["controller", "ft_alpha_f"], 0),
+        "controller.ft_alpha_f: expected a value > 0, got 0",
+    ),
+    (
+        "even ft_m_f",
+        _set(["controller", "ft_m_f"], 8),
+        "controller.ft_m_f: expected a positive odd integer, got 8",
+    ),
+    (
+        "even ft_q_f",
+        _set(["controller", "ft_q_f"], 6),
+        "controller.ft_q_f: expected a positive odd integer, got 6",
+    ),
+    (
+        "ft_m_f <= ft_n_f",
+        _set(["controller", "ft_m_f"], 7),
+        "controller.ft_m_f: expected ft_m_f > ft_n_f (m_f/n_f > 1",
+    ),
+    (
+        "ft_p_f >= ft_q_f",
+        _set(["controller", "ft_p_f"], 9),
+        "controller.ft_p_f: expected ft_p_f < ft_q_f (p_f/q_f < 1",
+    ),
     (
         "torque",
         _set(["controller", "torque_limit_nm"], 0),
@@ -841,3 +872,55 @@ def test_doc_examples_are_valid() -> None:
             if "shape" in part:  # the rhombus needs four robots
                 data["robots"] = [*base["robots"], {"id": 3, "role": "follower", "initial_pose": [-2, 0, 0]}]
             parse_fleet(data, "docs/fleet-file.md")
+
+
+# --- one source of truth: the schema's defaults are the only ones -------------------------------------------
+
+
+def _core_dataclasses() -> list[type]:
+    import importlib
+    import inspect
+    import pkgutil
+
+    import onboard.core
+
+    out: list[type] = []
+    for info in pkgutil.iter_modules(onboard.core.__path__, "onboard.core."):
+        mod = importlib.import_module(info.name)
+        out += [
+            c
+            for c in vars(mod).values()
+            if inspect.isclass(c) and dataclasses.is_dataclass(c) and c.__module__ == mod.__name__
+        ]
+    return out
+
+
+def test_a_default_exists_in_one_place() -> None:
+    """A fleet-file key's default is its schema field's, nowhere else in the core: no other dataclass of
+    onboard.core gives a same-named field a default (delta_hat_max once defaulted to 0.1 in the schema and
+    1.0 in FtppcParams), and the parameter objects built from the fleet file (FtppcParams, EstimatorParams)
+    have no defaults at all (derived fields are computed from the config)."""
+    schema = {
+        c
+        for c in _core_dataclasses()
+        if c.__module__ == FleetConfig.__module__ and not c.__name__.startswith("_")
+    } | {VehicleParams}
+    keys = {f.name for c in schema for f in dataclasses.fields(c)}
+    doubled = [
+        f"{c.__module__}.{c.__qualname__}.{f.name} = {f.default!r}"
+        for c in _core_dataclasses()
+        if c not in schema
+        for f in dataclasses.fields(c)
+        if f.name in keys and f.default is not dataclasses.MISSING and f.default is not None
+    ]
+    assert doubled == [], "defaults outside the schema for fleet-file keys"
+    from onboard.core.estimator import EstimatorParams
+    from onboard.core.ftppc import FtppcParams
+
+    for cls in (FtppcParams, EstimatorParams):
+        defaulted = [
+            f.name
+            for f in dataclasses.fields(cls)
+            if f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
+        ]
+        assert defaulted == [], f"{cls.__name__} has defaults of its own"

@@ -5,12 +5,12 @@ from __future__ import annotations
 import math
 import random
 from collections.abc import Callable, Iterable
-from dataclasses import replace
+from dataclasses import MISSING, fields, replace
 
 import pytest
 
 from hil_mock.sensors import SensorSuite, kinematic_states
-from onboard.core.config import LeaderConfig, SensorsConfig
+from onboard.core.config import LeaderConfig, RatesConfig, SensorsConfig, parse_fleet
 from onboard.core.estimator import (
     CalibrationError,
     CalibrationResult,
@@ -18,7 +18,9 @@ from onboard.core.estimator import (
     EstimateOut,
     Estimator,
     EstimatorParams,
+    EstimatorTuning,
 )
+from onboard.core.imu import GRAVITY_MPS2, ImuScale, dlpf_setting
 from onboard.core.leader import leader_reference
 from onboard.core.model import Pose, RawSensorFrame, VehicleParams
 
@@ -27,6 +29,11 @@ POSE0 = Pose(0.52, -0.3, 0.0)  # the experiment's leader
 RATE = 200.0
 T_CAL = 2.0
 D2R = math.pi / 180.0
+FLEET: dict[str, object] = {
+    "name": "solo",
+    "robots": [{"id": 0, "role": "leader", "initial_pose": [0, 0, 0]}],
+    "shape": {"slots": {0: [0, 0]}, "edges": []},
+}
 
 
 EXPERIMENT_LEADER = LeaderConfig(profile="paper-experiment")
@@ -41,18 +48,7 @@ DEFAULT = SensorsConfig()
 
 
 def params(cfg: SensorsConfig = DEFAULT, **kw: object) -> EstimatorParams:
-    return replace(
-        EstimatorParams(
-            wheel_radius_m=VEH.wheel_radius_m,
-            half_track_m=VEH.half_track_m,
-            head_offset_m=VEH.head_offset_m,
-            counts_per_rev=cfg.encoder_counts_per_rev,
-            gyro_noise_radps_per_sqrt_hz=cfg.gyro_noise_dps_per_sqrt_hz * D2R,
-            gyro_bias_walk_radps_per_sqrt_s=cfg.gyro_bias_walk_dps_per_sqrt_s * D2R,
-            fusion=cfg.fusion,
-        ),
-        **kw,
-    )
+    return replace(EstimatorParams.from_sections(VEH, cfg, RatesConfig()), **kw)
 
 
 def calibrate(suite: SensorSuite, par: EstimatorParams, seconds: float = T_CAL) -> CalibrationResult:
@@ -160,8 +156,43 @@ def test_params_from_the_fleet_file_use_the_nominal_vehicle() -> None:
     assert par.wheel_radius_m == cfg.vehicle.wheel_radius_m == 0.075  # never the plant's true 0.08
     assert (par.fusion, par.gyro_delay_s, par.telemetry_hz) == ("gyro", 13.4e-3, 100.0)
     assert par.scale.gyro_lsb_per_radps == pytest.approx(65.5 * 180 / math.pi)
-    with pytest.raises(ValueError, match="fusion"):
-        replace(par, fusion="magic")
+    assert par.tuning == EstimatorTuning()
+
+
+def test_params_have_no_defaults_of_their_own() -> None:
+    """Every field comes from the fleet file (whose schema has the defaults and ranges) or is derived from it:
+    a default here would be a second one (tests/test_config.py checks the whole core)."""
+    assert [f.name for f in fields(EstimatorParams) if f.default is not MISSING] == []
+    assert [f.name for f in fields(EstimatorParams) if f.default_factory is not MISSING] == []
+    sensors = {
+        "encoder_counts_per_rev": 1320,
+        "gyro_full_scale_dps": 1000,
+        "accel_full_scale_g": 8,
+        "gyro_noise_dps_per_sqrt_hz": 0.01,
+        "accel_noise_ug_per_sqrt_hz": 300.0,
+        "gyro_bias_walk_dps_per_sqrt_s": 0.001,
+        "dlpf": 5,
+        "fusion": "complementary",
+        "calibration_s": 3.0,
+    }
+    cfg = parse_fleet({**FLEET, "sensors": sensors, "rates": {"telemetry_hz": 100.0}})
+    par = EstimatorParams.from_config(cfg)
+    s = cfg.sensors
+    same = {f.name for f in fields(SensorsConfig)} & {f.name for f in fields(EstimatorParams)}
+    assert same == {"gyro_full_scale_dps", "accel_full_scale_g", "fusion", "calibration_s"}
+    for name in same:
+        assert getattr(par, name) == getattr(s, name), name
+    assert par.counts_per_rev == 1320
+    assert par.telemetry_hz == 100.0
+    assert par.gyro_noise_radps_per_sqrt_hz == pytest.approx(math.radians(0.01))
+    assert par.accel_noise_mps2_per_sqrt_hz == pytest.approx(300e-6 * GRAVITY_MPS2)
+    assert par.gyro_bias_walk_radps_per_sqrt_s == pytest.approx(math.radians(0.001))
+    assert (par.gyro_bandwidth_hz, par.gyro_delay_s) == (
+        dlpf_setting(5).gyro_bandwidth_hz,
+        dlpf_setting(5).gyro_delay_s,
+    )
+    assert par.scale == ImuScale(1000, 8)
+    assert par.tuning == EstimatorTuning()
 
 
 def test_fusion_beats_encoders_under_slip() -> None:

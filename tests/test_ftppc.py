@@ -8,16 +8,18 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, replace
+from dataclasses import MISSING, fields, replace
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from onboard.core.adaptation import sat
-from onboard.core.config import FleetConfig, load_scenario
+from onboard.core.config import ControllerConfig, FleetConfig, load_scenario, parse_fleet
 from onboard.core.formation import Formation, FormationError, formation_error, initial_states
 from onboard.core.ftppc import (
+    DELTA_HAT_CAP,
+    XI_MARGIN,
     FtppcParams,
     FtppcState,
     InitialConditionError,
@@ -39,6 +41,14 @@ def params(scenario: str = "paper-experiment", **kw: object) -> FtppcParams:
 
 
 VEH = VehicleParams()
+_FLEET: dict[str, object] = {
+    "name": "pair",
+    "robots": [
+        {"id": 0, "role": "leader", "initial_pose": [0, 0, 0]},
+        {"id": 1, "role": "follower", "initial_pose": [-1, 0, 0]},
+    ],
+    "shape": {"slots": {0: [0, 0], 1: [-1, 0]}, "edges": [[0, 1]]},
+}
 
 
 def jacobian(theta: float, veh: VehicleParams = VEH) -> tuple[float, float, float, float]:
@@ -77,24 +87,30 @@ def test_from_config_derives_the_exponents() -> None:
     assert (p.rho0_m, p.rho_inf_m, p.k_rho_per_s, p.k_eta) == (0.7, 0.07, 0.06, 1.2)
 
 
-@pytest.mark.parametrize(
-    ("change", "match"),
-    [
-        ({"m_s": 8}, "odd"),
-        ({"p_s": 9, "q_s": 7}, "2 p_s > q_s > p_s"),
-        ({"p_s": 3, "q_s": 7}, "2 p_s > q_s > p_s"),
-        ({"m_s": 5, "n_s": 5}, "m_s > n_s"),
-        ({"k_s": 0.0}, "k_s"),
-        ({"sigma": -1.0}, "sigma"),
-        ({"kappa1": -0.1}, "kappa1"),
-        ({"xi0_target": 1.0}, "xi0_target"),
-    ],
-)
-def test_from_config_refuses_invalid_gains(change: dict[str, object], match: str) -> None:
-    cfg = load_scenario("paper-experiment")
-    bad = replace(cfg, controller=replace(cfg.controller, **change))  # type: ignore[arg-type]
-    with pytest.raises(ValueError, match=match):
-        FtppcParams.from_config(bad)
+def test_params_have_no_defaults_of_their_own() -> None:
+    """Every field is the fleet file's (whose schema has the defaults and ranges, checked there once) or
+    derived from it: a default here would be a second one, as delta_hat_max 1.0 vs 0.1 and dead_zone_xi 0.0
+    vs 0.3 once were (tests/test_config.py checks the whole core)."""
+    assert [
+        f.name for f in fields(FtppcParams) if f.default is not MISSING or f.default_factory is not MISSING
+    ] == []
+    odd = {"m_s": 13, "n_s": 7, "p_s": 5, "q_s": 7, "ft_m_f": 11, "ft_n_f": 9, "ft_p_f": 3, "ft_q_f": 5}
+    floats = {f.name: 0.5 + 0.01 * k for k, f in enumerate(fields(ControllerConfig)) if f.type == "float"}
+    ctrl = {**floats, **odd, "kind": "ft", "mode": "paper", "frame": "literal", "strict_initial": True}
+    funnel = {"rho0_m": 0.8, "rho_inf_m": 0.05, "k_rho_per_s": 0.1, "k_eta": 1.5}
+    cfg = parse_fleet({**_FLEET, "controller": ctrl, "funnel": funnel})
+    p = FtppcParams.from_config(cfg)
+    same = {f.name for f in fields(FtppcParams)} & ({f.name for f in fields(ControllerConfig)} | set(funnel))
+    assert len(same) == 30
+    for name in same:
+        section = cfg.funnel if name in funnel else cfg.controller
+        assert getattr(p, name) == getattr(section, name), name
+    assert (p.e_c, p.e_qp, p.e_r) == pytest.approx((8 / 7, 7 / 5, 2 / 5))
+    assert (p.ft_e_mf, p.ft_e_pf) == pytest.approx(
+        (11 / 9, 3 / 5)
+    )  # the comparison law's exponents are settable (47)
+    assert p.mu_threshold == pytest.approx(cfg.controller.sigma ** (5 / 2))
+    assert (p.xi_margin, p.delta_hat_cap) == (XI_MARGIN, DELTA_HAT_CAP)
 
 
 def test_funnel_eq10() -> None:
@@ -472,18 +488,6 @@ def test_paper_simulation_fleet_formation_frame_vs_literal() -> None:
     lit = _fleet_run("paper-simulation", 50.0, "literal", "paper")
     assert max(abs(q - 1.0) for q in lit["ratios"].values()) > 0.05, lit["ratios"]  # type: ignore[attr-defined]
     assert lit["clips"] > 0
-
-
-def test_comparison_law_exponents_must_be_odd_ratios() -> None:
-    cfg = load_scenario("paper-experiment")
-
-    @dataclass(frozen=True)
-    class WithFt(type(cfg.controller)):  # type: ignore[misc]
-        ft_mf_nf: tuple[int, int] = (8, 7)
-
-    bad = replace(cfg, controller=WithFt())
-    with pytest.raises(ValueError, match="odd ratios"):
-        FtppcParams.from_config(bad)
 
 
 def test_real_powers_design_4_4() -> None:

@@ -186,7 +186,7 @@ def test_tracker_error_decays_at_its_gain() -> None:
 
 
 def test_saturation_keeps_every_wheel_within_the_limit() -> None:
-    ref = LeaderReference(1.0, 1.0)
+    ref = LeaderReference(1.0, 1.0, 0.0, 0.0)
     tau_l, tau_r = leader_torques(P, EXP, ref, v_mps=0.0, omega_radps=-1.0, torque_limit_nm=0.3)
     assert max(abs(tau_l), abs(tau_r)) / 2 == pytest.approx(0.3)
     # The direction of τ is kept: the unsaturated pair, scaled.

@@ -99,7 +99,9 @@ class ControllerConfig:
     kappa1, kappa2: κ₁, κ₂ of (20); sigma: σ of (18); k_sat: k_sat of Lemma 3 (DESIGN.md §4.5).
     delta_hat0: δ̂(0). xi0_target: where Remark 5 puts ξ(0) when k_s must be enlarged (DESIGN.md §4.6).
     strict_initial: refuse instead of enlarging k_s. torque_limit_nm: per-wheel torque limit.
-    ft_alpha, ft_beta: α, β of the comparison law (47).
+    ft_alpha, ft_beta: α, β of the comparison law's ψ (47). ft_alpha_f, ft_beta_f, ft_m_f/ft_n_f,
+    ft_p_f/ft_q_f: α_f, β_f and the odd-integer exponents m_f/n_f > 1 > p_f/q_f of its fixed-time reaching law
+    Ṡ = -α_f S^(m_f/n_f) - β_f S^(p_f/q_f) (not given by the paper; onboard.core.ft).
     Mode ``robust`` only (onboard.core.robust, docs/robustness.md): leakage_per_s: λ of the adaptive law;
     delta_hat_max: projection bound of δ̂; dead_zone_xi: dead-zone of the adaptation on |ξ|;
     extrapolation_horizon_s: neighbour states are extrapolated by their age up to this, older ones are stale.
@@ -126,6 +128,12 @@ class ControllerConfig:
     torque_limit_nm: float = 2.0
     ft_alpha: float = 0.07
     ft_beta: float = 0.2
+    ft_alpha_f: float = 0.3
+    ft_beta_f: float = 0.3
+    ft_m_f: int = 9
+    ft_n_f: int = 7
+    ft_p_f: int = 5
+    ft_q_f: int = 7
     leakage_per_s: float = 0.1
     delta_hat_max: float = 0.1
     dead_zone_xi: float = 0.3
@@ -386,6 +394,12 @@ _CHECKS: dict[type, dict[str, _Check]] = {
         "torque_limit_nm": _POSITIVE,
         "ft_alpha": _POSITIVE,
         "ft_beta": _POSITIVE,
+        "ft_alpha_f": _POSITIVE,
+        "ft_beta_f": _POSITIVE,
+        "ft_m_f": _ODD,
+        "ft_n_f": _ODD,
+        "ft_p_f": _ODD,
+        "ft_q_f": _ODD,
         "leakage_per_s": _NON_NEGATIVE,
         "delta_hat_max": _POSITIVE,
         "dead_zone_xi": _UNIT_HALF_OPEN,
@@ -615,6 +629,14 @@ def _check_controller(c: ControllerConfig) -> None:
         _fail(
             "controller.m_s",
             f"expected m_s/n_s - p_s/q_s > 1 (eq. 15), got {m}/{n} - {p}/{q} = {m / n - p / q:.4g}",
+        )
+    if not c.ft_m_f > c.ft_n_f:
+        _fail(
+            "controller.ft_m_f", f"expected ft_m_f > ft_n_f (m_f/n_f > 1, eq. 47), got {c.ft_m_f}/{c.ft_n_f}"
+        )
+    if not c.ft_p_f < c.ft_q_f:
+        _fail(
+            "controller.ft_p_f", f"expected ft_p_f < ft_q_f (p_f/q_f < 1, eq. 47), got {c.ft_p_f}/{c.ft_q_f}"
         )
 
 

@@ -36,9 +36,9 @@ import math
 from dataclasses import dataclass, field, replace
 from typing import Literal
 
-from onboard.core.config import FleetConfig
+from onboard.core.config import FleetConfig, RatesConfig, SensorsConfig
 from onboard.core.imu import GRAVITY_MPS2, INT16_MAX, INT16_MIN, ImuScale, dlpf_setting
-from onboard.core.model import Pose, RawSensorFrame, RobotState
+from onboard.core.model import Pose, RawSensorFrame, RobotState, VehicleParams
 
 __all__ = [
     "CalibrationError",
@@ -48,6 +48,7 @@ __all__ = [
     "Estimator",
     "EstimatorCounters",
     "EstimatorParams",
+    "EstimatorTuning",
     "Fusion",
 ]
 
@@ -65,9 +66,12 @@ class CalibrationError(ValueError):
 
 
 @dataclass(frozen=True)
-class EstimatorParams:
-    """What the estimator knows: nominal geometry, sensor scales and noise, fusion settings.
+class EstimatorTuning:
+    """The estimator's own design constants: not in the fleet file, and this class is the one place of their
+    values (the measurements behind them: docs/sensing.md).
 
+    use_accel: v̂ integrates the accelerometer (else the encoders' speed alone); v_time_constant_s: v̂'s
+    pull to the encoders' speed; accel_bias_tau_s: the residual accelerometer offset's time constant.
     max_wheel_speed_radps: wheel speeds beyond it are implausible (rejected). max_gyro_gap_s: over a longer
     telemetry gap the heading increment comes from the encoders (slip-corrected), not the gyro's trapezoid.
     max_gap_s: a longer gap is not bridged (the daemon has stopped the robot long before): treated like a
@@ -76,23 +80,10 @@ class EstimatorParams:
     slip_change: how fast s may change (per √rad turned); turn_gate_radps: below this yaw rate the robot
     counts as not turning (no slip). kalman_update_s: the filter's update interval; update_gate_radps: no
     update in an interval that turned faster (predict only). slip_min, slip_max: the slip's projection
-    range. calib_*: calibration refusal thresholds.
+    range. complementary_*: the ``complementary`` fusion's window, time constant and no-turn gate.
+    calib_*: calibration refusal thresholds.
     """
 
-    wheel_radius_m: float
-    half_track_m: float
-    head_offset_m: float
-    counts_per_rev: int = 1440
-    gyro_full_scale_dps: int = 250
-    accel_full_scale_g: int = 2
-    gyro_noise_radps_per_sqrt_hz: float = 0.005 * _D2R
-    accel_noise_mps2_per_sqrt_hz: float = 400e-6 * GRAVITY_MPS2
-    gyro_bias_walk_radps_per_sqrt_s: float = 0.0005 * _D2R
-    gyro_bandwidth_hz: float = 42.0
-    gyro_delay_s: float = 4.8e-3
-    telemetry_hz: float = 200.0
-    fusion: Fusion = "kalman"
-    calibration_s: float = 2.0
     use_accel: bool = True
     v_time_constant_s: float = 0.1
     accel_bias_tau_s: float = 2.0
@@ -115,24 +106,59 @@ class EstimatorParams:
     calib_max_count_change: int = 2
     calib_gyro_std_factor: float = 5.0
     calib_max_gyro_offset_dps: float = 25.0
+
+
+@dataclass(frozen=True)
+class EstimatorParams:
+    """What the estimator knows: nominal geometry, sensor scales and noise, fusion settings, its tuning.
+
+    Build with :meth:`from_config` (or :meth:`from_sections`): every field is the fleet file's, in SI units,
+    or derived from it (gyro_bandwidth_hz, gyro_delay_s: of ``sensors.dlpf``; scale: of the full scales);
+    :class:`onboard.core.config.SensorsConfig` has the defaults and the ranges, and there is no default here.
+    tuning: the estimator's own constants (:class:`EstimatorTuning`).
+    """
+
+    wheel_radius_m: float
+    half_track_m: float
+    head_offset_m: float
+    counts_per_rev: int
+    gyro_full_scale_dps: int
+    accel_full_scale_g: int
+    gyro_noise_radps_per_sqrt_hz: float
+    accel_noise_mps2_per_sqrt_hz: float
+    gyro_bias_walk_radps_per_sqrt_s: float
+    gyro_bandwidth_hz: float
+    gyro_delay_s: float
+    telemetry_hz: float
+    fusion: Fusion
+    calibration_s: float
+    tuning: EstimatorTuning
     scale: ImuScale = field(init=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "scale", ImuScale(self.gyro_full_scale_dps, self.accel_full_scale_g))
-        if self.fusion not in ("kalman", "complementary", "encoders", "gyro"):
-            raise ValueError(f"fusion must be kalman, complementary, encoders or gyro, got {self.fusion!r}")
-        if self.counts_per_rev <= 0 or self.telemetry_hz <= 0.0:
-            raise ValueError("counts_per_rev and telemetry_hz must be > 0")
 
     @staticmethod
     def from_config(cfg: FleetConfig) -> EstimatorParams:
-        """Nominal vehicle (never the plant's true parameters), sensors, telemetry rate."""
-        s = cfg.sensors
+        """Nominal vehicle (never the plant's true parameters), sensors, telemetry rate, as
+        :func:`onboard.core.config.parse_fleet` validated them (not checked again here)."""
+        return EstimatorParams.from_sections(cfg.vehicle, cfg.sensors, cfg.rates)
+
+    @staticmethod
+    def from_sections(
+        vehicle: VehicleParams,
+        sensors: SensorsConfig,
+        rates: RatesConfig,
+        tuning: EstimatorTuning | None = None,
+    ) -> EstimatorParams:
+        """From the fleet file's sections (validated), for callers without a whole fleet (tests, benches);
+        tuning: :class:`EstimatorTuning` ``()`` unless given."""
+        s = sensors
         dl = dlpf_setting(s.dlpf)
         return EstimatorParams(
-            wheel_radius_m=cfg.vehicle.wheel_radius_m,
-            half_track_m=cfg.vehicle.half_track_m,
-            head_offset_m=cfg.vehicle.head_offset_m,
+            wheel_radius_m=vehicle.wheel_radius_m,
+            half_track_m=vehicle.half_track_m,
+            head_offset_m=vehicle.head_offset_m,
             counts_per_rev=s.encoder_counts_per_rev,
             gyro_full_scale_dps=s.gyro_full_scale_dps,
             accel_full_scale_g=s.accel_full_scale_g,
@@ -141,9 +167,10 @@ class EstimatorParams:
             gyro_bias_walk_radps_per_sqrt_s=s.gyro_bias_walk_dps_per_sqrt_s * _D2R,
             gyro_bandwidth_hz=dl.gyro_bandwidth_hz,
             gyro_delay_s=dl.gyro_delay_s,
-            telemetry_hz=cfg.rates.telemetry_hz,
+            telemetry_hz=rates.telemetry_hz,
             fusion=s.fusion,
             calibration_s=s.calibration_s,
+            tuning=EstimatorTuning() if tuning is None else tuning,
         )
 
     @property
@@ -271,15 +298,15 @@ class Calibrator:
 
     def result(self) -> CalibrationResult:
         p = self.params
-        if self._n < 20 or self.duration_s < p.calib_min_s:
+        if self._n < 20 or self.duration_s < p.tuning.calib_min_s:
             raise CalibrationError(
-                f"calibration needs >= 20 frames over >= {p.calib_min_s:g} s at standstill, "
+                f"calibration needs >= 20 frames over >= {p.tuning.calib_min_s:g} s at standstill, "
                 f"got {self._n} over {self.duration_s:.3f} s"
             )
-        if self._c_span > p.calib_max_count_change:
+        if self._c_span > p.tuning.calib_max_count_change:
             raise CalibrationError(
                 f"robot moved during calibration: encoder counts changed by {self._c_span} "
-                f"(> {p.calib_max_count_change})"
+                f"(> {p.tuning.calib_max_count_change})"
             )
         n = self._n
         mean = [s / n for s in self._sum]
@@ -289,23 +316,24 @@ class Calibrator:
         g_std = [sc.gyro_from_raw(s) for s in std[:3]]  # type: ignore[arg-type]
         a_mean = [sc.accel_from_raw(m) for m in mean[3:]]  # type: ignore[arg-type]
         a_std = [sc.accel_from_raw(s) for s in std[3:]]  # type: ignore[arg-type]
-        g_lim = p.calib_gyro_std_factor * p.gyro_output_std_radps + 2.0 * sc.gyro_radps_per_lsb
+        g_lim = p.tuning.calib_gyro_std_factor * p.gyro_output_std_radps + 2.0 * sc.gyro_radps_per_lsb
         for axis, s in zip("xyz", g_std, strict=True):
             if s > g_lim:
                 raise CalibrationError(
                     f"robot moved during calibration: gyro {axis} std {s / _D2R:.4f} °/s "
                     f"> {g_lim / _D2R:.4f} °/s"
                 )
-        off_lim = p.calib_max_gyro_offset_dps * _D2R
+        off_lim = p.tuning.calib_max_gyro_offset_dps * _D2R
         for axis, m in zip("xyz", g_mean, strict=True):
             if abs(m) > off_lim:
                 raise CalibrationError(
                     f"gyro {axis} zero-rate offset {m / _D2R:.2f} °/s "
-                    f"beyond ±{p.calib_max_gyro_offset_dps:g} °/s"
+                    f"beyond ±{p.tuning.calib_max_gyro_offset_dps:g} °/s"
                 )
         a_nd = p.accel_noise_mps2_per_sqrt_hz
         a_lim = (
-            p.calib_gyro_std_factor * a_nd * math.sqrt(260.0 * math.pi / 2.0) + 2.0 * sc.accel_mps2_per_lsb
+            p.tuning.calib_gyro_std_factor * a_nd * math.sqrt(260.0 * math.pi / 2.0)
+            + 2.0 * sc.accel_mps2_per_lsb
         )
         for axis, s in zip("xyz", a_std, strict=True):
             if s > a_lim:
@@ -408,9 +436,9 @@ class Estimator:
         self._dist_per_count = p.wheel_radius_m * self._rad_per_count / 4.0  # mean of 4 wheels
         # yaw = r ((fr + rr) - (fl + rl)) / (4 l)
         self._yaw_per_count = p.wheel_radius_m * self._rad_per_count / (4.0 * p.half_track_m)
-        self._max_counts_per_s = p.max_wheel_speed_radps / self._rad_per_count
+        self._max_counts_per_s = p.tuning.max_wheel_speed_radps / self._rad_per_count
         self._gap_us = 1.5e6 / p.telemetry_hz
-        self._max_gap_us = p.max_gap_s * 1e6
+        self._max_gap_us = p.tuning.max_gap_s * 1e6
         self._h = p.head_offset_m
         # State.
         self._x = initial_pose.x_m
@@ -435,7 +463,7 @@ class Estimator:
         self._P = {
             "BB": 0.0, "Bb": 0.0, "BS": 0.0, "Bs": 0.0,
             "bb": nd * nd / (2.0 * t_cal) + lsb * lsb / (12.0 * max(calibration.n_samples, 1)),
-            "bS": 0.0, "bs": 0.0, "SS": 0.0, "Ss": 0.0, "ss": p.slip_prior ** 2,
+            "bS": 0.0, "bs": 0.0, "SS": 0.0, "Ss": 0.0, "ss": p.tuning.slip_prior ** 2,
         }  # fmt: skip
         self._q_arw = nd * nd / 2.0  # heading variance per second from white rate noise
         self._q_walk = p.gyro_bias_walk_radps_per_sqrt_s**2
@@ -515,7 +543,7 @@ class Estimator:
             # is rejected; resync_after of them in a row are an MCU reset (clock and counters restart; after
             # 35 min of uptime a restarted clock looks like a jump forward): re-anchor there, keep the pose.
             self._bad_run += 1
-            if self._bad_run >= p.resync_after:
+            if self._bad_run >= p.tuning.resync_after:
                 self._bad_run = 0
                 self._t_last, self._c_last, self._g_prev = t, c, g_rate
                 self._count("resyncs")
@@ -543,7 +571,7 @@ class Estimator:
 
         # Gyro heading increment (trapezoid), or the encoders' (slip-corrected) over long gaps / saturation.
         saturated = gz_raw >= INT16_MAX or gz_raw <= INT16_MIN
-        fallback = saturated or dt > p.max_gyro_gap_s
+        fallback = saturated or dt > p.tuning.max_gyro_gap_s
         if fallback:
             cnt["gyro_saturated"] += saturated
             cnt["gyro_gap_fallbacks"] += 1
@@ -579,10 +607,10 @@ class Estimator:
 
         # Speed: accelerometer-propagated, pulled to the encoders' frame speed.
         v_enc = d_s / dt
-        k = dt / (p.v_time_constant_s + dt)
-        if p.use_accel:
+        k = dt / (p.tuning.v_time_constant_s + dt)
+        if p.tuning.use_accel:
             self._v += (a[0] * self._a_scale - self._ab0 - self._ab) * dt
-            self._ab -= k / p.accel_bias_tau_s * (v_enc - self._v)
+            self._ab -= k / p.tuning.accel_bias_tau_s * (v_enc - self._v)
         self._v += k * (v_enc - self._v)
 
         th_mid = 0.5 * (th_prev + self._th)
@@ -622,12 +650,12 @@ class Estimator:
         """
         p = self.params
         self._k_dt += dt
-        if abs_w >= p.turn_gate_radps:
+        if abs_w >= p.tuning.turn_gate_radps:
             self._k_u += u
             self._k_au += abs(u)
         if fallback:  # the increment came from the encoders: the gyro heading inherits their slip uncertainty
-            self._k_qB += (p.slip_prior * u) ** 2
-        if self._k_dt < p.kalman_update_s:
+            self._k_qB += (p.tuning.slip_prior * u) ** 2
+        if self._k_dt < p.tuning.kalman_update_s:
             return
         dt, u, au = self._k_dt, self._k_u, self._k_au
         P = self._P
@@ -642,13 +670,13 @@ class Estimator:
         P["Bs"] = Bs + dt * bs
         P["bS"] = bS + u * bs
         P["bb"] = bb + self._q_walk * dt
-        P["SS"] = P["SS"] + 2.0 * u * Ss + u * u * ss + (p.slip_random * au) ** 2
+        P["SS"] = P["SS"] + 2.0 * u * Ss + u * u * ss + (p.tuning.slip_random * au) ** 2
         P["Ss"] = Ss + u * ss
-        P["ss"] = ss + p.slip_change**2 * au
+        P["ss"] = ss + p.tuning.slip_change**2 * au
         x[0] += dt * x[1]
         x[2] += u * x[3]
         self._k_dt = self._k_u = self._k_au = self._k_qB = 0.0
-        if au > p.update_gate_radps * dt:
+        if au > p.tuning.update_gate_radps * dt:
             # Turning: z = B - S cannot tell the bias from the slip, and in a long turn the filter walked
             # off along that direction (1.3 rad in 470 s with a 10x bias walk, against 0.15-0.42 for the
             # gyro alone). Predict only; the turn's z is used when the robot drives straight again.
@@ -680,8 +708,8 @@ class Estimator:
         # Projection onto the physical range: a skid-steer's encoders over-count turns (s >= 0, a little
         # below for a track slightly wider than nominal). Without it, in an endless turn s and β drift
         # together along the direction the turn cannot observe.
-        if not p.slip_min <= x[3] <= p.slip_max:
-            x[3] = min(max(x[3], p.slip_min), p.slip_max)
+        if not p.tuning.slip_min <= x[3] <= p.tuning.slip_max:
+            x[3] = min(max(x[3], p.tuning.slip_min), p.tuning.slip_max)
 
     def _complementary(self, dt_us: int, g_rate: float) -> None:
         """β̂ from the drift of θ_g - θ_e over windows without turning; ∫β̂ corrects the gyro heading."""
@@ -689,12 +717,12 @@ class Estimator:
         self._cB += self._cb * dt_us * 1e-6
         self._cw_t += dt_us
         self._cw_maxg = max(self._cw_maxg, abs(g_rate - self._cb))
-        if self._cw_t >= p.complementary_window_s * 1e6:
+        if self._cw_t >= p.tuning.complementary_window_s * 1e6:
             z = self._th_g - self._th_e
             w_s = self._cw_t * 1e-6
-            if self._cw_maxg < p.complementary_gate_radps:
+            if self._cw_maxg < p.tuning.complementary_gate_radps:
                 beta_meas = (z - self._cw_z0) / w_s
-                self._cb += min(1.0, w_s / p.complementary_tau_s) * (beta_meas - self._cb)
+                self._cb += min(1.0, w_s / p.tuning.complementary_tau_s) * (beta_meas - self._cb)
             self._cw_t = 0
             self._cw_z0 = z
             self._cw_maxg = 0.0

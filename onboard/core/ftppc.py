@@ -56,19 +56,15 @@ from onboard.core.adaptation import adapt, sat
 from onboard.core.allocation import saturate, split_sides
 from onboard.core.formation import FormationError
 from onboard.core.model import WheelTorques
-from onboard.core.powers import is_odd_function, odd_ratio, spow
+from onboard.core.powers import odd_ratio, spow
 
 if TYPE_CHECKING:
     from onboard.core.config import FleetConfig
 
-# Robust-mode defaults (DESIGN.md §4.8). Not in ControllerConfig yet: see FtppcParams.from_config.
-DEFAULT_LEAKAGE_PER_S = 0.1
-DEFAULT_DELTA_HAT_MAX = 1.0
-# Comparison law (47) reaching-law defaults (not given by the paper), see onboard.core.ft.
-DEFAULT_FT_ALPHA_F = 0.3
-DEFAULT_FT_BETA_F = 0.3
-DEFAULT_FT_MF_NF = (9, 7)
-DEFAULT_FT_PF_QF = (5, 7)
+XI_MARGIN = 1e-9
+"""ε of the barrier guard: ξ is clipped to [-k_η + ε, 1 - ε] (a numeric guard, not a gain)."""
+DELTA_HAT_CAP = 1e6
+"""Mode ``paper``: δ̂ is capped here (far above anything physical) to stay finite after a barrier hit."""
 
 
 class InitialConditionError(ValueError):
@@ -79,10 +75,14 @@ class InitialConditionError(ValueError):
 class FtppcParams:
     """Everything the FT-PPC (and the comparison law of :mod:`.ft`) needs, with derived exponents.
 
-    Build with :meth:`from_config`. Exponents (all real, sign-aware, DESIGN.md §4.4):
+    Build with :meth:`from_config`: every field is the fleet file's (``controller`` and ``funnel``, same
+    names; :class:`onboard.core.config.ControllerConfig` has the defaults and the ranges, and there is no
+    default here) or derived from it. Exponents (all real, sign-aware, DESIGN.md §4.4):
     e_c = m/n - p/q (even numerator: |η|^e_c), e_cm1 = e_c - 1 (odd), e_qp = q/p (odd),
-    e_r = q/p - 1 (even), e_1mr = 2 - q/p (odd); mu_threshold = σ^(p/(q-p)). These derived fields are
-    computed by from_config: ``dataclasses.replace`` of m_s..q_s or sigma does not update them.
+    e_r = q/p - 1 (even), e_1mr = 2 - q/p (odd); mu_threshold = σ^(p/(q-p)) (18); ft_e_mf = m_f/n_f,
+    ft_e_pf = p_f/q_f (47, from ``ft_m_f`` ... ``ft_q_f``). xi_margin, delta_hat_cap: the numeric guards
+    :data:`XI_MARGIN`, :data:`DELTA_HAT_CAP`. These derived fields are computed by from_config:
+    ``dataclasses.replace`` of m_s..q_s, sigma or ft_m_f..ft_q_f does not update them.
     """
 
     kind: Literal["ftppc", "ft"]
@@ -114,66 +114,29 @@ class FtppcParams:
     e_r: float
     e_1mr: float
     mu_threshold: float
-    xi_margin: float = 1e-9
-    delta_hat_cap: float = 1e6
-    leakage_per_s: float = DEFAULT_LEAKAGE_PER_S
-    delta_hat_max: float = DEFAULT_DELTA_HAT_MAX
-    dead_zone_xi: float = 0.0
-    ft_alpha: float = 0.07
-    ft_beta: float = 0.2
-    ft_alpha_f: float = DEFAULT_FT_ALPHA_F
-    ft_beta_f: float = DEFAULT_FT_BETA_F
-    ft_e_mf: float = DEFAULT_FT_MF_NF[0] / DEFAULT_FT_MF_NF[1]
-    ft_e_pf: float = DEFAULT_FT_PF_QF[0] / DEFAULT_FT_PF_QF[1]
+    xi_margin: float
+    delta_hat_cap: float
+    leakage_per_s: float
+    delta_hat_max: float
+    dead_zone_xi: float
+    ft_alpha: float
+    ft_beta: float
+    ft_alpha_f: float
+    ft_beta_f: float
+    ft_e_mf: float
+    ft_e_pf: float
 
     @staticmethod
     def from_config(cfg: FleetConfig) -> FtppcParams:
-        """From the fleet file's controller and funnel sections (validated here; ValueError if invalid).
-
-        Robust-mode and comparison-law constants that ControllerConfig does not carry yet (leakage_per_s,
-        delta_hat_max, ft_alpha_f, ft_beta_f, ft_mf_nf, ft_pf_qf) are read from it when present and
-        default to the module constants otherwise.
-        """
+        """From the fleet file's controller and funnel sections, as :func:`onboard.core.config.parse_fleet`
+        validated them (ranges, odd integers and the exponent conditions of eq. 15 and 47 are checked there,
+        once, and not again here)."""
         c = cfg.controller
         fn = cfg.funnel
         m, n, p, q = c.m_s, c.n_s, c.p_s, c.q_s
-        for name, val in (("m_s", m), ("n_s", n), ("p_s", p), ("q_s", q)):
-            if val <= 0 or val % 2 == 0:
-                raise ValueError(f"controller.{name}: expected a positive odd integer, got {val}")
-        if not (2 * p > q > p):
-            raise ValueError(f"controller: need 2 p_s > q_s > p_s, got p_s={p}, q_s={q}")
-        if not (m > n and m * q - p * n > n * q):
-            raise ValueError(f"controller: need m_s > n_s and m_s/n_s - p_s/q_s > 1, got {m}/{n} - {p}/{q}")
-        gains: tuple[tuple[str, float], ...] = (
-            ("alpha", c.alpha),
-            ("beta", c.beta),
-            ("k_xi", c.k_xi),
-            ("k_s", c.k_s),
-            ("sigma", c.sigma),
-            ("k_sat", c.k_sat),
-            ("torque_limit_nm", c.torque_limit_nm),
-            ("xi0_target", c.xi0_target),
-            ("ft_alpha", c.ft_alpha),
-            ("ft_beta", c.ft_beta),
-        )
-        for name, gain in gains:
-            if not gain > 0:
-                raise ValueError(f"controller.{name}: expected > 0, got {gain}")
-        if c.kappa1 < 0 or c.kappa2 < 0 or c.delta_hat0 < 0:
-            raise ValueError("controller: kappa1, kappa2 and delta_hat0 must be >= 0")
-        if not c.xi0_target < 1:
-            raise ValueError(f"controller.xi0_target: expected in (0, 1), got {c.xi0_target}")
-        if not (fn.rho0_m > fn.rho_inf_m > 0 and fn.k_rho_per_s > 0 and fn.k_eta > 0):
-            raise ValueError(f"funnel: need rho0 > rho_inf > 0, k_rho > 0, k_eta > 0, got {fn}")
         e_c = odd_ratio(m * q - p * n, n * q)
         e_qp = odd_ratio(q, p)
         e_r = odd_ratio(q - p, p)
-        mf = getattr(c, "ft_mf_nf", DEFAULT_FT_MF_NF)
-        pf = getattr(c, "ft_pf_qf", DEFAULT_FT_PF_QF)
-        e_mf = odd_ratio(int(mf[0]), int(mf[1]))
-        e_pf = odd_ratio(int(pf[0]), int(pf[1]))
-        if not (e_mf > 1 > e_pf > 0 and is_odd_function(e_mf) and is_odd_function(e_pf)):
-            raise ValueError(f"controller: need odd ratios ft_mf_nf > 1 > ft_pf_qf > 0, got {mf}, {pf}")
         return FtppcParams(
             kind=c.kind,
             mode=c.mode,
@@ -204,15 +167,17 @@ class FtppcParams:
             e_r=float(e_r),
             e_1mr=float(1 - e_r),
             mu_threshold=c.sigma ** (p / (q - p)),
-            leakage_per_s=float(getattr(c, "leakage_per_s", DEFAULT_LEAKAGE_PER_S)),
-            delta_hat_max=float(getattr(c, "delta_hat_max", DEFAULT_DELTA_HAT_MAX)),
-            dead_zone_xi=float(getattr(c, "dead_zone_xi", 0.0)),
+            xi_margin=XI_MARGIN,
+            delta_hat_cap=DELTA_HAT_CAP,
+            leakage_per_s=c.leakage_per_s,
+            delta_hat_max=c.delta_hat_max,
+            dead_zone_xi=c.dead_zone_xi,
             ft_alpha=c.ft_alpha,
             ft_beta=c.ft_beta,
-            ft_alpha_f=float(getattr(c, "ft_alpha_f", DEFAULT_FT_ALPHA_F)),
-            ft_beta_f=float(getattr(c, "ft_beta_f", DEFAULT_FT_BETA_F)),
-            ft_e_mf=float(e_mf),
-            ft_e_pf=float(e_pf),
+            ft_alpha_f=c.ft_alpha_f,
+            ft_beta_f=c.ft_beta_f,
+            ft_e_mf=float(odd_ratio(c.ft_m_f, c.ft_n_f)),
+            ft_e_pf=float(odd_ratio(c.ft_p_f, c.ft_q_f)),
         )
 
 

@@ -77,8 +77,8 @@ def clamp_int16(x: float) -> int:
 class ImuScale:
     """The configured full scales and their conversions (gyro in rad/s, accelerometer in m/s²)."""
 
-    gyro_full_scale_dps: int = 250
-    accel_full_scale_g: int = 2
+    gyro_full_scale_dps: int
+    accel_full_scale_g: int
 
     def __post_init__(self) -> None:
         if self.gyro_full_scale_dps not in GYRO_LSB_PER_DPS:

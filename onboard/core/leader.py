@@ -62,8 +62,8 @@ class LeaderReference:
 
     v_mps: float
     omega_radps: float
-    dv_mps2: float = 0.0
-    domega_radps2: float = 0.0
+    dv_mps2: float
+    domega_radps2: float
 
 
 def _experiment_omega(t_s: float) -> tuple[float, float]:
@@ -91,7 +91,7 @@ def leader_reference(cfg: LeaderConfig, t_s: float) -> LeaderReference:
     t = max(t_s, 0.0)
     if cfg.profile != "piecewise":
         omega, domega = (_experiment_omega if cfg.profile == "paper-experiment" else _simulation_omega)(t)
-        return LeaderReference(v_mps=cfg.v_mps, omega_radps=omega, domega_radps2=domega)
+        return LeaderReference(v_mps=cfg.v_mps, omega_radps=omega, dv_mps2=0.0, domega_radps2=domega)
     if not cfg.segments:
         raise ValueError("leader.segments: profile 'piecewise' needs at least one segment")
     seg = cfg.segments[0]
