@@ -9,7 +9,8 @@ not host-protocol messages; they never travel on the link to the daemon.
                                 u16 supply_mv, u8 flags (bit 0: the MPU6050 answers)
     Drive    0x31 MCU -> plant  i16 duty[4] (1/10000, sign = direction), u8 flags (bit 0: drivers enabled)
     I2cWrite 0x32 MCU -> plant  u8 device, u8 register, u8 value
-    Sample   0x34 MCU -> plant  no payload: sample the sensors now, answer with Sensors
+    Sample   0x34 MCU -> plant  no payload: sample the sensors now, answer with Sensors (with this seq)
+    Route    0x35 plant -> MCU  u8 by_file: Sensors go into the file sensors.bin, read by semihosting
     Boot     0x33 MCU -> plant  u32 firmware_id, u32 kt (µN·m/A), u32 resistance (mΩ), u16 gear x100,
                                 u16 encoder counts per wheel revolution, u16 duty_max, u8 motor_neg,
                                 u8 encoder_neg (bit k set: wheel k's motor / encoder is wired reversed)
@@ -27,12 +28,14 @@ from firmware_protocol import PROTOCOL_VERSION, cobs_decode, cobs_encode, crc16
 
 __all__ = [
     "DUTY_FULL",
+    "SENSORS_FRAME_LEN",
     "Boot",
     "BridgeDecoder",
     "BridgeMessage",
     "Drive",
     "I2cWrite",
     "MotorModel",
+    "Route",
     "Sample",
     "Sensors",
     "encode",
@@ -152,14 +155,35 @@ class Sample:
         return cls()
 
 
-BridgeMessage = Sensors | Drive | I2cWrite | Boot | Sample
-_TYPES: dict[int, tuple[type[Sensors] | type[Drive] | type[I2cWrite] | type[Boot] | type[Sample], int]] = {
+@dataclass(frozen=True)
+class Route:
+    """Plant -> MCU: ``by_file`` set: the plant writes each Sensors frame into the file ``sensors.bin`` of
+    QEMU's working directory and the firmware reads it by semihosting (QEMU's USART takes one byte per
+    main-loop iteration: 35 bytes of Sensors 200 times a second cost more of a core than the firmware)."""
+
+    TYPE = 0x35
+    by_file: bool
+
+    def pack(self) -> bytes:
+        return bytes((int(self.by_file),))
+
+    @classmethod
+    def unpack(cls, p: bytes) -> Route:
+        return cls(bool(p[0] & 1))
+
+
+BridgeMessage = Sensors | Drive | I2cWrite | Boot | Sample | Route
+_Kind = type[Sensors] | type[Drive] | type[I2cWrite] | type[Boot] | type[Sample] | type[Route]
+_TYPES: dict[int, tuple[_Kind, int]] = {
     Sensors.TYPE: (Sensors, 25),
     Drive.TYPE: (Drive, 9),
     I2cWrite.TYPE: (I2cWrite, 3),
     Boot.TYPE: (Boot, 20),
     Sample.TYPE: (Sample, 0),
+    Route.TYPE: (Route, 1),
 }
+SENSORS_FRAME_LEN = 35
+"""A Sensors frame on the wire (fixed: COBS adds one byte below 254)."""
 
 
 def encode(msg: BridgeMessage, seq: int) -> bytes:
@@ -178,7 +202,11 @@ class BridgeDecoder:
         self.errors = 0
 
     def feed(self, data: bytes) -> list[BridgeMessage]:
-        out: list[BridgeMessage] = []
+        return [m for _, m in self.feed_with_seq(data)]
+
+    def feed_with_seq(self, data: bytes) -> list[tuple[int, BridgeMessage]]:
+        """As :meth:`feed`, each message with the sender's seq."""
+        out: list[tuple[int, BridgeMessage]] = []
         parts = (bytes(self._buf) + data).split(b"\x00")
         self._buf = bytearray(parts.pop())
         if len(self._buf) > 64:
@@ -187,16 +215,16 @@ class BridgeDecoder:
         for chunk in parts:
             if not chunk:
                 continue
-            msg = self._decode(chunk)
-            if msg is None:
+            got = self._decode(chunk)
+            if got is None:
                 self.errors += 1
             else:
                 self.frames += 1
-                out.append(msg)
+                out.append(got)
         return out
 
     @staticmethod
-    def _decode(chunk: bytes) -> BridgeMessage | None:
+    def _decode(chunk: bytes) -> tuple[int, BridgeMessage] | None:
         raw = cobs_decode(chunk)
         if raw is None or len(raw) < _HEADER + _CHECK:
             return None
@@ -206,7 +234,7 @@ class BridgeDecoder:
         body = raw[:-_CHECK]
         if crc16(body) != int.from_bytes(raw[-_CHECK:], "little"):
             return None
-        return kind[0].unpack(raw[_HEADER:-_CHECK])
+        return raw[3] | raw[4] << 8, kind[0].unpack(raw[_HEADER:-_CHECK])
 
 
 @dataclass(frozen=True)

@@ -11,7 +11,8 @@ import signal
 import sys
 from pathlib import Path
 
-from onboard.core.config import FleetConfigError, load_scenario
+from onboard.core.config import FleetConfigError
+from onboard.fleetfile import load_scenario
 
 _SWITCHES = ("tx_drop", "tx_corrupt", "rx_drop", "rx_corrupt")
 
@@ -23,6 +24,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="run this firmware (board qemu) under QEMU instead of the Python mock; 'build' builds it first",
     )
     p.add_argument("--qemu", default="qemu-system-arm", help="the QEMU binary (default qemu-system-arm)")
+    p.add_argument(
+        "--sensors-by",
+        choices=("file", "uart"),
+        default="file",
+        help="--firmware: how Sensors reach the firmware: a file read by semihosting (default; a few per "
+        "cent of a core) or USART2 like the rest of the bridge (QEMU then takes one byte per main-loop "
+        "iteration: several times the CPU)",
+    )
 
 
 def firmware_path(spec: str) -> Path:
@@ -90,7 +99,14 @@ def run(args: argparse.Namespace) -> int:
         schedule=tuple(schedule),
     )
     try:
-        board = QemuStm32(cfg, opts, elf, qemu=args.qemu, log=json_logger(args.id))
+        board = QemuStm32(
+            cfg,
+            opts,
+            elf,
+            qemu=args.qemu,
+            log=json_logger(args.id),
+            sensors_by_file=args.sensors_by == "file",
+        )
     except (OSError, ValueError, QemuError) as e:
         print(f"hil-mock stm32: {e}", file=sys.stderr)
         return 2

@@ -148,6 +148,7 @@ class QemuStm32:
         firmware: Path,
         qemu: str = QEMU,
         log: Callable[[dict[str, Any]], None] | None = None,
+        sensors_by_file: bool = True,
     ) -> None:
         if not opts.time_scale == 1.0:
             raise ValueError("the firmware runs on QEMU's clock: --time-scale must be 1")
@@ -157,6 +158,7 @@ class QemuStm32:
         if missing is not None:
             raise QemuError(missing)
         self.cfg, self.opts, self.firmware, self.qemu_bin = cfg, opts, firmware, qemu
+        self.sensors_by_file = sensors_by_file
         self.robot_id = opts.robot_id
         cfg.robot(opts.robot_id)
         rest = dataclasses.replace(
@@ -187,6 +189,7 @@ class QemuStm32:
         self._sel = selectors.DefaultSelector()
         self._registered_pty: int | None = None
         self._tmp = Path(tempfile.mkdtemp(prefix="hil-qemu-"))
+        self._sensors_fd = os.open(self._tmp / "sensors.bin", os.O_RDWR | os.O_CREAT, 0o600)
         self._proc: subprocess.Popen[bytes] | None = None
         self._link: socket.socket | None = None
         self._bridge: socket.socket | None = None
@@ -257,11 +260,18 @@ class QemuStm32:
             f"unix:{paths[0]}",
             "-serial",
             f"unix:{paths[1]}",
+            "-semihosting-config",
+            "enable=on,target=native",
         ]
         log_path = self._tmp / "qemu.log"
         with open(log_path, "ab") as qlog:
             self._proc = subprocess.Popen(
-                argv, stdin=subprocess.DEVNULL, stdout=qlog, stderr=qlog, preexec_fn=_qemu_child
+                argv,
+                stdin=subprocess.DEVNULL,
+                stdout=qlog,
+                stderr=qlog,
+                cwd=self._tmp,
+                preexec_fn=_qemu_child,
             )
         try:
             conns = [s.accept()[0] for s in listeners]
@@ -409,9 +419,9 @@ class QemuStm32:
 
     def _on_bridge(self, data: bytes, mono: float) -> None:
         before = self._bridge_dec.errors
-        for msg in self._bridge_dec.feed(data):
+        for seq, msg in self._bridge_dec.feed_with_seq(data):
             if isinstance(msg, br.Sample):
-                self._answer_sample(mono)
+                self._answer_sample(mono, seq)
             elif isinstance(msg, br.Drive):
                 self._advance(mono)
                 self.drive = msg
@@ -421,11 +431,13 @@ class QemuStm32:
                 if self.boot != msg:
                     self._check_boot(msg)
                 self.boot, self.motor = msg, msg.motor()
+                if self.sensors_by_file:
+                    self._bridge_send(br.Route(by_file=True))
             elif isinstance(msg, br.I2cWrite):
                 self._on_i2c(msg)
         self.counters.bridge_errors += self._bridge_dec.errors - before
 
-    def _answer_sample(self, mono: float) -> None:
+    def _answer_sample(self, mono: float, seq: int) -> None:
         self._advance(mono)
         s = self.sensors.sample(mono - self._boot_mono, self.plant.state)
         b = self.boot
@@ -435,14 +447,17 @@ class QemuStm32:
             ((b.encoder_sign(k) if b else 1) * (c + self._encoder_glitch)) & 0xFFFF
             for k, c in enumerate(s.encoder_counts)
         )
-        self._bridge_send(
-            br.Sensors(
-                (raw[0], raw[1], raw[2], raw[3]),
-                br.mpu_registers(s.gyro_raw, s.accel_raw),
-                self._supply_mv(),
-                imu_ok="imu" not in self.hw_faults,
-            )
+        msg = br.Sensors(
+            (raw[0], raw[1], raw[2], raw[3]),
+            br.mpu_registers(s.gyro_raw, s.accel_raw),
+            self._supply_mv(),
+            imu_ok="imu" not in self.hw_faults,
         )
+        if self.sensors_by_file:  # the firmware reads it at its next wake-up (it asked for the route)
+            os.pwrite(self._sensors_fd, br.encode(msg, seq), 0)
+        else:
+            self._bridge_out += br.encode(msg, seq)
+            self._flush(self._bridge, self._bridge_out)
         self.counters.samples += 1
 
     def _check_boot(self, b: br.Boot) -> None:
@@ -741,4 +756,5 @@ class QemuStm32:
                 with contextlib.suppress(OSError):
                     os.unlink(self.opts.control)
         self._sel.close()
+        os.close(self._sensors_fd)
         shutil.rmtree(self._tmp, ignore_errors=True)

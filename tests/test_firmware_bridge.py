@@ -14,7 +14,14 @@ from hil_mock.firmware import SOURCE_DIR
 
 CC = shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
 pytestmark = pytest.mark.skipif(CC is None, reason="no C compiler")
-_LEN = {br.Sensors.TYPE: 25, br.Drive.TYPE: 9, br.I2cWrite.TYPE: 3, br.Boot.TYPE: 20, br.Sample.TYPE: 0}
+_LEN = {
+    br.Sensors.TYPE: 25,
+    br.Drive.TYPE: 9,
+    br.I2cWrite.TYPE: 3,
+    br.Boot.TYPE: 20,
+    br.Sample.TYPE: 0,
+    br.Route.TYPE: 1,
+}
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +56,8 @@ def _payload(type_id: int) -> bytes:
     if type_id != br.Sensors.TYPE:
         p[0] = 0
         p[8] = 1  # the Drive flags
+    if type_id == br.Route.TYPE:
+        p[0] = 1
     return bytes(p[: _LEN[type_id]])
 
 
@@ -62,6 +71,7 @@ def _message(type_id: int) -> br.BridgeMessage:
         br.I2cWrite.TYPE: br.I2cWrite,
         br.Boot.TYPE: br.Boot,
         br.Sample.TYPE: br.Sample,
+        br.Route.TYPE: br.Route,
     }
     return kinds[type_id].unpack(p)
 
@@ -88,6 +98,13 @@ def test_c_decodes_python_frames_and_drops_bad_ones(tool: Path) -> None:
     for line, t in zip(out, _LEN, strict=False):
         assert line.split() == ["ok", str(t), str(40000 + t), *([_payload(t).hex()] if _LEN[t] else [])]
     assert out[-1] == "bad"
+
+
+def test_sensors_frame_has_a_fixed_length() -> None:
+    """The firmware reads the file route with one fixed-length read."""
+    for cnt in ((0, 0, 0, 0), (0xFFFF, 1, 0x100, 0xFF00)):
+        m = br.Sensors(cnt, bytes(14), 0, False)
+        assert len(br.encode(m, 0)) == br.SENSORS_FRAME_LEN
 
 
 def test_python_decoder_survives_noise() -> None:

@@ -73,9 +73,10 @@ static void update_counts(app_t *a)
 
 static void read_encoders(app_t *a, uint32_t now_us)
 {
-    int k;
+    int k, bad = 0;
     uint8_t oldest;
     uint32_t span_us;
+    float speed[4];
     update_counts(a);
     /* speed and edge rate over the window, divided by the time it really spans (ticks can be late) */
     a->hist_i = (uint8_t)((a->hist_i + 1u) % (APP_SPEED_WINDOW_MS + 1u));
@@ -86,14 +87,24 @@ static void read_encoders(app_t *a, uint32_t now_us)
     oldest = (uint8_t)((a->hist_i + 1u) % (APP_SPEED_WINDOW_MS + 1u));
     span_us = now_us - a->hist_us[oldest];
     if (span_us == 0u) return;
-    a->encoder_bad = 0;
+    memcpy(speed, a->wheel_radps, sizeof speed);
     for (k = 0; k < 4; k++) {
         int32_t delta = (int32_t)((uint32_t)a->counts[k] - (uint32_t)a->hist[oldest][k]);
         uint32_t mag = (uint32_t)(delta < 0 ? -delta : delta);
-        /* mag / span > max counts per second, without overflow: span <= ~100 ms, mag < 2^16 in practice */
-        if ((uint64_t)mag * 1000000u > (uint64_t)ENCODER_MAX_COUNTS_PER_S * span_us) a->encoder_bad = 1;
-        a->wheel_radps[k] = (float)delta * (TWO_PI_F * 1e6f / ((float)ENCODER_COUNTS_PER_REV * (float)span_us));
+        /* mag / span > max counts per second, without overflow */
+        if ((uint64_t)mag * 1000000u > (uint64_t)ENCODER_MAX_COUNTS_PER_S * span_us) bad = 1;
+        else
+            speed[k] = (float)delta * (TWO_PI_F * 1e6f / ((float)ENCODER_COUNTS_PER_REV * (float)span_us));
     }
+    /* One jump (a glitch, or a stalled clock as in an emulator starved of CPU) stays in the window for one
+     * window's length; a broken or noisy encoder keeps it up. The speeds keep their last plausible values. */
+    if (bad) {
+        if (a->encoder_bad_ticks < 0xFFFFu) a->encoder_bad_ticks++;
+    } else {
+        a->encoder_bad_ticks = 0;
+        memcpy(a->wheel_radps, speed, sizeof speed);
+    }
+    a->encoder_bad = a->encoder_bad_ticks > APP_ENCODER_BAD_TICKS;
 }
 
 static int imu_setup(void)

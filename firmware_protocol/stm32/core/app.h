@@ -20,6 +20,7 @@
 #define APP_IMU_RETRY_MS 100u     /* a failed set-up is retried this often */
 #define APP_IMU_FAIL_LIMIT 3u     /* consecutive failed sample reads that raise the IMU fault */
 #define APP_UNDERVOLTAGE_MS 20u   /* supply below the threshold this long raises UNDERVOLTAGE */
+#define APP_ENCODER_BAD_TICKS (2u * APP_SPEED_WINDOW_MS) /* implausible over two whole windows: ENCODER */
 #define APP_HEALTHY_US 5000u      /* the watchdog is fed only if the tick ran this recently */
 #define APP_SAMPLE_TIMEOUT_US 2000u /* a sample not in by then: Telemetry goes with the last values */
 
@@ -46,6 +47,7 @@ typedef struct {
     uint16_t undervolt_ms;
     uint8_t undervolt;
     uint8_t encoder_bad;
+    uint16_t encoder_bad_ticks; /* consecutive ticks with an implausible edge rate */
     /* Telemetry waiting for its sensor sample */
     uint8_t tlm_pending;
     uint32_t tlm_sample_us;

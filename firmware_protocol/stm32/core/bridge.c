@@ -11,6 +11,7 @@ int br_payload_len(uint8_t type)
     case BR_I2C_WRITE: return (int)BR_LEN_I2C_WRITE;
     case BR_BOOT: return (int)BR_LEN_BOOT;
     case BR_SAMPLE: return (int)BR_LEN_SAMPLE;
+    case BR_ROUTE: return (int)BR_LEN_ROUTE;
     default: return -1;
     }
 }

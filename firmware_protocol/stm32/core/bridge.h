@@ -13,7 +13,9 @@
  *   0x31 Drive    MCU -> plant   9 B: i16 duty[4] (1/10000 of the period, sign = direction pin), u8 flags
  *                               (bit 0: drivers enabled)
  *   0x32 I2cWrite MCU -> plant   3 B: u8 device address, u8 register, u8 value
- *   0x34 Sample   MCU -> plant   0 B: sample the sensors now and answer with Sensors
+ *   0x34 Sample   MCU -> plant   0 B: sample the sensors now and answer with Sensors (same seq)
+ *   0x35 Route    plant -> MCU   1 B: u8 sensors_by_file (1: the plant writes each Sensors frame into the
+ *                               file "sensors.bin" of QEMU's working directory, read by semihosting)
  *   0x33 Boot     MCU -> plant  20 B: u32 firmware_id, u32 kt (µN·m/A), u32 winding resistance (mΩ),
  *                               u16 gear ratio x100, u16 encoder counts per wheel revolution, u16 duty_max,
  *                               u8 motor_neg (bit k: MOTOR_SIGN[k] is -1), u8 encoder_neg (ENCODER_SIGN)
@@ -31,11 +33,14 @@
 #define BR_I2C_WRITE 0x32u
 #define BR_BOOT 0x33u
 #define BR_SAMPLE 0x34u
+#define BR_ROUTE 0x35u
 #define BR_LEN_SENSORS 25u
 #define BR_LEN_DRIVE 9u
 #define BR_LEN_I2C_WRITE 3u
 #define BR_LEN_BOOT 20u
 #define BR_LEN_SAMPLE 0u
+#define BR_LEN_ROUTE 1u
+#define BR_SENSORS_FRAME_LEN (FP_HEADER_LEN + BR_LEN_SENSORS + BR_CHECK_LEN + 3u) /* 35, fixed */
 #define BR_MAX_PAYLOAD 25u
 #define BR_CHECK_LEN 2u
 #define BR_MAX_RAW (FP_HEADER_LEN + BR_MAX_PAYLOAD + BR_CHECK_LEN)

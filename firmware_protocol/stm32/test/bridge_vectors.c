@@ -49,5 +49,7 @@ int main(int argc, char **argv)
     put(BR_I2C_WRITE, 7, p, BR_LEN_I2C_WRITE);
     put(BR_BOOT, 256, p, BR_LEN_BOOT);
     put(BR_SAMPLE, 1, p, BR_LEN_SAMPLE);
+    p[0] = 1;
+    put(BR_ROUTE, 2, p, BR_LEN_ROUTE);
     return 0;
 }

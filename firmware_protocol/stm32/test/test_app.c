@@ -302,11 +302,19 @@ static void t_undervoltage(void)
 
 static void t_encoder_rate(void)
 {
+    int i;
     reset();
     tick(50);
-    enc_raw[0] = 5000; /* 5000 edges in one ms: 5 million per second */
-    tick(1);
+    enc_raw[0] = 5000; /* one jump of 5000 edges in one ms: a glitch, forgiven */
+    tick(100);
+    CHECK("encoder_rate", !(app.mcu.faults & FP_FAULT_ENCODER), "ENCODER fault from a single jump");
+    for (i = 0; i < 60; i++) { /* 1000 edges every ms, on and on: 1 million per second */
+        enc_raw[0] = (uint16_t)(enc_raw[0] + 1000);
+        tick(1);
+    }
     CHECK("encoder_rate", app.mcu.faults & FP_FAULT_ENCODER, "no ENCODER fault");
+    CHECK("encoder_rate", app.wheel_radps[0] < 1.0f, "an implausible speed fed the back-EMF: %f",
+          (double)app.wheel_radps[0]);
     printf("ok encoder_rate\n");
 }
 

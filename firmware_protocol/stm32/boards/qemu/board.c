@@ -41,6 +41,9 @@ static uint32_t supply_mv;
 static uint8_t imu_ok, have_sensors;
 static uint32_t sensors_us, drive_us, boot_us, request_us;
 static volatile uint8_t sample_pending;
+static uint16_t sample_seq;
+static int sensors_file = -1; /* semihosting handle of the plant's sensors.bin, once the plant routes so */
+static br_decoder_t file_dec;
 static int16_t last_duty[4];
 static uint8_t last_enable = 0xFFu;
 
@@ -95,6 +98,7 @@ int board_take_tick(void)
 
 void board_idle(void)
 {
+    /* a sample awaited from the file is read again at the next interrupt (the 1 ms SysTick at the latest) */
     if (link_rx.head == link_rx.tail && br_rx.head == br_rx.tail && ticks_pending == 0u) cpu_wfi();
 }
 
@@ -182,6 +186,57 @@ static void send_drive(const int16_t duty[4], int enable)
     drive_us = board_micros();
 }
 
+/* ARM semihosting (ARM DUI 0471, "Semihosting operations"): QEMU runs it with -semihosting-config
+ * enable=on,target=native. Used only after the plant asked for it (Route): a BKPT 0xAB without semihosting
+ * would be a HardFault. */
+static int semihost(int op, void *arg)
+{
+    register int r0 __asm("r0") = op;
+    register void *r1 __asm("r1") = arg;
+    __asm volatile("bkpt 0xAB" : "+r"(r0) : "r"(r1) : "memory");
+    return r0;
+}
+
+static void open_sensors_file(void)
+{
+    static const char name[] = "sensors.bin";
+    uint32_t args[3];
+    args[0] = (uint32_t)(uintptr_t)name;
+    args[1] = 0; /* "r" */
+    args[2] = sizeof name - 1u;
+    sensors_file = semihost(0x01, args); /* SYS_OPEN */
+}
+
+static void take_sensors(const br_frame_t *f)
+{
+    uint8_t k;
+    for (k = 0; k < 4u; k++) enc_cnt[k] = br_get16(&f->payload[2u * k]);
+    memcpy(mpu, &f->payload[8], MPU6050_BURST_LEN);
+    supply_mv = br_get16(&f->payload[22]);
+    imu_ok = f->payload[24] & 1u;
+    have_sensors = 1;
+    if (f->seq == sample_seq) sample_pending = 0;
+    sensors_us = board_micros();
+}
+
+/* One read of the whole frame the plant last wrote (fixed length; a torn read fails its CRC: next pass). */
+static void poll_sensors_file(void)
+{
+    uint8_t buf[BR_SENSORS_FRAME_LEN];
+    uint32_t args[3];
+    br_frame_t f;
+    size_t k;
+    args[0] = (uint32_t)sensors_file;
+    args[1] = 0;
+    if (semihost(0x0A, args) != 0) return; /* SYS_SEEK to 0 */
+    args[1] = (uint32_t)(uintptr_t)buf;
+    args[2] = sizeof buf;
+    if (semihost(0x06, args) != 0) return; /* SYS_READ: returns the bytes not read */
+    br_decoder_init(&file_dec);
+    for (k = 0; k < sizeof buf; k++)
+        if (br_decoder_push(&file_dec, buf[k], &f) && f.type == BR_SENSORS) take_sensors(&f);
+}
+
 void board_poll(void)
 {
     uint8_t b;
@@ -189,15 +244,11 @@ void board_poll(void)
     usart_drain(USART1, &link_tx);
     usart_drain(USART2, &br_tx);
     while (ring_get(&br_rx, &b)) {
-        if (!br_decoder_push(&br_dec, b, &f) || f.type != BR_SENSORS) continue;
-        for (b = 0; b < 4u; b++) enc_cnt[b] = br_get16(&f.payload[2u * b]);
-        memcpy(mpu, &f.payload[8], MPU6050_BURST_LEN);
-        supply_mv = br_get16(&f.payload[22]);
-        imu_ok = f.payload[24] & 1u;
-        have_sensors = 1;
-        sample_pending = 0;
-        sensors_us = board_micros();
+        if (!br_decoder_push(&br_dec, b, &f)) continue;
+        if (f.type == BR_SENSORS) take_sensors(&f);
+        else if (f.type == BR_ROUTE && (f.payload[0] & 1u) && sensors_file < 0) open_sensors_file();
     }
+    if (sample_pending && sensors_file >= 0) poll_sensors_file();
     if ((uint32_t)(board_micros() - boot_us) >= BRIDGE_BOOT_PERIOD_US) send_boot();
     /* the encoders feed the back-EMF estimate: sample at least every BRIDGE_SAMPLE_PERIOD_US */
     if ((uint32_t)(board_micros() - request_us) >= BRIDGE_SAMPLE_PERIOD_US) board_sample_request();
@@ -206,6 +257,7 @@ void board_poll(void)
 void board_sample_request(void)
 {
     sample_pending = 1;
+    sample_seq = br_seq;
     request_us = board_micros();
     bridge_send(BR_SAMPLE, NULL, 0);
 }
