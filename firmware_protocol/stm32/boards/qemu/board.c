@@ -68,6 +68,17 @@ static int ring_get(ring_t *r, uint8_t *b)
     return 1;
 }
 
+/* ARM semihosting (ARM DUI 0471, "Semihosting operations"): QEMU runs it with -semihosting-config
+ * enable=on,target=native. Used only after the plant asked for it (Route): a BKPT 0xAB without semihosting
+ * would be a HardFault. */
+static int semihost(int op, void *arg)
+{
+    register int r0 __asm("r0") = op;
+    register void *r1 __asm("r1") = arg;
+    __asm volatile("bkpt 0xAB" : "+r"(r0) : "r"(r1) : "memory");
+    return r0;
+}
+
 /* -- time: SysTick on the 24 MHz core clock (PM0056 §4.5) ---------------------------------------------- */
 
 void systick_handler(void)
@@ -76,7 +87,7 @@ void systick_handler(void)
     ticks_pending++;
 }
 
-uint32_t board_micros(void)
+static uint32_t systick_micros(void)
 {
     uint32_t m1, m2, val;
     do {
@@ -86,6 +97,32 @@ uint32_t board_micros(void)
     } while (m1 != m2);
     return m1 * 1000u + (SYSTICK->RVR - val) / (BOARD_SYSCLK_HZ / 1000000u);
 }
+
+/* The µs clock. Counting SysTicks loses time whenever the host runs QEMU late (a tick interrupt missed is a
+ * millisecond gone), while the plant keeps real time: once the plant has asked for the file route (QEMU then
+ * has semihosting), the clock is SYS_ELAPSED, QEMU's own clock since start-up (nanoseconds, SYS_TICKFREQ),
+ * continued from the SysTick count without a jump. It stands in for the robot's TIM6, which QEMU lacks. */
+static uint32_t elapsed_div; /* SYS_ELAPSED ticks per µs; 0: count SysTicks */
+static uint32_t elapsed_offset_us;
+
+static uint32_t elapsed_us(void)
+{
+    uint32_t blk[2] = {0, 0};
+    if (semihost(0x30, blk) != 0) return 0; /* SYS_ELAPSED */
+    return (uint32_t)((((uint64_t)blk[1] << 32) | blk[0]) / elapsed_div);
+}
+
+static void use_elapsed_clock(void)
+{
+    int freq = semihost(0x31, NULL); /* SYS_TICKFREQ */
+    uint32_t now;
+    if (freq < 1000000 || elapsed_div != 0u) return;
+    now = systick_micros();
+    elapsed_div = (uint32_t)freq / 1000000u;
+    elapsed_offset_us = now - elapsed_us();
+}
+
+uint32_t board_micros(void) { return elapsed_div ? elapsed_us() + elapsed_offset_us : systick_micros(); }
 
 int board_take_tick(void)
 {
@@ -186,17 +223,6 @@ static void send_drive(const int16_t duty[4], int enable)
     drive_us = board_micros();
 }
 
-/* ARM semihosting (ARM DUI 0471, "Semihosting operations"): QEMU runs it with -semihosting-config
- * enable=on,target=native. Used only after the plant asked for it (Route): a BKPT 0xAB without semihosting
- * would be a HardFault. */
-static int semihost(int op, void *arg)
-{
-    register int r0 __asm("r0") = op;
-    register void *r1 __asm("r1") = arg;
-    __asm volatile("bkpt 0xAB" : "+r"(r0) : "r"(r1) : "memory");
-    return r0;
-}
-
 static void open_sensors_file(void)
 {
     static const char name[] = "sensors.bin";
@@ -246,7 +272,10 @@ void board_poll(void)
     while (ring_get(&br_rx, &b)) {
         if (!br_decoder_push(&br_dec, b, &f)) continue;
         if (f.type == BR_SENSORS) take_sensors(&f);
-        else if (f.type == BR_ROUTE && (f.payload[0] & 1u) && sensors_file < 0) open_sensors_file();
+        else if (f.type == BR_ROUTE && (f.payload[0] & 1u) && sensors_file < 0) {
+            open_sensors_file();
+            use_elapsed_clock();
+        }
     }
     if (sample_pending && sensors_file >= 0) poll_sensors_file();
     if ((uint32_t)(board_micros() - boot_us) >= BRIDGE_BOOT_PERIOD_US) send_boot();
