@@ -1,5 +1,5 @@
-"""Provisioning (deploy/provision.py, ``onboard-deploy``): the staging-root render of the paper's fleet, its
-idempotence, the dry run, and the install commands (printed, never run here)."""
+"""Rendering (deploy/render.py): every host's files for the paper's fleet, the Zenoh configurations they
+hold, the real-time drop-in, the units with their install prefix, and what the render refuses."""
 
 from __future__ import annotations
 
@@ -7,33 +7,19 @@ import os
 import shutil
 import stat
 import subprocess
-import sys
 from pathlib import Path
 from typing import Any
 
 import pytest
-import yaml
 
 pytest.importorskip("cryptography")
 
+from test_inventory import FLEET, FLEET_FILE, inventory
+
 from deploy import acl
 from deploy.certs import Pki, common_name, ensure_pki, load_cert
-from deploy.provision import (
-    Inventory,
-    InventoryError,
-    Sources,
-    apply,
-    load_inventory,
-    parse_inventory,
-    plan,
-    render,
-)
-from onboard.core.config import load_scenario
-
-REPO = Path(__file__).resolve().parents[1]
-EXAMPLE = REPO / "deploy" / "inventory.example.yaml"
-FLEET_FILE = REPO / "onboard" / "scenarios" / "paper-experiment.yaml"
-FLEET = load_scenario("paper-experiment")
+from deploy.render import Sources, render
+from deploy.stage import apply
 
 ROBOT_FILES = {
     "etc/onboard/fleet.yaml",
@@ -68,19 +54,18 @@ ROUTER_FILES = {
 }
 
 
-@pytest.fixture(scope="module")
-def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
-    d = tmp_path_factory.mktemp("pki")
+def fleet_pki(d: Path) -> Pki:
+    """The paper fleet's PKI in ``d``, the router named as the example inventory dials it (shared by the
+    other deploy tests)."""
     ensure_pki(
         d, [r.id for r in FLEET.robots], fleet_name=FLEET.name, router_names=("192.0.2.1", "localhost")
     )
     return Pki(d)
 
 
-def inventory(**overrides: object) -> Inventory:
-    data = yaml.safe_load(EXAMPLE.read_text())
-    data.update(overrides)
-    return parse_inventory(data, FLEET)
+@pytest.fixture(scope="module")
+def pki(tmp_path_factory: pytest.TempPathFactory) -> Pki:
+    return fleet_pki(tmp_path_factory.mktemp("pki"))
 
 
 def tree(root: Path) -> dict[str, set[str]]:
@@ -88,14 +73,6 @@ def tree(root: Path) -> dict[str, set[str]]:
     for host in sorted(p for p in root.iterdir() if p.is_dir()):
         out[host.name] = {str(p.relative_to(host)) for p in host.rglob("*") if p.is_file() or p.is_symlink()}
     return out
-
-
-def snapshot(root: Path) -> dict[str, tuple[int, int]]:
-    return {
-        str(p): (p.lstat().st_mtime_ns, p.lstat().st_mode)
-        for p in root.rglob("*")
-        if p.is_file() or p.is_symlink()
-    }
 
 
 def test_render_of_the_paper_fleet_produces_the_expected_files(tmp_path: Path, pki: Pki) -> None:
@@ -198,33 +175,6 @@ def _get(data: dict[str, Any], key: str) -> Any:
     return data
 
 
-def test_second_render_changes_nothing(tmp_path: Path, pki: Pki) -> None:
-    hosts = render(FLEET, inventory(), Sources(FLEET_FILE.read_bytes(), pki))
-    apply(tmp_path, hosts)
-    before = snapshot(tmp_path)
-    hosts_again = render(FLEET, inventory(), Sources(FLEET_FILE.read_bytes(), pki))
-    assert apply(tmp_path, hosts_again) == []
-    assert snapshot(tmp_path) == before
-
-
-def test_dry_run_writes_nothing_and_reports_exactly_what_differs(tmp_path: Path, pki: Pki) -> None:
-    hosts = render(FLEET, inventory(), Sources(FLEET_FILE.read_bytes(), pki))
-    would = apply(tmp_path / "fresh", hosts, dry_run=True)
-    assert len(would) == sum(len(h.files) for h in hosts)
-    assert not (tmp_path / "fresh").exists()
-    apply(tmp_path, hosts)
-    chrony = tmp_path / "robot-2/etc/chrony/chrony.conf"
-    chrony.write_text("server somewhere.else\n")
-    key = tmp_path / "robot-1/etc/onboard/certs/robot.key"
-    key.chmod(0o644)
-    changes = apply(tmp_path, hosts, dry_run=True)
-    assert {(c.action, c.path) for c in changes} == {("update", chrony), ("mode", key)}
-    assert chrony.read_text() == "server somewhere.else\n"
-    apply(tmp_path, hosts)
-    assert plan(tmp_path, hosts) == []
-    assert stat.S_IMODE(key.stat().st_mode) == 0o640
-
-
 def test_realtime_adds_the_drop_in(tmp_path: Path, pki: Pki) -> None:
     hosts = render(FLEET, inventory(realtime=True), Sources(FLEET_FILE.read_bytes(), pki))
     apply(tmp_path, hosts)
@@ -262,220 +212,10 @@ def test_rendered_units_verify_with_their_install_prefix(tmp_path: Path, pki: Pk
     )
 
 
-def test_bootstrap_script_is_valid_posix_sh(tmp_path: Path) -> None:
-    script = REPO / "deploy" / "templates" / "bootstrap.sh"
-    out = subprocess.run(["sh", "-n", str(script)], capture_output=True, text=True)
-    assert out.returncode == 0, out.stderr
-    if shutil.which("shellcheck"):
-        out = subprocess.run(["shellcheck", "-s", "sh", str(script)], capture_output=True, text=True)
-        assert out.returncode == 0, out.stdout
-
-
-def test_inventory_errors_name_the_field() -> None:
-    with pytest.raises(InventoryError, match=r"robots: .*missing \[3\]"):
-        inventory(robots={0: "a", 1: "b", 2: "c"})
-    with pytest.raises(InventoryError, match=r"not in the fleet \[7\]"):
-        inventory(robots={0: "a", 1: "b", 2: "c", 3: "d", 7: "e"})
-    with pytest.raises(InventoryError, match=r"robots\.1\.bridge\.vendor: expected 4 hex digits"):
-        inventory(robots={0: "a", 1: {"host": "b", "bridge": {"vendor": "xyz"}}, 2: "c", 3: "d"})
-    with pytest.raises(InventoryError, match=r"router\.address"):
-        inventory(router={"port": 7447})
-    with pytest.raises(InventoryError, match=r"unknown key\(s\) \['robts'\]"):
-        inventory(robts={})
-    inv = inventory(robots={0: "a", 1: "b", 2: "c", 3: {"host": "d", "user": "root"}})
-    assert inv.robots[0].host == "a" and inv.robots[0].user == "jetson" and inv.robots[3].user == "root"
-    assert inv.time_source == "192.0.2.1"
-
-
 def test_router_certificate_must_name_the_router_address(tmp_path: Path, pki: Pki) -> None:
     inv = inventory(router={"host": "edge", "address": "edge.example.net"})
     with pytest.raises(ValueError, match=r"--router-name edge\.example\.net"):
         render(FLEET, inv, Sources(FLEET_FILE.read_bytes(), pki))
-
-
-def deploy_cli(*args: str) -> subprocess.CompletedProcess[str]:
-    return subprocess.run(
-        [sys.executable, "-m", "deploy.provision", *args], capture_output=True, text=True, timeout=120
-    )
-
-
-def test_cli_render_twice_and_install_dry_run(tmp_path: Path, pki: Pki) -> None:
-    common = [
-        "--fleet",
-        "paper-experiment",
-        "--inventory",
-        str(EXAMPLE),
-        "--pki",
-        str(pki.directory),
-        "--root",
-        str(tmp_path / "stage"),
-    ]
-    first = deploy_cli("render", *common)
-    assert first.returncode == 0, first.stderr
-    n_files = len(FLEET.robots) * (len(ROBOT_FILES) + 1) + len(ROUTER_FILES) + 1
-    assert f"{n_files} file(s) changed" in first.stdout
-    second = deploy_cli("render", *common)
-    assert second.returncode == 0 and second.stdout.strip().endswith("0 file(s) changed"), second.stdout
-    wheel = tmp_path / "formation_onboard-0.1.0-py3-none-any.whl"
-    wheel.write_bytes(b"not really a wheel")
-    uv = tmp_path / "uv"
-    uv.write_bytes(b"an aarch64 uv binary")
-    (tmp_path / "wheelhouse").mkdir()
-    (tmp_path / "wheelhouse" / "eclipse_zenoh-1.10.2-cp39-abi3-linux_aarch64.whl").write_bytes(b"zenoh")
-    dry = deploy_cli(
-        "install",
-        *common,
-        "--dry-run",
-        "--wheel",
-        str(wheel),
-        "--uv",
-        str(uv),
-        "--wheelhouse",
-        str(tmp_path / "wheelhouse"),
-        "--only",
-        "robot-2",
-        "--only",
-        "router",
-    )
-    assert dry.returncode == 0, dry.stderr
-    runs = [line for line in dry.stdout.splitlines() if line.startswith("would run: ")]
-    assert len(runs) == 6  # per host: rsync tree, rsync wheel, ssh bootstrap
-    assert any("rsync" in r and "jetson@192.0.2.12:/tmp/onboard-stage/" in r for r in runs)
-    assert any(
-        r.endswith(
-            "ubuntu@192.0.2.1 sudo -n sh /tmp/onboard-stage/opt/onboard/deploy/bootstrap.sh "
-            "/tmp/onboard-stage"
-        )
-        for r in runs
-    )
-    assert not any("192.0.2.10" in r for r in runs)
-
-
-def test_cli_errors_are_one_line_exit_2(tmp_path: Path, pki: Pki) -> None:
-    bad = tmp_path / "inv.yaml"
-    bad.write_text("robots: {0: a}\nrouter: {address: 192.0.2.1}\n")
-    out = deploy_cli(
-        "render",
-        "--fleet",
-        "paper-experiment",
-        "--inventory",
-        str(bad),
-        "--pki",
-        str(pki.directory),
-        "--root",
-        str(tmp_path / "stage"),
-    )
-    assert (
-        out.returncode == 2
-        and len(out.stderr.strip().splitlines()) == 1
-        and "missing [1, 2, 3]" in out.stderr
-    )
-    out = deploy_cli(
-        "render",
-        "--fleet",
-        "paper-experiment",
-        "--inventory",
-        str(EXAMPLE),
-        "--pki",
-        str(tmp_path / "nopki"),
-        "--root",
-        str(tmp_path / "stage"),
-    )
-    assert out.returncode == 2 and "onboard-certs" in out.stderr
-    assert not (tmp_path / "stage").exists()
-
-
-def test_load_inventory_reports_yaml_errors(tmp_path: Path) -> None:
-    p = tmp_path / "inv.yaml"
-    p.write_text("robots: [unclosed\n")
-    with pytest.raises(InventoryError, match="YAML error"):
-        load_inventory(p, FLEET)
-
-
-STUB = """#!/bin/sh
-echo "$(basename "$0") $*" >> "$STUB_LOG"
-case "$(basename "$0") $1" in
-  "systemctl is-enabled"|"systemctl is-active") exit 1 ;;
-  "id -nG") echo "onboard dialout" ;;
-esac
-exit 0
-"""
-UV_STUB = """#!/bin/sh
-echo "uv $*" >> "$STUB_LOG"
-if [ "$1" = venv ]; then
-  mkdir -p "$4/bin" && printf '#!/bin/sh\\n' > "$4/bin/python" && chmod +x "$4/bin/python"
-fi
-exit 0
-"""
-
-
-def test_bootstrap_installs_a_rendered_tree_and_a_second_run_changes_nothing(
-    tmp_path: Path, pki: Pki
-) -> None:
-    """bootstrap.sh for real, into DESTDIR, with the system's tools (systemctl, udevadm, useradd, uv, ...)
-    replaced by stubs that log their calls."""
-    stage_root = tmp_path / "stage"
-    apply(stage_root, render(FLEET, inventory(), Sources(FLEET_FILE.read_bytes(), pki)))
-    stage = stage_root / "robot-1"
-    (stage / "dist").mkdir()
-    (stage / "dist" / "uv").write_text(UV_STUB)
-    (stage / "dist" / "uv").chmod(0o755)
-    (stage / "dist" / "formation_onboard-0.1.0-py3-none-any.whl").write_bytes(b"wheel v1")
-    (stage / "dist" / "eclipse_zenoh-1.10.2-cp39-abi3-linux_aarch64.whl").write_bytes(b"a wheelhouse's")
-    stubs = tmp_path / "stubs"
-    stubs.mkdir()
-    for tool in ("systemctl", "udevadm", "useradd", "groupadd", "usermod", "getent", "id", "chgrp", "chown",
-                 "chronyd", "apt-get", "curl"):  # fmt: skip
-        (stubs / tool).write_text(STUB)
-        (stubs / tool).chmod(0o755)
-    dest, log = tmp_path / "dest", tmp_path / "calls.log"
-    env = {**os.environ, "PATH": f"{stubs}:{os.environ['PATH']}", "DESTDIR": str(dest), "STUB_LOG": str(log)}
-
-    def run() -> tuple[str, list[str]]:
-        log.write_text("")
-        out = subprocess.run(
-            ["sh", str(stage / "opt/onboard/deploy/bootstrap.sh"), str(stage)],
-            capture_output=True, text=True, env=env, timeout=60,
-        )  # fmt: skip
-        assert out.returncode == 0, out.stdout + out.stderr
-        return out.stdout, log.read_text().splitlines()
-
-    stdout, calls = run()
-    for line in (stage / "opt/onboard/deploy/manifest.tsv").read_text().splitlines()[1:]:
-        kind, mode, _group, path, *target = line.split()
-        if kind == "link":
-            assert os.readlink(dest / path.lstrip("/")) == target[0]
-        else:
-            assert (dest / path.lstrip("/")).read_bytes() == (stage / path.lstrip("/")).read_bytes()
-            assert stat.S_IMODE((dest / path.lstrip("/")).stat().st_mode) == int(mode, 8)
-    assert "chgrp onboard " + str(dest / "etc/onboard/certs/robot.key") in calls
-    assert (dest / "opt/onboard/venv/bin/python").exists()
-    pip = [c for c in calls if c.startswith("uv pip install --python")]
-    assert len(pip) == 1 and f"--no-build --find-links {stage}/dist" in pip[0]
-    assert (
-        "eclipse_zenoh-1.10.2-cp39-abi3-linux_aarch64.whl" in pip[0] and "formation_onboard-0.1.0" in pip[0]
-    )
-    for expected in (
-        "uv python install 3.11",
-        "udevadm control --reload-rules",
-        "systemctl restart chrony",
-        "systemctl daemon-reload",
-        "systemctl enable onboard-timesync.service onboard@1.service",
-        "systemctl restart --no-block onboard-timesync.service onboard@1.service",
-    ):
-        assert expected in calls, (expected, calls)
-
-    stdout, calls = run()
-    assert "nothing changed" in stdout
-    assert "systemctl start --no-block onboard-timesync.service onboard@1.service" in calls
-    for c in calls:
-        assert not c.startswith(("uv ", "udevadm", "systemctl restart", "systemctl daemon-reload")), c
-
-    (stage / "etc/chrony/chrony.conf").write_text("server elsewhere iburst\n")
-    stdout, calls = run()
-    assert "installed /etc/chrony/chrony.conf" in stdout
-    assert "systemctl restart chrony" in calls and "systemctl daemon-reload" not in calls
-    assert not any(c.startswith(("udevadm", "uv ")) for c in calls)
 
 
 def test_recording_must_go_where_the_unit_may_write(pki: Pki) -> None:

@@ -1,0 +1,49 @@
+"""Putting the staging trees on the hosts: building the project's wheel from this checkout, and the ``rsync``
+and ``ssh`` commands that copy each host's tree (and the wheels) to ``/tmp/onboard-stage/`` and run
+bootstrap.sh there as root.
+"""
+
+from __future__ import annotations
+
+import shlex
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+from deploy.render import REPO, Host
+
+STAGE_REMOTE = "/tmp/onboard-stage"
+
+
+def install_commands(
+    root: Path, hosts: Sequence[Host], wheel_dir: Path, prefix: str, only: Sequence[str] = ()
+) -> list[list[str]]:
+    """The rsync and ssh commands that put each host's tree and the wheel (the only file in ``wheel_dir``) on
+    it and run bootstrap.sh there."""
+    cmds: list[list[str]] = []
+    for h in hosts:
+        if h.ssh is None or (only and h.name not in only):
+            continue
+        sudo = [] if h.ssh.split("@", 1)[0] == "root" else ["sudo", "-n"]
+        ssh = ["ssh", "-o", "BatchMode=yes", "-o", "ConnectTimeout=10"]
+        rsync = ["rsync", "-e", shlex.join(ssh), "--delete"]
+        # the staged copy is private to the ssh user (keys); bootstrap.sh installs with the manifest's modes
+        tree = [
+            "-rlptz",
+            "--chmod=go-rwx",
+            "--exclude",
+            "/dist/",
+            f"{root / h.name}/",
+            f"{h.ssh}:{STAGE_REMOTE}/",
+        ]
+        cmds.append([*rsync, *tree])
+        cmds.append([*rsync, "-rtz", f"{wheel_dir}/", f"{h.ssh}:{STAGE_REMOTE}/dist/"])
+        cmds.append([*ssh, h.ssh, *sudo, "sh", f"{STAGE_REMOTE}{prefix}/deploy/bootstrap.sh", STAGE_REMOTE])
+    return cmds
+
+
+def build_wheel(out: Path, run: Callable[[list[str]], None]) -> None:
+    """Build the project's wheel from this checkout into ``out`` (``run`` may only print the command)."""
+    if not (REPO / "pyproject.toml").exists():
+        raise FileNotFoundError(f"{REPO}: no pyproject.toml to build the wheel from; pass --wheel FILE")
+    run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--quiet", "-w", str(out), str(REPO)])
