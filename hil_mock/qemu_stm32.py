@@ -92,20 +92,16 @@ def qemu_missing(binary: str = QEMU) -> str | None:
     return None
 
 
-QEMU_RT_PRIORITY = 49
-"""The emulated MCU stands for hardware of its own: where the host permits it, QEMU and the plant bridge run
-SCHED_FIFO at this priority (one below the daemons' 50, docs/daemon.md), else at nice ``QEMU_NICE``, so that
-the machine's other work does not stall the firmware. Both sleep between events (QEMU in WFI: ~20 % of a
-core)."""
 QEMU_NICE = -10
+"""The emulated MCU stands for hardware of its own: where the host permits it, QEMU and the plant bridge run
+at this nice value, so that the machine's other work does not stall the firmware. Not SCHED_FIFO: four QEMUs
+at ~20 % of a core each then starved the router and the daemons' Zenoh threads (measured: neighbours stale
+for 0.5 s right after the start, 160-200 overruns per daemon in 70 s)."""
 
 
 def _raise_priority() -> None:
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(QEMU_RT_PRIORITY))
-    except (OSError, AttributeError):
-        with contextlib.suppress(OSError):
-            os.setpriority(os.PRIO_PROCESS, 0, QEMU_NICE)
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, QEMU_NICE)
 
 
 def _qemu_child() -> None:
