@@ -1,4 +1,4 @@
-"""The onboard daemon: one asyncio program per robot (DESIGN.md §3, §7; docs/daemon.md).
+"""The onboard daemon: one asyncio program per robot (docs/design.md §3, §7; docs/daemon.md).
 
 Concurrent tasks in one task group: the motor board's serial link (:class:`onboard.hardware.MotorBoard`,
 which owns the protocol: handshake, Config, arming, telemetry in, torques out), the Zenoh session (opened

@@ -184,7 +184,7 @@ def test_the_core_does_not_import_matplotlib() -> None:
     assert proc.stdout.strip() == "False"
 
 
-# --- every numeric option is finite and in a stated range (issue 10, item 5) -----------------------------
+# --- every numeric option is finite and in a stated range (one line, never a traceback) -------------------
 
 BAD_SIM_OPTIONS: list[tuple[str, str, str]] = [
     ("--duration", "inf", "0 < value <= 100000"),  # raised OverflowError

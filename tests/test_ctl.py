@@ -89,7 +89,7 @@ def test_status_table_and_ages() -> None:
     assert table[4].split() == ["2", "follower", "NO", "-", "-", "-", "-"]
 
 
-# --- a robot's status is untrusted input (issue 10, item 5) ------------------------------------------------
+# --- a robot's status is untrusted input (one line, never a traceback) ------------------------------------
 
 DEEP = b"[" * 30_000 + b"]" * 30_000  # under the size cap, far over json's recursion limit
 BIG = b'{"state": "RUNNING", "unix_s": 1' + b"0" * 400 + b"}"  # a 401-digit number

@@ -57,7 +57,7 @@ def test_buffered_output_is_flushed_and_finalization_skipped() -> None:
 
 def test_exits_while_zenoh_threads_still_deliver_samples() -> None:
     """A callback subscriber kept busy up to the end: the interpreter's own exit waits on it forever
-    (FACTS.md); run() leaves at once with main's code."""
+    (docs/facts.md §1); run() leaves at once with main's code."""
     r = _run(
         """
         import threading, time, zenoh

@@ -92,7 +92,7 @@ def test_schema_prints_hash() -> None:
     assert f"schema_hash 0x{fp.SCHEMA_HASH:08x}".encode() in r.stdout
 
 
-# --- bad input never raises (issue 10, item 5) -----------------------------------------------------------
+# --- bad input never raises (hostile lines: one error line each) ------------------------------------------
 
 BAD_LINES: list[tuple[str, bytes, bytes]] = [
     ("nested", b"[" * 30_000 + b"]" * 30_000, b"nested deeper than"),

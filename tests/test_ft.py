@@ -1,4 +1,5 @@
-"""The comparison law (eq. 47 as the standard fixed-time sliding-mode law of ref. [12], DESIGN.md §4.7)."""
+"""The comparison law (eq. 47 as the standard fixed-time sliding-mode law of the paper's ref. [12],
+docs/design.md §4.7)."""
 
 from __future__ import annotations
 

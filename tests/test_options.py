@@ -1,5 +1,6 @@
-"""hil_mock/options.py: the ranges of the hil-mock commands' numeric options (issue 10, item 5), and
-``hil-mock fleet``'s options, which use them (a fleet run itself is in tests/test_fleet.py)."""
+"""hil_mock/options.py: the ranges of the hil-mock commands' numeric options (finite, in a stated range,
+one error line), and ``hil-mock fleet``'s options, which use them (a fleet run itself is in
+tests/test_fleet.py)."""
 
 from __future__ import annotations
 

@@ -1,8 +1,8 @@
 """Zenoh session configurations built from the fleet file's ``zenoh`` section (or a Zenoh config file).
 
-Robots are clients of a router by default (5G carrier NAT: DESIGN.md §1); ``mode: peer`` works on a flat
+Robots are clients of a router by default (5G carrier NAT: docs/design.md §1); ``mode: peer`` works on a flat
 LAN. Multicast scouting is always off (endpoints are explicit), and the transport lease comes from
-``zenoh.lease_ms`` (default 1000 ms: a frozen neighbour is noticed within about 0.75 s, FACTS.md).
+``zenoh.lease_ms`` (default 1000 ms: a frozen neighbour is noticed within about 0.75 s, docs/facts.md §1).
 
 With ``--zenoh-config FILE`` the file is the whole Zenoh configuration (mode, endpoints, TLS, lease): it is
 used as it is, so that provisioning can render it once per robot (the router only forces router mode).

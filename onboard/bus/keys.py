@@ -1,4 +1,4 @@
-"""The Zenoh key expressions of one fleet (DESIGN.md §5; docs/daemon.md is the contract).
+"""The Zenoh key expressions of one fleet (docs/design.md §5.2; docs/daemon.md is the contract).
 
 Prefix ``<zenoh.key_prefix>/<fleet name>`` (default ``formation/<name>``):
 

@@ -1,6 +1,6 @@
 """The robot's Zenoh session: state publisher, in-neighbour subscribers, liveliness, fleet commands.
 
-Rules (FACTS.md):
+Rules (docs/facts.md §1):
 - Zenoh callbacks run on a Zenoh-owned thread; a slow one stalls the whole session. Ours only copy the payload
   and hand it to the asyncio loop with ``call_soon_threadsafe``; decoding and validation run on the loop.
 - ``zenoh.open`` of a client blocks until the router answers: it runs on a daemon thread, so the loop never

@@ -4,7 +4,7 @@ Both follower laws (:mod:`.ftppc`, eq. 19-20, and the comparison law :mod:`.ft`,
 the disturbance δ per axis by δ̂ and use it through δ̂ sat(ζ) in their u (ζ = ζ2 below (24) for the FT-PPC,
 the ∂V/∂δ̂ weight of the sliding variable for FT). The pieces here are shared by both.
 
-Lemma 3 (k_sat = ``controller.k_sat``, DESIGN.md §4.5)::
+Lemma 3 (k_sat = ``controller.k_sat``, docs/design.md §4.5)::
 
     sat(z) = k_sat z   for |z| < 1/k_sat,   sign(z) otherwise
 
@@ -12,9 +12,9 @@ Mode ``paper``, eq. (20)::
 
     δ̂̇ = κ1 ζ sat(ζ) - κ2 δ̂³
 
-Mode ``robust`` (DESIGN.md §4.8, §4.10; docs/robustness.md). (20) can only grow from noise: ζ sat(ζ) ≥ 0 for
-any sign of the noise, so position noise of ~1 mm or held neighbour values after a loss feed δ̂ until the
-switching term δ̂ sat(ζ) chatters the loop into the funnel's barrier. The robust law is
+Mode ``robust`` (docs/design.md §4.8, §4.10; docs/robustness.md). (20) can only grow from noise:
+ζ sat(ζ) ≥ 0 for any sign of the noise, so position noise of ~1 mm or held neighbour values after a loss
+feed δ̂ until the switching term δ̂ sat(ζ) chatters the loop into the funnel's barrier. The robust law is
 
     δ̂̇ = κ1 ζ sat(ζ) · D(ξ) · W  - κ2 δ̂³ - λ δ̂,        δ̂ projected onto [0, δ̂_max]
 

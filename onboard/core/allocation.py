@@ -4,7 +4,7 @@ The paper distributes each side's total equally to its front and rear wheel (τ_
 keeps every wheel within ±limit: since a wheel carries half its side's total, each side total is limited to
 ±2·limit. When a side exceeds that, both sides are scaled by the same factor, which keeps the direction of τ
 (the ratio τ_L : τ_R, hence the ratio of the commanded v̇ and ω̇) and only shortens it. Non-finite input gives
-zero torque (DESIGN.md §7: zero torque is the answer to every doubt).
+zero torque (docs/design.md §7: zero torque is the answer to every doubt).
 """
 
 from __future__ import annotations

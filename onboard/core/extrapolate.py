@@ -1,4 +1,4 @@
-"""Neighbour states at the control instant: extrapolated by their age instead of held (DESIGN.md §4.10).
+"""Neighbour states at the control instant: extrapolated by their age instead of held (docs/design.md §4.10).
 
 A neighbour's state arrives ``age`` seconds after it was sent (network delay, jitter, held values after a
 loss). Holding it biases η by the distance the neighbour travelled meanwhile (30 ms at 0.1 m/s: 3 mm, a

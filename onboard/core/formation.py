@@ -1,4 +1,5 @@
-"""Formation geometry and the formation tracking error (paper Section II-B, eq. 4-7; DESIGN.md §4.1-§4.3).
+"""Formation geometry and the formation tracking error (the paper's Section II-B, eq. 4-7;
+docs/design.md §4.1-§4.3).
 
 Shape: slots are head-point positions in the leader's frame (x forward, y left). For a directed edge (j, i)
 (i reads j) the paper's constants d_ji, φ_ji of eq. (5) follow from
@@ -6,7 +7,7 @@ Shape: slots are head-point positions in the leader's frame (x forward, y left).
     slot_i - slot_j = -d_ji [cos φ_ji, sin φ_ji]        (in the leader frame, i.e. with heading 0)
 
 so the desired vector from p_j to p_i in the world is D_ji = -d_ji [cos(φ_ji + θ), sin(φ_ji + θ)] with θ the
-formation heading (DESIGN.md §4.1, ``frame="formation"``: θ = θ_F,j, the neighbour's published formation
+formation heading (docs/design.md §4.1, ``frame="formation"``: θ = θ_F,j, the neighbour's published formation
 frame) or the neighbour's own heading θ_j (eq. 5 read literally, ``frame="literal"``).
 
 Error (eq. 6), with l_ij/l_ii = -1/N_i over the N_i in-neighbours of i:
@@ -16,11 +17,12 @@ Error (eq. 6), with l_ij/l_ii = -1/N_i over the N_i in-neighbours of i:
     η̈_i = g_i + J_i τ_i + δ_i                                                         (eq. 7)
 
 g_i = f_i - (1/N_i) Σ_j (f_j + d_ji ω_j² [cos(φ_ji + θ_j), sin(φ_ji + θ_j)]), with the y-row sign of the
-neighbour term corrected to + (DESIGN.md §4.3), f_i = [-v ω sin θ - h ω² cos θ, v ω cos θ - h ω² sin θ] from
-the own robot's v, ω, θ. In the formation frame the D terms use θ_F,j and ω_F,j. The neighbours' torques and
-the frame's angular acceleration are not in g (they are part of δ_i) unless ``feedforward=True``
-(DESIGN.md §4.10): then each neighbour's published head-point acceleration (ax, ay) replaces f_j and the
-frame's angular acceleration α_F,j adds d α_F [sin(φ+θ_F), -cos(φ+θ_F)] to D̈_ji.
+neighbour term corrected to + (docs/design.md §4.3), f_i = [-v ω sin θ - h ω² cos θ, v ω cos θ - h ω² sin θ]
+from the own robot's v, ω, θ. In the formation frame the D terms use θ_F,j and ω_F,j. The neighbours'
+torques and the frame's angular acceleration are not in g (they are part of δ_i) unless
+``feedforward=True`` (docs/design.md §4.10): then each neighbour's published head-point acceleration
+(ax, ay) replaces f_j and the frame's angular acceleration α_F,j adds d α_F [sin(φ+θ_F), -cos(φ+θ_F)]
+to D̈_ji.
 
 η̇ is computed from velocities and headings, never by differentiating positions.
 The per-tick functions use :mod:`math` on plain floats (no numpy on 2-vectors).
@@ -117,7 +119,7 @@ class Formation:
 
 
 def build_formation(shape: ShapeConfig, leader_id: int, vehicle: VehicleParams | None = None) -> Formation:
-    """Derive d_ji, φ_ji from the slots and check the graph (DESIGN.md §4.2).
+    """Derive d_ji, φ_ji from the slots and check the graph (docs/design.md §4.2).
 
     Requirements (Section II-B): the leader has a slot and no in-edge; every follower has at least one
     in-neighbour; the graph is acyclic and every robot is reachable from the leader; slots of an edge differ.
@@ -177,7 +179,7 @@ def build_formation(shape: ShapeConfig, leader_id: int, vehicle: VehicleParams |
 def formation_frame(
     formation: Formation, i: int, own: RobotState, neighbours: Mapping[int, RobotState]
 ) -> tuple[float, float]:
-    """(θ_F, ω_F) of robot i (DESIGN.md §4.1).
+    """(θ_F, ω_F) of robot i (docs/design.md §4.1).
 
     The leader's frame is its own heading and yaw rate. A follower's is the circular mean of its
     in-neighbours' published frame headings and the mean of their frame rates. If the headings cancel
@@ -199,7 +201,8 @@ def formation_frame(
 
 
 def initial_states(cfg: FleetConfig, formation: Formation | None = None) -> dict[int, RobotState]:
-    """Every robot's state at t = 0 from the fleet file (head points from the centroid poses, DESIGN.md §6).
+    """Every robot's state at t = 0 from the fleet file (head points from the centroid poses,
+    docs/design.md §6).
 
     The formation frames are propagated along the graph (topological order): the leader's is its own
     heading and yaw rate, each follower's the circular mean of its in-neighbours' (:func:`formation_frame`).
@@ -218,7 +221,7 @@ def initial_states(cfg: FleetConfig, formation: Formation | None = None) -> dict
 def formation_frame_alpha(
     formation: Formation, i: int, own_alpha: float, neighbours: Mapping[int, RobotState]
 ) -> float:
-    """The formation frame's angular acceleration α_F of robot i (feed-forward, DESIGN.md §4.10).
+    """The formation frame's angular acceleration α_F of robot i (feed-forward, docs/design.md §4.10).
 
     The leader's is its own commanded yaw acceleration ``own_alpha``; a follower's the mean of its
     in-neighbours' published ``frame_alpha_radps2``.

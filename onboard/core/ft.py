@@ -1,8 +1,8 @@
 """The comparison controller "FT" of the paper's Section V-B, eq. (47): fixed-time sliding mode, no funnel.
 
 Eq. (47) is not well-defined as printed (its c3 mixes ψ^(-q/p) with η̇^(1-q/p) and uses ζ_i1 of the funnel
-law; DESIGN.md §4.7), so this is the standard nonsingular fixed-time sliding-mode law of its reference [12],
-on the same manifold (15) and with the same adaptive term as the FT-PPC:
+law; docs/design.md §4.7), so this is the standard nonsingular fixed-time sliding-mode law of its reference
+[12], on the same manifold (15) and with the same adaptive term as the FT-PPC:
 
     ψ   = (α_ft η^(m/n - p/q) + β_ft)^(-1)                  (α_ft, β_ft = ControllerConfig.ft_alpha, ft_beta)
     S   = η + (ψ η̇)^(q/p)

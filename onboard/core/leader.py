@@ -1,4 +1,5 @@
-"""The leader: its reference (v_L(t), ω_L(t)) and a velocity tracker on its own dynamics (DESIGN.md §4.9).
+"""The leader: its reference (v_L(t), ω_L(t)) and a velocity tracker on its own dynamics
+(docs/design.md §4.9).
 
 Reference profiles (``LeaderConfig.profile``), with v_L = ``v_mps`` constant for the paper's two:
 

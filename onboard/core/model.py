@@ -41,9 +41,9 @@ class RobotState:
     """What a robot knows of itself and shares with its out-neighbours.
 
     Head point (x_m, y_m) = p_i; yaw_rad = θ_i; v_mps = v_ci (centroid speed, eq. 1); omega_radps = ω_i.
-    frame_yaw_rad, frame_omega_radps: the formation frame θ_F, ω_F (DESIGN.md §4.1).
+    frame_yaw_rad, frame_omega_radps: the formation frame θ_F, ω_F (docs/design.md §4.1).
     ax_mps2, ay_mps2: the head point's commanded acceleration; frame_alpha_radps2: the formation frame's
-    angular acceleration (feed-forward, DESIGN.md §4.10); zero where not known.
+    angular acceleration (feed-forward, docs/design.md §4.10); zero where not known.
     """
 
     x_m: float

@@ -1,4 +1,4 @@
-"""Latest-value cache of the in-neighbours' states, with age, sequence and validity (DESIGN.md §3, §5).
+"""Latest-value cache of the in-neighbours' states, with age, sequence and validity (docs/design.md §3, §5.2).
 
 Pure: the caller passes the clocks in. Two ages are tracked per neighbour:
 

@@ -1,4 +1,4 @@
-"""Real-valued fractional powers of odd-root ratios (DESIGN.md §4.4).
+"""Real-valued fractional powers of odd-root ratios (docs/design.md §4.4).
 
 For an exponent a/b with b odd, x^(a/b) is real for every real x: x^(a/b) = sign(x)^a |x|^(a/b). With the
 manifold's odd integers m_s, n_s, p_s, q_s (eq. 15) the parities are fixed by the construction:

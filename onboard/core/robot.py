@@ -5,7 +5,7 @@ so that a fleet run and a simulated run compute the same thing:
 
 - :class:`LeaderController` follows :func:`onboard.core.leader.leader_reference` with the computed-torque
   velocity tracker :func:`onboard.core.leader.leader_torques`, and publishes its commanded head-point
-  acceleration p̈ = R(θ) [v̇ - h ω², v ω + h ω̇] and ω̇ (feed-forward, DESIGN.md §4.10);
+  acceleration p̈ = R(θ) [v̇ - h ω², v ω + h ω̇] and ω̇ (feed-forward, docs/design.md §4.10);
 - :class:`FollowerController` takes its formation frame (θ_F, ω_F) from its in-neighbours
   (:func:`formation_frame`), then :func:`formation_error` and one step of the follower law that
   ``controller.kind`` names in the registry :mod:`onboard.core.laws` (``ftppc``: the FT-PPC; ``ft``: the
@@ -64,7 +64,8 @@ class StepOutput:
 class LeaderController:
     def __init__(self, cfg: FleetConfig) -> None:
         self.cfg = cfg
-        # mode robust: the reference is shaped so that the whole formation can follow it (DESIGN.md §4.10)
+        # mode robust: the reference is shaped so that the whole formation can follow it
+        # (docs/design.md §4.10)
         self.shaper = ReferenceShaper.from_config(cfg) if cfg.controller.mode == "robust" else None
 
     def step(self, t_s: float, own: RobotState) -> StepOutput:
@@ -114,7 +115,7 @@ class FollowerController:
         self.state: FtppcState | None = None
 
     def framed(self, own: RobotState, neighbours: Mapping[int, RobotState]) -> RobotState:
-        """``own`` with the formation frame taken from the in-neighbours (DESIGN.md §4.1)."""
+        """``own`` with the formation frame taken from the in-neighbours (docs/design.md §4.1)."""
         th_f, w_f = formation_frame(self.formation, self.i, own, neighbours)
         return replace(own, frame_yaw_rad=th_f, frame_omega_radps=w_f)
 

@@ -1,4 +1,5 @@
-"""Leader reference shaping: the leader only asks for what the whole formation can follow (DESIGN.md §4.10).
+"""Leader reference shaping: the leader only asks for what the whole formation can follow
+(docs/design.md §4.10).
 
 A rigid formation turns about the leader: slot i, at s_i = slot_i - slot_L in the leader frame, has the
 velocity and acceleration (leader frame, head points, h the head offset, c_i = h + s_x,i)

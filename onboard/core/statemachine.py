@@ -1,4 +1,4 @@
-"""The daemon's safety state machine (DESIGN.md §7). Pure: time and every observation are parameters.
+"""The daemon's safety state machine (docs/design.md §7). Pure: time and every observation are parameters.
 
     BOOT --shell up--> LINK --hello, versions match--> CALIBRATE --gyro calibrated--> READY
     READY --start time reached and in-neighbours fresh--> RUNNING

@@ -1,5 +1,5 @@
 # A 3-hop chain (leader -> 1 -> 2 -> 3, 0.8 m apart) with steps in the leader's turn rate: the case where the
-# paper's law as printed diverged at 100 Hz (DESIGN.md §4.10). docs/robustness.md; every key: docs/fleet-file.md.
+# paper's law as printed diverged at 100 Hz (docs/design.md §4.10). docs/robustness.md; every key: docs/fleet-file.md.
 name: chain-4
 duration_s: 46
 

@@ -1,4 +1,4 @@
-# The paper's experiment (Liang et al., Section V; DESIGN.md §6): four 11.8 kg skid-steer robots, a rhombus of
+# The paper's experiment (its Section V; docs/design.md §6): four 11.8 kg skid-steer robots, a rhombus of
 # side d = 0.9 m with interior angle π/3 at the leader, 70 s. Every key is described in docs/fleet-file.md.
 name: paper-experiment
 duration_s: 70
@@ -12,7 +12,7 @@ robots:
 
 # Head-point slots in the leader's frame (x forward, y left), m: 1 left-behind, 2 right-behind, 3 behind.
 # d cos(π/6) = 0.7794228634059949, d sin(π/6) = 0.45, 2 d cos(π/6) = 1.5588457268119897 (d = 0.9).
-# They give φ_L1 = -π/6, φ_L2 = +π/6, φ_13 = +π/6, φ_23 = -π/6 (DESIGN.md §4.2).
+# They give φ_L1 = -π/6, φ_L2 = +π/6, φ_13 = +π/6, φ_23 = -π/6 (docs/design.md §4.2).
 shape:
   slots:
     0: [0.0, 0.0]

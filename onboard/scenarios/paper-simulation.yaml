@@ -1,4 +1,4 @@
-# The paper's simulation (Liang et al., Section IV; DESIGN.md §6): four 11.8 kg skid-steer robots, a rhombus of
+# The paper's simulation (its Section IV; docs/design.md §6): four 11.8 kg skid-steer robots, a rhombus of
 # side d = 10 m with interior angle π/3 at the leader, 470 s. Every key is described in docs/fleet-file.md.
 name: paper-simulation
 duration_s: 470
@@ -13,7 +13,7 @@ robots:
 
 # Head-point slots in the leader's frame (x forward, y left), m: 1 left-behind, 2 right-behind, 3 behind.
 # d cos(π/6) = 8.660254037844387, d sin(π/6) = 5, 2 d cos(π/6) = 17.320508075688775 (d = 10).
-# They give φ_L1 = -π/6, φ_L2 = +π/6, φ_13 = +π/6, φ_23 = -π/6 (DESIGN.md §4.2).
+# They give φ_L1 = -π/6, φ_L2 = +π/6, φ_13 = +π/6, φ_23 = -π/6 (docs/design.md §4.2).
 shape:
   slots:
     0: [0.0, 0.0]
@@ -35,7 +35,7 @@ controller:
   alpha: 0.2
   beta: 0.3
   k_xi: 0.05
-  k_s: 0.5        # Remark 5 may enlarge it per axis at start (DESIGN.md §4.6)
+  k_s: 0.5        # Remark 5 may enlarge it per axis at start (docs/design.md §4.6)
   kappa1: 0.1
   kappa2: 0.05
   sigma: 0.01

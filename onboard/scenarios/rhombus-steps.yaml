@@ -9,7 +9,7 @@ robots:
   - {id: 2, role: follower, initial_pose: [-0.72, -0.4, 0.0], initial_v_mps: 0.1, initial_omega_radps: 0.0}
   - {id: 3, role: follower, initial_pose: [-1.62, 0.06, 0.0], initial_v_mps: 0.1, initial_omega_radps: 0.0}
 
-# Head-point slots in the leader's frame (x forward, y left), m: the paper's rhombus (DESIGN.md §4.2).
+# Head-point slots in the leader's frame (x forward, y left), m: the paper's rhombus (docs/design.md §4.2).
 shape:
   slots:
     0: [0.0, 0.0]
