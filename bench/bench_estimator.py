@@ -9,8 +9,8 @@ Cost: the same 14 000 recorded frames (70 s at 200 Hz) through each estimator; t
 odometry can do per frame (modular deltas, mean and difference of the wheels, one cos/sin), in plain Python,
 timed in the same run. Accuracy: seeds 0-4, default sensors, skid-steer slip 0 and 0.1, and a gyro whose
 bias wanders 10x the datasheet's (warm-up); final and worst errors of heading and centroid position.
-δ̂ (DESIGN.md §4.8): paper-experiment in the simulator, controller mode paper and robust, ideal sensing and
---sensors, seeds 0-2: the largest δ̂ of any follower axis over time and at the end, when it first exceeds
+δ̂ (docs/design.md §4.8): paper-experiment in the simulator, controller mode paper and robust, ideal sensing
+and --sensors, seeds 0-2: the largest δ̂ of any follower axis over time and at the end, when it first exceeds
 0.5, whether the funnel held, and the worst |η| of the last 10 s.
 """
 

@@ -7,8 +7,9 @@
 2. ``hil-mock fleet --scenario paper-experiment --duration S`` and, for the same seconds and with the same
    scheduling as the daemons (SCHED_FIFO 50 when the host permits it), a bare asyncio loop process at 100 Hz
    (absolute deadlines, no work): the baseline of lateness under exactly the fleet's conditions;
-3. per daemon, against the aims of issue 5: lateness p99 / the bare loop's p99 (aim ≤ 1.2x); neighbour age on
-   arrival (Zenoh plus our hand-over to the loop) / raw Zenoh p50 (aim ≤ 1.5x); the age the controller used
+3. per daemon, against its performance aims (docs/design.md §3.2): lateness p99 / the bare loop's p99
+   (aim ≤ 1.2x); neighbour age on arrival (Zenoh plus our hand-over to the loop) / raw Zenoh p50
+   (aim ≤ 1.5x); the age the controller used
    (arrival plus the wait for the tick: the tick-phase design of docs/daemon.md) / raw Zenoh p50; CPU
    (aim ≤ 10 % of a core) and RSS (aim ≤ 100 MB); the stall probe's view of the host.
 """
@@ -167,7 +168,8 @@ def main() -> None:
             f"{r['overruns']:>8} {r['cpu_percent']:>6.1f} {r['rss_mb']:>6.1f}"
         )
     print(
-        "aims (issue 5): lateness p99 ≤ 1.2x the bare loop, neighbour age p50 ≤ 1.5x raw Zenoh, ≤ 10 % CPU,"
+        "aims (docs/design.md §3.2): lateness p99 ≤ 1.2x the bare loop, neighbour age p50 ≤ 1.5x raw Zenoh,"
+        " ≤ 10 % CPU,"
     )
     print(
         f"≤ 100 MB per daemon. Fleet total {report['cpu_percent_total']} % of one core "

@@ -559,7 +559,7 @@ def truth_trace(
 ) -> Trace:
     """The fleet's true states on one time grid (t = 0 at ``t0_unix_s``) in the simulator's trace format:
     head points, headings, speeds, applied torques (zero-order hold), the leader's reference and every
-    follower's true η (formation frame: the leader's true heading; DESIGN.md §4.1, as the simulator).
+    follower's true η (formation frame: the leader's true heading; docs/design.md §4.1, as the simulator).
 
     ``recordings``: the daemons' per-tick recordings; the followers' own controller quantities (S, ξ, δ̂, u:
     computed from their estimates) are added from them, held from one recorded tick to the next."""

@@ -136,7 +136,7 @@ def _telemetry_1500(d: dict) -> None:  # type: ignore[type-arg]
         (_bad_rate, "rates.control_hz"),
         (_two_leaders, "leader"),
         (_unknown_key, "colour"),
-        # issue 10, item 3: what the motor board refuses fails the check (70 N·m gave a traceback at run time)
+        # what the motor board would refuse fails the check (70 N·m gave a traceback at run time)
         (_torque(70), "controller.torque_limit_nm: expected 0.001..32.767 N·m"),
         (_torque(40), "controller.torque_limit_nm: expected 0.001..32.767 N·m"),
         (
@@ -176,7 +176,7 @@ def test_check_config_summary(tmp_path: Path) -> None:
     assert "zenoh: client" in r.stdout
 
 
-# --- hostile fleet files, in every command that loads one (issue 10, item 5) -----------------------------
+# --- hostile fleet files, in every command that loads one (one line, never a traceback) -------------------
 
 
 def _hostile_files(tmp_path: Path) -> dict[str, str]:

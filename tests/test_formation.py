@@ -1,4 +1,4 @@
-"""Formation geometry and the error model (eq. 4-7, DESIGN.md §4.1-§4.3).
+"""Formation geometry and the error model (eq. 4-7, docs/design.md §4.1-§4.3).
 
 g and J are checked against finite differences of η along exact trajectories of the vehicle dynamics
 (eq. 1, 3: ẋ_c = v cos θ, ẏ_c = v sin θ, θ̇ = ω, m r v̇ = τ_L + τ_R, I_z r ω̇ = l (τ_R - τ_L)), integrated here
@@ -99,7 +99,7 @@ def state(b: Body, veh: VehicleParams) -> RobotState:
 
 
 def rhombus_slots(side: float) -> dict[int, tuple[float, float]]:
-    """The paper's rhombus (DESIGN.md §4.2): leader 0 at the origin, 1 left, 2 right, 3 behind."""
+    """The paper's rhombus (docs/design.md §4.2): leader 0 at the origin, 1 left, 2 right, 3 behind."""
     c, s = side * math.cos(math.pi / 6), side * math.sin(math.pi / 6)
     return {0: (0.0, 0.0), 1: (-c, s), 2: (-c, -s), 3: (-2 * c, 0.0)}
 
@@ -264,7 +264,7 @@ def test_g_and_J_match_finite_differences_of_eta(frame: str, seed: int) -> None:
 
 
 def test_the_printed_sign_of_the_g_y_neighbour_term_fails_the_same_check() -> None:
-    """DESIGN.md §4.3: with the paper's printed '-' in the y-row, η̈_y ≠ g_y + J_y τ."""
+    """docs/design.md §4.3: with the paper's printed '-' in the y-row, η̈_y ≠ g_y + J_y τ."""
     rng = random.Random(99)
     f = paper_formation(5.0)
     bodies, i = _random_scene(rng, frame_offsets=False)
