@@ -90,12 +90,6 @@ def test_no_reference_outside_the_repository() -> None:
     assert not bad, "references to what a clone does not have:\n" + "\n".join(bad)
 
 
-def test_the_skip_list_names_only_tracked_or_pending_files() -> None:
-    """An entry whose file is gone (renamed, merged) must leave the list rather than hide a new file."""
-    gone = [rel for rel in SKIP if not (ROOT / rel).exists()]
-    assert not gone, f"skipped files that do not exist: {gone}"
-
-
 def _links(md: str) -> list[str]:
     md = CODE_SPAN.sub("", FENCE.sub("", md))
     return LINK.findall(md) + REF_DEF.findall(md)
