@@ -63,9 +63,7 @@ def _payload(type_id: int) -> bytes:
 
 def _message(type_id: int) -> br.BridgeMessage:
     p = _payload(type_id)
-    kinds: dict[
-        int, type[br.Sensors] | type[br.Drive] | type[br.I2cWrite] | type[br.Boot] | type[br.Sample]
-    ] = {
+    kinds: dict[int, br._Kind] = {
         br.Sensors.TYPE: br.Sensors,
         br.Drive.TYPE: br.Drive,
         br.I2cWrite.TYPE: br.I2cWrite,
