@@ -15,10 +15,10 @@ import time
 import timeit
 from dataclasses import replace
 
-from onboard.core.config import load_scenario
 from onboard.core.formation import Formation, formation_error, formation_frame, initial_states
 from onboard.core.ftppc import FtppcParams
 from onboard.core.laws import follower_law
+from onboard.fleetfile import load_scenario
 
 
 def _trivial(x: float) -> float:

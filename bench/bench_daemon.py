@@ -23,10 +23,11 @@ import zenoh
 
 from onboard import wire
 from onboard.bus.config import router_config, session_config
-from onboard.core.config import ZenohConfig, load_scenario
+from onboard.core.config import ZenohConfig
 from onboard.core.formation import Formation, initial_states
 from onboard.core.neighbours import NeighbourState
 from onboard.core.robot import FollowerController, LeaderController
+from onboard.fleetfile import load_scenario
 from onboard.loop import FixedRateLoop
 
 

@@ -176,7 +176,7 @@ def bench_accuracy(seeds: int, motion=EXPERIMENT) -> None:  # type: ignore[no-un
 
 def bench_delta_hat(duration_s: float, seeds: int) -> None:
     from hil_mock.sim import SimOptions, run_sim
-    from onboard.core.config import load_scenario
+    from onboard.fleetfile import load_scenario
 
     base = load_scenario("paper-experiment")
     print(f"δ̂ in paper-experiment, {duration_s:g} s, seeds 0-{seeds - 1} (max over follower axes)")

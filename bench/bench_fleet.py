@@ -40,7 +40,8 @@ PUBLISHER = textwrap.dedent(
     import sys, time, zenoh
     from onboard import wire
     from onboard.bus.config import session_config
-    from onboard.core.config import ZenohConfig, load_scenario
+    from onboard.core.config import ZenohConfig
+    from onboard.fleetfile import load_scenario
     from onboard.core.formation import Formation, initial_states
     from onboard.core.neighbours import NeighbourState
     ep, n = sys.argv[1], int(sys.argv[2])

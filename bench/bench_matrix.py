@@ -19,12 +19,12 @@ import time
 
 from hil_mock.matrix import DEFAULT_SCENARIOS, cases, format_matrix, measure_residual, run_matrix
 from onboard.core.adaptation import adapt_robust
-from onboard.core.config import load_scenario
 from onboard.core.extrapolate import extrapolate_state
 from onboard.core.ftppc import FtppcParams
 from onboard.core.leader import leader_reference
 from onboard.core.model import RobotState
 from onboard.core.shaping import ReferenceShaper
+from onboard.fleetfile import load_scenario
 
 LIBRARY = ("wedge-5", "chain-4", "rhombus-steps")
 

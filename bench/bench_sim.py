@@ -14,8 +14,8 @@ import time
 
 from hil_mock.plant import Plant
 from hil_mock.sim import SimOptions, Simulator
-from onboard.core.config import load_scenario
 from onboard.core.model import Pose, VehicleParams, WheelTorques
+from onboard.fleetfile import load_scenario
 
 
 def bench_plant(n: int = 200_000) -> float:

@@ -249,7 +249,7 @@ def ensure_pki(
 
 
 def _robot_ids_from_args(args: argparse.Namespace) -> tuple[str, list[int]]:
-    from onboard.core.config import load_fleet
+    from onboard.fleetfile import load_fleet
 
     fleet = load_fleet(args.fleet)
     return fleet.name, [r.id for r in fleet.robots]

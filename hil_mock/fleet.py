@@ -54,12 +54,13 @@ from hil_mock.report import Trace, build_report
 from hil_mock.stallprobe import ProbeJournal, Stall, overlapping, read_probe_journal
 from hil_mock.stm32 import send_control
 from onboard.bus.config import client_config_data
-from onboard.core.config import FleetConfig, fleet_to_data, load_fleet
+from onboard.core.config import FleetConfig, fleet_to_data
 from onboard.core.formation import Formation, formation_error
 from onboard.core.leader import leader_reference
 from onboard.core.model import Pose, RobotState
 from onboard.core.statemachine import State
 from onboard.core.stats import percentile
+from onboard.fleetfile import load_fleet
 
 __all__ = ["FleetOptions", "FleetResult", "ProcessStats", "run_fleet", "truth_trace"]
 

@@ -21,7 +21,8 @@ from pathlib import Path
 from typing import Any
 
 from hil_mock.options import DURATION_S, READY_TIMEOUT_S
-from onboard.core.config import FleetConfigError, load_scenario
+from onboard.core.config import FleetConfigError
+from onboard.fleetfile import load_scenario
 
 
 def _kill_spec(text: str) -> tuple[int, float]:

@@ -34,9 +34,10 @@ from typing import Any, get_type_hints
 
 from hil_mock import options as o
 from hil_mock.sim import SimOptions, Simulator
-from onboard.core.config import ControllerConfig, FleetConfig, fleet_to_data, load_scenario, parse_fleet
+from onboard.core.config import ControllerConfig, FleetConfig, fleet_to_data, parse_fleet
 from onboard.core.formation import formation_error, residual
 from onboard.core.model import RobotState
+from onboard.fleetfile import load_scenario
 
 __all__ = [
     "CONDITIONS",

@@ -40,9 +40,10 @@ from itertools import combinations
 from pathlib import Path
 from typing import Any
 
-from onboard.core.config import FleetConfig, load_scenario, parse_fleet
+from onboard.core.config import FleetConfig, parse_fleet
 from onboard.core.formation import AXES
 from onboard.core.model import WHEELS
+from onboard.fleetfile import load_scenario
 
 __all__ = [
     "TURN_THRESHOLD_RADPS",

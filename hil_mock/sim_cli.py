@@ -10,7 +10,8 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from hil_mock import options as o
-from onboard.core.config import FleetConfigError, load_scenario
+from onboard.core.config import FleetConfigError
+from onboard.fleetfile import load_scenario
 
 if TYPE_CHECKING:
     from hil_mock.sim import SimOptions

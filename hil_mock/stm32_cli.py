@@ -14,7 +14,8 @@ import json
 import sys
 from typing import Any
 
-from onboard.core.config import FleetConfigError, load_scenario
+from onboard.core.config import FleetConfigError
+from onboard.fleetfile import load_scenario
 
 _SWITCHES = ("tx_drop", "tx_corrupt", "rx_drop", "rx_corrupt")
 

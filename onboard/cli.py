@@ -57,7 +57,8 @@ def config_error(prog: str, message: str) -> int:
 
 def load_fleet_or_exit(path: str | None, *, prog: str = "onboard") -> FleetConfig:
     """The fleet file at ``path`` (or the embedded default); on any error one line and exit 2."""
-    from onboard.core.config import FleetConfigError, load_fleet, load_scenario
+    from onboard.core.config import FleetConfigError
+    from onboard.fleetfile import load_fleet, load_scenario
 
     try:
         if path is None:

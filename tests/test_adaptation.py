@@ -15,8 +15,8 @@ import pytest
 from hil_mock.matrix import Case, run_case
 from hil_mock.sim import SimOptions, run_sim
 from onboard.core.adaptation import adapt, adapt_paper, adapt_robust, dead_zone_weight, sat
-from onboard.core.config import load_scenario
 from onboard.core.ftppc import FtppcParams, FtppcState, ftppc_step
+from onboard.fleetfile import load_scenario
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from test_ftppc import err_of, realised  # the double-integrator helpers of the law's tests

@@ -7,7 +7,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from onboard.core.config import fleet_to_data, load_scenario
+from onboard.core.config import fleet_to_data
+from onboard.fleetfile import load_scenario
 
 pytestmark = pytest.mark.timeout(60)
 ONBOARD = [sys.executable, "-m", "onboard.cli"]

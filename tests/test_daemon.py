@@ -23,11 +23,12 @@ from onboard import wire
 from onboard.bus.commands import command_payload, send_command
 from onboard.bus.config import router_config, session_config
 from onboard.bus.keys import Keys
-from onboard.core.config import FleetConfig, load_scenario
+from onboard.core.config import FleetConfig
 from onboard.core.model import RobotState
 from onboard.core.neighbours import NeighbourState
 from onboard.core.statemachine import State
 from onboard.daemon import Daemon, DaemonOptions, Notifier
+from onboard.fleetfile import load_scenario
 
 pytestmark = pytest.mark.timeout(90)
 

@@ -143,7 +143,7 @@ def test_complementary_fusion_stays_within_the_bound_too() -> None:
 
 
 def test_params_from_the_fleet_file_use_the_nominal_vehicle() -> None:
-    from onboard.core.config import load_scenario
+    from onboard.fleetfile import load_scenario
 
     cfg = load_scenario("paper-experiment")
     cfg = replace(
@@ -482,7 +482,7 @@ def test_speed_filter_rejects_an_accelerometer_offset() -> None:
 def test_paper_experiment_on_estimates_keeps_every_eta_in_its_funnel(seed: int) -> None:
     """hil-mock sim --scenario paper-experiment --sensors --seed N: controllers see only their estimates."""
     from hil_mock.sim import SimOptions, run_sim
-    from onboard.core.config import load_scenario
+    from onboard.fleetfile import load_scenario
 
     res = run_sim(load_scenario("paper-experiment"), SimOptions(seed=seed, sensors=True))
     rep = res.report

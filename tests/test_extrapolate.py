@@ -10,10 +10,11 @@ import pytest
 
 from hil_mock.matrix import CONDITIONS
 from hil_mock.sim import SimOptions, Simulator
-from onboard.core.config import FleetConfig, load_scenario
+from onboard.core.config import FleetConfig
 from onboard.core.extrapolate import extrapolate_state, neighbours_at
 from onboard.core.model import RobotState
 from onboard.core.robot import FollowerController, StepOutput
+from onboard.fleetfile import load_scenario
 
 H = 0.15
 

@@ -25,7 +25,7 @@ import firmware_protocol as fp
 from hil_mock.firmware import build, toolchain_missing
 from hil_mock.qemu_stm32 import qemu_missing
 from hil_mock.stm32 import send_control
-from onboard.core.config import load_scenario
+from onboard.fleetfile import load_scenario
 
 MISSING = toolchain_missing() or qemu_missing()
 pytestmark = [

@@ -32,7 +32,7 @@ from hil_mock.fleet import (
     zenoh_client_config,
 )
 from hil_mock.report import build_report
-from onboard.core.config import load_scenario
+from onboard.fleetfile import load_scenario
 
 SIDE_M = 0.9  # the experiment's rhombus
 QUIET_OTHER_CPU_PERCENT = 25.0  # CPU used by processes not of the fleet during the run (100 = one core)

@@ -460,8 +460,8 @@ def test_formation_error_is_finite(
 
 
 def test_from_config_needs_a_slot_per_robot() -> None:
-    from onboard.core.config import load_scenario
     from onboard.core.formation import Formation
+    from onboard.fleetfile import load_scenario
 
     cfg = load_scenario("paper-experiment")
     assert Formation.from_config(cfg).ids == (0, 1, 2, 3)
@@ -473,8 +473,8 @@ def test_from_config_needs_a_slot_per_robot() -> None:
 
 
 def test_initial_states_propagate_the_leaders_frame() -> None:
-    from onboard.core.config import load_scenario
     from onboard.core.formation import Formation, initial_states
+    from onboard.fleetfile import load_scenario
 
     cfg = load_scenario("paper-simulation")
     f = Formation.from_config(cfg)

@@ -15,7 +15,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from onboard.core.adaptation import sat
-from onboard.core.config import ControllerConfig, FleetConfig, load_scenario, parse_fleet
+from onboard.core.config import ControllerConfig, FleetConfig, parse_fleet
 from onboard.core.formation import Formation, FormationError, formation_error, initial_states
 from onboard.core.ftppc import (
     DELTA_HAT_CAP,
@@ -29,6 +29,7 @@ from onboard.core.ftppc import (
     sliding_variable,
 )
 from onboard.core.model import VehicleParams
+from onboard.fleetfile import load_scenario
 
 
 @functools.cache

@@ -6,9 +6,10 @@ import math
 
 import pytest
 
-from onboard.core.config import LeaderConfig, ProfileSegment, load_scenario
+from onboard.core.config import LeaderConfig, ProfileSegment
 from onboard.core.leader import LeaderReference, leader_reference, leader_torques
 from onboard.core.model import VehicleParams
+from onboard.fleetfile import load_scenario
 
 EXP = LeaderConfig(profile="paper-experiment", v_mps=0.1)
 SIM = LeaderConfig(profile="paper-simulation", v_mps=1.0)

@@ -20,7 +20,7 @@ from hil_mock.matrix import (
     passes,
     run_matrix,
 )
-from onboard.core.config import load_scenario
+from onboard.fleetfile import load_scenario
 
 LIBRARY = ("wedge-5", "chain-4", "rhombus-steps")
 SEEDS = (0, 1, 2)

@@ -192,7 +192,7 @@ def test_state_snapshot_and_head_point() -> None:
 def test_from_config_takes_the_fleet_files_true_parameters() -> None:
     from dataclasses import replace
 
-    from onboard.core.config import load_scenario
+    from onboard.fleetfile import load_scenario
 
     cfg = load_scenario("paper-experiment")
     p3 = Plant.from_config(cfg, 3)

@@ -18,7 +18,7 @@ from hil_mock.report import (
     rho,
     settling_time,
 )
-from onboard.core.config import load_scenario
+from onboard.fleetfile import load_scenario
 
 CFG = load_scenario("paper-experiment")
 SLOTS = CFG.shape.slots

@@ -7,11 +7,12 @@ from dataclasses import replace
 import pytest
 
 from onboard.core import laws
-from onboard.core.config import FleetConfig, load_scenario
+from onboard.core.config import FleetConfig
 from onboard.core.formation import Formation, FormationError, initial_states
 from onboard.core.ftppc import ControlOutput, FtppcParams, FtppcState, ftppc_step, init_ftppc
 from onboard.core.laws import Law, register
 from onboard.core.robot import FollowerController
+from onboard.fleetfile import load_scenario
 
 EXPERIMENT = load_scenario("paper-experiment")
 

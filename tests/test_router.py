@@ -66,7 +66,8 @@ def test_routes_between_two_clients_and_stops_on_sigterm() -> None:
 def test_endpoints_from_the_fleet_file(tmp_path: Path) -> None:
     import yaml
 
-    from onboard.core.config import fleet_to_data, load_scenario
+    from onboard.core.config import fleet_to_data
+    from onboard.fleetfile import load_scenario
 
     ep = f"tcp/127.0.0.1:{free_port()}"
     data = fleet_to_data(load_scenario("paper-experiment"))

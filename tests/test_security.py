@@ -23,7 +23,8 @@ pytest.importorskip("cryptography")
 from deploy import acl  # noqa: E402
 from deploy.certs import OPERATOR_CN, ROUTER_CN, Pki, ensure_pki, robot_cn  # noqa: E402
 from onboard.bus.keys import Keys  # noqa: E402
-from onboard.core.config import FleetConfig, load_scenario  # noqa: E402
+from onboard.core.config import FleetConfig  # noqa: E402
+from onboard.fleetfile import load_scenario  # noqa: E402
 
 FLEET: FleetConfig = load_scenario("paper-experiment")
 KEYS = Keys.for_fleet(FLEET.zenoh.key_prefix, FLEET.name)

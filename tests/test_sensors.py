@@ -246,7 +246,7 @@ def test_invalid_configuration_is_refused() -> None:
 def test_fleet_sensing_feeds_estimators_at_the_telemetry_rate() -> None:
     """The simulator's --sensors hook: records as Plant.advance_n gives them, one frame per 5 ms."""
     from hil_mock.sensors import FleetSensing
-    from onboard.core.config import load_scenario
+    from onboard.fleetfile import load_scenario
 
     cfg = load_scenario("paper-experiment")
     plants = {r.id: Plant.from_config(cfg, r.id) for r in cfg.robots}

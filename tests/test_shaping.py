@@ -9,7 +9,7 @@ from typing import Any
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from onboard.core.config import FleetConfig, LeaderConfig, ProfileSegment, load_scenario, parse_fleet
+from onboard.core.config import FleetConfig, LeaderConfig, ProfileSegment, parse_fleet
 from onboard.core.leader import LeaderReference, leader_reference
 from onboard.core.shaping import (
     ReferenceShaper,
@@ -17,6 +17,7 @@ from onboard.core.shaping import (
     ideal_follower_torques,
     shaped_profile,
 )
+from onboard.fleetfile import load_scenario
 
 DT = 0.01
 

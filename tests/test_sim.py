@@ -9,9 +9,9 @@ import pytest
 
 from hil_mock.report import Trace
 from hil_mock.sim import SimOptions, Simulator, run_sim
-from onboard.core.config import load_scenario
 from onboard.core.formation import build_formation, formation_error
 from onboard.core.model import VehicleParams
+from onboard.fleetfile import load_scenario
 
 EXPERIMENT = load_scenario("paper-experiment")
 

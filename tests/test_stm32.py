@@ -40,8 +40,8 @@ from firmware_protocol import (
 )
 from hil_mock.pty_throttle import ThrottledPty, TokenBucket
 from hil_mock.stm32 import FaultSwitches, MockOptions, MockStm32, impair, send_control
-from onboard.core.config import load_scenario
 from onboard.core.model import WheelTorques
+from onboard.fleetfile import load_scenario
 
 HELLO = Hello(protocol_version=PROTOCOL_VERSION, firmware_id=0x1234, schema_hash=SCHEMA_HASH)
 

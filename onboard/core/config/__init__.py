@@ -1,0 +1,51 @@
+"""The fleet file as data: its schema (:mod:`.schema`, frozen dataclasses with the only defaults) and its
+validation (:mod:`.validation`: plain data to a :class:`FleetConfig`, or one :class:`FleetConfigError`).
+
+Pure: reading the file and its YAML is the shell's (:mod:`onboard.fleetfile`: ``load_fleet``,
+``load_scenario``), which calls :func:`parse_fleet` on the parsed data. The reference is docs/fleet-file.md.
+"""
+
+from onboard.core.config.schema import (
+    ControllerConfig,
+    FailsafeConfig,
+    FleetConfig,
+    FunnelConfig,
+    LeaderConfig,
+    NetworkConfig,
+    PlantConfig,
+    ProfileSegment,
+    RatesConfig,
+    RecordingConfig,
+    RobotConfig,
+    Role,
+    SensorsConfig,
+    SerialConfig,
+    ShapeConfig,
+    ZenohConfig,
+    fleet_to_data,
+)
+from onboard.core.config.validation import SERIAL_BAUD_MAX, SERIAL_BAUD_MIN, FleetConfigError, parse_fleet
+
+__all__ = [
+    "SERIAL_BAUD_MAX",
+    "SERIAL_BAUD_MIN",
+    "ControllerConfig",
+    "FailsafeConfig",
+    "FleetConfig",
+    "FleetConfigError",
+    "FunnelConfig",
+    "LeaderConfig",
+    "NetworkConfig",
+    "PlantConfig",
+    "ProfileSegment",
+    "RatesConfig",
+    "RecordingConfig",
+    "RobotConfig",
+    "Role",
+    "SensorsConfig",
+    "SerialConfig",
+    "ShapeConfig",
+    "ZenohConfig",
+    "fleet_to_data",
+    "parse_fleet",
+]
