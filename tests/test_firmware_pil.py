@@ -220,30 +220,32 @@ def test_schema_hash_mismatch_refuses_to_arm(tmp_path: Path, elf: Path) -> None:
 
 
 def test_qemu_restart_is_noticed_and_the_robot_rearms_only_on_command(tmp_path: Path, elf: Path) -> None:
-    """QEMU restarted 4 s into the run (the MCU's reset): the daemon sees the handshake forgotten, goes back
-    through the handshake and the calibration, and the board is never armed again in this run (no new start
-    command)."""
+    """QEMU restarted 4 s into the run (the MCU's reset): the daemon notices (the link goes quiet while QEMU
+    starts, or the handshake is forgotten), goes back through the handshake and the calibration, and the board
+    is never armed again in this run (no new start command)."""
     _rc, _report, err = _fleet(tmp_path, "--duration", "12", "--fault", '1@4:{"reset": true}', timeout_s=240)
     run = tmp_path / "run"
     assert (run / "daemon1.log").exists(), err[-3000:]
     journal = [json.loads(ln) for ln in (run / "daemon1.log").read_text().splitlines() if ln.startswith("{")]
-    causes = [
-        (j.get("src"), j.get("dst"), j.get("cause", "")) for j in journal if j.get("event") == "transition"
+    board_log = [json.loads(ln) for ln in (run / "mock1.log").read_text().splitlines() if ln.startswith("{")]
+    reset_wall = next(j["wall_s"] for j in board_log if j.get("event") == "reset")
+    after = [
+        (j["dst"], j["cause"])
+        for j in journal
+        if j.get("event") == "transition" and j["at_unix_s"] > reset_wall
     ]
-    reset_at = next(
-        (k for k, (_, _, c) in enumerate(causes) if "handshake" in c or "reset" in c),
-        None,
-    )
-    assert reset_at is not None, causes
-    assert any(dst == "CALIBRATE" for _, dst, _ in causes[reset_at:]), causes  # recalibrates
+    before = [
+        (j["dst"], j["cause"])
+        for j in journal
+        if j.get("event") == "transition" and j["at_unix_s"] <= reset_wall
+    ]
+    assert before and before[-1][0] == "RUNNING", f"the run was not running at the reset: {before[-2:]}"
+    # noticed (the link lost, or the handshake forgotten), then the handshake and the calibration again
+    assert after and after[0][0] in ("LINK", "STOPPING"), after
+    assert "CALIBRATE" in [dst for dst, _ in after], after
     summary = json.loads((run / "mock1.json").read_text())
     assert summary["board"]["resets"] == 1 and summary["board"]["starts"] == 2, summary["board"]
     rows = [json.loads(ln) for ln in (run / "truth1.jsonl").read_text().splitlines()[1:]]
-    reset_wall = next(
-        j["ts"]
-        for j in map(json.loads, (run / "mock1.log").read_text().splitlines())
-        if j.get("event") == "reset"
-    )
-    after = [row for row in rows if row[0] > reset_wall + 0.5]
-    assert after and all(row[7] == 0 for row in after), "armed again without a start command"
-    assert all(tau == 0.0 for row in after for tau in row[6]), "torque after the reset"
+    later = [row for row in rows if row[0] > reset_wall + 0.5]
+    assert later and all(row[7] == 0 for row in later), "armed again without a start command"
+    assert all(tau == 0.0 for row in later for tau in row[6]), "torque after the reset"
