@@ -63,6 +63,9 @@ __all__ = ["DRIVE_TIMEOUT_S", "QemuCounters", "QemuError", "QemuStm32", "qemu_mi
 QEMU = "qemu-system-arm"
 DRIVE_TIMEOUT_S = 0.05
 """No Drive frame for this long (QEMU stopped, the firmware hung): the wheels get no torque."""
+TORQUE_HOLD_STEPS = 4
+"""The wheel torque (back-EMF included) is recomputed every this many physics steps (4 ms at 1 kHz; the
+back-EMF's mechanical time constant is ~0.2 s)."""
 SUPPLY_MV = 12000
 UNDERVOLTAGE_MV = 9000
 _ENCODER_GLITCH = 20000  # counts added per sample while the "encoder" fault is on: an implausible edge rate
@@ -392,8 +395,11 @@ class QemuStm32:
                 self.plant.set_torques(WheelTorques(*t))
                 if self.counters.first_torque_wall_s is None and any(t):
                     self.counters.first_torque_wall_s = self._wall(step_mono)
-            self.plant.advance(self._dt)
-            self._steps += 1
+            n = min(target - self._steps, TORQUE_HOLD_STEPS)
+            if every:
+                n = min(n, every - self._steps % every)
+            self.plant.advance_n(n, self._dt)
+            self._steps += n
             if every and self._steps % every == 0:
                 self._trace_sample()
 
