@@ -1,4 +1,4 @@
-"""Reading a fleet file (DESIGN.md §5; docs/fleet-file.md): the file and its YAML, as untrusted input.
+"""Reading a fleet file (docs/design.md §5.3; docs/fleet-file.md): the file and its YAML, as untrusted input.
 
 The core (:mod:`onboard.core.config`) takes plain data; this is the shell's part: a regular file of at most
 :data:`MAX_FLEET_FILE_BYTES` (checked before reading: a pipe, a device such as /dev/zero or a directory is

@@ -414,7 +414,7 @@ def test_error_is_a_value_error() -> None:
     assert issubclass(FleetConfigError, ValueError)
 
 
-# --- the motor board's Config ranges, checked at load (issue 10, item 3) ----------------------------------
+# --- the motor board's Config ranges, checked at load ------------------------------------------------------
 
 
 def _wire(torque_nm: object, watchdog_ms: object, telemetry_hz: object) -> Data:

@@ -23,12 +23,7 @@ ROOT = Path(__file__).resolve().parent.parent
 SKIP = frozenset(
     {
         "hil_mock/firmware.py",
-        "onboard/core/config/schema.py",
-        "onboard/core/config/validation.py",
         "onboard/core/ftppc.py",
-        "onboard/fleetfile.py",
-        "tests/test_config.py",
-        "tests/test_fleetfile.py",
         "tests/test_ftppc.py",
     }
 )

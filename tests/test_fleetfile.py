@@ -195,7 +195,7 @@ def test_unknown_scenario() -> None:
         load_scenario("paper-experiments")
 
 
-# --- hostile fleet files: one FleetConfigError, bounded time and memory (issue 10, item 5) ----------------
+# --- hostile fleet files: one FleetConfigError, bounded time and memory ------------------------------------
 
 
 def _load_error(path: Path) -> str:

@@ -77,7 +77,7 @@ class FtppcParams:
 
     Build with :meth:`from_config`: every field is the fleet file's (``controller`` and ``funnel``, same
     names; :class:`onboard.core.config.ControllerConfig` has the defaults and the ranges, and there is no
-    default here) or derived from it. Exponents (all real, sign-aware, DESIGN.md §4.4):
+    default here) or derived from it. Exponents (all real, sign-aware, docs/design.md §4.4):
     e_c = m/n - p/q (even numerator: |η|^e_c), e_cm1 = e_c - 1 (odd), e_qp = q/p (odd),
     e_r = q/p - 1 (even), e_1mr = 2 - q/p (odd); mu_threshold = σ^(p/(q-p)) (18); ft_e_mf = m_f/n_f,
     ft_e_pf = p_f/q_f (47, from ``ft_m_f`` ... ``ft_q_f``). xi_margin, delta_hat_cap: the numeric guards

@@ -1,4 +1,4 @@
-"""The fleet file's schema: one frozen dataclass per section (DESIGN.md §5; the reference is
+"""The fleet file's schema: one frozen dataclass per section (docs/design.md §5.3; the reference is
 docs/fleet-file.md).
 
 Every robot gets the same file and picks its part by ``--id``. The defaults here are the only ones (the
@@ -66,12 +66,13 @@ class ControllerConfig:
     """Gains of the FT-PPC law (eq. 15-20) and of the comparison law (eq. 47).
 
     kind: ``ftppc`` (the paper's) or ``ft`` (comparison, eq. 47).
-    mode: ``robust`` (default; DESIGN.md §4.8, §4.10) or ``paper`` (the law as printed plus DESIGN.md §4).
-    frame: ``formation`` (DESIGN.md §4.1, default) or ``literal`` (eq. 5 read with the neighbour's own θ_j).
+    mode: ``robust`` (default; docs/design.md §4.8, §4.10) or ``paper`` (the law as printed plus
+    docs/design.md §4). frame: ``formation`` (docs/design.md §4.1, default) or ``literal`` (eq. 5 read with
+    the neighbour's own θ_j).
     m_s, n_s, p_s, q_s: odd integers of the manifold (15). alpha, beta: α, β of ψ (15).
     k_xi: k_ξ; k_s: k_s (17).
-    kappa1, kappa2: κ₁, κ₂ of (20); sigma: σ of (18); k_sat: k_sat of Lemma 3 (DESIGN.md §4.5).
-    delta_hat0: δ̂(0). xi0_target: where Remark 5 puts ξ(0) when k_s must be enlarged (DESIGN.md §4.6).
+    kappa1, kappa2: κ₁, κ₂ of (20); sigma: σ of (18); k_sat: k_sat of Lemma 3 (docs/design.md §4.5).
+    delta_hat0: δ̂(0). xi0_target: where Remark 5 puts ξ(0) when k_s must be enlarged (docs/design.md §4.6).
     strict_initial: refuse instead of enlarging k_s. torque_limit_nm: per-wheel torque limit.
     ft_alpha, ft_beta: α, β of the comparison law's ψ (47). ft_alpha_f, ft_beta_f, ft_m_f/ft_n_f,
     ft_p_f/ft_q_f: α_f, β_f and the odd-integer exponents m_f/n_f > 1 > p_f/q_f of its fixed-time reaching law
@@ -140,7 +141,7 @@ class ProfileSegment:
 
 @dataclass(frozen=True)
 class LeaderConfig:
-    """The leader's reference motion and its velocity tracker (DESIGN.md §4.9).
+    """The leader's reference motion and its velocity tracker (docs/design.md §4.9).
 
     profile: ``paper-experiment`` (eq. 45), ``paper-simulation`` (eq. 43) or ``piecewise`` (``segments``).
     v_mps: constant speed of the paper profiles. k_v_per_s, k_omega_per_s: first-order tracker gains.
@@ -215,7 +216,7 @@ class RecordingConfig:
 
 @dataclass(frozen=True)
 class SensorsConfig:
-    """Sensor models of the virtual plant and the estimator's knowledge of them (issue: sensing).
+    """Sensor models of the virtual plant and the estimator's knowledge of them (docs/sensing.md).
 
     See docs/sensing.md. wheel_slip: skid-steer turning slip s, the wheels' differential turns (1 + s) times
     what the yaw rate needs (effective track 2l(1 + s)).

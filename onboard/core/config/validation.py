@@ -1,5 +1,5 @@
 """The fleet file's validation: plain data (parsed YAML or JSON: dicts, lists, scalars) to a
-:class:`onboard.core.config.schema.FleetConfig`, or one :class:`FleetConfigError` (DESIGN.md §5).
+:class:`onboard.core.config.schema.FleetConfig`, or one :class:`FleetConfigError` (docs/design.md §5.3).
 
 Sections are parsed generically from the schema's dataclass fields (so a field added to a dataclass with a
 default is accepted in the file at once, type-checked by its annotation); the per-field ranges are the
