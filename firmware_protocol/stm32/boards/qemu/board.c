@@ -101,9 +101,12 @@ static uint32_t systick_micros(void)
 /* The µs clock. Counting SysTicks loses time whenever the host runs QEMU late (a tick interrupt missed is a
  * millisecond gone), while the plant keeps real time: once the plant has asked for the file route (QEMU then
  * has semihosting), the clock is SYS_ELAPSED, QEMU's own clock since start-up (nanoseconds, SYS_TICKFREQ),
- * continued from the SysTick count without a jump. It stands in for the robot's TIM6, which QEMU lacks. */
+ * continued from the SysTick count without a jump. It stands in for the robot's TIM6, which QEMU lacks.
+ * The CPU reads it at least every millisecond (SysTick wakes it); a longer gap means QEMU itself was not run
+ * by the host, and the MCU's clock then stands still like a core halted by a debugger (beyond
+ * BRIDGE_STALL_US): the watchdog measures the firmware's time, not the emulator's starvation. */
 static uint32_t elapsed_div; /* SYS_ELAPSED ticks per µs; 0: count SysTicks */
-static uint32_t elapsed_offset_us;
+static uint32_t elapsed_offset_us, elapsed_last_us, stalled_us;
 
 static uint32_t elapsed_us(void)
 {
@@ -119,10 +122,25 @@ static void use_elapsed_clock(void)
     if (freq < 1000000 || elapsed_div != 0u) return;
     now = systick_micros();
     elapsed_div = (uint32_t)freq / 1000000u;
-    elapsed_offset_us = now - elapsed_us();
+    elapsed_last_us = elapsed_us();
+    elapsed_offset_us = now - elapsed_last_us;
 }
 
-uint32_t board_micros(void) { return elapsed_div ? elapsed_us() + elapsed_offset_us : systick_micros(); }
+static uint32_t elapsed_micros(void)
+{
+    uint32_t e, gap;
+    cpu_irq_disable();
+    e = elapsed_us();
+    gap = e - elapsed_last_us;
+    if (gap < 0x80000000u) {
+        if (gap > BRIDGE_STALL_US) stalled_us += gap - BRIDGE_STALL_US;
+        elapsed_last_us = e;
+    }
+    cpu_irq_enable();
+    return elapsed_last_us + elapsed_offset_us - stalled_us;
+}
+
+uint32_t board_micros(void) { return elapsed_div ? elapsed_micros() : systick_micros(); }
 
 int board_take_tick(void)
 {

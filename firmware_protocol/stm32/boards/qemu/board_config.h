@@ -19,6 +19,7 @@
 #define BRIDGE_TIMEOUT_US 50000u  /* no Sensors frame this long: the plant (and so the IMU) is gone */
 #define BRIDGE_DRIVE_PERIOD_US 10000u /* Drive is sent on every change and at least this often */
 #define BRIDGE_BOOT_PERIOD_US 1000000u
+#define BRIDGE_STALL_US 20000u /* the clock does not count a host stall of QEMU beyond this (see board_micros) */
 #define BRIDGE_SAMPLE_PERIOD_US 5000u /* sensors at least at 200 Hz (the back-EMF estimate), more with Telemetry */
 
 #endif /* FW_BOARD_CONFIG_QEMU_H */
