@@ -23,8 +23,6 @@ ROOT = Path(__file__).resolve().parent.parent
 SKIP = frozenset(
     {
         "hil_mock/firmware.py",
-        "onboard/core/ftppc.py",
-        "tests/test_ftppc.py",
     }
 )
 

@@ -1,4 +1,4 @@
-"""The FT-PPC law (eq. 10, 15-20), Remark 5 (DESIGN.md §4.6) and its numerics.
+"""The FT-PPC law (eq. 10, 15-20), Remark 5 (docs/design.md §4.6) and its numerics.
 
 Closed-loop checks use an ideal double integrator η̈ = g + J τ (+ δ), exactly the model the controller is
 designed on, so the design ODE of the sliding variable can be checked to integration accuracy.
@@ -182,7 +182,7 @@ def test_xi_follows_the_design_ode_with_delta_zero_and_kappa1_zero(scenario: str
     assert abs(o.xi_x) < 0.8 * abs(xi0[0]) and abs(o.xi_y) < 0.8 * abs(xi0[1])  # it converges
 
 
-# --- Remark 5 (DESIGN.md §4.6) --------------------------------------------------------------------------
+# --- Remark 5 (docs/design.md §4.6) -------------------------------------------------------------------------
 
 
 def _scenario_errors(name: str) -> tuple[FleetConfig, dict[int, FormationError]]:
@@ -216,7 +216,7 @@ def test_remark5_enlarges_k_s_for_the_paper_simulation_start() -> None:
         _, out = ftppc_step(p, st0, 0.0, 0.01, e)
         assert -p.k_eta < out.xi_x < 1 and -p.k_eta < out.xi_y < 1 and not out.xi_clipped
         assert (out.k_s_x, out.k_s_y) == (st0.k_s_x, st0.k_s_y)
-    # followers 2 and 3 start with S_x(0) beyond k_s ρ0 = 3 m (DESIGN.md §4.6: "for some axes")
+    # followers 2 and 3 start with S_x(0) beyond k_s ρ0 = 3 m (docs/design.md §4.6: "for some axes")
     assert enlarged == [(2, "x"), (3, "x")]
     st2 = init_ftppc(p, 0.0, errs[2])
     assert len(st2.notes) == 1 and "k_s enlarged" in st2.notes[0]

@@ -16,7 +16,8 @@ law; docs/design.md §4.7), so this is the standard nonsingular fixed-time slidi
 with μ of (18) and sat of Lemma 3 (:mod:`.adaptation`). In closed loop with δ = δ̂ = 0 and μ = 1 this gives
 the fixed-time reaching law Ṡ = -α_f S^(m_f/n_f) - β_f S^(p_f/q_f) (m_f/n_f > 1 > p_f/q_f, odd ratios,
 sign-aware powers).
-α_f, β_f, m_f/n_f, p_f/q_f are not given by the paper: defaults 0.3, 0.3, 9/7, 5/7 (FtppcParams.ft_*).
+α_f, β_f, m_f/n_f, p_f/q_f are not given by the paper: defaults 0.3, 0.3, 9/7, 5/7 (the fleet file's
+controller.ft_alpha_f, ft_beta_f, ft_m_f, ft_n_f, ft_p_f, ft_q_f).
 The singularity at η̇ = 0 is removed as in :mod:`.ftppc`. δ̂ is advanced by the same adaptive law as the
 FT-PPC's, (20) or in mode ``robust`` its robust modification (:mod:`.adaptation`, through
 :func:`.ftppc.finish_step`). Registered as the follower law ``ft`` (:mod:`.laws`).

@@ -18,7 +18,7 @@ Per follower i and axis a ∈ {x, y} (the index i, a is dropped below), from η,
     sat(z) = k_sat z for |z| < 1/k_sat, sign(z) otherwise                                      (Lemma 3)
 
 then τ = J⁻¹ u (side totals τ_L, τ_R), saturated per wheel and split front/rear (:mod:`.allocation`).
-Powers are real and sign-aware (:mod:`.powers`, DESIGN.md §4.4). With this law and δ = δ̂ = 0, μ = 1 the
+Powers are real and sign-aware (:mod:`.powers`, docs/design.md §4.4). With this law and δ = δ̂ = 0, μ = 1 the
 closed loop obeys ξ̇ = -k_ξ k_η² ξ / ((1 - ξ)(ξ + k_η)).
 
 Numerics:
@@ -34,16 +34,16 @@ Numerics:
 
 Modes (ControllerConfig.mode):
 - ``paper``: exactly the above.
-- ``robust`` (DESIGN.md §4.8): the adaptive law becomes δ̂̇ = κ1 ζ2 sat(ζ2) - κ2 δ̂³ - λ δ̂ (leakage λ =
+- ``robust`` (docs/design.md §4.8): the adaptive law becomes δ̂̇ = κ1 ζ2 sat(ζ2) - κ2 δ̂³ - λ δ̂ (leakage λ =
   ``leakage_per_s``), δ̂ is projected onto [0, ``delta_hat_max``], and δ̂ does not grow while the torques are
   saturated (conditional integration, an anti-windup), with an optional dead-zone on ξ (``dead_zone_xi``):
   :mod:`onboard.core.adaptation`. The follower step adds feed-forward and neighbour extrapolation
   (:mod:`onboard.core.robot`); the law itself is otherwise as in ``paper``.
 
-Initial conditions (Remark 5, DESIGN.md §4.6): :func:`init_ftppc` computes ξ(0) per axis; where it is outside
-(-k_η, 1) that axis's k_s is enlarged so that ξ(0) = ``xi0_target`` × the violated bound (0.9 by default);
-the change is recorded in the state's ``notes``. ``strict_initial`` raises :class:`InitialConditionError`
-instead.
+Initial conditions (Remark 5, docs/design.md §4.6): :func:`init_ftppc` computes ξ(0) per axis; where it is
+outside (-k_η, 1) that axis's k_s is enlarged so that ξ(0) = ``xi0_target`` × the violated bound (0.9 by
+default); the change is recorded in the state's ``notes``. ``strict_initial`` raises
+:class:`InitialConditionError` instead.
 """
 
 from __future__ import annotations
@@ -302,7 +302,7 @@ def _ppc_axis(
 
 
 def init_ftppc(params: FtppcParams, t_s: float, err: FormationError) -> FtppcState:
-    """Remark 5 at the start t_s: put S(0) inside its funnel by enlarging k_s per axis (DESIGN.md §4.6).
+    """Remark 5 at the start t_s: put S(0) inside its funnel by enlarging k_s per axis (docs/design.md §4.6).
 
     ξ(0) = S(0) / (ρ0 k_s). If ξ(0) ≥ 1, k_s = S(0) / (ρ0 ξ0) with ξ0 = xi0_target; if ξ(0) ≤ -k_η,
     k_s = S(0) / (ρ0 (-ξ0 k_η)). Raises :class:`InitialConditionError` instead if ``strict_initial``.
