@@ -134,6 +134,8 @@ class QemuCounters:
     drives: int = 0
     bridge_errors: int = 0
     drive_timeouts: int = 0
+    loop_gaps_over_50ms: int = 0  # this process was not run for that long (a loaded host)
+    max_loop_gap_ms: float = 0.0
     physics_steps: int = 0
     bytes_dropped_tx: int = 0
     bytes_corrupted_tx: int = 0
@@ -186,6 +188,7 @@ class QemuStm32:
         if opts.trace:
             self._trace_file = open(opts.trace, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
         self._mono0 = time.monotonic()
+        self._last_pass = self._mono0
         self._wall0 = time.time()
         self._steps = 0
         self._stop = False
@@ -681,6 +684,11 @@ class QemuStm32:
     # -- the loop -------------------------------------------------------------------------------------------
     def run_once(self, timeout_s: float = 0.02) -> None:
         now = time.monotonic()
+        gap_ms = (now - self._last_pass) * 1e3
+        self._last_pass = now
+        if gap_ms > timeout_s * 1e3 + 50.0:  # the wait itself is at most timeout_s
+            self.counters.loop_gaps_over_50ms += 1
+        self.counters.max_loop_gap_ms = max(self.counters.max_loop_gap_ms, round(gap_ms, 1))
         deadlines = [now + timeout_s]
         d = self.pty.next_deadline(now)
         if d is not None:
