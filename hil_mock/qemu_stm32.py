@@ -188,7 +188,6 @@ class QemuStm32:
         if opts.trace:
             self._trace_file = open(opts.trace, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
         self._mono0 = time.monotonic()
-        self._last_pass = self._mono0
         self._wall0 = time.time()
         self._steps = 0
         self._stop = False
@@ -241,6 +240,7 @@ class QemuStm32:
             self._trace_sample()
         _raise_priority()
         self._start_qemu(self._mono0)
+        self._last_pass = time.monotonic()
 
     # -- QEMU ---------------------------------------------------------------------------------------------
     def _start_qemu(self, mono: float) -> None:
@@ -616,6 +616,7 @@ class QemuStm32:
         self.counters.resets += 1
         self._kill_qemu()
         self._start_qemu(time.monotonic())
+        self._last_pass = time.monotonic()  # QEMU's start is not a late pass
         self._log({"event": "reset", "wall_s": self._wall(mono)})
 
     def status(self) -> dict[str, Any]:

@@ -78,7 +78,8 @@ def test_paper_experiment_on_firmware(tmp_path: Path, elf: Path) -> None:
     print(f"robot: (daemon cpu %, qemu cpu %, overruns, of them ours): {table}; host {r['host']}")
     for rid in r["robots"]:
         board = json.loads((tmp_path / "run" / f"mock{rid}.json").read_text())["board"]
-        print(f"board {rid}: longest pass of its loop {board['max_loop_gap_ms']} ms")
+        late = board["loop_gaps_over_50ms"]
+        print(f"board {rid}: {late} passes of its loop 50 ms late, the longest {board['max_loop_gap_ms']} ms")
     assert rc == 0, (err[-3000:], r.get("processes"))
     for m in r["mocks"].values():
         assert m["mcu"] == "qemu" and m["qemu_cpu_percent"] is not None
