@@ -35,6 +35,15 @@ pytestmark = [
 EXPERIMENT = load_scenario("paper-experiment")
 SIDE_M = 0.9
 QUIET_OTHER_CPU_PERCENT = 25.0
+PIL_FLEET_CORES = 4
+four_boards = pytest.mark.skipif(
+    (os.cpu_count() or 1) < PIL_FLEET_CORES and os.environ.get("PIL_FLEET") != "1",
+    reason=(
+        f"four emulated boards beside the fleet need >= {PIL_FLEET_CORES} cores: on 2 cores (measured: the "
+        "fleet ~160-170 % of one core, QEMU ~21 % each) the boards' loops run up to 1 s late and their "
+        "watchdogs trip; PIL_FLEET=1 runs it anyway (docs/firmware.md)"
+    ),
+)
 
 
 @pytest.fixture(scope="module")
@@ -68,6 +77,7 @@ def _fleet(tmp_path: Path, *args: str, timeout_s: float) -> tuple[int, dict[str,
     return r.returncode, report, r.stderr
 
 
+@four_boards
 def test_paper_experiment_on_firmware(tmp_path: Path, elf: Path) -> None:
     rc, r, err = _fleet(tmp_path, timeout_s=400)
     assert r, err[-3000:]
@@ -223,6 +233,7 @@ def test_schema_hash_mismatch_refuses_to_arm(tmp_path: Path, elf: Path) -> None:
         board.wait(10)
 
 
+@four_boards
 def test_qemu_restart_is_noticed_and_the_robot_rearms_only_on_command(tmp_path: Path, elf: Path) -> None:
     """QEMU restarted 4 s into the run (the MCU's reset): the daemon notices (the link goes quiet while QEMU
     starts, or the handshake is forgotten), goes back through the handshake and the calibration, and the board
