@@ -18,13 +18,8 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 
-# TODO: references in files being edited. Other work is changing these files now; their references are listed
-# (with replacements) in the change that added this test, and each entry goes once its file is clean.
-SKIP = frozenset(
-    {
-        "hil_mock/firmware.py",
-    }
-)
+SKIP: frozenset[str] = frozenset()
+"""Files exempt from the reference check (none: every tracked file is checked)."""
 
 # Written so that this file does not match them itself.
 OUTSIDE = [
