@@ -51,7 +51,9 @@ def elf() -> Path:
     return build("qemu")
 
 
-def _fleet(tmp_path: Path, *args: str, timeout_s: float) -> tuple[int, dict[str, Any], str]:
+def _fleet(
+    tmp_path: Path, *args: str, timeout_s: float, scenario: str = "paper-experiment"
+) -> tuple[int, dict[str, Any], str]:
     out = tmp_path / "fleet.json"
     r = subprocess.run(
         [
@@ -60,7 +62,7 @@ def _fleet(tmp_path: Path, *args: str, timeout_s: float) -> tuple[int, dict[str,
             "hil_mock.cli",
             "fleet",
             "--scenario",
-            "paper-experiment",
+            scenario,
             "--mcu",
             "qemu",
             "--json",
@@ -107,6 +109,47 @@ def test_paper_experiment_on_firmware(tmp_path: Path, elf: Path) -> None:
             assert robot["overruns_unexplained"] == 0, (rid, robot["overrun_events"], r["host"])
         else:
             warnings.warn(f"not a quiet host: {r['host']}", stacklevel=1)
+
+
+def _two_robot_fleet(tmp_path: Path) -> Path:
+    """The paper's experiment cut to the leader and robot 1 (edge (0, 1)): two emulated boards fit on two
+    cores beside their daemons, where four do not."""
+    import yaml
+
+    from onboard.core.config import fleet_to_data
+
+    data = fleet_to_data(EXPERIMENT)
+    data["name"] = "pil-two"
+    data["robots"] = [r for r in data["robots"] if r["id"] in (0, 1)]
+    data["shape"]["slots"] = {k: v for k, v in data["shape"]["slots"].items() if int(k) in (0, 1)}
+    data["shape"]["edges"] = [e for e in data["shape"]["edges"] if tuple(e) == (0, 1)]
+    path = tmp_path / "pil-two.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def test_two_robots_of_the_paper_experiment_on_firmware(tmp_path: Path, elf: Path) -> None:
+    """The daemons' torques reach the wheels only through the firmware (its PWM duty and the motor model),
+    for the leader and a follower: the follower holds its funnel and its edge while the pair turns."""
+    rc, r, err = _fleet(tmp_path, "--duration", "30", timeout_s=300, scenario=str(_two_robot_fleet(tmp_path)))
+    assert r, err[-3000:]
+    table = {
+        rid: (rb["cpu_percent"], rb.get("qemu_cpu_percent"), rb["overruns"])
+        for rid, rb in r["robots"].items()
+    }
+    print(f"robot: (daemon cpu %, qemu cpu %, overruns): {table}; host {r['host']}")
+    assert rc == 0, (err[-3000:], r.get("processes"))
+    for m in r["mocks"].values():
+        assert m["mcu"] == "qemu" and m["qemu_cpu_percent"] is not None
+    causes = {rid: (rb["stop_cause"], rb["stopped_at_unix_s"]) for rid, rb in r["robots"].items()}
+    for rid, robot in r["robots"].items():  # both ran to the end
+        assert robot["stopped_at_unix_s"] >= r["start_at_unix_s"] + 30.0 - 0.1, causes
+        assert not robot["torque_before_start"], rid
+    assert r["funnel_held"], (causes, r["axes"])
+    (edge,) = r["edges"].values()
+    assert edge["final_error_m"] < 0.03 * SIDE_M, edge
+    assert edge["max_error_rotation_m"] is not None and edge["max_error_rotation_m"] < 0.05 * SIDE_M, edge
+    assert r["leader_in_front"] and r["max_wheel_torque_nm"] > 0.0
 
 
 _HOST = textwrap.dedent(
