@@ -276,12 +276,21 @@ def test_schema_hash_mismatch_refuses_to_arm(tmp_path: Path, elf: Path) -> None:
         board.wait(10)
 
 
-@four_boards
 def test_qemu_restart_is_noticed_and_the_robot_rearms_only_on_command(tmp_path: Path, elf: Path) -> None:
     """QEMU restarted 4 s into the run (the MCU's reset): the daemon notices (the link goes quiet while QEMU
-    starts, or the handshake is forgotten), goes back through the handshake and the calibration, and the board
-    is never armed again in this run (no new start command)."""
-    _rc, _report, err = _fleet(tmp_path, "--duration", "12", "--fault", '1@4:{"reset": true}', timeout_s=240)
+    starts, or the handshake is forgotten) and stops, and the board is never armed again in this run (no new
+    start command). On the two-robot fleet (it fits on two cores). A robot reset while RUNNING ends in
+    STOPPED, which is terminal (docs/daemon.md): it goes back through the handshake and the calibration only
+    when the reset comes before the start (tests/test_daemon.py, test_mcu_reset_...)."""
+    _rc, _report, err = _fleet(
+        tmp_path,
+        "--duration",
+        "12",
+        "--fault",
+        '1@4:{"reset": true}',
+        timeout_s=240,
+        scenario=str(_two_robot_fleet(tmp_path)),
+    )
     run = tmp_path / "run"
     assert (run / "daemon1.log").exists(), err[-3000:]
     journal = [json.loads(ln) for ln in (run / "daemon1.log").read_text().splitlines() if ln.startswith("{")]
@@ -298,9 +307,10 @@ def test_qemu_restart_is_noticed_and_the_robot_rearms_only_on_command(tmp_path: 
         if j.get("event") == "transition" and j["at_unix_s"] <= reset_wall
     ]
     assert before and before[-1][0] == "RUNNING", f"the run was not running at the reset: {before[-2:]}"
-    # noticed (the link lost, or the handshake forgotten), then the handshake and the calibration again
+    # noticed (the link lost, or the handshake forgotten), and a controlled stop
     assert after and after[0][0] in ("LINK", "STOPPING"), after
-    assert "CALIBRATE" in [dst for dst, _ in after], after
+    assert after[-1][0] == "STOPPED", after
+    assert "handshake" in after[0][1] or "link" in after[0][1], after
     summary = json.loads((run / "mock1.json").read_text())
     assert summary["board"]["resets"] == 1 and summary["board"]["starts"] == 2, summary["board"]
     rows = [json.loads(ln) for ln in (run / "truth1.jsonl").read_text().splitlines()[1:]]
