@@ -1,4 +1,6 @@
-"""Processor in the loop: the firmware's qemu build under QEMU with the mock's plant behind its bridge.
+"""Processor in the loop (hil_mock/qemu_stm32.py): the firmware's qemu build under QEMU with the mock's plant
+behind its bridge. (Named after the module it drives; it also runs after tests/test_fleet.py, so that the
+Python-mock fleet's lateness checks do not follow straight on the emulators' load.)
 
 The paper's experiment with all four robots on firmware, the MCU watchdog against a frozen host, a schema
 mismatch, and a reset of the emulated MCU (QEMU restarted). Marked ``hil`` like the other fleet tests (tens of
