@@ -18,6 +18,7 @@ from collections.abc import Iterator
 from typing import BinaryIO, NoReturn
 
 from firmware_protocol.codec import Decoder, encode
+from firmware_protocol.jsontext import depth_within
 from firmware_protocol.messages import SCHEMA_HASH, ProtocolValueError, message_from_json, schema_text
 
 MAX_LINE_BYTES = 64 * 1024
@@ -47,29 +48,6 @@ def _printable(text: str) -> str:
     return out if len(out) <= _MAX_MESSAGE_CHARS else out[: _MAX_MESSAGE_CHARS - 1] + "…"
 
 
-def _depth_ok(text: str) -> bool:
-    """Brackets nested at most MAX_JSON_DEPTH deep (strings skipped): json.loads recurses per level."""
-    depth = 0
-    in_string = escaped = False
-    for c in text:
-        if in_string:
-            if escaped:
-                escaped = False
-            elif c == "\\":
-                escaped = True
-            elif c == '"':
-                in_string = False
-        elif c == '"':
-            in_string = True
-        elif c in "[{":
-            depth += 1
-            if depth > MAX_JSON_DEPTH:
-                return False
-        elif c in "]}":
-            depth -= 1
-    return True
-
-
 def _parse_int(text: str) -> int:
     try:
         return int(text)
@@ -88,7 +66,7 @@ def encode_line(raw: bytes) -> bytes | None:
         raise EncodeInputError(f"not UTF-8 ({e.reason} at byte {e.start})") from None
     if not text or text.startswith("#"):
         return None
-    if not _depth_ok(text):
+    if not depth_within(text, MAX_JSON_DEPTH):
         raise EncodeInputError(f"nested deeper than {MAX_JSON_DEPTH} levels")
     try:
         obj = json.loads(text, parse_int=_parse_int)

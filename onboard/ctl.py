@@ -36,6 +36,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any, NoReturn
 
+from firmware_protocol.jsontext import depth_within
 from onboard import __version__
 from onboard.cli import OneLineParser, config_error, load_fleet_or_exit
 from onboard.entry import run as run_entry
@@ -65,30 +66,6 @@ class RobotView:
     unreadable: str | None = None  # why the last status could not be read (then status is None)
 
 
-def _json_depth_ok(text: str) -> bool:
-    """Whether the brackets of a JSON text nest at most MAX_STATUS_DEPTH deep (strings skipped): json.loads
-    recurses per level and raises RecursionError far below the size cap."""
-    depth = 0
-    in_string = escaped = False
-    for c in text:
-        if in_string:
-            if escaped:
-                escaped = False
-            elif c == "\\":
-                escaped = True
-            elif c == '"':
-                in_string = False
-        elif c == '"':
-            in_string = True
-        elif c in "[{":
-            depth += 1
-            if depth > MAX_STATUS_DEPTH:
-                return False
-        elif c in "]}":
-            depth -= 1
-    return True
-
-
 def _parse_int(text: str) -> int:
     if len(text.lstrip("-")) > _MAX_NUMBER_DIGITS:
         raise StatusError(f"a number of {len(text.lstrip('-'))} digits (at most {_MAX_NUMBER_DIGITS})")
@@ -115,7 +92,7 @@ def read_status(raw: bytes) -> dict[str, Any]:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:
         raise StatusError(f"status is not UTF-8 ({e.reason} at byte {e.start})") from None
-    if not _json_depth_ok(text):
+    if not depth_within(text, MAX_STATUS_DEPTH):
         raise StatusError(f"status nested deeper than {MAX_STATUS_DEPTH} levels")
     try:
         obj = json.loads(text, parse_int=_parse_int, parse_float=_parse_float, parse_constant=_parse_constant)
