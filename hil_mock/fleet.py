@@ -222,16 +222,17 @@ def _die_with_parent() -> None:
 
 
 STAND_IN_NICE = 10
-"""Niceness of the processes that stand in for other machines (the mock STM32s, the router).
+"""Niceness of the processes that stand in for other machines (the mock STM32s, the router) on a host that
+does not permit SCHED_FIFO.
 
 On the robots the STM32 is its own processor and the router runs on the edge server: neither competes with a
 daemon for the Jetson's CPU. Sharing one host, they must not either, or a burst of mock physics delays a
-daemon's tick and the run measures the test rig rather than the daemon. They still get all the CPU they need
-(the whole fleet uses well under the two cores); they just yield it to a daemon that wakes up."""
+daemon's tick and the run measures the test rig rather than the daemon."""
 
 
 def _stand_in_child() -> None:
-    """preexec for a stand-in process: die with the runner, and yield the CPU to the daemons."""
+    """preexec for a stand-in process without real-time scheduling: die with the runner, and yield the CPU to
+    the daemons."""
     _die_with_parent()
     with contextlib.suppress(OSError):
         os.nice(STAND_IN_NICE)
@@ -247,14 +248,33 @@ MAX_PROBES = 4  # one per CPU, up to this many (each costs about 3 % of a core)
 
 
 def _realtime_child(priority: int = DAEMON_RT_PRIORITY) -> None:
-    """preexec for a daemon under the real-time drop-in: die with the runner, SCHED_FIFO 50, reset on fork
-    (CPUSchedulingPolicy=fifo, CPUSchedulingPriority=50, CPUSchedulingResetOnFork=yes of the drop-in)."""
+    """preexec for a daemon under the real-time drop-in: die with the runner, SCHED_FIFO 50 for the daemon and
+    every thread it starts (CPUSchedulingPolicy=fifo, CPUSchedulingPriority=50, CPUSchedulingResetOnFork=no
+    of systemd/onboard-realtime.conf)."""
     _die_with_parent()
-    os.sched_setscheduler(0, os.SCHED_FIFO | os.SCHED_RESET_ON_FORK, os.sched_param(priority))
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
 
 
 def _probe_child() -> None:
     _realtime_child(PROBE_RT_PRIORITY)
+
+
+STAND_IN_RT_PRIORITY = DAEMON_RT_PRIORITY - 1
+"""SCHED_FIFO priority of the stand-ins (mock boards, QEMU, the router) when the daemons run real-time.
+
+Hardware does not wait for a CPU: an MCU that is not run for 100 ms trips its watchdog, a mock that is not run
+for 200 ms starves the daemon of telemetry, and the run then measures the host rather than the daemon. At
+nice 10 they were starved by any ordinary process: with one busy loop at nice 0 beside the paper's experiment,
+a mock was not run for 210 ms, its daemon lost the link and the fleet stopped (the probes held off 12 %). One
+step below the daemons, they never delay a daemon's tick, and ordinary processes never delay them. As the
+daemons', the policy is inherited by their threads and children (the router's Zenoh threads, QEMU), which do
+the stand-in's work."""
+
+
+def _stand_in_realtime_child() -> None:
+    """preexec for a stand-in when the daemons run real-time: die with the runner, SCHED_FIFO 49."""
+    _die_with_parent()
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(STAND_IN_RT_PRIORITY))
 
 
 def realtime_permitted() -> bool:
@@ -272,7 +292,7 @@ def _preexec(stand_in: bool, realtime: bool = False, probe: bool = False) -> Cal
     if not sys.platform.startswith("linux"):
         return None
     if stand_in:
-        return _stand_in_child
+        return _stand_in_realtime_child if realtime else _stand_in_child
     if realtime:
         return _probe_child if probe else _realtime_child
     return _die_with_parent
@@ -293,9 +313,9 @@ class Child:
         realtime: bool = False,
         probe: bool = False,
     ) -> None:
-        """``stand_in``: the process plays another machine (mock STM32, router): run it at STAND_IN_NICE.
-        ``realtime``: a daemon started as under systemd/onboard-realtime.conf (SCHED_FIFO 50); with ``probe``,
-        the stall probe (SCHED_FIFO 51)."""
+        """``stand_in``: the process plays another machine (mock STM32, router): SCHED_FIFO 49 with
+        ``realtime``, else nice 10. ``realtime``: a daemon started as under systemd/onboard-realtime.conf
+        (SCHED_FIFO 50); with ``probe``, the stall probe (SCHED_FIFO 51)."""
         self.name = name
         self.argv = list(argv)
         self.log_path = log_path
@@ -780,7 +800,9 @@ class FleetRun:
             argv = [*cmd, "--listen", self.endpoint, "--config", str(self.fleet_path), "--log-format", "json"]
         else:
             argv = [sys.executable, "-c", _INLINE_ROUTER, self.endpoint]
-        self.router = Child("router", argv, self.run_dir / "router.log", stand_in=True)
+        self.router = Child(
+            "router", argv, self.run_dir / "router.log", stand_in=True, realtime=self.realtime
+        )
         deadline = time.monotonic() + 15.0
         while time.monotonic() < deadline:
             if not self.router.alive():
@@ -821,7 +843,12 @@ class FleetRun:
                 *self.opts.mock_args.get(rid, []),
             ]
             self.mocks[rid] = Child(
-                f"mock-{rid}", argv, self.run_dir / f"mock{rid}.log", stdout_pipe=True, stand_in=True
+                f"mock-{rid}",
+                argv,
+                self.run_dir / f"mock{rid}.log",
+                stdout_pipe=True,
+                stand_in=True,
+                realtime=self.realtime,
             )
         for rid, child in self.mocks.items():
             line = _readline(child, 20.0)
@@ -1094,6 +1121,9 @@ class FleetRun:
         rep["host"] = {
             **self._host,
             "daemon_scheduling": f"fifo-{DAEMON_RT_PRIORITY}" if self.realtime else "other",
+            "stand_in_scheduling": (
+                f"fifo-{STAND_IN_RT_PRIORITY}" if self.realtime else f"nice-{STAND_IN_NICE}"
+            ),
             "stall_probe": self._stall_probe_summary(t_end),
         }
         rep["mocks"] = {str(rid): self._mock_summary(rid) for rid in self.ids}
