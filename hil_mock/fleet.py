@@ -176,26 +176,34 @@ def _proc_cpu_s(pid: int) -> float | None:
         return None
 
 
-def _host_busy_s() -> float | None:
-    """CPU seconds the whole machine has been busy (all cores; /proc/stat: all but idle and iowait)."""
+def _host_busy_s() -> tuple[float, float] | None:
+    """CPU seconds the whole machine has been busy (all cores; /proc/stat: all but idle, iowait and steal),
+    and those the hypervisor gave to other machines (steal)."""
     try:
         with open("/proc/stat", encoding="ascii") as f:
             vals = [int(v) for v in f.readline().split()[1:]]
-        return (sum(vals[:8]) - vals[3] - vals[4]) / CLK_TCK
+        return (sum(vals[:7]) - vals[3] - vals[4]) / CLK_TCK, vals[7] / CLK_TCK
     except (OSError, ValueError, IndexError):
         return None
 
 
-def host_load(busy0: float | None, ours_s: float, window_s: float) -> dict[str, Any]:
-    """The machine's load during the run: its busy CPU % and the part of it not ours (100 = one core)."""
+def host_load(busy0: tuple[float, float] | None, ours_s: float, window_s: float) -> dict[str, Any]:
+    """The machine's load during the run: its busy CPU %, the part of it not ours, and the CPU time the
+    hypervisor took for other machines (steal) (100 = one core)."""
     busy1 = _host_busy_s()
-    out: dict[str, Any] = {"loadavg": None, "busy_cpu_percent": None, "other_cpu_percent": None}
+    out: dict[str, Any] = {
+        "loadavg": None,
+        "busy_cpu_percent": None,
+        "other_cpu_percent": None,
+        "steal_cpu_percent": None,
+    }
     with contextlib.suppress(OSError):
         out["loadavg"] = [float(x) for x in Path("/proc/loadavg").read_text().split()[:3]]
     if busy0 is not None and busy1 is not None and window_s > 0:
-        busy = 100.0 * (busy1 - busy0) / window_s
+        busy = 100.0 * (busy1[0] - busy0[0]) / window_s
         out["busy_cpu_percent"] = round(busy, 1)
         out["other_cpu_percent"] = round(max(0.0, busy - 100.0 * ours_s / window_s), 1)
+        out["steal_cpu_percent"] = round(100.0 * (busy1[1] - busy0[1]) / window_s, 1)
     return out
 
 
@@ -259,22 +267,28 @@ def _probe_child() -> None:
     _realtime_child(PROBE_RT_PRIORITY)
 
 
-STAND_IN_RT_PRIORITY = DAEMON_RT_PRIORITY - 1
-"""SCHED_FIFO priority of the stand-ins (mock boards, QEMU, the router) when the daemons run real-time.
+STAND_IN_RT_NICE = -10
+"""Niceness of the stand-ins (mock boards, QEMU, the router) when the daemons run real-time.
 
 Hardware does not wait for a CPU: an MCU that is not run for 100 ms trips its watchdog, a mock that is not run
-for 200 ms starves the daemon of telemetry, and the run then measures the host rather than the daemon. At
-nice 10 they were starved by any ordinary process: with one busy loop at nice 0 beside the paper's experiment,
-a mock was not run for 210 ms, its daemon lost the link and the fleet stopped (the probes held off 12 %). One
-step below the daemons, they never delay a daemon's tick, and ordinary processes never delay them. As the
-daemons', the policy is inherited by their threads and children (the router's Zenoh threads, QEMU), which do
-the stand-in's work."""
+for 200 ms starves the daemon of telemetry, and the run then measures the host rather than the daemon. At nice
+10 they were starved by any ordinary process: with one busy loop at nice 0 beside the paper's experiment, a
+mock was not run for 210 ms, its daemon lost the link and the fleet stopped (the probes held off 12 %).
+
+Not SCHED_FIFO: a pseudo-terminal's bytes reach the other end through the kernel's unbound workqueue (a
+kworker at normal priority), as a USB serial adapter's do. Measured: 30 bytes written to a pty by a FIFO 50
+process reached its FIFO 50 reader in 0.15 ms (p50), 1.4 ms (p99); with two FIFO 40 busy loops taking both
+cores, p99 510 ms, max 651 ms. With the stand-ins at FIFO 49, the real-time processes used ~150 % of the two
+cores, and a daemon ticked every 10 ms while its mock decoded no command for 119 ms and tripped the watchdog.
+At nice -10 the stand-ins take the CPU from any ordinary process and still leave it to the kernel's workers
+and to the daemons."""
 
 
 def _stand_in_realtime_child() -> None:
-    """preexec for a stand-in when the daemons run real-time: die with the runner, SCHED_FIFO 49."""
+    """preexec for a stand-in when the daemons run real-time: die with the runner, nice -10."""
     _die_with_parent()
-    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(STAND_IN_RT_PRIORITY))
+    with contextlib.suppress(OSError):
+        os.setpriority(os.PRIO_PROCESS, 0, STAND_IN_RT_NICE)
 
 
 def realtime_permitted() -> bool:
@@ -313,7 +327,7 @@ class Child:
         realtime: bool = False,
         probe: bool = False,
     ) -> None:
-        """``stand_in``: the process plays another machine (mock STM32, router): SCHED_FIFO 49 with
+        """``stand_in``: the process plays another machine (mock STM32, router): nice -10 with
         ``realtime``, else nice 10. ``realtime``: a daemon started as under systemd/onboard-realtime.conf
         (SCHED_FIFO 50); with ``probe``, the stall probe (SCHED_FIFO 51)."""
         self.name = name
@@ -764,7 +778,7 @@ class FleetRun:
         self._last_status: dict[int, dict[str, Any]] = {}
         self._overruns_at_end: dict[int, int] = {}
         self._run_mono = (0.0, 0.0)  # monotonic start and end of the run
-        self._host_busy0: float | None = None
+        self._host_busy0: tuple[float, float] | None = None
         self._self_cpu0 = 0.0
         self._host: dict[str, Any] = {}
         self._stalls: list[Stall] = []
@@ -1122,7 +1136,7 @@ class FleetRun:
             **self._host,
             "daemon_scheduling": f"fifo-{DAEMON_RT_PRIORITY}" if self.realtime else "other",
             "stand_in_scheduling": (
-                f"fifo-{STAND_IN_RT_PRIORITY}" if self.realtime else f"nice-{STAND_IN_NICE}"
+                f"nice {STAND_IN_RT_NICE:+d}" if self.realtime else f"nice {STAND_IN_NICE:+d}"
             ),
             "stall_probe": self._stall_probe_summary(t_end),
         }

@@ -97,11 +97,11 @@ def qemu_missing(binary: str = QEMU) -> str | None:
 
 QEMU_NICE = -10
 """The emulated MCU stands for hardware of its own: QEMU and the plant bridge run at this nice value where the
-host permits it, so that the machine's other work does not stall the firmware. In a real-time fleet the mock
-runs SCHED_FIFO 49 (hil_mock/fleet.py, ``STAND_IN_RT_PRIORITY``) and QEMU inherits it, the nice value then
-having no effect. (Measured before the router and the daemons' helper threads were real-time too: four QEMUs
-at FIFO, ~20 % of a core each, starved them: neighbours stale for 0.5 s right after the start, 160-200
-overruns per daemon in 70 s.)"""
+host permits it, so that the machine's other work does not stall the firmware (the fleet runner starts the
+mock itself at this value, ``STAND_IN_RT_NICE``). Not SCHED_FIFO: four QEMUs at ~20 % of a core each then
+starved the router and the daemons' Zenoh threads (measured: neighbours stale for 0.5 s right after the
+start, 160-200 overruns per daemon in 70 s), and real-time stand-ins starve the kernel worker that moves a
+pseudo-terminal's bytes (hil_mock/fleet.py, ``STAND_IN_RT_NICE``)."""
 
 
 def _raise_priority() -> None:

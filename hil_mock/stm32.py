@@ -133,6 +133,8 @@ class BoardCounters:
     resets: int = 0
     physics_steps: int = 0
     loop_wakeups: int = 0
+    wakeups_late_over_20ms: int = 0  # woke more than 20 ms after its deadline (the host did not run it)
+    max_wakeup_late_ms: float = 0.0
     first_torque_wall_s: float | None = None  # first time a non-zero torque reached the wheels
 
 
@@ -256,6 +258,7 @@ class MockStm32:
         self._applied_mnm: tuple[int, int, int, int] = (0, 0, 0, 0)
         self._seen_armed = False
         self._seen_faults = 0
+        self._wake_late_ms = 0.0  # how late the current loop pass woke after its deadline
         self.plant.set_torques(WheelTorques.zero())
 
     def stop(self) -> None:
@@ -307,7 +310,16 @@ class MockStm32:
             self._seen_faults = mcu.faults
             if raised:
                 names = [n for b, n in FAULT_NAMES.items() if raised & b]
-                self._log({"event": "fault", "faults": names, "wall_s": self._wall(mono)})
+                since = None if self.last_cmd_wall_s is None else self._wall(mono) - self.last_cmd_wall_s
+                self._log(
+                    {
+                        "event": "fault",
+                        "faults": names,
+                        "wall_s": self._wall(mono),
+                        "since_last_command_ms": None if since is None else round(since * 1e3, 1),
+                        "wakeup_late_ms": round(self._wake_late_ms, 1),
+                    }
+                )
         t = mcu.torque_mnm
         if t == self._applied_mnm:
             return
@@ -484,7 +496,8 @@ class MockStm32:
             deadlines.append(self._replug_at)
         if self._schedule:
             deadlines.append(self._mono0 + self._schedule[0][0] / self.opts.time_scale)
-        for key, _ in self._sel.select(max(0.0, min(deadlines) - now)):
+        wake_at = min(deadlines)
+        for key, _ in self._sel.select(max(0.0, wake_at - now)):
             if key.data == "pty":
                 if not self.pty.read_ready():
                     self.pty.unplug()
@@ -493,6 +506,18 @@ class MockStm32:
                 self._serve_control()
         self.counters.loop_wakeups += 1
         mono = time.monotonic()
+        self._wake_late_ms = max(0.0, (mono - wake_at) * 1e3)
+        if self._wake_late_ms > 20.0:
+            self.counters.wakeups_late_over_20ms += 1
+            if self.counters.wakeups_late_over_20ms <= 20:  # the first ones, to lay against other journals
+                self._log(
+                    {
+                        "event": "late_wakeup",
+                        "late_ms": round(self._wake_late_ms, 1),
+                        "wall_s": self._wall(mono),
+                    }
+                )
+        self.counters.max_wakeup_late_ms = max(self.counters.max_wakeup_late_ms, round(self._wake_late_ms, 1))
         self._advance(mono)
         while self._schedule and mono >= self._mono0 + self._schedule[0][0] / self.opts.time_scale:
             _, cmd = self._schedule.pop(0)
