@@ -224,6 +224,8 @@ class Daemon:
             on_command=self._on_command,
             on_halt=self._on_halt if self.fleet_stop else None,
             watched=self.out_neighbours,
+            wall=wall,
+            mono=mono,
         )
         self.depth = _depths(self.formation)[self.rid]
         self._beat_every = max(1, round(cfg.rates.control_hz / HEARTBEAT_HZ))
@@ -364,16 +366,16 @@ class Daemon:
         ):
             self.estimator.update(f)
 
-    def _on_neighbour_state(self, rid: int, payload: bytes) -> None:
+    def _on_neighbour_state(self, rid: int, payload: bytes, arrival_wall: float, arrival_mono: float) -> None:
+        """A state or heartbeat, drained from the bus at the tick and judged at its arrival time."""
         try:
             msg = wire.decode(payload, expected_id=rid)
         except wire.WireError as e:
             self.cache.reject(rid, e.reason)
             return
-        now = self._wall()
-        accepted = self.cache.accept(msg, now, self._mono())
+        accepted = self.cache.accept(msg, arrival_wall, arrival_mono)
         if accepted and self.sm.state is State.RUNNING and rid in self.in_neighbours:
-            self._arrival_ages.add(now - msg.sent_unix_s)
+            self._arrival_ages.add(arrival_wall - msg.sent_unix_s)
 
     def _on_neighbour_alive(self, rid: int, alive: bool) -> None:
         self.cache.set_alive(rid, alive)
@@ -507,6 +509,7 @@ class Daemon:
     def _tick(self, now_mono: float, dt: float, lateness: float) -> None:
         now = self._wall()
         sm = self.sm
+        self.bus.deliver_states()
         for f in self.board.read(now_mono):
             self._on_frame(f)
         self._health(now, now_mono)
@@ -683,6 +686,7 @@ class Daemon:
             "states_rejected": self.cache.rejected_total(),
             "published": self.bus.published,
             "received": self.bus.received,
+            "states_dropped": self.bus.states_dropped,
             "halts_sent": self.halts_sent,
             "halts_received": self.halts_received,
             "commands_unreadable": self.commands_unreadable,
@@ -753,6 +757,7 @@ class Daemon:
                 "open": self.bus.is_open,
                 "published": self.bus.published,
                 "received": self.bus.received,
+                "dropped": self.bus.states_dropped,
                 "rejected": self.cache.rejected_total(),
                 "publish_errors": self.bus.publish_errors,
             },

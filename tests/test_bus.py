@@ -72,13 +72,15 @@ class Inbox:
         self.alive: list[tuple[int, bool]] = []
         self.cmds: list[tuple[str, bytes]] = []
         self.threads: set[int] = set()
+        self.arrivals: list[tuple[float, float]] = []
 
     def bus(self, cfg: Any, keys: Keys, rid: int, nbs: tuple[int, ...]) -> Bus:
         import threading
 
-        def on_state(j: int, p: bytes) -> None:
+        def on_state(j: int, p: bytes, wall: float, mono: float) -> None:
             self.threads.add(threading.get_ident())
             self.states.append((j, p))
+            self.arrivals.append((wall, mono))
 
         return Bus(
             cfg,
@@ -122,11 +124,18 @@ def test_two_sessions_through_the_router(router: ZenohConfig) -> None:
                 c.publish_state(state(2, seq))  # not an in-neighbour of 1: never delivered
                 b.publish_state(state(1, seq))  # 0 has no in-neighbours: never delivered to 0
                 await asyncio.sleep(0.005)
-            await until(lambda: len(b_in.states) >= 19)
+            await asyncio.sleep(0.2)
+            assert b_in.states == []  # queued, not delivered until the loop drains them
+            t_drain = (time.time(), time.monotonic())
+            assert b.deliver_states() >= 19 and a.deliver_states() == 0 and c.deliver_states() == 0
             assert {j for j, _ in b_in.states} == {0}
             assert a_in.states == []
             assert wire.decode(b_in.states[-1][1], expected_id=0).seq == 19
             assert b_in.threads == {loop_thread}  # handed to the loop, not run on zenoh's thread
+            # stamped at arrival, in order, before the drain
+            assert all(w <= t_drain[0] and m <= t_drain[1] for w, m in b_in.arrivals)
+            assert [m for _, m in b_in.arrivals] == sorted(m for _, m in b_in.arrivals)
+            assert b.received == len(b_in.states) and b.states_dropped == 0
             # a fleet command from an operator session
             op = zenoh.open(session_config(router))
             try:

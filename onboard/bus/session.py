@@ -2,7 +2,10 @@
 
 Rules (docs/facts.md §1):
 - Zenoh callbacks run on a Zenoh-owned thread; a slow one stalls the whole session. Ours only copy the payload
-  and hand it to the asyncio loop with ``call_soon_threadsafe``; decoding and validation run on the loop.
+  and hand it over; decoding and validation run on the loop. Neighbour states and heartbeats (~100 a second
+  per in-neighbour) go into a queue, stamped with their arrival time, which the loop drains at its tick
+  (:meth:`Bus.deliver_states`): waking the loop for each cost more than the tick's own work. The rare
+  samples (liveliness, commands, halts) wake the loop at once with ``call_soon_threadsafe``.
 - ``zenoh.open`` of a client blocks until the router answers: it runs on a daemon thread, so the loop never
   waits for it, and a process told to exit meanwhile is not held by it.
 - The session is always closed on the way out (a callback subscriber left declared hangs the interpreter).
@@ -13,6 +16,8 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import threading
+import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -20,10 +25,14 @@ import zenoh
 
 from onboard.bus.keys import COMMANDS, Keys
 
-OnState = Callable[[int, bytes], None]  # (robot id from the key, payload)
+OnState = Callable[[int, bytes, float, float], None]  # (robot id from the key, payload, arrival wall, mono)
 OnAlive = Callable[[int, bool], None]  # (robot id, alive)
 OnCommand = Callable[[str, bytes], None]  # (command name, payload)
 OnHalt = Callable[[int, bytes], None]  # (robot id from the key, payload)
+
+MAX_QUEUED_STATES = 4096
+"""States waiting for the loop's next drain beyond this are dropped (oldest first) and counted: at ~300 a
+second, a loop stalled for 13 s (the systemd watchdog ends it long before)."""
 
 
 class Bus:
@@ -39,11 +48,14 @@ class Bus:
         on_command: OnCommand,
         on_halt: OnHalt | None = None,
         watched: tuple[int, ...] = (),
+        wall: Callable[[], float] = time.time,
+        mono: Callable[[], float] = time.monotonic,
     ) -> None:
         """``in_neighbours``: the robots whose states and liveliness this robot reads. ``watched``: robots it
         only watches (its out-neighbours): their heartbeats (the state at ~10 Hz) and liveliness, handed to
-        ``on_state`` and ``on_alive`` like the others. ``on_halt``: the fleet's halt notices
-        (``<prefix>/robot/*/halt``, the own one excluded); None: not subscribed."""
+        ``on_state`` and ``on_alive`` like the others. ``on_state`` is called from :meth:`deliver_states`,
+        with the wall-clock and monotonic times (``wall``, ``mono``) at which the sample arrived. ``on_halt``:
+        the fleet's halt notices (``<prefix>/robot/*/halt``, the own one excluded); None: not subscribed."""
         self._config = config
         self.keys = keys
         self.robot_id = robot_id
@@ -65,6 +77,10 @@ class Bus:
         self.published = 0
         self.publish_errors = 0
         self.received = 0
+        self.states_dropped = 0  # queued beyond MAX_QUEUED_STATES before the loop drained them
+        self._wall = wall
+        self._mono = mono
+        self._states: deque[tuple[int, bytes, float, float]] = deque()
 
     @property
     def is_open(self) -> bool:
@@ -79,8 +95,16 @@ class Bus:
             loop.call_soon_threadsafe(fn, *args)
 
     def _state_cb(self, rid: int) -> Callable[[Any], None]:
+        states, wall, mono = self._states, self._wall, self._mono
+
         def cb(sample: Any) -> None:
-            self._post(self._deliver_state, rid, sample.payload.to_bytes())
+            if self._closed:
+                return
+            if len(states) >= MAX_QUEUED_STATES:
+                with contextlib.suppress(IndexError):
+                    states.popleft()
+                    self.states_dropped += 1
+            states.append((rid, sample.payload.to_bytes(), wall(), mono()))
 
         return cb
 
@@ -100,9 +124,19 @@ class Bus:
             return
         self._post(self._on_halt, rid, sample.payload.to_bytes())
 
-    def _deliver_state(self, rid: int, payload: bytes) -> None:
-        self.received += 1
-        self._on_state(rid, payload)
+    def deliver_states(self) -> int:
+        """On the loop: hand every state queued since the last call to ``on_state``, oldest first. Returns how
+        many."""
+        states, n = self._states, 0
+        while states:
+            try:
+                rid, payload, wall, mono = states.popleft()
+            except IndexError:
+                break
+            n += 1
+            self._on_state(rid, payload, wall, mono)
+        self.received += n
+        return n
 
     # -- life cycle ------------------------------------------------------------------------------------------
     def _declare(self, session: Any) -> None:
