@@ -1,0 +1,655 @@
+"""One HIL fleet run, from bring-up to report (the steps are in hil_mock/fleet/__init__.py)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import math
+import os
+import shutil
+import socket
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+from hil_mock.fleet.bus import FleetBus
+from hil_mock.fleet.metrics import read_journal, recording_stats
+from hil_mock.fleet.notify import NotifyReceiver
+from hil_mock.fleet.options import (
+    READY_TIMEOUT_S,
+    ROUTER,
+    TRUTH_HZ,
+    WATCHDOG_USEC,
+    FleetError,
+    FleetOptions,
+    FleetResult,
+)
+from hil_mock.fleet.processes import (
+    DAEMON_RT_PRIORITY,
+    EMULATOR_RT_PRIORITY,
+    INLINE_ROUTER,
+    MAX_PROBES,
+    PROBE_RT_PRIORITY,
+    STAND_IN_NICE,
+    STAND_IN_RT_NICE,
+    Child,
+    console_script,
+    describe_exit,
+    free_port,
+    host_busy_s,
+    host_load,
+    log_tail,
+    realtime_permitted,
+    stop_all,
+)
+from hil_mock.fleet.rundir import fleet_file_for_run, zenoh_client_config
+from hil_mock.fleet.truth import read_truth, truth_trace
+from hil_mock.report import Trace, build_report
+from hil_mock.stallprobe import ProbeJournal, Stall, overlapping, read_probe_journal
+from hil_mock.stm32 import send_control
+from onboard.core.config import FleetConfig
+
+# ------------------------------------------------------------------------------------------------ the run
+
+
+class FleetRun:
+    """One run; :func:`run_fleet` is the entry point."""
+
+    def __init__(self, cfg: FleetConfig, opts: FleetOptions) -> None:
+        self.opts = opts
+        if opts.realtime == "off":
+            self.realtime = False
+        else:
+            self.realtime = realtime_permitted()
+            if opts.realtime == "on" and not self.realtime:
+                raise FleetError(
+                    "--realtime on: this host does not permit SCHED_FIFO (needs root or CAP_SYS_NICE)"
+                )
+        self.duration_s = opts.duration_s if opts.duration_s is not None else cfg.duration_s
+        self.temporary = opts.run_dir is None  # removed after a successful run; kept after a failure
+        if opts.run_dir is not None:
+            self.run_dir = Path(opts.run_dir)
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+        else:
+            self.run_dir = Path(tempfile.mkdtemp(prefix="hil-fleet-"))
+        self.port = free_port()
+        self.endpoint = f"tcp/127.0.0.1:{self.port}"
+        self.fleet_path = self.run_dir / "fleet.yaml"
+        self.cfg = fleet_file_for_run(cfg, self.endpoint, self.duration_s, self.fleet_path)
+        self.zenoh_path = self.run_dir / "zenoh-client.json5"
+        self.zenoh_path.write_text(json.dumps(zenoh_client_config(self.cfg, self.endpoint), indent=1))
+        self.ids = [r.id for r in self.cfg.robots]
+        self.router: Child | None = None
+        self.probes: list[Child] = []
+        self.mocks: dict[int, Child] = {}
+        self.daemons: dict[int, Child] = {}
+        self.notify: dict[int, NotifyReceiver] = {}
+        self.devices: dict[int, str] = {}
+        self.bus: FleetBus | None = None
+        self.start_at: float | None = None
+        self.events: list[dict[str, Any]] = []
+        self.stopped_by: str | None = None
+        self._last_status: dict[int, dict[str, Any]] = {}
+        self._overruns_at_end: dict[int, int] = {}
+        self._run_mono = (0.0, 0.0)  # monotonic start and end of the run
+        self._host_busy0: tuple[float, float] | None = None
+        self._self_cpu0 = 0.0
+        self._host: dict[str, Any] = {}
+        self._stalls: list[Stall] = []
+        self._probe_journals: list[ProbeJournal] = []
+
+    def _say(self, text: str) -> None:
+        if self.opts.progress is not None:
+            self.opts.progress(text)
+
+    def _stop_requested(self) -> bool:
+        return self.opts.stop_event is not None and self.opts.stop_event.is_set()
+
+    # -- bring-up -------------------------------------------------------------------------------------
+    def start_probes(self) -> None:
+        """The host-stall probes (hil_mock/stallprobe.py), one pinned to each CPU this process may use, above
+        the daemons when they run real-time."""
+        cpus = sorted(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else [None]
+        for cpu in cpus[:MAX_PROBES]:
+            argv = [
+                sys.executable,
+                "-m",
+                "hil_mock.stallprobe",
+                *([] if cpu is None else ["--cpu", str(cpu)]),
+            ]
+            name = "stall-probe" if cpu is None else f"stall-probe-{cpu}"
+            self.probes.append(
+                Child(name, argv, self.run_dir / f"{name}.log", realtime=self.realtime, probe=True)
+            )
+
+    def start_router(self) -> None:
+        cmd = console_script("onboard-router")
+        if cmd is not None:
+            argv = [*cmd, "--listen", self.endpoint, "--config", str(self.fleet_path), "--log-format", "json"]
+        else:
+            argv = [sys.executable, "-c", INLINE_ROUTER, self.endpoint]
+        self.router = Child(
+            "router", argv, self.run_dir / "router.log", stand_in=True, realtime=self.realtime
+        )
+        deadline = time.monotonic() + 15.0
+        while time.monotonic() < deadline:
+            if not self.router.alive():
+                raise FleetError(
+                    f"the router exited with {self.router.popen.returncode}: see {self.router.log_path}"
+                )
+            with contextlib.suppress(OSError), socket.create_connection(("127.0.0.1", self.port), 0.2):
+                return
+            time.sleep(0.05)
+        raise FleetError(f"the router does not listen on {self.endpoint} after 15 s")
+
+    def _recording(self, kind: str, rid: int) -> Path:
+        base = self.opts.record_dir if self.opts.record_dir is not None else self.run_dir
+        base.mkdir(parents=True, exist_ok=True)
+        return base / f"{kind}{rid}.jsonl"
+
+    def start_mocks(self) -> None:
+        cmd = console_script("hil-mock") or [sys.executable, "-m", "hil_mock.cli"]
+        for rid in self.ids:
+            link = self.run_dir / f"robot{rid}.tty"
+            argv = [
+                *cmd,
+                "stm32",
+                "--config",
+                str(self.fleet_path),
+                "--id",
+                str(rid),
+                "--link",
+                str(link),
+                "--trace",
+                str(self._recording("truth", rid)),
+                "--trace-hz",
+                str(TRUTH_HZ),
+                "--summary",
+                str(self.run_dir / f"mock{rid}.json"),
+                "--control",
+                str(self.run_dir / f"mock{rid}.sock"),
+                *self.opts.mock_args.get(rid, []),
+            ]
+            self.mocks[rid] = Child(
+                f"mock-{rid}",
+                argv,
+                self.run_dir / f"mock{rid}.log",
+                stdout_pipe=True,
+                stand_in=True,
+                realtime=self.realtime,
+                emulator="--firmware" in self.opts.mock_args.get(rid, []),
+            )
+        for rid, child in self.mocks.items():
+            line = _readline(child, 20.0)
+            if not line:
+                raise FleetError(
+                    f"mock {rid} printed no device (exit {child.popen.poll()}): see {child.log_path}"
+                )
+            self.devices[rid] = line
+
+    def start_daemons(self) -> None:
+        cmd = console_script("onboard") or [sys.executable, "-m", "onboard.cli"]
+        base_env = {
+            k: v
+            for k, v in os.environ.items()
+            if k in ("PATH", "LANG", "LC_ALL", "HOME", "TZ", "PYTHONPATH", "VIRTUAL_ENV")
+        }
+        for r in self.cfg.robots:
+            sock = self.run_dir / f"notify{r.id}.sock"
+            self.notify[r.id] = NotifyReceiver(sock)
+            env = {
+                **base_env,
+                "NOTIFY_SOCKET": str(sock),
+                "WATCHDOG_USEC": str(WATCHDOG_USEC),
+                "INVOCATION_ID": f"hil-{os.getpid()}-{r.id}",
+                "PYTHONFAULTHANDLER": "1",  # as systemd/onboard@.service: a crash dumps every thread's stack
+            }
+            argv = [
+                *cmd,
+                "--role",
+                r.role,
+                "--id",
+                str(r.id),
+                "--config",
+                str(self.fleet_path),
+                "--zenoh-config",
+                str(self.zenoh_path),
+                "--serial",
+                self.devices[r.id],
+                "--log-format",
+                "json",
+                "--record",
+                str(self._recording("robot", r.id)),
+            ]
+            self.daemons[r.id] = Child(
+                f"daemon-{r.id}",
+                argv,
+                self.run_dir / f"daemon{r.id}.log",
+                env=env,
+                cwd="/",
+                realtime=self.realtime,
+            )
+
+    def children(self) -> list[Child]:
+        out = [*self.daemons.values(), *self.mocks.values()]
+        out += [self.router] if self.router is not None else []
+        return out + self.probes
+
+    def _states(self) -> dict[int, str]:
+        assert self.bus is not None
+        st = self.bus.statuses()
+        self._last_status.update(st)
+        return {rid: str(s.get("state", "?")) for rid, s in st.items()}
+
+    def _check_alive(self, allow_dead: Iterable[int] = ()) -> None:
+        allow_dead = set(allow_dead)
+        router = [self.router] if self.router and ROUTER not in allow_dead else []
+        for c in [*self.mocks.values(), *router]:
+            if not c.alive():
+                raise FleetError(f"{c.name} exited with {c.popen.returncode}: see {c.log_path}")
+        for rid, c in self.daemons.items():
+            if rid not in allow_dead and not c.alive():
+                raise FleetError(f"{c.name} exited with {c.popen.returncode}: see {c.log_path}")
+
+    def wait_ready(self) -> None:
+        deadline = time.monotonic() + min(self.opts.ready_timeout_s, READY_TIMEOUT_S)
+        last_say = 0.0
+        while True:
+            for n in self.notify.values():
+                n.poll()
+            self._check_alive()
+            states = self._states()
+            # READY in the status: calibrated, versions matched, in-neighbours fresh (sd_notify's READY=1
+            # comes after the calibration, before the neighbours are known: it is recorded, not waited for)
+            if all(states.get(rid) == "READY" for rid in self.ids):
+                return
+            if self._stop_requested():
+                raise FleetError("stopped before the start")
+            now = time.monotonic()
+            if now > deadline:
+                raise FleetError(
+                    f"not every daemon became READY within {self.opts.ready_timeout_s:.0f} s: "
+                    f"{ {rid: states.get(rid, 'no status') for rid in self.ids} }"
+                )
+            if now - last_say > 1.0:
+                last_say = now
+                self._say(
+                    "waiting for READY: " + " ".join(f"{rid}:{states.get(rid, '-')}" for rid in self.ids)
+                )
+            time.sleep(0.1)
+
+    def send_start(self) -> None:
+        assert self.bus is not None
+        delay = (
+            self.opts.start_delay_s
+            if self.opts.start_delay_s is not None
+            else self.cfg.failsafe.start_delay_s
+        )
+        self.start_at = time.time() + delay
+        body = {"at_unix_s": self.start_at}
+        self.bus.command("start", body)
+        self.events.append({"event": "start", "at_unix_s": self.start_at, "sent_unix_s": time.time()})
+        # the command may be lost (congestion control DROP): repeat until every robot has it scheduled
+        t_end = time.monotonic() + delay * 0.8
+        while time.monotonic() < t_end:
+            time.sleep(0.2)
+            st = self.bus.statuses()
+            if all(st.get(rid, {}).get("start_at_unix_s") for rid in self.ids):
+                return
+            self.bus.command("start", body)
+
+    # -- the run --------------------------------------------------------------------------------------
+    def run(self) -> None:
+        assert self.start_at is not None
+        t_stop = self.start_at + self.duration_s
+        kills = sorted(self.opts.kill, key=lambda k: k[1])
+        faults = sorted(self.opts.faults, key=lambda f: f[1])
+        self._run_mono = (time.monotonic(), time.monotonic())
+        self._host_busy0 = host_busy_s()
+        self._self_cpu0 = time.process_time()
+        killed: set[int] = set()
+        for c in self.children():
+            c.mark()
+        last_say = 0.0
+        while True:
+            now = time.time()
+            t = now - self.start_at
+            if now >= t_stop + 0.3 or self._stop_requested():
+                if self._stop_requested():
+                    self.stopped_by = self.stopped_by or "signal"
+                break
+            while kills and t >= kills[0][1]:
+                rid, _ = kills.pop(0)
+                if rid == ROUTER and self.router is not None:
+                    self.router.sample()
+                    self.events.append({"event": "kill", "robot": "router", "t_s": t, "unix_s": time.time()})
+                    self.router.kill()
+                    killed.add(rid)
+                elif rid in self.daemons:
+                    self.daemons[rid].sample()
+                    self.events.append({"event": "kill", "robot": rid, "t_s": t, "unix_s": time.time()})
+                    self.daemons[rid].kill()
+                    killed.add(rid)
+            while faults and t >= faults[0][1]:
+                rid, _, cmd = faults.pop(0)
+                sent = time.time()
+                try:
+                    reply = send_control(str(self.run_dir / f"mock{rid}.sock"), cmd)
+                    ok = bool(reply.get("ok"))
+                except (OSError, ValueError) as e:
+                    ok, reply = False, {"error": str(e)}
+                event = {"event": "fault", "robot": rid, "command": cmd, "t_s": t, "unix_s": sent}
+                self.events.append(event if ok else {**event, "error": reply.get("error")})
+            for n in self.notify.values():
+                n.poll()
+            self._check_alive(allow_dead=killed)
+            if time.monotonic() - last_say >= 1.0:
+                last_say = time.monotonic()
+                self._say(self._progress_line(t))
+            time.sleep(0.1)
+        self._run_mono = (self._run_mono[0], time.monotonic())
+        for c in self.children():
+            if c.alive():
+                c.sample()
+        ours = sum(c.stats.cpu_s for c in self.children()) + time.process_time() - self._self_cpu0
+        self._host = host_load(self._host_busy0, ours, self._run_mono[1] - self._run_mono[0])
+        self._states()
+        self._overruns_at_end = self._overrun_counters()
+
+    def _stand_in_scheduling(self) -> str:
+        if not self.realtime:
+            return f"nice {STAND_IN_NICE:+d}"
+        if any("--firmware" in self.opts.mock_args.get(rid, []) for rid in self.ids):
+            return f"fifo-{EMULATOR_RT_PRIORITY} (emulated boards), nice {STAND_IN_RT_NICE:+d} (router)"
+        return f"nice {STAND_IN_RT_NICE:+d}"
+
+    def _overrun_counters(self) -> dict[int, int]:
+        """The daemons' cumulative overrun counters in their latest status (≤ 0.5 s old)."""
+        out: dict[int, int] = {}
+        for rid, st in self._last_status.items():
+            n = (st.get("loop") or {}).get("overruns")
+            if isinstance(n, int):
+                out[rid] = n
+        return out
+
+    def _progress_line(self, t: float) -> str:
+        states = self._states()
+        parts = []
+        worst = 0.0
+        for rid in self.ids:
+            s = self._last_status.get(rid, {})
+            parts.append(f"{rid}:{states.get(rid, '-')}")
+            f = s.get("formation") or {}
+            for k in ("eta_x_m", "eta_y_m"):
+                v = f.get(k)
+                if isinstance(v, (int, float)) and math.isfinite(v):
+                    worst = max(worst, abs(v))
+        cpu = []
+        for c in [*self.daemons.values(), *self.mocks.values()]:
+            p = c.cpu_percent_now()
+            cpu.append("-" if p is None else f"{p:.0f}")
+        return (
+            f"t={t:6.1f}/{self.duration_s:.0f} s  {' '.join(parts)}  max|η|={worst:.3f} m  "
+            f"cpu% daemons {'/'.join(cpu[: len(self.daemons)])} mocks {'/'.join(cpu[len(self.daemons) :])}"
+        )
+
+    def shutdown(self) -> None:
+        """The clean way down: stop command, SIGTERM the daemons, then the mocks, then the router."""
+        if self.bus is not None and self.start_at is not None and self.stopped_by is None:
+            with contextlib.suppress(Exception):
+                self.bus.command("stop", {"reason": "hil-mock fleet: end of run"})
+            deadline = time.monotonic() + 1.5
+            while time.monotonic() < deadline:
+                states = self._states()
+                if all(states.get(r) == "STOPPED" or not self.daemons[r].alive() for r in self.ids):
+                    break
+                time.sleep(0.1)
+        for c in self.children():  # a run cut short by an error was not sampled at its end
+            if c.alive() and c.stats.window_s == 0.0:
+                c.sample()
+        with contextlib.suppress(Exception):
+            if self.bus is not None:
+                self._states()
+        stop_all(self.daemons.values())
+        stop_all(self.mocks.values())
+        if self.bus is not None:
+            self.bus.close()
+            self.bus = None
+        if self.router is not None:
+            stop_all([self.router])
+        stop_all(self.probes)
+        for n in self.notify.values():
+            n.poll()
+            n.close()
+        for c in self.children():
+            c.close()
+
+    # -- the report -----------------------------------------------------------------------------------
+    def report(self) -> tuple[dict[str, Any], Trace]:
+        assert self.start_at is not None
+        truths: dict[int, list[list[Any]]] = {}
+        for rid in self.ids:
+            _, rows = read_truth(self._recording("truth", rid))
+            truths[rid] = rows
+        t_end = min(rows[-1][0] for rows in truths.values() if rows) - self.start_at
+        t_end = min(t_end, self.duration_s)
+        if t_end <= 0:
+            raise FleetError("the run ended before its start")
+        recordings: dict[int, Trace] = {}
+        for rid in self.ids:
+            with contextlib.suppress(OSError, ValueError):
+                recordings[rid] = Trace.read_jsonl(self._recording("robot", rid))
+        trace = truth_trace(self.cfg, truths, self.start_at, t_end, recordings=recordings)
+        self._probe_journals = [read_probe_journal(read_journal(p.log_path)) for p in self.probes]
+        self._stalls = [s for j in self._probe_journals for s in j.stalls]
+        rep = build_report(self.cfg, trace)
+        rep["wall_s"] = t_end
+        rep["sim_s"] = t_end
+        rep["source"] = "hil-mock fleet"
+        rep["start_at_unix_s"] = self.start_at
+        rep["stopped_by"] = self.stopped_by or "end of run"
+        rep["events"] = self.events
+        rep["robots"] = {str(rid): self._robot_metrics(rid, truths[rid]) for rid in self.ids}
+        rep["processes"] = {c.name: c.stats.as_dict() for c in self.children()}
+        total = sum(c.stats.cpu_percent for c in self.children() if c not in self.probes)
+        rep["cpu_percent_total"] = round(total, 1)
+        rep["cpu_cores"] = os.cpu_count()
+        rep["host"] = {
+            **self._host,
+            "daemon_scheduling": f"fifo-{DAEMON_RT_PRIORITY}" if self.realtime else "other",
+            "stand_in_scheduling": self._stand_in_scheduling(),
+            "stall_probe": self._stall_probe_summary(t_end),
+        }
+        rep["mocks"] = {str(rid): self._mock_summary(rid) for rid in self.ids}
+        for rid, m in rep["mocks"].items():  # --mcu qemu: QEMU is the mock's child, not ours
+            if m and m.get("qemu_cpu_percent") is not None:
+                rep["robots"][rid]["qemu_cpu_percent"] = round(m["qemu_cpu_percent"], 1)
+                rep["cpu_percent_total"] = round(rep["cpu_percent_total"] + m["qemu_cpu_percent"], 1)
+        rep["overruns_total"] = sum(int(r.get("overruns") or 0) for r in rep["robots"].values())
+        rep["overruns_unexplained_total"] = sum(
+            int(r.get("overruns_unexplained") or 0) for r in rep["robots"].values()
+        )
+        return rep, trace
+
+    def _overrun_attribution(
+        self, journal: list[dict[str, Any]], overruns: int | None, running_at: float | None
+    ) -> dict[str, Any]:
+        """Each overrun the daemon logged during the run, laid against the stall probe's stalls: those the
+        probe shared were the host's (``overruns_host_stall``), the others ours (``overruns_unexplained``,
+        which also counts overruns the daemon counted but did not log)."""
+        assert self.start_at is not None
+        since = self.start_at if running_at is None else running_at
+        events = []
+        for e in journal:
+            d, done = e.get("deadline_unix_s"), e.get("done_unix_s")
+            if e.get("event") != "overrun" or not isinstance(d, (int, float)):
+                continue
+            if not isinstance(done, (int, float)) or d < since:
+                continue
+            stall = overlapping(d, done, self._stalls)
+            events.append(
+                {
+                    "t_s": round(d - self.start_at, 3),
+                    "late_ms": e.get("late_ms"),
+                    "work_ms": e.get("work_ms"),
+                    "host_stall_ms": None if stall is None else round(stall.gap_s * 1e3, 1),
+                }
+            )
+        host = sum(1 for e in events if e["host_stall_ms"] is not None)
+        return {
+            "overrun_events": events,
+            "overruns_host_stall": host,
+            "overruns_unexplained": None if overruns is None else max(0, overruns - host),
+        }
+
+    def _stall_probe_summary(self, t_end: float) -> dict[str, Any]:
+        """What the stall probe saw during the run (stalls overlapping [start, start + t_end])."""
+        assert self.start_at is not None
+        lo, hi = self.start_at, self.start_at + t_end
+        in_run = [x for x in self._stalls if x.end_unix_s >= lo and x.start_unix_s <= hi]
+        sums = [j.summary for j in self._probe_journals if j.summary is not None]
+        held = [j.held_off_percent(lo, hi) for j in self._probe_journals]
+        return {
+            "scheduling": f"fifo-{PROBE_RT_PRIORITY}" if self.realtime else "other",
+            "probes": len(self.probes),
+            "ran": bool(self.probes) and len(sums) == len(self.probes),
+            "wakeups": min((int(x.get("wakeups") or 0) for x in sums), default=None),  # of the least awake
+            "threshold_ms": sums[0].get("threshold_ms") if sums else None,
+            "stalls": len(in_run),
+            "max_gap_ms": round(max((x.gap_s for x in in_run), default=0.0) * 1e3, 1),
+            "stalled_ms": round(sum(x.gap_s for x in in_run) * 1e3, 1),
+            # during the run, the worst probe's (None: no probe's intervals cover the run)
+            "held_off_percent": max((h for h in held if h is not None), default=None),
+            # over each probe's whole life (bring-up included), the worst probe's
+            "gap_p99_ms": max((float(x.get("gap_p99_ms") or 0.0) for x in sums), default=None),
+            "gap_p999_ms": max((float(x.get("gap_p999_ms") or 0.0) for x in sums), default=None),
+        }
+
+    def _mock_summary(self, rid: int) -> dict[str, Any] | None:
+        path = self.run_dir / f"mock{rid}.json"
+        try:
+            data: dict[str, Any] = json.loads(path.read_text())
+        except (OSError, ValueError):
+            return None
+        return {
+            "last_command": data.get("last_command"),
+            "first_torque_unix_s": data.get("board", {}).get("first_torque_wall_s"),
+            "watchdog_trips": data.get("watchdog_trips"),
+            "faults": data.get("faults"),
+            "rx": data.get("decoder"),
+            "telemetry_frames": data.get("board", {}).get("telemetry"),
+            "mcu": data.get("mcu", "python"),
+            "qemu_cpu_percent": data.get("qemu_cpu_percent"),
+        }
+
+    def _robot_metrics(self, rid: int, truth: list[list[Any]]) -> dict[str, Any]:
+        d = self.daemons[rid]
+        out: dict[str, Any] = {
+            "loop_hz": None,
+            "lateness_p50_us": None,
+            "lateness_p99_us": None,
+            "lateness_max_us": None,
+            "overruns": None,
+            "neighbour_age_p50_ms": None,
+            "neighbour_age_p99_ms": None,
+            "crc_errors": None,
+            "resyncs": None,
+            "cpu_percent": round(d.stats.cpu_percent, 2),
+            "rss_mb": round(d.stats.rss_mb, 1),
+            "exit_code": d.stats.exit_code,
+        }
+        # The daemon resets its loop statistics when it enters RUNNING: its counter covers the run only.
+        end = self._overruns_at_end.get(rid)
+        if end is not None:
+            out["overruns"] = end
+        rec = self._recording("robot", rid)
+        if rec.exists():
+            with contextlib.suppress(OSError, ValueError):
+                stats = recording_stats(rec, rid, 1.0 / self.cfg.rates.control_hz, self._stalls)
+                out.update({k: v for k, v in stats.items() if k != "ticks"})
+        journal = read_journal(d.log_path)
+        stopped = [e for e in journal if e.get("event") == "stopped"]
+        # the daemon's own counter covers its whole life (start-up and calibration included)
+        out["overruns_lifetime"] = stopped[-1].get("overruns") if stopped else None
+        if stopped and isinstance(stopped[-1].get("overruns"), int):  # the final count, from the journal
+            out["overruns"] = stopped[-1]["overruns"]
+        for k in ("neighbour_arrival_age_p50_ms", "neighbour_arrival_age_p99_ms"):  # only the daemon knows
+            out[k] = stopped[-1].get(k) if stopped else None
+        st = self._last_status.get(rid)
+        if st is not None:
+            loop = st.get("loop") or {}
+            if out["overruns_lifetime"] is None:
+                out["overruns_lifetime"] = loop.get("overruns")
+            link = st.get("link") or {}
+            for k in ("crc_errors", "resyncs"):
+                if k in link:
+                    out[k] = link[k]
+            for k in ("loop_hz", "lateness_p50_us", "lateness_p99_us", "lateness_max_us"):
+                if out[k] is None and k in loop:
+                    out[k] = loop[k]
+        trans = [e for e in journal if e.get("event") == "transition"]
+        running = [e for e in trans if e.get("dst") == "RUNNING"]
+        stopping = [e for e in trans if e.get("src") == "RUNNING"]
+        out["running_at_unix_s"] = running[0].get("at_unix_s") if running else None
+        out["stopped_at_unix_s"] = stopping[0].get("at_unix_s") if stopping else None
+        out["stop_cause"] = stopping[0].get("cause") if stopping else None
+        out.update(self._overrun_attribution(journal, out["overruns"], out["running_at_unix_s"]))
+        n = self.notify.get(rid)
+        if n is not None:
+            out["sd_ready"] = n.ready_mono is not None
+            out["sd_watchdog_pings"] = len(n.watchdog_pings)
+            # gaps longer than WatchdogSec during the run: systemd would have killed the daemon
+            out["sd_watchdog_misses"] = n.watchdog_misses(*self._run_mono)
+        assert self.start_at is not None
+        out["torque_before_start"] = any(
+            row[0] < self.start_at - 0.005 and any(abs(x) > 0 for x in row[6]) for row in truth
+        )
+        return out
+
+
+def _readline(child: Child, timeout_s: float) -> str:
+    """The first stdout line of a child (a mock prints its device path), or '' after the timeout."""
+    assert child.popen.stdout is not None
+    result: list[bytes] = []
+    th = threading.Thread(target=lambda: result.append(child.popen.stdout.readline()), daemon=True)  # type: ignore[union-attr]
+    th.start()
+    th.join(timeout_s)
+    return result[0].decode().strip() if result else ""
+
+
+def run_fleet(cfg: FleetConfig, opts: FleetOptions | None = None) -> FleetResult:
+    """Bring the fleet up, run it, bring it down, report (see the module docstring)."""
+    opts = opts or FleetOptions()
+    run = FleetRun(cfg, opts)
+    try:
+        run.start_probes()
+        run.start_router()
+        run.start_mocks()
+        run.bus = FleetBus(run.cfg, run.endpoint)
+        run.start_daemons()
+        run.wait_ready()
+        run.send_start()
+        run.run()
+    except BaseException:
+        run.shutdown()
+        raise
+    run.shutdown()
+    report, trace = run.report()
+    killed = {"router" if rid == ROUTER else f"daemon-{rid}" for rid, _ in opts.kill}
+    unclean = [c for c in run.children() if c.name not in killed and c.stats.exit_code != 0]
+    report["clean_exit"] = not unclean
+    kept = not run.temporary or opts.keep or bool(unclean)  # the logs of a failed run are evidence
+    failures = tuple(
+        f"{c.name} {describe_exit(c.stats.exit_code)}"
+        + (" (SIGKILL after the stop timeout)" if c.stats.killed else "")
+        + f"; its log{' (kept)' if kept else ''}: {c.log_path}\n{log_tail(c.log_path)}"
+        for c in unclean
+    )
+    result = FleetResult(report, trace, run.run_dir, 1 if unclean else 0, failures)
+    if not kept:
+        shutil.rmtree(run.run_dir, ignore_errors=True)
+    return result
