@@ -97,11 +97,12 @@ def qemu_missing(binary: str = QEMU) -> str | None:
 
 QEMU_NICE = -10
 """The emulated MCU stands for hardware of its own: QEMU and the plant bridge run at this nice value where the
-host permits it, so that the machine's other work does not stall the firmware (the fleet runner starts the
-mock itself at this value, ``STAND_IN_RT_NICE``). Not SCHED_FIFO: four QEMUs at ~20 % of a core each then
-starved the router and the daemons' Zenoh threads (measured: neighbours stale for 0.5 s right after the
-start, 160-200 overruns per daemon in 70 s), and real-time stand-ins starve the kernel worker that moves a
-pseudo-terminal's bytes (hil_mock/fleet.py, ``STAND_IN_RT_NICE``)."""
+host permits it, so that the machine's other work does not stall the firmware. In a fleet whose daemons run
+real-time, the runner starts the mock at SCHED_FIFO 49 instead and QEMU inherits it (hil_mock/fleet/
+processes.py, ``EMULATOR_RT_PRIORITY``: at nice -10, one busy process beside the two-board fleet tripped the
+firmware's watchdog). Four boards that way would not fit two cores: four QEMUs at FIFO, ~20 % of a core
+each, starved the router and the daemons' Zenoh threads (measured: neighbours stale for 0.5 s right after the
+start, 160-200 overruns per daemon in 70 s)."""
 
 
 def _raise_priority() -> None:

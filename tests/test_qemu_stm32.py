@@ -113,9 +113,19 @@ def test_paper_experiment_on_firmware(tmp_path: Path, elf: Path) -> None:
             warnings.warn(f"not a quiet host: {r['host']}", stacklevel=1)
 
 
+PIL_MARGIN = 3.0
+"""The two-board fleet's timeouts are this many times the robot's (command watchdog 300 ms, link 0.6 s,
+neighbours 1.5 s). Its purpose is the firmware's path end to end (the daemon's torque reaching the wheels only
+through the firmware's duty), not the timeouts: those are the Python-mock fleet's (tests/test_fleet.py) and
+the firmware watchdog test's below. The emulated boards share two virtual cores with their daemons, and the
+chain pty, mock, socket, QEMU runs late whenever the host does: in the project's CI (a virtual machine with
+22.5 % of its CPU stolen by the hypervisor) the 100 ms firmware watchdog tripped 11 s into the run; here,
+beside one busy process, a neighbour state once took 503 ms (> 0.5 s)."""
+
+
 def _two_robot_fleet(tmp_path: Path) -> Path:
     """The paper's experiment cut to the leader and robot 1 (edge (0, 1)): two emulated boards fit on two
-    cores beside their daemons, where four do not."""
+    cores beside their daemons, where four do not; timeouts widened by ``PIL_MARGIN``."""
     import yaml
 
     from onboard.core.config import fleet_to_data
@@ -125,6 +135,9 @@ def _two_robot_fleet(tmp_path: Path) -> Path:
     data["robots"] = [r for r in data["robots"] if r["id"] in (0, 1)]
     data["shape"]["slots"] = {k: v for k, v in data["shape"]["slots"].items() if int(k) in (0, 1)}
     data["shape"]["edges"] = [e for e in data["shape"]["edges"] if tuple(e) == (0, 1)]
+    data["serial"]["watchdog_ms"] = round(data["serial"]["watchdog_ms"] * PIL_MARGIN)
+    for key in ("link_timeout_s", "neighbour_timeout_s"):
+        data["failsafe"][key] = data["failsafe"][key] * PIL_MARGIN
     path = tmp_path / "pil-two.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
