@@ -90,7 +90,8 @@ class BareOdometry:
         k = 2 * math.pi * VEH.wheel_radius_m / 1440
         self.kd, self.kth = k / 4, k / (4 * VEH.half_track_m)
 
-    def update(self, t: int, c: tuple[int, ...], g: tuple[int, ...], a: tuple[int, ...]) -> None:
+    def update(self, f: RawSensorFrame) -> None:
+        t, c = f.mcu_time_us, f.encoder_counts
         if self.t is None:
             self.t, self.c = t, c
             return
@@ -107,7 +108,7 @@ class BareOdometry:
 def bench_cost(repeats: int) -> None:
     cfg = replace(SensorsConfig(), wheel_slip=0.1)
     cal, run = record(cfg, 0)
-    frames = [(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw) for _, s in run]
+    frames = [s for _, s in run]  # the RawSensorFrames the daemon hands its estimator
     n = len(frames)
     print(
         f"estimator update cost, {n} frames (70 s at 200 Hz), best of {repeats}; "
@@ -123,7 +124,7 @@ def bench_cost(repeats: int) -> None:
             up = obj.update
             t0 = time.perf_counter()
             for f in frames:
-                up(*f)
+                up(f)
             best = min(best, time.perf_counter() - t0)
         rows.append((name, best / n * 1e6))
 
