@@ -32,7 +32,15 @@ from hil_mock.plant import Plant
 from hil_mock.report import Trace, build_report
 from hil_mock.sensors import FleetSensing
 from onboard.core.config import FleetConfig, fleet_to_data
-from onboard.core.formation import AXES, Formation, build_formation, initial_states
+from onboard.core.formation import (
+    AXES,
+    EtaTerms,
+    Formation,
+    build_formation,
+    eta_from_positions,
+    eta_terms,
+    initial_states,
+)
 from onboard.core.ftppc import FtppcState
 from onboard.core.laws import RECORDED_COLUMNS, follower_law
 from onboard.core.model import WHEELS, RobotState, VehicleParams
@@ -251,32 +259,16 @@ class Simulator:
     # -------------------------------------------------------------------------------- true η
 
     def _init_true_eta(self) -> None:
-        """Precompute the true-η terms of every follower i (module docstring):
-
-        η_i = p_i - (1/N_i) Σ_j (p_j - d_ji R(θ) [cos φ_ji, sin φ_ji]),  θ = θ_L (formation) or θ_j (literal),
-
-        where d_ji R(0) [cos φ_ji, sin φ_ji] = slot_j - slot_i; per edge (j, rotation source, -dx, -dy)."""
-        literal = self.frame == "literal"
-        self._eta_terms: list[tuple[int, tuple[tuple[int, int, float, float], ...]]] = []
-        for i in self.followers:
-            edges = self.formation.in_edges[i]
-            terms = tuple((e.j, e.j if literal else self.leader_id, -e.dx_m, -e.dy_m) for e in edges)
-            self._eta_terms.append((i, terms))
+        """The true-η terms of every follower (onboard.core.formation.eta_terms, eq. 6 on positions)."""
+        self._eta_terms: list[tuple[int, EtaTerms]] = [
+            (i, eta_terms(self.formation, i, self.frame, self.leader_id)) for i in self.followers
+        ]
 
     def true_eta(self) -> dict[int, tuple[float, float]]:
-        """η of every follower from the true states now (see the module docstring)."""
+        """η of every follower from the true states now (onboard.core.formation.eta_from_positions)."""
         heads = {k: p.head_xy() for k, p in self.plants.items()}
         rot = {k: (math.cos(p.pose.yaw_rad), math.sin(p.pose.yaw_rad)) for k, p in self.plants.items()}
-        out: dict[int, tuple[float, float]] = {}
-        for i, terms in self._eta_terms:
-            sx = sy = 0.0
-            for j, r, dx, dy in terms:
-                c, s = rot[r]
-                sx += heads[j][0] - (c * dx - s * dy)
-                sy += heads[j][1] - (s * dx + c * dy)
-            n = len(terms)
-            out[i] = (heads[i][0] - sx / n, heads[i][1] - sy / n)
-        return out
+        return {i: eta_from_positions(terms, heads[i], heads, rot) for i, terms in self._eta_terms}
 
     # -------------------------------------------------------------------------------- the loop
 
@@ -361,6 +353,8 @@ class Simulator:
         excess0 = (f.rho0_m - f.rho_inf_m) * math.exp(-f.k_rho_per_s * self.t_s)
         rho_inf, k_eta = f.rho_inf_m, f.k_eta
         ms = self._margin_since_row
+        # eta_from_positions at every physics step, unrolled over the records (the simulator's hot path;
+        # tests/test_sim.py checks that both give the same margins)
         for i, terms in self._eta_terms:
             px, py = rec[i][0], rec[i][1]
             edges = [(rec[j][0], rec[j][1], rec[r][2], rec[r][3], dx, dy) for j, r, dx, dy in terms]

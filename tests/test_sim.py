@@ -84,6 +84,24 @@ def test_true_eta_matches_the_controllers_eta_without_delay(frame: str) -> None:
         sim.advance_physics()
 
 
+def test_the_unrolled_funnel_fold_is_eta_from_positions_at_every_physics_step() -> None:
+    """advance_physics folds the funnel margins of eta_from_positions over its physics steps by hand (the hot
+    path); with one physics step per control period, the fold's margins equal those of true_eta() then."""
+    sim = Simulator(EXPERIMENT, SimOptions(duration_s=0.3, rate_hz=1000.0, physics_hz=1000.0))
+    assert sim.n_sub == 1
+    f = EXPERIMENT.funnel
+    for _ in range(250):
+        sim.tick()
+        for key in sim._margin_since_row:
+            sim._margin_since_row[key] = math.inf
+        sim.advance_physics()
+        rho = (f.rho0_m - f.rho_inf_m) * math.exp(-f.k_rho_per_s * sim.t_s) + f.rho_inf_m
+        for i, (ex, ey) in sim.true_eta().items():
+            for axis, e in (("x", ex), ("y", ey)):
+                expected = min(1.0 - e / rho, 1.0 + e / (f.k_eta * rho))
+                assert sim._margin_since_row[f"{i}{axis}"] == pytest.approx(expected, abs=1e-12)
+
+
 def test_zero_order_hold_and_physics_substeps() -> None:
     sim = Simulator(EXPERIMENT, SimOptions(duration_s=0.1, rate_hz=50.0))
     assert sim.n_sub == 20 and sim.h_s == pytest.approx(1e-3)

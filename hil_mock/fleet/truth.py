@@ -12,7 +12,7 @@ from typing import Any
 from hil_mock.fleet.options import CONTROLLER_COLUMNS, TRUTH_HZ, FleetError
 from hil_mock.report import Trace
 from onboard.core.config import FleetConfig
-from onboard.core.formation import Formation, formation_error
+from onboard.core.formation import Formation, eta_from_positions, eta_terms
 from onboard.core.leader import leader_reference
 from onboard.core.model import Pose, RobotState
 
@@ -81,7 +81,7 @@ def truth_trace(
     )
     walls = {k: [r[0] for r in truths[k]] for k in ids}
     n = math.floor(t_end_s * rate_hz + 1e-9) + 1
-    frame = cfg.controller.frame
+    terms = {i: eta_terms(formation, i, cfg.controller.frame, cfg.leader_id) for i in followers}
     for s in range(n):
         t = s / rate_hz
         wall = t0_unix_s + t
@@ -101,16 +101,10 @@ def truth_trace(
             states[k] = RobotState.from_centroid(pose, v, om, h)
             st = states[k]
             row += [st.x_m, st.y_m, yaw, v, om, *a[6]]
-        lead = states[cfg.leader_id]
+        heads = {k: (st.x_m, st.y_m) for k, st in states.items()}
+        rot = {k: (math.cos(st.yaw_rad), math.sin(st.yaw_rad)) for k, st in states.items()}
         for i in followers:
-            nbs = {
-                j: RobotState(
-                    s_.x_m, s_.y_m, s_.yaw_rad, s_.v_mps, s_.omega_radps, lead.yaw_rad, lead.omega_radps
-                )
-                for j, s_ in states.items()
-            }
-            err = formation_error(formation, i, states[i], nbs, frame)
-            row += [err.eta_x, err.eta_y]
+            row += eta_from_positions(terms[i], heads[i], heads, rot)
         for times, values in held:
             q = bisect.bisect_right(times, t + 1e-9) - 1
             row += [v[q] if q >= 0 else math.nan for v in values]

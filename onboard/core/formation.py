@@ -254,6 +254,39 @@ class FormationError:
     f_y: float
 
 
+EtaTerms = tuple[tuple[int, int, float, float], ...]
+"""Per in-edge (j, i) of a follower: (j, the robot whose heading turns the edge's offset, -dx, -dy)."""
+
+
+def eta_terms(formation: Formation, i: int, frame: Frame, leader_id: int) -> EtaTerms:
+    """The terms of follower i's η from positions and headings alone (eq. 6 without the speeds):
+
+    η_i = p_i - (1/N_i) Σ_j (p_j - d_ji R(θ) [cos φ_ji, sin φ_ji]),  θ = θ_L (formation frame) or θ_j
+    (literal), where d_ji R(0) [cos φ_ji, sin φ_ji] = slot_j - slot_i (the edge's -dx, -dy). What the
+    simulator and the HIL fleet report as the true η, from the plants' true head points and headings."""
+    if frame not in ("formation", "literal"):
+        raise ValueError(f"frame must be 'formation' or 'literal', got {frame!r}")
+    literal = frame == "literal"
+    return tuple((e.j, e.j if literal else leader_id, -e.dx_m, -e.dy_m) for e in formation.in_edges[i])
+
+
+def eta_from_positions(
+    terms: EtaTerms,
+    head_i: tuple[float, float],
+    heads: Mapping[int, tuple[float, float]],
+    rot: Mapping[int, tuple[float, float]],
+) -> tuple[float, float]:
+    """η_i = (η_x, η_y) of :func:`eta_terms` from follower i's head point ``head_i``, every robot's head point
+    (``heads``) and (cos θ, sin θ) of every robot's heading (``rot``)."""
+    sx = sy = 0.0
+    for j, r, dx, dy in terms:
+        c, s = rot[r]
+        sx += heads[j][0] - (c * dx - s * dy)
+        sy += heads[j][1] - (s * dx + c * dy)
+    n = len(terms)
+    return head_i[0] - sx / n, head_i[1] - sy / n
+
+
 def formation_error(
     formation: Formation,
     i: int,
