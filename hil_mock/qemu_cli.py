@@ -7,14 +7,13 @@ device to open. ``--firmware build`` builds the ``qemu`` board first (make: only
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from onboard.core.config import FleetConfigError
-from onboard.fleetfile import load_scenario
-
-_SWITCHES = ("tx_drop", "tx_corrupt", "rx_drop", "rx_corrupt")
+if TYPE_CHECKING:
+    from hil_mock.stm32 import MockOptions
+    from onboard.core.config import FleetConfig
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -56,18 +55,14 @@ def fleet_mock_args(robot_ids: list[int]) -> dict[int, list[str]]:
     return {rid: ["--firmware", elf] for rid in robot_ids}
 
 
-def run(args: argparse.Namespace) -> int:
+def run(args: argparse.Namespace, cfg: FleetConfig, opts: MockOptions) -> int:
+    """``hil-mock stm32 --firmware ELF``: the board ``opts`` (built and checked by hil_mock.stm32_cli) on the
+    firmware under QEMU."""
     from hil_mock.firmware import FirmwareError
     from hil_mock.qemu_stm32 import QemuError, QemuStm32, qemu_missing
-    from hil_mock.stm32 import FaultSwitches, MockOptions, json_logger
+    from hil_mock.stm32 import install_signal_handlers, json_logger
 
-    try:
-        cfg = load_scenario(args.config or args.scenario or "paper-experiment")
-        cfg.robot(args.id)
-    except FleetConfigError as e:
-        print(f"hil-mock stm32: {e}", file=sys.stderr)
-        return 2
-    if args.time_scale != 1.0:
+    if opts.time_scale != 1.0:
         print("hil-mock stm32: --firmware runs on QEMU's clock: --time-scale must be 1", file=sys.stderr)
         return 2
     missing = qemu_missing(args.qemu)
@@ -82,22 +77,6 @@ def run(args: argparse.Namespace) -> int:
     if not elf.is_file():
         print(f"hil-mock stm32: --firmware {elf}: no such file", file=sys.stderr)
         return 2
-    schedule = list(args.at)
-    if args.duration is not None:
-        schedule.append((args.duration, {"stop": True}))
-    opts = MockOptions(
-        robot_id=args.id,
-        link=args.link,
-        baud=args.baud,
-        throttle=not args.no_throttle,
-        trace=args.trace,
-        trace_hz=args.trace_hz,
-        summary=args.summary,
-        control=args.control,
-        seed=args.seed,
-        faults=FaultSwitches(**{n: getattr(args, n) for n in _SWITCHES}, silent=args.silent),
-        schedule=tuple(schedule),
-    )
     try:
         board = QemuStm32(
             cfg,
@@ -110,20 +89,7 @@ def run(args: argparse.Namespace) -> int:
     except (OSError, ValueError, QemuError) as e:
         print(f"hil-mock stm32: {e}", file=sys.stderr)
         return 2
-
-    def _stop(signum: int, frame: object) -> None:
-        board.stop()
-
-    def _reset(signum: int, frame: object) -> None:
-        board.request({"reset": True})
-
-    def _silent(signum: int, frame: object) -> None:
-        board.request({"silent": not board.faults.silent})
-
-    signal.signal(signal.SIGTERM, _stop)
-    signal.signal(signal.SIGINT, _stop)
-    signal.signal(signal.SIGUSR1, _reset)
-    signal.signal(signal.SIGUSR2, _silent)
+    install_signal_handlers(board)
     print(board.pty.path, flush=True)
     board.run()
     return 0

@@ -51,6 +51,7 @@ from firmware_protocol import (
     TorqueCommand,
 )
 from hil_mock import bridge as br
+from hil_mock.control_socket import ControlSocket
 from hil_mock.plant import Plant
 from hil_mock.pty_throttle import ThrottledPty
 from hil_mock.sensors import SensorSuite
@@ -216,16 +217,10 @@ class QemuStm32:
         self.mpu_config_errors: list[str] = []
         self._seen_status = 0
         self._seen_faults = 0
-        self._ctl_sock: socket.socket | None = None
+        self._ctl: ControlSocket | None = None
         if opts.control:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(opts.control)
-            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            s.bind(opts.control)
-            s.listen(4)
-            s.setblocking(False)
-            self._ctl_sock = s
-            self._sel.register(s, selectors.EVENT_READ, "ctl")
+            self._ctl = ControlSocket(opts.control)
+            self._sel.register(self._ctl.sock, selectors.EVENT_READ, "ctl")  # type: ignore[arg-type]
         self._watch_pty()
         if self._trace_file:
             header = {
@@ -662,29 +657,6 @@ class QemuStm32:
             "pty": dataclasses.asdict(self.pty.counters),
         }
 
-    def _serve_control(self) -> None:
-        assert self._ctl_sock is not None
-        try:
-            conn, _ = self._ctl_sock.accept()
-        except BlockingIOError:
-            return
-        with conn:
-            conn.settimeout(1.0)
-            buf = b""
-            try:
-                while not buf.endswith(b"\n"):
-                    chunk = conn.recv(4096)
-                    if not chunk:
-                        break
-                    buf += chunk
-                try:
-                    reply: dict[str, Any] = {"ok": True, **self.control(json.loads(buf or b"{}"))}
-                except (ValueError, TypeError) as e:
-                    reply = {"ok": False, "error": str(e)}
-                conn.sendall(json.dumps(reply).encode() + b"\n")
-            except OSError:
-                pass
-
     # -- the loop -------------------------------------------------------------------------------------------
     def run_once(self, timeout_s: float = 0.02) -> None:
         now = time.monotonic()
@@ -707,8 +679,8 @@ class QemuStm32:
                 if not self.pty.read_ready():
                     self.pty.unplug()
                     self._watch_pty()
-            elif key.data == "ctl":
-                self._serve_control()
+            elif key.data == "ctl" and self._ctl is not None:
+                self._ctl.serve(self.control)
             elif key.data in ("link", "bridge"):
                 sock = self._link if key.data == "link" else self._bridge
                 if sock is None:
@@ -769,12 +741,9 @@ class QemuStm32:
                 json.dump(summary, f, indent=1)
             os.replace(tmp, self.opts.summary)
         self.pty.close()
-        if self._ctl_sock is not None:
-            self._ctl_sock.close()
-            self._ctl_sock = None
-            if self.opts.control:
-                with contextlib.suppress(OSError):
-                    os.unlink(self.opts.control)
+        if self._ctl is not None:
+            self._ctl.close()
+            self._ctl = None
         self._sel.close()
         os.close(self._sensors_fd)
         shutil.rmtree(self._tmp, ignore_errors=True)

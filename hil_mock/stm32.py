@@ -33,12 +33,11 @@ import os
 import random
 import selectors
 import signal
-import socket
 import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import IO, Any
+from typing import IO, Any, Protocol
 
 from firmware_protocol import (
     FAULT_NAMES,
@@ -48,13 +47,14 @@ from firmware_protocol import (
     TorqueCommand,
 )
 from firmware_protocol.mcu import McuStateMachine
+from hil_mock.control_socket import ControlSocket
 from hil_mock.plant import Plant
 from hil_mock.pty_throttle import ThrottledPty
 from hil_mock.sensors import SensorSuite
 from onboard.core.config import FleetConfig
 from onboard.core.model import WheelTorques
 
-__all__ = ["FIRMWARE_ID", "FaultSwitches", "MockStm32", "send_control"]
+__all__ = ["FIRMWARE_ID", "FaultSwitches", "MockStm32"]
 
 FIRMWARE_ID = 0x4D4F434B  # "MOCK"
 _U32 = 0xFFFF_FFFF
@@ -206,16 +206,10 @@ class MockStm32:
         self._sel = selectors.DefaultSelector()
         self._registered_fd: int | None = None
         self._boot(self._mono0)
-        self._ctl_sock: socket.socket | None = None
+        self._ctl: ControlSocket | None = None
         if opts.control:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(opts.control)
-            s = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-            s.bind(opts.control)
-            s.listen(4)
-            s.setblocking(False)
-            self._ctl_sock = s
-            self._sel.register(s, selectors.EVENT_READ, "ctl")
+            self._ctl = ControlSocket(opts.control)
+            self._sel.register(self._ctl.sock, selectors.EVENT_READ, "ctl")  # type: ignore[arg-type]
         self._watch_pty()
         if self._trace_file:
             header = {
@@ -458,29 +452,6 @@ class MockStm32:
             "pty": dataclasses.asdict(self.pty.counters),
         }
 
-    def _serve_control(self) -> None:
-        assert self._ctl_sock is not None
-        try:
-            conn, _ = self._ctl_sock.accept()
-        except BlockingIOError:
-            return
-        with conn:
-            conn.settimeout(1.0)
-            buf = b""
-            try:
-                while not buf.endswith(b"\n"):
-                    chunk = conn.recv(4096)
-                    if not chunk:
-                        break
-                    buf += chunk
-                try:
-                    reply: dict[str, Any] = {"ok": True, **self.control(json.loads(buf or b"{}"))}
-                except (ValueError, TypeError) as e:
-                    reply = {"ok": False, "error": str(e)}
-                conn.sendall(json.dumps(reply).encode() + b"\n")
-            except OSError:
-                pass
-
     # -- the loop ---------------------------------------------------------------------------------------
     def run_once(self, timeout_s: float = 0.05) -> None:
         """One pass of the loop: wait for input or the next deadline (at most ``timeout_s``), then act."""
@@ -502,8 +473,8 @@ class MockStm32:
                 if not self.pty.read_ready():
                     self.pty.unplug()
                     self._watch_pty()
-            elif key.data == "ctl":
-                self._serve_control()
+            elif key.data == "ctl" and self._ctl is not None:
+                self._ctl.serve(self.control)
         self.counters.loop_wakeups += 1
         mono = time.monotonic()
         self._wake_late_ms = max(0.0, (mono - wake_at) * 1e3)
@@ -564,34 +535,23 @@ class MockStm32:
                 json.dump(self.status(), f, indent=1)
             os.replace(tmp, self.opts.summary)
         self.pty.close()
-        if self._ctl_sock is not None:
-            self._ctl_sock.close()
-            self._ctl_sock = None
-            if self.opts.control:
-                with contextlib.suppress(OSError):
-                    os.unlink(self.opts.control)
+        if self._ctl is not None:
+            self._ctl.close()
+            self._ctl = None
         self._sel.close()
 
 
-def send_control(path: str, command: dict[str, Any], timeout_s: float = 2.0) -> dict[str, Any]:
-    """Send one control command to a running mock's control socket and return its reply."""
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(timeout_s)
-        s.connect(path)
-        s.sendall(json.dumps(command).encode() + b"\n")
-        buf = b""
-        while not buf.endswith(b"\n"):
-            chunk = s.recv(65536)
-            if not chunk:
-                break
-            buf += chunk
-    reply = json.loads(buf)
-    if not isinstance(reply, dict):
-        raise ValueError(f"unexpected reply {reply!r}")
-    return reply
+class SignalledBoard(Protocol):
+    """What :func:`install_signal_handlers` needs of a board (the Python mock and the firmware under QEMU)."""
+
+    faults: FaultSwitches
+
+    def stop(self) -> None: ...
+
+    def request(self, cmd: dict[str, Any]) -> None: ...
 
 
-def install_signal_handlers(board: MockStm32) -> None:
+def install_signal_handlers(board: SignalledBoard) -> None:
     """SIGTERM/SIGINT: stop cleanly (summary written, device closed); SIGUSR1: reset the MCU;
     SIGUSR2: toggle ``silent``."""
 

@@ -85,12 +85,8 @@ def add_stm32_arguments(p: argparse.ArgumentParser) -> None:
 
 
 def run_stm32(args: argparse.Namespace) -> int:
+    from hil_mock import options as o
     from hil_mock.stm32 import FaultSwitches, MockOptions, MockStm32, install_signal_handlers, json_logger
-
-    if args.firmware:
-        from hil_mock import qemu_cli
-
-        return qemu_cli.run(args)
 
     try:
         cfg = load_scenario(args.config or args.scenario or "paper-experiment")
@@ -98,8 +94,6 @@ def run_stm32(args: argparse.Namespace) -> int:
     except FleetConfigError as e:
         print(f"hil-mock stm32: {e}", file=sys.stderr)
         return 2
-    from hil_mock import options as o
-
     for problem in (
         o.BAUD.problem("--baud", args.baud),
         o.TRACE_HZ.problem("--trace-hz", args.trace_hz),
@@ -128,6 +122,10 @@ def run_stm32(args: argparse.Namespace) -> int:
         faults=switches,
         schedule=tuple(schedule),
     )
+    if args.firmware:  # the same board options, the firmware under QEMU instead of the Python MCU
+        from hil_mock import qemu_cli
+
+        return qemu_cli.run(args, cfg, opts)
     try:
         board = MockStm32(cfg, opts, log=json_logger(args.id))
     except (OSError, ValueError) as e:
@@ -147,7 +145,7 @@ def _value(text: str) -> Any:
 
 
 def run_stm32_ctl(args: argparse.Namespace) -> int:
-    from hil_mock.stm32 import send_control
+    from hil_mock.control_socket import send_control
 
     cmd: dict[str, Any] = {}
     for item in args.command:

@@ -24,9 +24,9 @@ from typing import Any
 import pytest
 
 import firmware_protocol as fp
+from hil_mock.control_socket import send_control
 from hil_mock.firmware import build, toolchain_missing
 from hil_mock.qemu_stm32 import qemu_missing
-from hil_mock.stm32 import send_control
 from onboard.fleetfile import load_scenario
 
 MISSING = toolchain_missing() or qemu_missing()

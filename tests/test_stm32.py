@@ -38,8 +38,9 @@ from firmware_protocol import (
     Telemetry,
     TorqueCommand,
 )
+from hil_mock.control_socket import send_control
 from hil_mock.pty_throttle import ThrottledPty, TokenBucket
-from hil_mock.stm32 import FaultSwitches, MockOptions, MockStm32, impair, send_control
+from hil_mock.stm32 import FaultSwitches, MockOptions, MockStm32, impair
 from onboard.core.model import WheelTorques
 from onboard.fleetfile import load_scenario
 

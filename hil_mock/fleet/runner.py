@@ -16,6 +16,7 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
+from hil_mock.control_socket import send_control
 from hil_mock.fleet.bus import FleetBus
 from hil_mock.fleet.metrics import read_journal, recording_stats
 from hil_mock.fleet.notify import NotifyReceiver
@@ -50,7 +51,6 @@ from hil_mock.fleet.rundir import fleet_file_for_run, zenoh_client_config
 from hil_mock.fleet.truth import read_truth, truth_trace
 from hil_mock.report import Trace, build_report
 from hil_mock.stallprobe import ProbeJournal, Stall, overlapping, read_probe_journal
-from hil_mock.stm32 import send_control
 from onboard.core.config import FleetConfig
 
 # ------------------------------------------------------------------------------------------------ the run
