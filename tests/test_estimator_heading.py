@@ -32,7 +32,7 @@ def fusion(name: str) -> HeadingFusion:
     return heading_fusion(replace(PAR, fusion=name), CAL)  # type: ignore[arg-type]
 
 
-def test_every_fusion_name_has_its_class_and_the_schema_has_the_same_names() -> None:
+def test_every_fusion_name_of_the_schema_has_its_class() -> None:
     assert tuple(FUSIONS) == get_args(Fusion) == ("kalman", "complementary", "encoders", "gyro")
     assert get_args(get_type_hints(SensorsConfig)["fusion"]) == get_args(Fusion)
     classes = {"kalman": KalmanHeading, "complementary": ComplementaryHeading}

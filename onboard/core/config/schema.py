@@ -42,6 +42,8 @@ from typing import Any, Literal
 from onboard.core.model import Pose, VehicleParams
 
 Role = Literal["leader", "follower"]
+Fusion = Literal["kalman", "complementary", "encoders", "gyro"]
+"""The estimator's heading sources (``sensors.fusion``; each has its class in onboard.core.estimator)."""
 
 
 @dataclass(frozen=True)
@@ -237,7 +239,7 @@ class SensorsConfig:
     sample_hz: float = 1000.0
     seed: int = 0
     accel_bias_mg: tuple[float, float, float] = (20.0, -15.0, 30.0)
-    fusion: Literal["kalman", "complementary", "encoders", "gyro"] = "kalman"
+    fusion: Fusion = "kalman"
     calibration_s: float = 2.0
 
 

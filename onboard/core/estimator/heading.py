@@ -17,7 +17,7 @@ docs/sensing.md):
 
 Adding a fusion is its class here (constructed from the :class:`.params.EstimatorParams` and the
 :class:`.calibration.CalibrationResult`, with the methods of :class:`HeadingFusion`), its name in
-:data:`.params.Fusion` and in the fleet file's schema, and one entry of :data:`FUSIONS`.
+the fleet file's schema (``onboard.core.config.Fusion``), and one entry of :data:`FUSIONS`.
 """
 
 from __future__ import annotations
@@ -292,7 +292,7 @@ FUSIONS: Mapping[Fusion, Callable[[EstimatorParams, CalibrationResult], HeadingF
         "gyro": GyroHeading,
     }
 )
-"""Each ``sensors.fusion`` name's class (read-only; the names are :data:`.params.Fusion`'s)."""
+"""Each ``sensors.fusion`` name's class (read-only; the names are the schema's ``Fusion``)."""
 
 
 def heading_fusion(params: EstimatorParams, calibration: CalibrationResult) -> HeadingFusion:

@@ -10,16 +10,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Literal
 
-from onboard.core.config import FleetConfig, RatesConfig, SensorsConfig
+from onboard.core.config import FleetConfig, Fusion, RatesConfig, SensorsConfig
 from onboard.core.imu import GRAVITY_MPS2, ImuScale, dlpf_setting
 from onboard.core.model import VehicleParams
 
-__all__ = ["D2R", "EstimatorParams", "EstimatorTuning", "Fusion"]
-
-Fusion = Literal["kalman", "complementary", "encoders", "gyro"]
-"""The heading fusions by name (``sensors.fusion``; each one's class: :mod:`.heading`)."""
+__all__ = ["D2R", "EstimatorParams", "EstimatorTuning", "Fusion"]  # Fusion: the schema's, re-exported
 
 D2R = math.pi / 180.0
 """Radians per degree (the fleet file gives rates in °/s)."""
