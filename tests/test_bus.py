@@ -124,7 +124,7 @@ def test_two_sessions_through_the_router(router: ZenohConfig) -> None:
                 c.publish_state(state(2, seq))  # not an in-neighbour of 1: never delivered
                 b.publish_state(state(1, seq))  # 0 has no in-neighbours: never delivered to 0
                 await asyncio.sleep(0.005)
-            await asyncio.sleep(0.2)
+            await until(lambda: b.queued_states >= 19)
             assert b_in.states == []  # queued, not delivered until the loop drains them
             t_drain = (time.time(), time.monotonic())
             assert b.deliver_states() >= 19 and a.deliver_states() == 0 and c.deliver_states() == 0

@@ -124,6 +124,11 @@ class Bus:
             return
         self._post(self._on_halt, rid, sample.payload.to_bytes())
 
+    @property
+    def queued_states(self) -> int:
+        """States received and not yet handed to ``on_state`` (drained by :meth:`deliver_states`)."""
+        return len(self._states)
+
     def deliver_states(self) -> int:
         """On the loop: hand every state queued since the last call to ``on_state``, oldest first. Returns how
         many."""
