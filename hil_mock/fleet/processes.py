@@ -185,8 +185,8 @@ mock was not run for 210 ms, its daemon lost the link and the fleet stopped (the
 Not SCHED_FIFO: a pseudo-terminal's bytes reach the other end through the kernel's unbound workqueue (a
 kworker at normal priority), as a USB serial adapter's do. Measured: 30 bytes written to a pty by a FIFO 50
 process reached its FIFO 50 reader in 0.15 ms (p50), 1.4 ms (p99); with two FIFO 40 busy loops taking both
-cores, p99 510 ms, max 651 ms. With the stand-ins at FIFO 49, the real-time processes used ~150 % of the two
-cores, and a daemon ticked every 10 ms while its mock decoded no command for 119 ms and tripped the watchdog.
+cores, p99 510 ms, max 651 ms. With the stand-ins at FIFO 49 (the fleet ~136-141 % of one core), a daemon
+ticked every 10 ms while its mock decoded no command for 119 ms and tripped the watchdog.
 At nice -10 the stand-ins take the CPU from any ordinary process and still leave it to the kernel's workers
 and to the daemons."""
 
@@ -196,8 +196,8 @@ EMULATOR_RT_PRIORITY = DAEMON_RT_PRIORITY - 1
 bridge) when the daemons run real-time. The emulation is the heaviest stand-in (QEMU ~31 % of a core per
 board) and the most sensitive: the firmware's command watchdog (100 ms) sees every delay of the chain pty,
 mock, socket, QEMU. Measured with one busy loop at nice 0 beside the two-board PIL fleet: at nice -10 the
-leader's firmware watchdog tripped 1.8 s after the start; at FIFO 49 both PIL tests passed. Two boards keep
-the real-time load (~120 % of the two cores) low enough for the kernel's workers; the Python mocks stay at
+leader's firmware watchdog tripped 1.8 s after the start; at FIFO 49 both PIL tests passed (daemons 14-18 %,
+QEMUs 31-38 % of a core each). Two boards leave the kernel's workers room; the Python mocks stay at
 ``STAND_IN_RT_NICE``."""
 
 

@@ -181,7 +181,7 @@ class FleetRun:
                 stdout_pipe=True,
                 stand_in=True,
                 realtime=self.realtime,
-                emulator="--firmware" in self.opts.mock_args.get(rid, []),
+                emulator=self._emulated(rid),
             )
         for rid, child in self.mocks.items():
             line = _readline(child, 20.0)
@@ -360,10 +360,14 @@ class FleetRun:
         self._states()
         self._overruns_at_end = self._overrun_counters()
 
+    def _emulated(self, rid: int) -> bool:
+        """Robot ``rid``'s board is the firmware under QEMU (``hil-mock stm32 --firmware``)."""
+        return "--firmware" in self.opts.mock_args.get(rid, [])
+
     def _stand_in_scheduling(self) -> str:
         if not self.realtime:
             return f"nice {STAND_IN_NICE:+d}"
-        if any("--firmware" in self.opts.mock_args.get(rid, []) for rid in self.ids):
+        if any(self._emulated(rid) for rid in self.ids):
             return f"fifo-{EMULATOR_RT_PRIORITY} (emulated boards), nice {STAND_IN_RT_NICE:+d} (router)"
         return f"nice {STAND_IN_RT_NICE:+d}"
 
