@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import re
 import subprocess
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -63,18 +64,23 @@ def _text(rel: str) -> str | None:
         return None
 
 
-def test_no_reference_outside_the_repository() -> None:
-    bad: list[str] = []
+def _tracked_lines() -> Iterator[tuple[str, int, str]]:
+    """(path, line number, line) of every tracked text file but those in SKIP."""
     for rel in _tracked():
         if rel in SKIP:
             continue
         text = _text(rel)
-        if text is None:
-            continue
-        for n, line in enumerate(text.splitlines(), 1):
-            for what, rx in OUTSIDE:
-                if rx.search(line):
-                    bad.append(f"{rel}:{n}: {what}: {line.strip()[:120]}")
+        if text is not None:
+            for n, line in enumerate(text.splitlines(), 1):
+                yield rel, n, line
+
+
+def test_no_reference_outside_the_repository() -> None:
+    bad: list[str] = []
+    for rel, n, line in _tracked_lines():
+        for what, rx in OUTSIDE:
+            if rx.search(line):
+                bad.append(f"{rel}:{n}: {what}: {line.strip()[:120]}")
     assert not bad, "references to what a clone does not have:\n" + "\n".join(bad)
 
 
@@ -117,15 +123,9 @@ def test_section_citations_name_anchored_sections() -> None:
         anchors[page] = set(ANCHOR.findall(text))
         assert anchors[page], f"docs/{page}.md has no section anchors"
     bad: list[str] = []
-    for rel in _tracked():
-        if rel in SKIP:
-            continue
-        text = _text(rel)
-        if text is None:
-            continue
-        for n, line in enumerate(text.splitlines(), 1):
-            for page, sections in CITE.findall(line):
-                for sec in re.findall(r"§(\d+(?:\.\d+)*)", sections):
-                    if f"s{sec}" not in anchors[page]:
-                        bad.append(f"{rel}:{n}: docs/{page}.md §{sec} has no anchor")
+    for rel, n, line in _tracked_lines():
+        for page, sections in CITE.findall(line):
+            for sec in re.findall(r"§(\d+(?:\.\d+)*)", sections):
+                if f"s{sec}" not in anchors[page]:
+                    bad.append(f"{rel}:{n}: docs/{page}.md §{sec} has no anchor")
     assert not bad, "citations of missing sections:\n" + "\n".join(bad)
