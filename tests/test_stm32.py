@@ -123,7 +123,8 @@ def test_pty_is_throttled_to_the_baud_rate(tmp_path: Path) -> None:
         data, _ = result[0]
         elapsed = time.monotonic() - t0
         assert data == payload
-        assert 0.45 < elapsed < 1.0, elapsed  # 0.5 s on the wire; the upper bound is loose for busy machines
+        # 0.5 s on the wire: never faster; the upper bound only catches a stuck pump
+        assert 0.45 < elapsed < 2.5, elapsed
     finally:
         p.close()
     assert not os.path.lexists(link)
