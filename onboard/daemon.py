@@ -271,6 +271,11 @@ class Daemon:
             self.loop.stats.reset()
         if tr.dst is State.STOPPED:
             self._halted.set()
+        if tr.src is State.STOPPED:  # a restart (a clearable stop and a new start): a fresh run
+            self._halted.clear()
+            self._stopping_since = None
+            if self.leader is not None:
+                self.leader = LeaderController(self.cfg)  # the reference shaper starts over at t = 0
         if tr.dst is State.LINK and tr.src is not State.BOOT:  # lost: the board must show itself again
             self.board.restart()
         own_stop = tr.src is State.RUNNING and tr.dst is State.STOPPING and not tr.commanded
@@ -722,6 +727,8 @@ class Daemon:
             "unix_s": now,
             "state": self.sm.state.name,
             "stop_cause": self.sm.stop_cause,
+            "latched": self.sm.latched,  # STOPPED that only a restart of the process clears
+            "restarts": self.sm.restarts,
             "start_at_unix_s": self.sm.start_at_unix_s,
             "t_s": self.sm.t_s(now),
             "loop": self.loop.stats.snapshot().as_dict(),

@@ -856,3 +856,83 @@ def test_a_follower_does_not_start_while_its_in_neighbour_is_only_ready_and_miss
     missed = next(t for t in d.sm.history if t.missed_start)
     assert "in-neighbour 0 is READY" in missed.cause
     assert halts and "start missed" in json.loads(halts[0])["cause"]
+
+
+def test_a_network_stop_is_cleared_by_a_new_start_and_the_robot_runs_again(router_ep: str) -> None:
+    cfg = fleet(router_ep, "dn", neighbour_timeout_s=0.3)
+    keys = Keys.for_fleet("formation", "dn")
+    d, mcus, _ = make(cfg, 0)  # the leader; robots 1 and 2 read it (fleet policy: it watches them)
+
+    async def main() -> None:
+        task = asyncio.ensure_future(d.run())
+        peers = Peers(cfg, (1, 2), d).start()
+        op = zenoh.open(session_config(cfg.zenoh))
+        try:
+            await until(lambda: d.sm.state is State.READY)
+            await asyncio.sleep(0.3)  # the command subscriber is declared with the session
+            op.put(keys.cmd("start"), json.dumps({"at_unix_s": time.time() + 0.3}))
+            await until(lambda: d.sm.state is State.RUNNING)
+            peers.silent = {1, 2}  # the network is gone
+            await until(lambda: d.sm.state is State.STOPPED, timeout=3)
+            assert "out-neighbour" in (d.sm.stop_cause or "") and not d.sm.latched
+            assert not mcus[0].mcu.armed
+            n_enabled = sum(c.enable for c in mcus[0].commands())
+            peers.silent = set()  # back; the operator starts again
+            await asyncio.sleep(0.2)
+            assert d.sm.state is State.STOPPED  # not by itself
+            op.put(keys.cmd("start"), json.dumps({"at_unix_s": time.time() + 0.6}))
+            await until(lambda: d.sm.state is State.READY, timeout=2)
+            await until(lambda: d.sm.state is State.RUNNING, timeout=3)
+            await asyncio.sleep(0.3)
+            assert d.sm.restarts == 1 and d.status()["restarts"] == 1
+            assert mcus[0].mcu.armed and sum(c.enable for c in mcus[0].commands()) > n_enabled
+            assert d.sm.t_s(time.time()) is not None and 0.0 < d.sm.t_s(time.time()) < 1.0  # type: ignore[operator]
+            d.request_shutdown("SIGTERM")
+            assert await asyncio.wait_for(task, 5) == 0
+        finally:
+            op.close()
+            await peers.stop()
+
+    asyncio.run(main())
+    assert mcus[0].enabled_in <= {State.RUNNING}
+    dst = [t.dst for t in d.sm.history]
+    assert dst.count(State.RUNNING) == 2 and dst[-1] is State.STOPPED and d.sm.latched  # SIGTERM latches
+
+
+def test_an_mcu_reset_while_running_stops_then_a_new_start_recalibrates_and_rearms(router_ep: str) -> None:
+    cfg = fleet(router_ep, "dz")
+    d, mcus, _ = make(cfg, 0)
+
+    async def main() -> None:
+        task = asyncio.ensure_future(d.run())
+        peers = Peers(cfg, (1, 2), d).start()
+        try:
+            await until(lambda: d.sm.state is State.READY)
+            d.sm.start_command(*[time.time()] * 2)
+            await until(lambda: d.sm.state is State.RUNNING)
+            mcus[0].mcu = McuStateMachine(firmware_id=0xF00D, now_us=mcus[0].now_us())  # reboot
+            await until(lambda: d.sm.state is State.STOPPED, timeout=3)
+            assert d.sm.relink and not d.sm.latched
+            await asyncio.sleep(0.3)
+            assert not mcus[0].mcu.armed  # nothing re-arms it on its own
+            now = time.time()
+            assert d.sm.start_command(now + 2.0, now)
+            assert d.sm.state is State.LINK
+            await until(lambda: d.sm.state is State.READY, timeout=3)  # hello, Config, calibration again
+            await until(lambda: d.sm.state is State.RUNNING, timeout=3)
+            await asyncio.sleep(0.2)
+            assert mcus[0].mcu.armed
+            d.request_shutdown("SIGTERM")
+            assert await asyncio.wait_for(task, 5) == 0
+        finally:
+            await peers.stop()
+
+    asyncio.run(main())
+    assert mcus[0].enabled_in <= {State.RUNNING}
+    seq = [(t.src, t.dst) for t in d.sm.history]
+    i = seq.index((State.STOPPED, State.LINK))
+    assert seq[i + 1 : i + 4] == [
+        (State.LINK, State.CALIBRATE),
+        (State.CALIBRATE, State.READY),
+        (State.READY, State.RUNNING),
+    ]

@@ -231,3 +231,83 @@ def test_a_fleet_halt_cancels_a_pending_start() -> None:
     sm.start_command(10.0, 3.0)
     assert sm.fleet_halt("robot 3: start missed", 4.0) is None
     assert sm.start_at_unix_s is None and sm.state is State.READY
+
+
+def _stopped(stop: str) -> StateMachine:
+    sm = running_sm()
+    {
+        "stop": lambda: sm.stop_command("operator", 11.0),
+        "finished": lambda: sm.finished("duration reached", 11.0),
+        "fleet_halt": lambda: sm.fleet_halt("robot 2: funnel breach", 11.0),
+        "neighbour": lambda: sm.tick(11.0, "in-neighbour 0: stale for 0.6 s"),
+        "link": lambda: sm.link_lost("no telemetry for 0.3 s", 11.0),
+        "estop": lambda: sm.estop("operator", 11.0),
+        "fault": lambda: sm.fault("funnel breach", 11.0),
+        "shutdown": lambda: sm.shutdown("SIGTERM", 11.0),
+    }[stop]()
+    assert sm.state is State.STOPPING
+    sm.halted("zero torque sent, disarmed", 11.1)
+    assert sm.state is State.STOPPED
+    return sm
+
+
+@pytest.mark.parametrize("stop", ["stop", "finished", "fleet_halt", "neighbour"])
+def test_a_clearable_stop_runs_again_on_a_new_start(stop: str) -> None:
+    sm = _stopped(stop)
+    assert not sm.latched and sm.stop_cause
+    assert sm.start_command(20.0, 15.0)
+    assert sm.state is State.READY and sm.stop_cause is None and sm.restarts == 1
+    assert "restart" in sm.history[-1].cause and sm.history[-1].src is State.STOPPED
+    assert not sm.torque_allowed and sm.gate(T) == WheelTorques.zero()
+    assert sm.tick(19.9, None) is None and sm.state is State.READY
+    assert sm.tick(20.0, None) is not None and sm.state is State.RUNNING
+    assert sm.t_s(21.0) == pytest.approx(1.0)  # t = 0 is the new start
+
+
+def test_a_restart_after_a_lost_link_goes_through_the_handshake_again() -> None:
+    sm = _stopped("link")
+    assert not sm.latched and sm.relink
+    assert sm.start_command(20.0, 15.0)
+    assert sm.state is State.LINK  # the MCU may have reset: hello, Config and calibration again
+    assert sm.tick(20.0, None) is None and sm.state is State.LINK
+    sm.hello(True, "protocol 1", 16.0)
+    assert not sm.relink
+    sm.calibrated("bias", 18.0)
+    assert sm.state is State.READY and sm.start_at_unix_s == 20.0
+    assert sm.tick(20.0, None) is not None and sm.state is State.RUNNING
+
+
+def test_a_link_lost_while_stopped_makes_the_restart_relink() -> None:
+    sm = _stopped("stop")
+    sm.link_lost("MCU reset", 12.0)
+    assert sm.state is State.STOPPED
+    assert sm.start_command(20.0, 15.0) and sm.state is State.LINK
+
+
+@pytest.mark.parametrize("stop", ["estop", "fault", "shutdown"])
+def test_estop_own_faults_and_shutdown_stay_latched(stop: str) -> None:
+    sm = _stopped(stop)
+    assert sm.latched
+    assert not sm.start_command(20.0, 15.0)
+    assert sm.state is State.STOPPED and sm.start_at_unix_s == 10.0 and sm.restarts == 0  # unchanged
+
+
+def test_an_estop_after_a_clearable_stop_latches_it() -> None:
+    sm = _stopped("neighbour")
+    sm.estop("operator", 12.0)
+    assert sm.latched and not sm.start_command(20.0, 15.0) and sm.state is State.STOPPED
+
+
+def test_a_restart_start_time_is_checked_like_any_start() -> None:
+    sm = _stopped("stop")
+    with pytest.raises(StartRefused):
+        sm.start_command(14.0, 15.0)
+    assert sm.state is State.STOPPED and sm.restarts == 0
+
+
+def test_no_restart_while_stopping() -> None:
+    sm = running_sm()
+    sm.stop_command("operator", 11.0)
+    assert sm.state is State.STOPPING
+    assert not sm.start_command(20.0, 11.05)
+    assert sm.state is State.STOPPING and sm.start_at_unix_s == 10.0

@@ -4,6 +4,7 @@
     READY --start time reached and in-neighbours fresh--> RUNNING
     RUNNING --stop | estop | stale/invalid in-neighbour | link lost | fault | shutdown--> STOPPING
     STOPPING --zero torque sent and disarmed--> STOPPED
+    STOPPED (clearable) --start command--> READY, or LINK when the serial link was lost
 
 - LINK waits for the hello exchange; a protocol version mismatch is a fault: -> STOPPED (never armed).
 - The motor board refusing the Config (:meth:`StateMachine.mcu_refused`) latches STOPPED before RUNNING:
@@ -15,7 +16,12 @@
 - ``stop`` before RUNNING cancels a pending start; ``estop`` before RUNNING latches STOPPED; a fleet halt
   (another robot stopped for a fault, docs/daemon.md) acts like ``stop``.
 - ``shutdown`` (SIGTERM/SIGINT) from any state: -> STOPPING, then STOPPED once the shell zeroed and disarmed.
-- STOPPED is terminal: the process stays up (zero torque, disarmed, reporting) until it is told to exit.
+- STOPPED is *latched* after an emergency stop, a fault of the robot's own (funnel breach, non-finite output,
+  MCU fault or refusal, version mismatch) or a shutdown: the process stays up (zero torque, disarmed,
+  reporting) until it is restarted. Any other stop (a stop command, the end of the scenario, a fleet halt, a
+  lost or stopped neighbour: the network; a lost serial link: the MCU reset) is *clearable*: a new start
+  command leaves STOPPED for READY, or for LINK when the serial link was lost since the last run (the board
+  must show itself again: hello, Config, calibration), and the robot runs again at the new start time.
 
 Torque is allowed in RUNNING only: :meth:`StateMachine.gate` zeroes everything else.
 Every transition carries its cause and goes to the ``on_transition`` callback (the shell logs it).
@@ -73,6 +79,9 @@ class StateMachine:
         self.state = State.BOOT
         self.start_at_unix_s: float | None = None
         self.stop_cause: str | None = None
+        self.latched = False  # STOPPED may be left only by a restart of the process
+        self.relink = False  # the serial link was lost since the last run: a restart goes through LINK
+        self.restarts = 0  # clearable stops left by a new start command
         self.history: list[Transition] = []
         self._on_transition = on_transition
         self.max_start_ahead_s = float(max_start_ahead_s)
@@ -108,12 +117,23 @@ class StateMachine:
             self._on_transition(tr)
         return tr
 
-    def _stop(self, cause: str, now_unix_s: float, commanded: bool = False) -> Transition | None:
-        """A controlled stop from wherever we are."""
+    def _stop(
+        self, cause: str, now_unix_s: float, commanded: bool = False, *, latch: bool = False
+    ) -> Transition | None:
+        """A controlled stop from wherever we are; ``latch``: only a restart of the process clears it."""
         if self.state in (State.STOPPING, State.STOPPED):
+            self.latched = self.latched or latch  # a shutdown while stopping still latches
             return None
         self.stop_cause = cause
+        self.latched = latch
         return self._go(State.STOPPING, cause, now_unix_s, commanded)
+
+    def _latch(self, cause: str, now_unix_s: float) -> Transition:
+        """Straight to a latched STOPPED (before RUNNING: never armed)."""
+        self.start_at_unix_s = None
+        self.stop_cause = cause
+        self.latched = True
+        return self._go(State.STOPPED, cause, now_unix_s)
 
     def booted(self, now_unix_s: float, cause: str = "shell up, waiting for hello") -> Transition | None:
         if self.state is State.BOOT:
@@ -125,8 +145,8 @@ class StateMachine:
         if self.state is not State.LINK:
             return None
         if not versions_match:
-            self.stop_cause = f"protocol version mismatch: {detail}"
-            return self._go(State.STOPPED, self.stop_cause, now_unix_s)
+            return self._latch(f"protocol version mismatch: {detail}", now_unix_s)
+        self.relink = False
         return self._go(State.CALIBRATE, f"hello exchanged, {detail}", now_unix_s)
 
     def calibrated(self, detail: str, now_unix_s: float) -> Transition | None:
@@ -139,9 +159,7 @@ class StateMachine:
         RUNNING; a controlled stop while running."""
         cause = f"motor board refused: {detail}"
         if self.state in (State.LINK, State.CALIBRATE, State.READY):
-            self.start_at_unix_s = None
-            self.stop_cause = cause
-            return self._go(State.STOPPED, cause, now_unix_s)
+            return self._latch(cause, now_unix_s)
         return self.fault(cause, now_unix_s)
 
     def link_lost(self, detail: str, now_unix_s: float) -> Transition | None:
@@ -149,15 +167,19 @@ class StateMachine:
         if self.state in (State.CALIBRATE, State.READY):
             return self._go(State.LINK, cause, now_unix_s)
         if self.state is State.RUNNING:
+            self.relink = True
             return self._stop(cause, now_unix_s)
+        if self.state in (State.STOPPING, State.STOPPED):
+            self.relink = True
         return None
 
     def start_command(self, at_unix_s: float, now_unix_s: float) -> bool:
-        """Schedule the start (t = 0 at ``at_unix_s``); accepted before RUNNING only (returns whether).
+        """Schedule the start (t = 0 at ``at_unix_s``); accepted before RUNNING, and in a clearable STOPPED
+        (the restart: -> READY, or -> LINK when the serial link was lost since the run). Returns whether.
 
         Raises :class:`StartRefused` for a time in the past or more than ``max_start_ahead_s`` ahead (a
         pending start is left as it was)."""
-        if self.state in (State.RUNNING, State.STOPPING, State.STOPPED):
+        if self.state in (State.RUNNING, State.STOPPING) or (self.state is State.STOPPED and self.latched):
             return False
         ahead = at_unix_s - now_unix_s
         if not ahead >= 0.0:  # NaN included
@@ -168,6 +190,12 @@ class StateMachine:
                 f"{self.max_start_ahead_s:g} s"
             )
         self.start_at_unix_s = float(at_unix_s)
+        if self.state is State.STOPPED:
+            self.restarts += 1
+            was = self.stop_cause
+            self.stop_cause = None
+            dst = State.LINK if self.relink else State.READY
+            self._go(dst, f"restart: new start command in {ahead:.3f} s (stopped for: {was})", now_unix_s)
         return True
 
     def stop_command(self, reason: str, now_unix_s: float) -> Transition | None:
@@ -186,17 +214,17 @@ class StateMachine:
     def estop(self, reason: str, now_unix_s: float) -> Transition | None:
         cause = f"emergency stop: {reason}"
         if self.state is State.RUNNING:
-            return self._stop(cause, now_unix_s, commanded=True)
+            return self._stop(cause, now_unix_s, commanded=True, latch=True)
         if self.state in (State.STOPPING, State.STOPPED):
+            self.latched = True  # an estop of a stopped robot latches it all the same
             return None
-        self.start_at_unix_s = None
-        self.stop_cause = cause
-        return self._go(State.STOPPED, cause, now_unix_s)
+        return self._latch(cause, now_unix_s)
 
     def fault(self, cause: str, now_unix_s: float) -> Transition | None:
-        """Anything the shell judges unsafe while running (funnel breach, MCU fault, duration over, ...)."""
+        """Anything of the robot's own the shell judges unsafe while running (funnel breach, MCU fault,
+        non-finite output): latched."""
         if self.state is State.RUNNING:
-            return self._stop(cause, now_unix_s)
+            return self._stop(cause, now_unix_s, latch=True)
         return None
 
     def finished(self, cause: str, now_unix_s: float) -> Transition | None:
@@ -206,7 +234,7 @@ class StateMachine:
         return None
 
     def shutdown(self, cause: str, now_unix_s: float) -> Transition | None:
-        return self._stop(cause, now_unix_s)
+        return self._stop(cause, now_unix_s, latch=True)
 
     def halted(self, detail: str, now_unix_s: float) -> Transition | None:
         """The shell has sent zero torque and disarmed."""
