@@ -12,6 +12,12 @@ newer one), like the daemon's latest-value cache. Each link has its own random s
 (seed, sender, receiver), so the impairment of one link does not depend on the traffic of another or on the
 order of calls.
 
+Outages (``network.outages``): in the window [at_s, at_s + duration_s) of robot k, every message from or to k
+is lost: one sent in it, and one in flight that would arrive in it (counted as ``lost`` and ``outage_lost``).
+That is the datagram view; the HIL fleet's TCP links hold the data instead and deliver it after the outage
+(hil_mock/netproxy.py). For a newest-wins receiver the difference is only when the first state after the
+outage arrives.
+
 With delay = jitter = 0 a message is available at the very instant it is sent (``deliver(t)`` with the same
 t): the lockstep simulator then publishes in topological order, so a follower sees its in-neighbours' states
 of the same tick.
@@ -22,10 +28,11 @@ from __future__ import annotations
 import heapq
 import math
 import random
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Generic, TypeVar
 
-from onboard.core.config import NetworkConfig
+from onboard.core.config import NetworkConfig, Outage
 
 __all__ = ["Delivered", "LinkStats", "Network"]
 
@@ -51,6 +58,7 @@ class LinkStats:
     lost: int = 0
     delivered: int = 0
     stale_dropped: int = 0  # arrived after a newer message (reordered by jitter)
+    outage_lost: int = 0  # of ``lost``: sent in, or arriving in, an outage of either end
     latency_sum_s: float = 0.0
 
     @property
@@ -72,6 +80,7 @@ class Network(Generic[M]):
         jitter_s: float = 0.0,
         loss: float = 0.0,
         seed: int = 0,
+        outages: Sequence[Outage] = (),
     ) -> None:
         if not (delay_s >= 0.0 and math.isfinite(delay_s)):
             raise ValueError(f"delay must be finite and >= 0, got {delay_s}")
@@ -97,11 +106,27 @@ class Network(Generic[M]):
         self._count = 0  # tie-breaker keeping the heap stable
         self._latest: dict[tuple[int, int], Delivered[M]] = {}
         self._ideal = delay_s == 0.0 and jitter_s == 0.0 and loss == 0.0
+        self._outages: dict[int, list[tuple[float, float]]] = {}
+        for o in outages:
+            if not (o.at_s >= 0.0 and o.duration_s > 0.0 and math.isfinite(o.at_s + o.duration_s)):
+                raise ValueError(f"outage of robot {o.robot_id}: expected at_s >= 0, duration_s > 0, got {o}")
+            self._outages.setdefault(o.robot_id, []).append((o.at_s, o.at_s + o.duration_s))
 
     @staticmethod
     def from_config(edges: tuple[tuple[int, int], ...], cfg: NetworkConfig) -> Network[M]:
         """A network over the graph's edges with the fleet file's impairment (``network`` section)."""
-        return Network(edges, delay_s=cfg.delay_s, jitter_s=cfg.jitter_s, loss=cfg.loss, seed=cfg.seed)
+        return Network(
+            edges,
+            delay_s=cfg.delay_s,
+            jitter_s=cfg.jitter_s,
+            loss=cfg.loss,
+            seed=cfg.seed,
+            outages=cfg.outages,
+        )
+
+    def cut_off(self, robot: int, t_s: float) -> bool:
+        """Whether robot ``robot`` is in one of its outages at t_s."""
+        return any(begin <= t_s < end for begin, end in self._outages.get(robot, ()))
 
     def prime(self, sender: int, message: M, t_s: float = 0.0) -> None:
         """Give every out-neighbour of ``sender`` an initial value (seq 0) without traffic or statistics:
@@ -113,10 +138,15 @@ class Network(Generic[M]):
         """Publish ``message`` from ``sender`` at t_s to all its out-neighbours; returns its seq number."""
         seq = self._seq.get(sender, 0) + 1
         self._seq[sender] = seq
+        sender_cut = bool(self._outages) and self.cut_off(sender, t_s)
         for dst in self._out.get(sender, ()):
             link = (sender, dst)
             st = self.stats[link]
             st.sent += 1
+            if sender_cut or (self._outages and self.cut_off(dst, t_s)):
+                st.lost += 1
+                st.outage_lost += 1
+                continue
             if self._ideal:
                 st.delivered += 1
                 self._latest[link] = Delivered(message, seq, t_s, t_s)
@@ -138,6 +168,10 @@ class Network(Generic[M]):
             arrived, _, src, dst, seq, sent, message = heapq.heappop(q)
             link = (src, dst)
             st = self.stats[link]
+            if self._outages and (self.cut_off(src, arrived) or self.cut_off(dst, arrived)):
+                st.lost += 1
+                st.outage_lost += 1
+                continue
             held = self._latest.get(link)
             if held is not None and held.seq > seq:
                 st.stale_dropped += 1

@@ -32,6 +32,7 @@ from onboard.core.config import (
     ControllerConfig,
     FleetConfig,
     FleetConfigError,
+    Outage,
     ProfileSegment,
     RobotConfig,
     ShapeConfig,
@@ -84,7 +85,9 @@ def test_plain_data_round_trip() -> None:
     data = _base()
     data["leader"] = {"profile": "piecewise", "segments": [{"t_start_s": 0, "v_mps": 0.2, "omega_radps": 0}]}
     data["plant"] = {"vehicle": {"mass_kg": 13.0}}
+    data["network"] = {"outages": [{"robot_id": 1, "at_s": 2, "duration_s": 0.5}]}
     cfg = parse_fleet(data)
+    assert cfg.network.outages == (Outage(robot_id=1, at_s=2.0, duration_s=0.5),)
     assert parse_fleet(fleet_to_data(cfg)) == cfg
 
 
@@ -374,6 +377,35 @@ CASES: list[tuple[str, Callable[[Data], None], str]] = [
         _set(["leader"], {"segments": [{"t_start_s": 0, "v": 1}]}),
         "leader.segments[0].v: unknown key",
     ),
+    (
+        "outage of an unknown robot",
+        _set(["network"], {"outages": [{"robot_id": 7, "at_s": 1, "duration_s": 1}]}),
+        "network.outages[0].robot_id: no robot with id 7 (ids: [0, 1, 2])",
+    ),
+    (
+        "outage before the start",
+        _set(["network"], {"outages": [{"robot_id": 1, "at_s": -1, "duration_s": 1}]}),
+        "network.outages[0].at_s: expected a value >= 0, got -1",
+    ),
+    (
+        "outage without duration",
+        _set(["network"], {"outages": [{"robot_id": 1, "at_s": 1, "duration_s": 0}]}),
+        "network.outages[0].duration_s: expected a value > 0, got 0",
+    ),
+    (
+        "overlapping outages of one robot",
+        _set(
+            ["network"],
+            {
+                "outages": [
+                    {"robot_id": 1, "at_s": 5, "duration_s": 2},
+                    {"robot_id": 2, "at_s": 5, "duration_s": 2},
+                    {"robot_id": 1, "at_s": 1, "duration_s": 4.5},
+                ]
+            },
+        ),
+        "network.outages[0].at_s: expected >= 5.5 (the end of network.outages[2] of the same robot 1",
+    ),
 ]
 
 
@@ -630,7 +662,7 @@ def test_a_default_exists_in_one_place() -> None:
     1.0 in FtppcParams), and the parameter objects built from the fleet file (FtppcParams, EstimatorParams)
     have no defaults at all (derived fields are computed from the config)."""
     schema = {c for c in _core_dataclasses() if c.__module__ == FleetConfig.__module__} | {VehicleParams}
-    assert len(schema) == 16, schema  # the 15 sections and VehicleParams
+    assert len(schema) == 17, schema  # the 15 sections, Outage and VehicleParams
     keys = {f.name for c in schema for f in dataclasses.fields(c)}
     assert {"delta_hat_max", "dead_zone_xi", "fusion", "telemetry_hz"} <= keys
     doubled = [

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from hil_mock.network import Network
-from onboard.core.config import NetworkConfig
+from onboard.core.config import NetworkConfig, Outage
 
 EDGES = ((0, 1), (0, 2), (1, 3), (2, 3))
 
@@ -124,3 +124,49 @@ def test_prime_gives_initial_values_without_traffic() -> None:
     assert net.latest(1, 0).message == "initial"  # type: ignore[union-attr]
     net.deliver(0.1)
     assert net.latest(1, 0).message == "first"  # type: ignore[union-attr]
+
+
+def test_an_outage_loses_everything_from_and_to_the_robot() -> None:
+    # robot 1 is cut off in [1, 2) s: 0 -> 1 and 1 -> 3 carry nothing sent in it; 0 -> 2 is untouched
+    net: Network[int] = Network(EDGES, outages=(Outage(robot_id=1, at_s=1.0, duration_s=1.0),))
+    got: dict[tuple[int, int], list[int]] = {(0, 1): [], (0, 2): [], (1, 3): []}
+    for k in range(300):
+        t = k * 0.01
+        net.send(t, 0, k)
+        net.send(t, 1, k)
+        for src, dst in got:
+            d = net.latest(dst, src)
+            if d is not None:
+                got[(src, dst)].append(d.message)
+    assert got[(0, 2)] == list(range(300))
+    for link in ((0, 1), (1, 3)):
+        assert got[link] == [*range(100), *[99] * 100, *range(200, 300)]  # held the last one before
+        st = net.stats[link]
+        assert st.lost == st.outage_lost == 100 and st.delivered == 200
+    assert net.stats[(0, 2)].lost == 0
+    assert net.cut_off(1, 1.0) and net.cut_off(1, 1.999)
+    assert not net.cut_off(1, 2.0) and not net.cut_off(0, 1.5)
+
+
+def test_a_message_arriving_in_an_outage_is_lost() -> None:
+    # 50 ms delay: sent at 0.96 s, it would arrive at 1.01 s, inside robot 1's outage [1, 2) s
+    net: Network[int] = Network(EDGES, delay_s=0.05, outages=(Outage(robot_id=1, at_s=1.0, duration_s=1.0),))
+    net.send(0.96, 0, 1)
+    for k, t in enumerate((1.0, 1.5, 1.999)):  # sent in the outage: lost at once
+        net.send(t, 0, 2 + k)
+    net.send(2.0, 0, 5)  # sent at the outage's end, arrives at 2.05
+    net.deliver(3.0)
+    got = net.latest(1, 0)
+    assert got is not None and got.message == 5
+    st = net.stats[(0, 1)]
+    assert (st.sent, st.lost, st.outage_lost, st.delivered) == (5, 4, 4, 1)
+    assert net.latest(2, 0) is not None and net.latest(2, 0).message == 5  # type: ignore[union-attr]
+    assert net.stats[(0, 2)].lost == 0
+
+
+def test_outages_from_config() -> None:
+    cfg = NetworkConfig(outages=(Outage(robot_id=2, at_s=0.5, duration_s=0.25),))
+    net: Network[int] = Network.from_config(EDGES, cfg)
+    assert net.cut_off(2, 0.6) and not net.cut_off(2, 0.75)
+    with pytest.raises(ValueError):
+        Network(EDGES, outages=(Outage(robot_id=2, at_s=-1.0, duration_s=1.0),))

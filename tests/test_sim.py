@@ -9,6 +9,7 @@ import pytest
 
 from hil_mock.report import Trace
 from hil_mock.sim import SimOptions, Simulator, run_sim
+from onboard.core.config import Outage
 from onboard.core.formation import build_formation, formation_error
 from onboard.core.model import VehicleParams
 from onboard.fleetfile import load_scenario
@@ -141,6 +142,19 @@ def test_runs_are_seeded_and_impairment_changes_the_run() -> None:
     assert a.report["network"] == {"delay_s": 0.03, "jitter_s": 0.02, "loss": 0.2, "seed": 4}
     stats = Simulator(EXPERIMENT, opts).network.stats
     assert set(stats) == set(EXPERIMENT.shape.edges)
+
+
+def test_an_outage_of_the_fleet_file_cuts_the_robot_off_in_the_simulator() -> None:
+    # robot 1 cut off in [0.5, 1.0) s: its states reach nobody, it hears nobody; the other links are untouched
+    net = replace(EXPERIMENT.network, outages=(Outage(robot_id=1, at_s=0.5, duration_s=0.5),))
+    sim = Simulator(replace(EXPERIMENT, network=net), SimOptions(duration_s=1.2))
+    for _ in range(120):
+        sim.tick(record=False)
+        sim.advance_physics()
+    for link, st in sim.network.stats.items():
+        assert st.outage_lost == (50 if 1 in link else 0), link
+    held = sim.network.latest(3, 1)
+    assert held is not None and held.sent_s == pytest.approx(1.19)  # and after the outage the newest again
 
 
 def test_funnel_holds_with_delay_loss_and_model_mismatch() -> None:

@@ -254,13 +254,29 @@ class PlantConfig:
 
 
 @dataclass(frozen=True)
+class Outage:
+    """A window in which robot ``robot_id`` is cut off from the network: from ``at_s`` after the fleet's start
+    (t = 0, the start command's time) for ``duration_s``. Nothing from or to the robot gets through in it."""
+
+    robot_id: int
+    at_s: float
+    duration_s: float
+
+
+@dataclass(frozen=True)
 class NetworkConfig:
-    """Neighbour-exchange impairment used by the simulator and the fleet runner."""
+    """Neighbour-exchange impairment used by the simulator and the fleet runner.
+
+    delay_s, jitter_s: latency delay_s + jitter_s·U, U uniform in [0, 1); loss: per-message probability (the
+    simulator; on the HIL fleet's TCP links a lost segment is retransmitted: docs/hil.md, "The impaired
+    network"); outages: per-robot windows without any traffic, no two of one robot overlapping.
+    """
 
     delay_s: float = 0.0
     jitter_s: float = 0.0
     loss: float = 0.0
     seed: int = 0
+    outages: tuple[Outage, ...] = ()
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,7 @@ from onboard.core.config.schema import (
     FunnelConfig,
     LeaderConfig,
     NetworkConfig,
+    Outage,
     PlantConfig,
     ProfileSegment,
     RatesConfig,
@@ -183,6 +184,7 @@ _CHECKS: dict[type, dict[str, _Check]] = {
         "loss": _UNIT_HALF_OPEN,
         "seed": _NON_NEGATIVE,
     },
+    Outage: {"at_s": _NON_NEGATIVE, "duration_s": _POSITIVE},
     FleetConfig: {"duration_s": _POSITIVE},
 }
 
@@ -582,6 +584,7 @@ def _validate(data: object) -> FleetConfig:
     _check_motor_board(cfg)
     _check_rates(cfg)
     _check_failsafe(cfg.failsafe)
+    _check_outages(cfg.network.outages, [r.id for r in cfg.robots])
     return cfg
 
 
@@ -592,3 +595,25 @@ def _check_failsafe(fs: FailsafeConfig) -> None:
             f"expected at least start_delay_s = {fs.start_delay_s:g} s (a default start would be refused), "
             f"got {fs.max_start_ahead_s:g}",
         )
+
+
+def _check_outages(outages: tuple[Outage, ...], ids: list[int]) -> None:
+    """Every outage names a robot of the fleet, and no two outages of one robot overlap (an overlap is one
+    longer outage written as two, most likely a mistake: write it as one)."""
+    known = set(ids)
+    for k, o in enumerate(outages):
+        if o.robot_id not in known:
+            _fail(f"network.outages[{k}].robot_id", f"no robot with id {o.robot_id} (ids: {ids})")
+    last: dict[int, int] = {}
+    for k in sorted(range(len(outages)), key=lambda k: (outages[k].robot_id, outages[k].at_s)):
+        o = outages[k]
+        prev = last.get(o.robot_id)
+        if prev is not None:
+            p = outages[prev]
+            if o.at_s < p.at_s + p.duration_s:
+                _fail(
+                    f"network.outages[{k}].at_s",
+                    f"expected >= {p.at_s + p.duration_s:g} (the end of network.outages[{prev}] of the same "
+                    f"robot {o.robot_id}: outages of one robot must not overlap), got {o.at_s:g}",
+                )
+        last[o.robot_id] = k
