@@ -53,6 +53,30 @@ def _fault_spec(text: str) -> tuple[int, float, dict[str, Any]]:
     return rid, at, cmd
 
 
+def _freeze_spec(text: str) -> tuple[int, float, float]:
+    head, sep, dur = text.partition(":")
+    try:
+        rid, at = _kill_spec(head)
+        seconds = float(dur)
+        if not sep or rid < 0 or not (at >= 0.0 and seconds > 0.0):
+            raise ValueError
+    except (argparse.ArgumentTypeError, ValueError):
+        raise argparse.ArgumentTypeError(
+            f"expected ID@SECONDS:DURATION with SECONDS >= 0 and DURATION > 0 (e.g. 2@15:3), got {text!r}"
+        ) from None
+    return rid, at, seconds
+
+
+def _seconds(text: str) -> float:
+    try:
+        t = float(text)
+        if not t >= 0.0 or t == float("inf"):
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds after the start (>= 0), got {text!r}") from None
+    return t
+
+
 def register(sub: Any) -> None:
     p = sub.add_parser(
         "fleet",
@@ -100,6 +124,37 @@ def register(sub: Any) -> None:
         "'1@20:{\"unplug\": 1}' (repeatable; docs/hil.md lists the switches)",
     )
     p.add_argument(
+        "--freeze",
+        type=_freeze_spec,
+        action="append",
+        default=[],
+        metavar="ID@S:DUR",
+        help="SIGSTOP robot ID's daemon S seconds after the start, SIGCONT it DUR seconds later (repeatable)",
+    )
+    p.add_argument(
+        "--router-restart",
+        type=_seconds,
+        action="append",
+        default=[],
+        metavar="S",
+        help="restart the Zenoh router S seconds after the start, as systemctl restart does (repeatable)",
+    )
+    p.add_argument(
+        "--start-again",
+        type=_seconds,
+        action="append",
+        default=[],
+        metavar="S",
+        help="send the start command again S seconds after the start: robots in a clearable STOPPED run "
+        "again (repeatable)",
+    )
+    p.add_argument(
+        "--restart",
+        action="store_true",
+        help="supervise the daemons as systemd/onboard@.service does: SIGABRT after WatchdogSec=2s without "
+        "a ping, and Restart=on-failure after RestartSec=2s",
+    )
+    p.add_argument(
         "--ready-timeout",
         type=READY_TIMEOUT_S,
         default=60.0,
@@ -140,7 +195,7 @@ def run(args: argparse.Namespace) -> int:
             return 2
     try:
         cfg = load_scenario(args.scenario)
-        for rid, *_ in (*args.kill, *args.fault):
+        for rid, *_ in (*args.kill, *args.fault, *args.freeze):
             if rid != ROUTER:
                 cfg.robot(rid)
     except FleetConfigError as e:
@@ -185,6 +240,10 @@ def run(args: argparse.Namespace) -> int:
         ready_timeout_s=args.ready_timeout,
         kill=tuple(args.kill),
         faults=tuple(args.fault),
+        freeze=tuple(args.freeze),
+        router_restart=tuple(args.router_restart),
+        start_again=tuple(args.start_again),
+        restart=args.restart,
         progress=None if args.quiet else progress,
         stop_event=stop,
         realtime=args.realtime,

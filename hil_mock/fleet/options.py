@@ -12,6 +12,7 @@ from hil_mock.report import Trace
 
 STOP_TIMEOUT_S = 5.0  # systemd's TimeoutStopSec of onboard@.service
 WATCHDOG_USEC = 2_000_000  # WatchdogSec=2s
+RESTART_SEC_S = 2.0  # RestartSec=2s (Restart=on-failure)
 READY_TIMEOUT_S = 90.0  # TimeoutStartSec
 TRUTH_HZ = 100.0
 CONTROLLER_COLUMNS = ("S_x", "S_y", "xi_x", "xi_y", "delta_hat_x", "delta_hat_y", "u_x", "u_y")
@@ -34,7 +35,12 @@ class FleetOptions:
     SIGKILL that robot's daemon then (fault injection); the id :data:`ROUTER` kills the Zenoh router.
     faults: (robot id, t after the start, command) triples: send that control command (hil_mock.stm32 fault
     switches, docs/hil.md) to the robot's mock then. mock_args: extra ``hil-mock stm32`` arguments per robot
-    id."""
+    id. freeze: (robot id, t, seconds): SIGSTOP the daemon then, SIGCONT it that long after. router_restart:
+    times to restart the router (SIGTERM, then started again on its port). start_again: times to send the
+    operator's start command again (a clearable stop runs again). restart: supervise the daemons as
+    systemd/onboard@.service does: a daemon silent for WatchdogSec gets SIGABRT, and one that died of a
+    signal or a non-zero exit is started again RestartSec later (Restart=on-failure); without it a dead
+    daemon stays dead. Whatever dies, the run goes on to its end and the report says what happened."""
 
     duration_s: float | None = None
     run_dir: Path | None = None
@@ -45,6 +51,10 @@ class FleetOptions:
     kill: tuple[tuple[int, float], ...] = ()
     faults: tuple[tuple[int, float, dict[str, Any]], ...] = ()  # (robot id, t after the start, mock command)
     mock_args: dict[int, list[str]] = field(default_factory=dict)
+    freeze: tuple[tuple[int, float, float], ...] = ()  # (robot id, t after the start, seconds)
+    router_restart: tuple[float, ...] = ()
+    start_again: tuple[float, ...] = ()
+    restart: bool = False
     realtime: Literal["auto", "on", "off"] = "auto"
     progress: Callable[[str], None] | None = None
     stop_event: threading.Event | None = None  # set it (e.g. from a signal handler) to end the run early

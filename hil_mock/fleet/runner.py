@@ -7,6 +7,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import socket
 import sys
 import tempfile
@@ -22,7 +23,9 @@ from hil_mock.fleet.metrics import read_journal, recording_stats
 from hil_mock.fleet.notify import NotifyReceiver
 from hil_mock.fleet.options import (
     READY_TIMEOUT_S,
+    RESTART_SEC_S,
     ROUTER,
+    STOP_TIMEOUT_S,
     TRUTH_HZ,
     WATCHDOG_USEC,
     FleetError,
@@ -48,10 +51,11 @@ from hil_mock.fleet.processes import (
     stop_all,
 )
 from hil_mock.fleet.rundir import fleet_file_for_run, zenoh_client_config
+from hil_mock.fleet.schedule import Action, actions, due
 from hil_mock.fleet.truth import read_truth, truth_trace
 from hil_mock.report import Trace, build_report
 from hil_mock.stallprobe import ProbeJournal, Stall, overlapping, read_probe_journal
-from onboard.core.config import FleetConfig
+from onboard.core.config import FleetConfig, RobotConfig
 
 # ------------------------------------------------------------------------------------------------ the run
 
@@ -101,6 +105,17 @@ class FleetRun:
         self._host: dict[str, Any] = {}
         self._stalls: list[Stall] = []
         self._probe_journals: list[ProbeJournal] = []
+        # faults that run to their end (docs/hil.md, "Faults"): every life of every process is kept
+        self.first_daemons: dict[int, Child] = {}
+        self.retired: list[Child] = []  # dead processes replaced by a restart
+        self.lives: dict[int, int] = {}  # daemon restarts per robot
+        self.router_lives = 0
+        self.induced: set[str] = set()  # processes the run killed on purpose (kill, watchdog, restart)
+        self.frozen: set[int] = set()
+        self.starts: list[float] = []  # every start command's t = 0 (wall time)
+        self._dead: set[str] = set()  # deaths already reported
+        self._respawn_at: dict[int, float] = {}  # robot -> monotonic time of its Restart=on-failure
+        self._notify_now: dict[int, NotifyReceiver] = {}  # the current life's
 
     def _say(self, text: str) -> None:
         if self.opts.progress is not None:
@@ -127,13 +142,19 @@ class FleetRun:
             )
 
     def start_router(self) -> None:
+        """The Zenoh router on the run's port (again after a restart: a new life, a new log)."""
+        suffix = f".{self.router_lives}" if self.router_lives else ""
         cmd = console_script("onboard-router")
         if cmd is not None:
             argv = [*cmd, "--listen", self.endpoint, "--config", str(self.fleet_path), "--log-format", "json"]
         else:
             argv = [sys.executable, "-c", INLINE_ROUTER, self.endpoint]
         self.router = Child(
-            "router", argv, self.run_dir / "router.log", stand_in=True, realtime=self.realtime
+            f"router{suffix}",
+            argv,
+            self.run_dir / f"router{suffix}.log",
+            stand_in=True,
+            realtime=self.realtime,
         )
         deadline = time.monotonic() + 15.0
         while time.monotonic() < deadline:
@@ -146,10 +167,10 @@ class FleetRun:
             time.sleep(0.05)
         raise FleetError(f"the router does not listen on {self.endpoint} after 15 s")
 
-    def _recording(self, kind: str, rid: int) -> Path:
+    def _recording(self, kind: str, rid: int, suffix: str = "") -> Path:
         base = self.opts.record_dir if self.opts.record_dir is not None else self.run_dir
         base.mkdir(parents=True, exist_ok=True)
-        return base / f"{kind}{rid}.jsonl"
+        return base / f"{kind}{rid}{suffix}.jsonl"
 
     def start_mocks(self) -> None:
         cmd = console_script("hil-mock") or [sys.executable, "-m", "hil_mock.cli"]
@@ -192,52 +213,65 @@ class FleetRun:
             self.devices[rid] = line
 
     def start_daemons(self) -> None:
+        for r in self.cfg.robots:
+            self.daemons[r.id] = self._spawn_daemon(r)
+            self.first_daemons[r.id] = self.daemons[r.id]
+
+    def _spawn_daemon(self, r: RobotConfig) -> Child:
+        """Robot ``r``'s daemon, as systemd starts onboard@.service; a restart is a new life with its own log,
+        notify socket and recording (``daemon2.1.log``, ``robot2.1.jsonl``)."""
+        life = self.lives.get(r.id, 0)
+        suffix = f".{life}" if life else ""
         cmd = console_script("onboard") or [sys.executable, "-m", "onboard.cli"]
         base_env = {
             k: v
             for k, v in os.environ.items()
             if k in ("PATH", "LANG", "LC_ALL", "HOME", "TZ", "PYTHONPATH", "VIRTUAL_ENV")
         }
-        for r in self.cfg.robots:
-            sock = self.run_dir / f"notify{r.id}.sock"
-            self.notify[r.id] = NotifyReceiver(sock)
-            env = {
-                **base_env,
-                "NOTIFY_SOCKET": str(sock),
-                "WATCHDOG_USEC": str(WATCHDOG_USEC),
-                "INVOCATION_ID": f"hil-{os.getpid()}-{r.id}",
-                "PYTHONFAULTHANDLER": "1",  # as systemd/onboard@.service: a crash dumps every thread's stack
-            }
-            argv = [
-                *cmd,
-                "--role",
-                r.role,
-                "--id",
-                str(r.id),
-                "--config",
-                str(self.fleet_path),
-                "--zenoh-config",
-                str(self.zenoh_path),
-                "--serial",
-                self.devices[r.id],
-                "--log-format",
-                "json",
-                "--record",
-                str(self._recording("robot", r.id)),
-            ]
-            self.daemons[r.id] = Child(
-                f"daemon-{r.id}",
-                argv,
-                self.run_dir / f"daemon{r.id}.log",
-                env=env,
-                cwd="/",
-                realtime=self.realtime,
-            )
+        sock = self.run_dir / f"notify{r.id}{suffix}.sock"
+        receiver = NotifyReceiver(sock)
+        self.notify.setdefault(r.id, receiver)  # the first life's: the run's sd_notify figures
+        if self._notify_now.get(r.id) not in (None, self.notify[r.id]):
+            self._notify_now[r.id].close()
+        self._notify_now[r.id] = receiver
+        env = {
+            **base_env,
+            "NOTIFY_SOCKET": str(sock),
+            "WATCHDOG_USEC": str(WATCHDOG_USEC),
+            "INVOCATION_ID": f"hil-{os.getpid()}-{r.id}{suffix}",
+            "PYTHONFAULTHANDLER": "1",  # as systemd/onboard@.service: a crash dumps every thread's stack
+        }
+        argv = [
+            *cmd,
+            "--role",
+            r.role,
+            "--id",
+            str(r.id),
+            "--config",
+            str(self.fleet_path),
+            "--zenoh-config",
+            str(self.zenoh_path),
+            "--serial",
+            self.devices[r.id],
+            "--log-format",
+            "json",
+            "--record",
+            str(self._recording("robot", r.id, suffix)),
+        ]
+        return Child(
+            f"daemon-{r.id}{suffix}",
+            argv,
+            self.run_dir / f"daemon{r.id}{suffix}.log",
+            env=env,
+            cwd="/",
+            realtime=self.realtime,
+        )
 
     def children(self) -> list[Child]:
+        """Every process of the run, the dead lives replaced by a restart included."""
         out = [*self.daemons.values(), *self.mocks.values()]
         out += [self.router] if self.router is not None else []
-        return out + self.probes
+        return out + self.retired + self.probes
 
     def _states(self) -> dict[int, str]:
         assert self.bus is not None
@@ -306,12 +340,11 @@ class FleetRun:
     def run(self) -> None:
         assert self.start_at is not None
         t_stop = self.start_at + self.duration_s
-        kills = sorted(self.opts.kill, key=lambda k: k[1])
-        faults = sorted(self.opts.faults, key=lambda f: f[1])
+        pending = actions(self.opts)
+        self.starts = [self.start_at]
         self._run_mono = (time.monotonic(), time.monotonic())
         self._host_busy0 = host_busy_s()
         self._self_cpu0 = time.process_time()
-        killed: set[int] = set()
         for c in self.children():
             c.mark()
         last_say = 0.0
@@ -322,31 +355,9 @@ class FleetRun:
                 if self._stop_requested():
                     self.stopped_by = self.stopped_by or "signal"
                 break
-            while kills and t >= kills[0][1]:
-                rid, _ = kills.pop(0)
-                if rid == ROUTER and self.router is not None:
-                    self.router.sample()
-                    self.events.append({"event": "kill", "robot": "router", "t_s": t, "unix_s": time.time()})
-                    self.router.kill()
-                    killed.add(rid)
-                elif rid in self.daemons:
-                    self.daemons[rid].sample()
-                    self.events.append({"event": "kill", "robot": rid, "t_s": t, "unix_s": time.time()})
-                    self.daemons[rid].kill()
-                    killed.add(rid)
-            while faults and t >= faults[0][1]:
-                rid, _, cmd = faults.pop(0)
-                sent = time.time()
-                try:
-                    reply = send_control(str(self.run_dir / f"mock{rid}.sock"), cmd)
-                    ok = bool(reply.get("ok"))
-                except (OSError, ValueError) as e:
-                    ok, reply = False, {"error": str(e)}
-                event = {"event": "fault", "robot": rid, "command": cmd, "t_s": t, "unix_s": sent}
-                self.events.append(event if ok else {**event, "error": reply.get("error")})
-            for n in self.notify.values():
-                n.poll()
-            self._check_alive(allow_dead=killed)
+            for action in due(pending, t):
+                self._act(action, t)
+            self._supervise(t)
             if time.monotonic() - last_say >= 1.0:
                 last_say = time.monotonic()
                 self._say(self._progress_line(t))
@@ -359,6 +370,118 @@ class FleetRun:
         self._host = host_load(self._host_busy0, ours, self._run_mono[1] - self._run_mono[0])
         self._states()
         self._overruns_at_end = self._overrun_counters()
+
+    def _event(self, event: str, robot: int | str | None, t: float, **more: Any) -> None:
+        self.events.append(
+            {"event": event, "robot": robot, "t_s": round(t, 3), "unix_s": time.time(), **more}
+        )
+        self._say(f"t={t:6.1f} s  {event} {'' if robot is None else robot} {more or ''}".rstrip())
+
+    def _act(self, a: Action, t: float) -> None:
+        """One timed fault action (hil_mock/fleet/schedule.py)."""
+        rid = a.robot
+        if a.kind == "kill" and rid == ROUTER and self.router is not None:
+            self.router.sample()
+            self.induced.add(self.router.name)
+            self.router.kill()
+            self._event("kill", "router", t)
+        elif a.kind == "kill" and rid in self.daemons:
+            d = self.daemons[rid]
+            d.sample()
+            self.induced.add(d.name)
+            d.kill()
+            self._event("kill", rid, t)
+        elif a.kind == "freeze" and rid in self.daemons and self.daemons[rid].alive():
+            os.kill(self.daemons[rid].pid, signal.SIGSTOP)
+            self.frozen.add(rid)
+            self._event("freeze", rid, t)
+        elif a.kind == "thaw" and rid in self.frozen:
+            self.frozen.discard(rid)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.daemons[rid].pid, signal.SIGCONT)
+            self._event("thaw", rid, t)
+        elif a.kind == "fault" and rid is not None:
+            sent = time.time()
+            try:
+                reply = send_control(str(self.run_dir / f"mock{rid}.sock"), a.command)
+                ok = bool(reply.get("ok"))
+            except (OSError, ValueError) as e:
+                ok, reply = False, {"error": str(e)}
+            event = {"event": "fault", "robot": rid, "command": a.command, "t_s": t, "unix_s": sent}
+            self.events.append(event if ok else {**event, "error": reply.get("error")})
+        elif a.kind == "router_restart" and self.router is not None:
+            old = self.router
+            self.induced.add(old.name)
+            old.sample()
+            old.terminate()  # as systemctl restart: SIGTERM, SIGKILL after TimeoutStopSec
+            old.wait(STOP_TIMEOUT_S)
+            self._dead.add(old.name)
+            self.retired.append(old)
+            self._event("router stopped", "router", t, exit_code=old.stats.exit_code)
+            self.router_lives += 1
+            try:
+                self.start_router()
+            except FleetError as e:  # reported; the daemons stay cut off and stop on their own
+                self._event("router restart failed", "router", t, error=str(e))
+                return
+            self.router.mark()
+            self._event("router restarted", "router", time.time() - (self.start_at or 0.0))
+        elif a.kind == "start" and self.bus is not None:
+            delay = self._start_delay()
+            at = time.time() + delay
+            self.starts.append(at)
+            self.bus.command("start", {"at_unix_s": at})
+            self._event("start", None, t, at_unix_s=at, in_s=delay)
+
+    def _supervise(self, t: float) -> None:
+        """What systemd does for the units (and reports for the stand-ins): deaths are events, not the end of
+        the run; with ``restart``, WatchdogSec and Restart=on-failure as in systemd/onboard@.service."""
+        now_mono = time.monotonic()
+        for n in {*self.notify.values(), *self._notify_now.values()}:
+            n.poll()
+        for rid, d in list(self.daemons.items()):
+            if d.name in self._dead:
+                continue
+            if not d.alive():
+                self._dead.add(d.name)
+                code = d.popen.returncode
+                self._event("exit", rid, t, exit_code=code, how=describe_exit(code))
+                if self.opts.restart and code != 0:
+                    self._respawn_at[rid] = now_mono + RESTART_SEC_S
+                continue
+            nr = self._notify_now.get(rid)
+            if not (self.opts.restart and nr is not None and nr.ready_mono is not None):
+                continue
+            silent = now_mono - max([nr.ready_mono, *nr.watchdog_pings[-1:]])
+            if silent > WATCHDOG_USEC / 1e6:  # systemd: WatchdogSignal=SIGABRT (it knows nothing of a freeze)
+                self.induced.add(d.name)
+                os.kill(d.pid, signal.SIGABRT)
+                if rid in self.frozen:  # a stopped process takes its SIGABRT once it runs again
+                    self.frozen.discard(rid)
+                    os.kill(d.pid, signal.SIGCONT)
+                self._event("watchdog timeout", rid, t, silent_s=round(silent, 3))
+                nr.ready_mono = None  # one SIGABRT per life
+        for rid, at in list(self._respawn_at.items()):
+            if now_mono >= at:
+                del self._respawn_at[rid]
+                old = self.daemons[rid]
+                old.wait(0.0)
+                self.retired.append(old)
+                self.lives[rid] = self.lives.get(rid, 0) + 1
+                self.daemons[rid] = self._spawn_daemon(self.cfg.robot(rid))
+                self.daemons[rid].mark()
+                self._event("restart", rid, t, life=self.lives[rid], log=str(self.daemons[rid].log_path))
+        others = [*self.mocks.values(), *([self.router] if self.router is not None else [])]
+        for c in others:
+            if c.name not in self._dead and not c.alive():
+                self._dead.add(c.name)
+                code = c.popen.returncode
+                self._event("exit", c.name, t, exit_code=code, how=describe_exit(code))
+
+    def _start_delay(self) -> float:
+        if self.opts.start_delay_s is not None:
+            return self.opts.start_delay_s
+        return self.cfg.failsafe.start_delay_s
 
     def _emulated(self, rid: int) -> bool:
         """Robot ``rid``'s board is the firmware under QEMU (``hil-mock stm32 --firmware``)."""
@@ -418,6 +541,10 @@ class FleetRun:
         with contextlib.suppress(Exception):
             if self.bus is not None:
                 self._states()
+        for rid in list(self.frozen):  # a stopped process cannot act on its SIGTERM
+            self.frozen.discard(rid)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(self.daemons[rid].pid, signal.SIGCONT)
         stop_all(self.daemons.values())
         stop_all(self.mocks.values())
         if self.bus is not None:
@@ -426,7 +553,7 @@ class FleetRun:
         if self.router is not None:
             stop_all([self.router])
         stop_all(self.probes)
-        for n in self.notify.values():
+        for n in {*self.notify.values(), *self._notify_now.values()}:
             n.poll()
             n.close()
         for c in self.children():
@@ -551,7 +678,7 @@ class FleetRun:
         }
 
     def _robot_metrics(self, rid: int, truth: list[list[Any]]) -> dict[str, Any]:
-        d = self.daemons[rid]
+        d = self.first_daemons.get(rid, self.daemons[rid])  # the run's figures: the first life's
         out: dict[str, Any] = {
             "loop_hz": None,
             "lateness_p50_us": None,
@@ -601,6 +728,17 @@ class FleetRun:
         out["running_at_unix_s"] = running[0].get("at_unix_s") if running else None
         out["stopped_at_unix_s"] = stopping[0].get("at_unix_s") if stopping else None
         out["stop_cause"] = stopping[0].get("cause") if stopping else None
+        # every life's transitions after the start, for the faults' timelines (hil_mock/faults.py)
+        lives = [c for c in [*self.retired, self.daemons[rid]] if c.name.split(".")[0] == f"daemon-{rid}"]
+        out["restarts"] = len(lives) - 1
+        out["transitions"] = [
+            {"life": n, "at_unix_s": e.get("at_unix_s"), "src": e.get("src"), "dst": e.get("dst"),
+             "cause": e.get("cause")}
+            for n, c in enumerate(sorted(lives, key=lambda c: c.name))
+            for e in (trans if c is d else read_journal(c.log_path))
+            if e.get("event") == "transition" and (e.get("at_unix_s") or 0.0) >= (self.start_at or 0.0) - 5.0
+        ]  # fmt: skip
+        out["state_at_end"] = (self._last_status.get(rid) or {}).get("state")
         out.update(self._overrun_attribution(journal, out["overruns"], out["running_at_unix_s"]))
         n = self.notify.get(rid)
         if n is not None:
@@ -643,8 +781,7 @@ def run_fleet(cfg: FleetConfig, opts: FleetOptions | None = None) -> FleetResult
         raise
     run.shutdown()
     report, trace = run.report()
-    killed = {"router" if rid == ROUTER else f"daemon-{rid}" for rid, _ in opts.kill}
-    unclean = [c for c in run.children() if c.name not in killed and c.stats.exit_code != 0]
+    unclean = [c for c in run.children() if c.name not in run.induced and c.stats.exit_code != 0]
     report["clean_exit"] = not unclean
     kept = not run.temporary or opts.keep or bool(unclean)  # the logs of a failed run are evidence
     failures = tuple(

@@ -1,0 +1,59 @@
+"""The run's timed fault actions, in the order the runner carries them out (pure: no processes, no clock).
+
+``hil-mock fleet`` flags and :class:`~hil_mock.fleet.options.FleetOptions` fields become one sorted list of
+:class:`Action`: ``--kill ID@S`` (SIGKILL), ``--freeze ID@S:DUR`` (SIGSTOP, then SIGCONT ``DUR`` later),
+``--fault ID@S:JSON`` (a mock's fault switch), ``--router-restart S`` (the router stopped as ``systemctl
+restart`` does, SIGTERM, and started again on the same port) and ``--start-again S`` (the operator's new
+start command: a clearable stop runs again, docs/daemon.md). Times are seconds after the fleet's start.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from hil_mock.fleet.options import ROUTER, FleetOptions
+
+ActionKind = Literal["kill", "freeze", "thaw", "fault", "router_restart", "start"]
+
+_ORDER: dict[str, int] = {"thaw": 0, "kill": 1, "freeze": 2, "fault": 3, "router_restart": 4, "start": 5}
+"""Ties at one instant: a thaw before a new freeze of the same robot, the operator's start last."""
+
+
+@dataclass(frozen=True)
+class Action:
+    at_s: float
+    kind: ActionKind
+    robot: int | None = None  # None: the router or the whole fleet
+    command: dict[str, Any] = field(default_factory=dict)  # a fault switch (kind "fault")
+
+    def describe(self) -> str:
+        who = "router" if self.robot in (None, ROUTER) else f"robot {self.robot}"
+        return f"t={self.at_s:g} s {self.kind} {who}" + (f" {self.command}" if self.command else "")
+
+
+def actions(opts: FleetOptions) -> list[Action]:
+    """Every timed action of the run, sorted by time (stable for ties, see ``_ORDER``)."""
+    out: list[Action] = []
+    for rid, at in opts.kill:
+        out.append(Action(at, "kill", rid))
+    for rid, at, dur in opts.freeze:
+        out.append(Action(at, "freeze", rid))
+        out.append(Action(at + dur, "thaw", rid))
+    for rid, at, cmd in opts.faults:
+        out.append(Action(at, "fault", rid, dict(cmd)))
+    for at in opts.router_restart:
+        out.append(Action(at, "router_restart", ROUTER))
+    for at in opts.start_again:
+        out.append(Action(at, "start"))
+    return sorted(out, key=lambda a: (a.at_s, _ORDER[a.kind]))
+
+
+def due(pending: list[Action], t_s: float) -> list[Action]:
+    """Pop and return the actions due at ``t_s`` (``pending`` sorted, as :func:`actions` returns it)."""
+    n = 0
+    while n < len(pending) and pending[n].at_s <= t_s:
+        n += 1
+    taken = pending[:n]
+    del pending[:n]
+    return taken
