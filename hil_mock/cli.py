@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import NoReturn, cast
 
-from hil_mock import fleet_cli, matrix, plot_cli, sim_cli, stm32_cli
+from hil_mock import faults, fleet_cli, matrix, netproxy_cli, plot_cli, sim_cli, stm32_cli
 from onboard.cli import OneLineParser, run_entry
 
 Register = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
@@ -24,6 +24,8 @@ SUBCOMMANDS: tuple[Register, ...] = (
     stm32_cli.register,
     fleet_cli.register,
     matrix.register,
+    faults.register,
+    netproxy_cli.register,
 )
 
 
