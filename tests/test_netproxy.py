@@ -1,0 +1,432 @@
+"""The impaired TCP link (hil_mock/netproxy.py): the pure schedule, the proxy over loopback, the CLI."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import itertools
+import json
+import math
+import os
+import random
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import Any, TypeVar
+
+import pytest
+
+from hil_mock import cli
+from hil_mock.netproxy import RTO_MAX_S, DirectionSchedule, Impairment, ImpairmentError, NetProxy
+
+T = TypeVar("T")
+
+
+def sched(connection: int = 0, **kw: Any) -> DirectionSchedule:
+    return Impairment(**kw).schedule(connection, "up")
+
+
+def feed(s: DirectionSchedule, times: list[float], nbytes: int = 150) -> list[float]:
+    return [s.forward_at(t, nbytes) for t in times]
+
+
+# --------------------------------------------------------------------------------------- the pure schedule
+
+
+def test_an_ideal_link_forwards_at_once() -> None:
+    s = sched()
+    assert feed(s, [1.0, 1.0, 2.5]) == [1.0, 1.0, 2.5]
+    assert (s.stats.chunks, s.stats.bytes, s.stats.latency_max_s, s.stats.hold_max_s) == (3, 450, 0.0, 0.0)
+
+
+def test_latency_is_within_bounds_and_delivery_never_reorders() -> None:
+    delay, jitter = 0.02, 0.03
+    s = sched(delay_s=delay, jitter_s=jitter, seed=3)
+    times = [k * 0.005 for k in range(4000)]  # faster than the jitter: a datagram link would reorder
+    out = feed(s, times)
+    assert all(b >= a for a, b in itertools.pairwise(out))
+    lat = [f - t for f, t in zip(out, times, strict=True)]
+    assert min(lat) >= delay and max(lat) < delay + jitter
+    assert sum(lat) / len(lat) > delay + jitter / 2  # held behind slower chunks: later than the draws
+    assert s.stats.held_by_order > 0 and s.stats.held_by_loss == s.stats.held_by_outage == 0
+    slow = sched(delay_s=delay, jitter_s=jitter, seed=3)  # one chunk per 100 ms: the draws themselves
+    times = [k * 0.1 for k in range(4000)]
+    lat = [f - t for f, t in zip(feed(slow, times), times, strict=True)]
+    assert sum(lat) / len(lat) == pytest.approx(delay + jitter / 2, abs=0.001)
+    assert slow.stats.held_by_order == 0
+
+
+def test_a_lost_segment_holds_its_chunk_by_the_rto_and_everything_behind_it() -> None:
+    delay, rto = 0.01, 0.2
+    s = sched(delay_s=delay, loss=0.05, seed=1)
+    times = [k * 0.01 for k in range(20000)]
+    out = feed(s, times)
+    # every forward time is max(previous, own): own = t + delay + rto·(2^m - 1), m lost transmissions
+    prev = -1.0
+    own_lost = 0
+    for t, f in zip(times, out, strict=True):
+        if f > prev + 1e-9:  # not held behind the previous chunk: its own time
+            m = round(math.log2((f - t - delay) / rto + 1))
+            assert f - t - delay == pytest.approx(rto * (2**m - 1), abs=1e-9)
+            own_lost += m > 0
+        else:
+            assert f == pytest.approx(prev, abs=1e-9)  # head-of-line: released with the chunk ahead
+        prev = f
+    st = s.stats
+    assert st.held_by_loss == pytest.approx(0.05 * len(times), rel=0.1)
+    assert st.retransmissions >= st.held_by_loss
+    assert own_lost > 0.8 * st.held_by_loss  # (some are hidden behind an earlier, longer hold)
+    assert st.held_by_order > 10 * st.held_by_loss  # 20 chunks of 10 ms behind each 200 ms hold
+    assert st.hold_max_s >= rto
+
+
+def test_loss_is_per_segment_and_an_end_of_stream_is_never_lost() -> None:
+    n = 20000
+    big = sched(loss=0.1, seed=2, mss_bytes=1000)
+    feed(big, [k * 1.0 for k in range(n)], nbytes=3000)  # three segments: 1 - 0.9^3 = 27 % held
+    assert big.stats.held_by_loss / n == pytest.approx(0.271, abs=0.015)
+    fin = sched(loss=0.5)
+    assert feed(fin, [k * 1.0 for k in range(100)], nbytes=0) == [k * 1.0 for k in range(100)]
+
+
+def test_an_outage_holds_data_until_tcp_retransmits_after_it() -> None:
+    start = 100.0
+    s = sched(delay_s=0.01, outages=((1.0, 1.0),))
+    assert s.forward_at(100.5, 150) == pytest.approx(100.51)  # not before the start is known:
+    s2 = sched(delay_s=0.01, outages=((1.0, 1.0),))
+    assert s2.forward_at(start + 1.5, 150) == pytest.approx(101.51)  # no outages without it
+    s.set_start(start)
+    got = feed(s, [100.995, 101.0, 101.9, 102.0, 102.5])
+    # 100.995: in flight when the window opens; retransmitted at +0.2, +0.6, +1.4 s: the last one gets through
+    assert got[0] == pytest.approx(102.405)
+    assert got[1] == pytest.approx(102.41)  # 101.0 + 1.4 + 0.01
+    assert got[2] == got[3] == got[1]  # 101.9 (retransmitted at 102.1) and 102.0 wait behind it
+    assert got[4] == pytest.approx(102.51)
+    st = s.stats
+    assert (st.held_by_outage, st.held_by_order, st.retransmissions) == (3, 2, 7)
+    assert st.hold_max_s == pytest.approx(1.4)
+
+
+def test_backoff_stops_doubling_at_the_maximum_rto() -> None:
+    s = sched(rto_s=100.0, outages=((0.0, 250.0),))
+    s.set_start(0.0)
+    assert s.forward_at(0.0, 1) == pytest.approx(100.0 + RTO_MAX_S + RTO_MAX_S)  # 100, 220, 340
+
+
+def test_outage_end_cut_times_and_runtime_outages() -> None:
+    s = sched(outages=((1.0, 1.0), (2.0, 0.5), (10.0, 3.0)), cut_after_s=1.2)
+    assert s.outage_end(1.5) is None and s.cut_times() == ()
+    s.set_start(50.0)
+    assert s.outage_end(51.5) == pytest.approx(52.5)  # back to back: the end of the second
+    assert s.outage_end(52.5) is None and s.outage_end(50.9) is None
+    assert s.cut_times() == pytest.approx((61.2,))  # only the 3 s outage lasts longer than 1.2 s
+    s.add_window(70.0, 2.0)
+    assert s.outage_end(71.0) == pytest.approx(72.0)
+    assert s.cut_times() == pytest.approx((61.2, 71.2))
+
+
+def test_seeded_and_independent_streams() -> None:
+    def trace(connection: int = 0, **kw: Any) -> list[float]:
+        s = sched(connection, **{"delay_s": 0.01, "jitter_s": 0.02, "loss": 0.05, **kw})
+        return feed(s, [k * 0.01 for k in range(500)])
+
+    assert trace(seed=1) == trace(seed=1)
+    assert trace(seed=1) != trace(seed=2)
+    assert trace(seed=1) != trace(seed=1, robot_id=1)
+    assert trace(0, seed=1) != trace(1, seed=1)
+    imp = Impairment(jitter_s=0.01)
+    up, down = imp.schedule(0, "up"), imp.schedule(0, "down")
+    assert feed(up, [0.0, 1.0]) != feed(down, [0.0, 1.0])
+
+
+@pytest.mark.parametrize(
+    ("kw", "field"),
+    [
+        ({"delay_s": -0.1}, "delay_s"),
+        ({"jitter_s": float("nan")}, "jitter_s"),
+        ({"loss": 1.0}, "loss"),
+        ({"rto_s": 0.0}, "rto_s"),
+        ({"mss_bytes": 0}, "mss_bytes"),
+        ({"cut_after_s": -1.0}, "cut_after_s"),
+        ({"outages": ((1.0, 0.0),)}, "outages[0]"),
+        ({"outages": ((0.0, 1.0), (-1.0, 1.0))}, "outages[1]"),
+    ],
+)
+def test_impairment_ranges(kw: dict[str, Any], field: str) -> None:
+    with pytest.raises(ImpairmentError) as info:
+        Impairment(**kw)
+    assert info.value.field == field and str(info.value).startswith(f"{field}: expected")
+    assert isinstance(info.value, ValueError)
+
+
+# --------------------------------------------------------------------------------------- the proxy, loopback
+
+
+def run(coro: Callable[[], Awaitable[T]], timeout_s: float = 10.0) -> T:
+    async def bounded() -> T:
+        return await asyncio.wait_for(coro(), timeout_s)
+
+    return asyncio.run(bounded())
+
+
+class Upstream:
+    """A loopback server: echoes what it gets (``echo``) and notes when each connection came and what it read
+    when."""
+
+    def __init__(self, echo: bool = True) -> None:
+        self.echo = echo
+        self.accepted_s: list[float] = []
+        self.reads: list[tuple[float, bytes]] = []
+        self.eof_s: float | None = None
+        self.server: asyncio.Server | None = None
+
+    async def start(self) -> int:
+        self.server = await asyncio.start_server(self._serve, "127.0.0.1", 0)
+        return int(self.server.sockets[0].getsockname()[1])
+
+    async def _serve(self, r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
+        self.accepted_s.append(time.time())
+        with contextlib.suppress(ConnectionError):
+            while data := await r.read(65536):
+                self.reads.append((time.time(), data))
+                if self.echo:
+                    w.write(data)
+                    await w.drain()
+            self.eof_s = time.time()
+            w.write(b"bye")
+            await w.drain()
+            w.close()
+
+    def close(self) -> None:
+        assert self.server is not None
+        self.server.close()
+
+
+def test_bytes_arrive_intact_and_in_order_both_ways() -> None:
+    async def go() -> tuple[bytes, bytes, dict[str, Any]]:
+        up = Upstream()
+        port = await up.start()
+        imp = Impairment(delay_s=0.002, jitter_s=0.004, loss=0.05, rto_s=0.01, seed=4)
+        async with NetProxy(0, "127.0.0.1", port, imp.schedule) as proxy:
+            r, w = await asyncio.open_connection("127.0.0.1", proxy.port)
+            rng = random.Random(1)
+            sent = b"".join(rng.randbytes(rng.randrange(1, 3000)) for _ in range(300))
+            for k in range(0, len(sent), 4000):
+                w.write(sent[k : k + 4000])
+                await asyncio.sleep(0.001)
+            w.write_eof()
+            back = await r.read(-1)  # the echo, then "bye" after the end of the stream went through
+            stats = proxy.stats()
+        up.close()
+        return sent, back, stats
+
+    sent, back, stats = run(go)
+    assert back == sent + b"bye"
+    assert stats["up"]["bytes"] == stats["down"]["bytes"] - 3 == len(sent)
+    assert stats["up"]["held_by_loss"] > 0 and stats["down"]["held_by_loss"] > 0
+    assert stats["connections"]["accepted"] == 1
+
+
+def test_every_chunk_is_delayed_by_at_least_the_delay() -> None:
+    delay = 0.06
+
+    async def go() -> list[tuple[float, float]]:
+        up = Upstream(echo=False)
+        port = await up.start()
+        async with NetProxy(0, "127.0.0.1", port, Impairment(delay_s=delay).schedule) as proxy:
+            _, w = await asyncio.open_connection("127.0.0.1", proxy.port)
+            sent = []
+            for k in range(5):
+                sent.append(time.time())
+                w.write(b"%d" % k)
+                await asyncio.sleep(0.1)  # one chunk at a time
+            w.close()
+        up.close()
+        return [(t, got) for t, (got, _) in zip(sent, up.reads, strict=True)]
+
+    pairs = run(go)
+    assert len(pairs) == 5
+    for sent_s, got_s in pairs:
+        assert delay <= got_s - sent_s < delay + 0.03
+
+
+def test_an_outage_holds_the_data_and_delivers_it_after() -> None:
+    async def go() -> tuple[float, list[tuple[float, bytes]], dict[str, Any]]:
+        up = Upstream(echo=False)
+        port = await up.start()
+        imp = Impairment(outages=((0.2, 0.3),), rto_s=0.05)
+        async with NetProxy(0, "127.0.0.1", port, imp.schedule) as proxy:
+            _, w = await asyncio.open_connection("127.0.0.1", proxy.port)
+            await asyncio.sleep(0.05)
+            t0 = time.time()
+            proxy.set_start(t0)  # the connection is already open: it gets the outage too
+            w.write(b"before")
+            await asyncio.sleep(0.25)
+            w.write(b"during")  # at 0.25 s: retransmitted at 0.30, 0.40, 0.60 s
+            await asyncio.sleep(0.5)
+            stats = proxy.stats()
+            w.close()
+        up.close()
+        return t0, up.reads, stats
+
+    t0, reads, stats = run(go)
+    assert reads[0][1] == b"before" and reads[0][0] - t0 < 0.05
+    assert reads[1][1] == b"during"
+    assert 0.55 <= reads[1][0] - t0 < 0.65
+    assert stats["up"]["held_by_outage"] == 1 and stats["up"]["retransmissions"] == 3
+
+
+def test_a_connection_in_an_outage_is_connected_after_it_and_a_long_one_is_cut() -> None:
+    async def go() -> tuple[float, Upstream, bytes, dict[str, Any]]:
+        up = Upstream()
+        port = await up.start()
+        imp = Impairment(outages=((0.0, 0.15), (0.5, 2.0)), cut_after_s=0.2)
+        async with NetProxy(0, "127.0.0.1", port, imp.schedule) as proxy:
+            t0 = time.time()
+            proxy.control({"start_at": t0})
+            r, w = await asyncio.open_connection("127.0.0.1", proxy.port)  # in the first outage
+            w.write(b"hello")
+            echoed = await r.readexactly(5)
+            try:  # the second outage lasts longer than cut_after_s: reset 0.2 s into it
+                echoed += await r.read(100)
+            except ConnectionResetError:
+                echoed += b"<reset>"
+            stats = proxy.stats()
+        up.close()
+        return t0, up, echoed, stats
+
+    t0, up, echoed, stats = run(go)
+    assert up.accepted_s[0] - t0 >= 0.15  # not before the first outage was over
+    assert echoed in (b"hello<reset>", b"hello")  # (a reset may also read as the end)
+    assert stats["connections"]["cut"] == 1 and stats["connections"]["deferred"] == 1
+    assert stats["connections"]["open"] == 0 and stats["per_connection"][0]["cut"]
+
+
+def test_the_end_of_the_stream_goes_through_the_schedule_too() -> None:
+    async def go() -> tuple[float, float | None, bytes]:
+        up = Upstream(echo=False)
+        port = await up.start()
+        async with NetProxy(0, "127.0.0.1", port, Impairment(delay_s=0.1).schedule) as proxy:
+            r, w = await asyncio.open_connection("127.0.0.1", proxy.port)
+            await asyncio.sleep(0.02)
+            t0 = time.time()
+            w.write_eof()
+            tail = await r.read(-1)  # the server's "bye" after it saw the end, 0.1 s later each way
+            done = time.time()
+        up.close()
+        return t0, up.eof_s, tail + b"@%.2f" % (done - t0)
+
+    t0, eof_s, tail = run(go)
+    assert eof_s is not None and 0.1 <= eof_s - t0 < 0.15
+    assert tail.startswith(b"bye@") and 0.2 <= float(tail[4:]) < 0.3
+
+
+def test_an_unreachable_upstream_closes_the_client() -> None:
+    async def go() -> tuple[bytes, dict[str, Any]]:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            dead = s.getsockname()[1]  # bound, not listening: refused
+            async with NetProxy(0, "127.0.0.1", dead, Impairment().schedule) as proxy:
+                r, _ = await asyncio.open_connection("127.0.0.1", proxy.port)
+                try:
+                    got = await r.read(-1)
+                except ConnectionResetError:
+                    got = b""
+                return got, proxy.stats()
+
+    got, stats = run(go)
+    assert got == b"" and stats["connections"]["upstream_failed"] == 1
+
+
+def test_control_commands() -> None:
+    async def go() -> None:
+        proxy = NetProxy(0, "127.0.0.1", 1, Impairment(outages=((5.0, 1.0),)).schedule, clock=lambda: 1000.0)
+        await proxy.start()
+        reply = proxy.control({"start_at": 990.0, "status": True})
+        assert reply["start_unix_s"] == 990.0 and reply["connections"]["open"] == 0
+        proxy.control({"outage_s": 2.5})
+        assert proxy.extra_outages == [(1000.0, 2.5)]
+        for bad in ({"start_at": "soon"}, {"outage_s": -1}, {"reboot": True}):
+            with pytest.raises(ValueError):
+                proxy.control(bad)
+        await proxy.close()
+
+    run(go)
+
+
+# --------------------------------------------------------------------------------------- the command line
+
+
+@pytest.mark.parametrize(
+    ("args", "flag"),
+    [
+        (["--listen", "127.0.0.1", "--upstream", "127.0.0.1:7447"], "--listen"),
+        (["--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:0"], "--upstream"),
+        (["--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:1", "--loss", "1.5"], "--loss"),
+        (["--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:1", "--jitter", "inf"], "--jitter"),
+        (["--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:1", "--outage", "5"], "--outage"),
+        (["--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:1", "--outage", "5:0"], "--outage"),
+        (["--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:1", "--seed", "-1"], "--seed"),
+        (["--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:1", "--start-at", "x"], "--start-at"),
+        (
+            ["--listen", "127.0.0.1:0", "--upstream", "127.0.0.1:1", "--stats-json", "/nonexistent/s.json"],
+            "--stats-json",
+        ),
+    ],
+)
+def test_bad_flags_are_one_line_naming_the_flag(
+    args: list[str], flag: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as info:
+        sys.exit(cli.main(["netproxy", *args]))
+    assert info.value.code == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and flag in err and "Traceback" not in err
+
+
+def test_a_taken_port_is_one_line_and_exit_1(capsys: pytest.CaptureFixture[str]) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        code = cli.main(["netproxy", "--listen", f"127.0.0.1:{port}", "--upstream", "127.0.0.1:1"])
+    assert code == 1
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and f"--listen 127.0.0.1:{port}" in err
+
+
+def test_the_command_forwards_and_writes_its_counters_on_sigterm(tmp_path: Path) -> None:
+    stats_path = tmp_path / "proxy.json"
+    with socket.socket() as server:
+        server.bind(("127.0.0.1", 0))
+        server.listen()
+        up_port = server.getsockname()[1]
+        argv = [sys.executable, "-m", "hil_mock.cli", "netproxy", "--listen", "127.0.0.1:0"]
+        argv += ["--upstream", f"tcp/127.0.0.1:{up_port}", "--delay", "0.01", "--outage", "100:1"]
+        argv += ["--start-at", str(time.time()), "--id", "3", "--stats-json", str(stats_path)]
+        env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
+        proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+        try:
+            assert proc.stdout is not None
+            line = proc.stdout.readline().strip()
+            assert line.startswith("tcp/127.0.0.1:")
+            with socket.create_connection(("127.0.0.1", int(line.rsplit(":", 1)[1])), timeout=5) as c:
+                conn, _ = server.accept()
+                with conn:
+                    conn.settimeout(5)
+                    c.sendall(b"ping")
+                    assert conn.recv(16) == b"ping"
+                    proc.send_signal(signal.SIGTERM)
+                    assert proc.wait(timeout=5) == 0
+        finally:
+            proc.kill()
+            proc.wait()
+    assert proc.stderr is not None and proc.stderr.read() == ""
+    stats = json.loads(stats_path.read_text())
+    assert stats["up"]["bytes"] == 4 and stats["connections"]["accepted"] == 1
+    assert stats["impairment"]["delay_s"] == 0.01 and stats["impairment"]["outages"] == [[100.0, 1.0]]
+    assert stats["impairment"]["robot_id"] == 3
