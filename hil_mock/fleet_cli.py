@@ -13,7 +13,9 @@ lost; 2 a usage or fleet-file error; 3 the fleet could not be brought up; 128+N 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import math
 import signal
 import sys
 import threading
@@ -21,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from hil_mock.options import DURATION_S, READY_TIMEOUT_S
-from onboard.core.config import FleetConfigError
+from onboard.core.config import FleetConfig, FleetConfigError, Outage, fleet_to_data, parse_fleet
 from onboard.fleetfile import load_scenario
 
 
@@ -65,6 +67,30 @@ def _freeze_spec(text: str) -> tuple[int, float, float]:
             f"expected ID@SECONDS:DURATION with SECONDS >= 0 and DURATION > 0 (e.g. 2@15:3), got {text!r}"
         ) from None
     return rid, at, seconds
+
+
+def _step_spec(text: str) -> tuple[int, float, float]:
+    head, sep, step = text.partition(":")
+    try:
+        rid, at = _kill_spec(head)
+        seconds = float(step)
+        if not sep or rid < 0 or not at >= 0.0 or not math.isfinite(seconds) or seconds == 0.0:
+            raise ValueError
+    except (argparse.ArgumentTypeError, ValueError):
+        raise argparse.ArgumentTypeError(
+            f"expected ID@SECONDS:STEP with a non-zero STEP in seconds (e.g. 2@10:+5), got {text!r}"
+        ) from None
+    return rid, at, seconds
+
+
+def _probability(text: str) -> float:
+    try:
+        p = float(text)
+        if not 0.0 <= p < 1.0:
+            raise ValueError
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a probability in [0, 1), got {text!r}") from None
+    return p
 
 
 def _seconds(text: str) -> float:
@@ -122,6 +148,39 @@ def register(sub: Any) -> None:
         metavar="ID@S:JSON",
         help="send a fault-switch command to robot ID's mock S seconds after the start, e.g. "
         "'1@20:{\"unplug\": 1}' (repeatable; docs/hil.md lists the switches)",
+    )
+    p.add_argument(
+        "--delay",
+        type=_seconds,
+        metavar="S",
+        help="network latency between each daemon and the router, per direction (default: the file's "
+        "network.delay_s); any impairment puts a proxy on each robot's link (docs/hil.md)",
+    )
+    p.add_argument(
+        "--jitter", type=_seconds, metavar="S", help="extra latency, uniform in [0, S) (network.jitter_s)"
+    )
+    p.add_argument(
+        "--loss",
+        type=_probability,
+        metavar="P",
+        help="probability that a TCP segment is lost and retransmitted after the RTO (network.loss)",
+    )
+    p.add_argument(
+        "--outage",
+        type=_freeze_spec,
+        action="append",
+        default=[],
+        metavar="ID@S:DUR",
+        help="cut robot ID off the network S seconds after the start for DUR seconds (repeatable; added to "
+        "network.outages)",
+    )
+    p.add_argument(
+        "--clock-step",
+        type=_step_spec,
+        action="append",
+        default=[],
+        metavar="ID@S:STEP",
+        help="step robot ID's wall clock by STEP seconds S seconds after the start (libfaketime; repeatable)",
     )
     p.add_argument(
         "--freeze",
@@ -195,9 +254,10 @@ def run(args: argparse.Namespace) -> int:
             return 2
     try:
         cfg = load_scenario(args.scenario)
-        for rid, *_ in (*args.kill, *args.fault, *args.freeze):
+        for rid, *_ in (*args.kill, *args.fault, *args.freeze, *args.outage, *args.clock_step):
             if rid != ROUTER:
                 cfg.robot(rid)
+        cfg = _with_network(cfg, args)
     except FleetConfigError as e:
         print(f"hil-mock fleet: {e}", file=sys.stderr)
         return 2
@@ -244,6 +304,7 @@ def run(args: argparse.Namespace) -> int:
         router_restart=tuple(args.router_restart),
         start_again=tuple(args.start_again),
         restart=args.restart,
+        clock_step=tuple(args.clock_step),
         progress=None if args.quiet else progress,
         stop_event=stop,
         realtime=args.realtime,
@@ -290,6 +351,22 @@ def run(args: argparse.Namespace) -> int:
     ):
         return 1
     return 0
+
+
+def _with_network(cfg: FleetConfig, args: argparse.Namespace) -> FleetConfig:
+    """The fleet file's ``network`` section with the command line's impairment (validated like the file)."""
+    n = cfg.network
+    changes: dict[str, Any] = {
+        k: v
+        for k, v in (("delay_s", args.delay), ("jitter_s", args.jitter), ("loss", args.loss))
+        if v is not None
+    }
+    if args.outage:
+        changes["outages"] = (*n.outages, *(Outage(rid, at, dur) for rid, at, dur in args.outage))
+    if not changes:
+        return cfg
+    data = fleet_to_data(dataclasses.replace(cfg, network=dataclasses.replace(n, **changes)))
+    return parse_fleet(data)
 
 
 def _robots_table(report: dict[str, Any]) -> str:

@@ -40,7 +40,9 @@ class FleetOptions:
     operator's start command again (a clearable stop runs again). restart: supervise the daemons as
     systemd/onboard@.service does: a daemon silent for WatchdogSec gets SIGABRT, and one that died of a
     signal or a non-zero exit is started again RestartSec later (Restart=on-failure); without it a dead
-    daemon stays dead. Whatever dies, the run goes on to its end and the report says what happened."""
+    daemon stays dead. clock_step: (robot id, t, seconds): step that daemon's wall clock then (libfaketime;
+    its monotonic clock does not move). Whatever dies, the run goes on to its end and the report says what
+    happened."""
 
     duration_s: float | None = None
     run_dir: Path | None = None
@@ -55,6 +57,7 @@ class FleetOptions:
     router_restart: tuple[float, ...] = ()
     start_again: tuple[float, ...] = ()
     restart: bool = False
+    clock_step: tuple[tuple[int, float, float], ...] = ()  # (robot id, t after the start, step in s)
     realtime: Literal["auto", "on", "off"] = "auto"
     progress: Callable[[str], None] | None = None
     stop_event: threading.Event | None = None  # set it (e.g. from a signal handler) to end the run early

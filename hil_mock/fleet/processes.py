@@ -16,7 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Any
 
-from hil_mock.fleet.options import STOP_TIMEOUT_S
+from hil_mock.fleet.options import STOP_TIMEOUT_S, FleetError
 
 CLK_TCK = os.sysconf("SC_CLK_TCK") if hasattr(os, "sysconf") else 100
 
@@ -341,6 +341,35 @@ def stop_all(children: Iterable[Child], timeout_s: float = STOP_TIMEOUT_S) -> No
     deadline = time.monotonic() + timeout_s
     for c in kids:
         c.wait(max(0.0, deadline - time.monotonic()))
+
+
+LIBFAKETIME_PATHS = (
+    "/usr/lib/x86_64-linux-gnu/faketime/libfaketime.so.1",
+    "/usr/lib/aarch64-linux-gnu/faketime/libfaketime.so.1",
+    "/usr/lib/faketime/libfaketime.so.1",
+)
+
+
+def libfaketime() -> str | None:
+    """Debian's libfaketime (package ``libfaketime``), or None."""
+    return next((p for p in LIBFAKETIME_PATHS if Path(p).exists()), None)
+
+
+def faketime_env(offset_file: Path) -> dict[str, str]:
+    """The environment that makes one process's wall clock (CLOCK_REALTIME) follow the offset in
+    ``offset_file`` (``+5.000000``: seconds), re-read at every call, while its monotonic clock stays the
+    kernel's: a clock step as chrony's ``makestep`` does it on one robot. libfaketime 0.9.10's
+    ``clock_nanosleep`` fails with EINVAL when the monotonic clock is not faked; the daemon does not use it
+    (asyncio waits in epoll)."""
+    lib = libfaketime()
+    if lib is None:
+        raise FleetError("a clock step needs libfaketime (Debian package libfaketime)")
+    return {
+        "LD_PRELOAD": lib,
+        "FAKETIME_TIMESTAMP_FILE": str(offset_file),
+        "FAKETIME_NO_CACHE": "1",
+        "FAKETIME_DONT_FAKE_MONOTONIC": "1",
+    }
 
 
 def free_port() -> int:

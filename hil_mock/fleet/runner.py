@@ -43,6 +43,7 @@ from hil_mock.fleet.processes import (
     Child,
     console_script,
     describe_exit,
+    faketime_env,
     free_port,
     host_busy_s,
     host_load,
@@ -116,6 +117,12 @@ class FleetRun:
         self._dead: set[str] = set()  # deaths already reported
         self._respawn_at: dict[int, float] = {}  # robot -> monotonic time of its Restart=on-failure
         self._notify_now: dict[int, NotifyReceiver] = {}  # the current life's
+        self.proxies: dict[int, Child] = {}  # the impaired network (hil_mock/netproxy.py), one per robot
+        self._zenoh_paths: dict[
+            int, Path
+        ] = {}  # a daemon's Zenoh client configuration, when not the shared one
+        self._clock_files: dict[int, Path] = {}  # libfaketime offsets of the daemons with a clock step
+        self._clock_offsets: dict[int, float] = {}
 
     def _say(self, text: str) -> None:
         if self.opts.progress is not None:
@@ -166,6 +173,86 @@ class FleetRun:
                 return
             time.sleep(0.05)
         raise FleetError(f"the router does not listen on {self.endpoint} after 15 s")
+
+    def impaired(self) -> bool:
+        """Whether the fleet file's ``network`` section asks for anything but a perfect network."""
+        n = self.cfg.network
+        return bool(n.delay_s or n.jitter_s or n.loss or n.outages)
+
+    def start_proxies(self) -> None:
+        """One impaired link per robot between its daemon and the router (docs/hil.md, "The impaired
+        network"): the daemon's Zenoh client connects to its proxy; the operator's session (the runner's)
+        connects to the router directly."""
+        if not self.impaired():
+            return
+        n = self.cfg.network
+        cmd = console_script("hil-mock") or [sys.executable, "-m", "hil_mock.cli"]
+        for rid in self.ids:
+            argv = [
+                *cmd,
+                "netproxy",
+                "--listen",
+                "127.0.0.1:0",
+                "--upstream",
+                f"127.0.0.1:{self.port}",
+                "--delay",
+                repr(n.delay_s),
+                "--jitter",
+                repr(n.jitter_s),
+                "--loss",
+                repr(n.loss),
+                "--seed",
+                str(n.seed),
+                "--id",
+                str(rid),
+                "--control",
+                str(self.run_dir / f"net{rid}.sock"),
+                "--stats-json",
+                str(self.run_dir / f"net{rid}.json"),
+            ]
+            for o in n.outages:
+                if o.robot_id == rid:
+                    argv += ["--outage", f"{o.at_s!r}:{o.duration_s!r}"]
+            self.proxies[rid] = Child(
+                f"netproxy-{rid}",
+                argv,
+                self.run_dir / f"net{rid}.log",
+                stdout_pipe=True,
+                stand_in=True,
+                realtime=self.realtime,
+            )
+        for rid, child in self.proxies.items():
+            line = _readline(child, 20.0).strip()
+            if not line.startswith("tcp/"):
+                raise FleetError(
+                    f"network proxy {rid} printed no address (exit {child.popen.poll()}): "
+                    f"see {child.log_path}"
+                )
+            path = self.run_dir / f"zenoh-client{rid}.json5"
+            path.write_text(json.dumps(zenoh_client_config(self.cfg, line), indent=1))
+            self._zenoh_paths[rid] = path
+
+    def _proxies_start_at(self, at_unix_s: float) -> None:
+        """The proxies' outages count from the fleet's start."""
+        for rid in self.proxies:
+            try:
+                reply = send_control(str(self.run_dir / f"net{rid}.sock"), {"start_at": at_unix_s})
+                ok = bool(reply.get("ok"))
+            except (OSError, ValueError) as e:
+                ok, reply = False, {"error": str(e)}
+            if not ok:
+                raise FleetError(f"network proxy {rid} refused the start time: {reply.get('error')}")
+
+    def _clock_file(self, rid: int) -> Path | None:
+        """The libfaketime offset file of a daemon whose wall clock steps (``clock_step``), created at +0."""
+        if not any(r == rid for r, _, _ in self.opts.clock_step):
+            return None
+        path = self._clock_files.get(rid)
+        if path is None:
+            path = self.run_dir / f"clock{rid}.faketime"
+            path.write_text("+0\n")
+            self._clock_files[rid] = path
+        return path
 
     def _recording(self, kind: str, rid: int, suffix: str = "") -> Path:
         base = self.opts.record_dir if self.opts.record_dir is not None else self.run_dir
@@ -241,6 +328,9 @@ class FleetRun:
             "INVOCATION_ID": f"hil-{os.getpid()}-{r.id}{suffix}",
             "PYTHONFAULTHANDLER": "1",  # as systemd/onboard@.service: a crash dumps every thread's stack
         }
+        clock = self._clock_file(r.id)
+        if clock is not None:  # the wall clock of this daemon alone steps; its monotonic clock does not
+            env.update(faketime_env(clock))
         argv = [
             *cmd,
             "--role",
@@ -250,7 +340,7 @@ class FleetRun:
             "--config",
             str(self.fleet_path),
             "--zenoh-config",
-            str(self.zenoh_path),
+            str(self._zenoh_paths.get(r.id, self.zenoh_path)),
             "--serial",
             self.devices[r.id],
             "--log-format",
@@ -269,7 +359,7 @@ class FleetRun:
 
     def children(self) -> list[Child]:
         """Every process of the run, the dead lives replaced by a restart included."""
-        out = [*self.daemons.values(), *self.mocks.values()]
+        out = [*self.daemons.values(), *self.mocks.values(), *self.proxies.values()]
         out += [self.router] if self.router is not None else []
         return out + self.retired + self.probes
 
@@ -324,6 +414,7 @@ class FleetRun:
             else self.cfg.failsafe.start_delay_s
         )
         self.start_at = time.time() + delay
+        self._proxies_start_at(self.start_at)
         body = {"at_unix_s": self.start_at}
         self.bus.command("start", body)
         self.events.append({"event": "start", "at_unix_s": self.start_at, "sent_unix_s": time.time()})
@@ -426,6 +517,11 @@ class FleetRun:
                 return
             self.router.mark()
             self._event("router restarted", "router", time.time() - (self.start_at or 0.0))
+        elif a.kind == "clock_step" and rid is not None and rid in self._clock_files:
+            step = float(a.command["step_s"])
+            self._clock_offsets[rid] = self._clock_offsets.get(rid, 0.0) + step
+            self._clock_files[rid].write_text(f"{self._clock_offsets[rid]:+.6f}\n")
+            self._event("clock step", rid, t, step_s=step)
         elif a.kind == "start" and self.bus is not None:
             delay = self._start_delay()
             at = time.time() + delay
@@ -552,6 +648,7 @@ class FleetRun:
             self.bus = None
         if self.router is not None:
             stop_all([self.router])
+        stop_all(self.proxies.values())
         stop_all(self.probes)
         for n in {*self.notify.values(), *self._notify_now.values()}:
             n.poll()
@@ -596,6 +693,7 @@ class FleetRun:
             "stall_probe": self._stall_probe_summary(t_end),
         }
         rep["mocks"] = {str(rid): self._mock_summary(rid) for rid in self.ids}
+        rep["network"] = self._network_summary()
         for rid, m in rep["mocks"].items():  # --mcu qemu: QEMU is the mock's child, not ours
             if m and m.get("qemu_cpu_percent") is not None:
                 rep["robots"][rid]["qemu_cpu_percent"] = round(m["qemu_cpu_percent"], 1)
@@ -659,6 +757,22 @@ class FleetRun:
             "gap_p99_ms": max((float(x.get("gap_p99_ms") or 0.0) for x in sums), default=None),
             "gap_p999_ms": max((float(x.get("gap_p999_ms") or 0.0) for x in sums), default=None),
         }
+
+    def _network_summary(self) -> dict[str, Any]:
+        """The impairment asked for and each proxy's counters (written at its exit)."""
+        n = self.cfg.network
+        out: dict[str, Any] = {
+            "impaired": bool(self.proxies),
+            "delay_s": n.delay_s,
+            "jitter_s": n.jitter_s,
+            "loss": n.loss,
+            "outages": [{"robot": o.robot_id, "at_s": o.at_s, "duration_s": o.duration_s} for o in n.outages],
+            "proxies": {},
+        }
+        for rid in self.proxies:
+            with contextlib.suppress(OSError, ValueError):
+                out["proxies"][str(rid)] = json.loads((self.run_dir / f"net{rid}.json").read_text())
+        return out
 
     def _mock_summary(self, rid: int) -> dict[str, Any] | None:
         path = self.run_dir / f"mock{rid}.json"
@@ -770,6 +884,7 @@ def run_fleet(cfg: FleetConfig, opts: FleetOptions | None = None) -> FleetResult
     try:
         run.start_probes()
         run.start_router()
+        run.start_proxies()
         run.start_mocks()
         run.bus = FleetBus(run.cfg, run.endpoint)
         run.start_daemons()

@@ -3,7 +3,8 @@
 ``hil-mock fleet`` flags and :class:`~hil_mock.fleet.options.FleetOptions` fields become one sorted list of
 :class:`Action`: ``--kill ID@S`` (SIGKILL), ``--freeze ID@S:DUR`` (SIGSTOP, then SIGCONT ``DUR`` later),
 ``--fault ID@S:JSON`` (a mock's fault switch), ``--router-restart S`` (the router stopped as ``systemctl
-restart`` does, SIGTERM, and started again on the same port) and ``--start-again S`` (the operator's new
+restart`` does, SIGTERM, and started again on the same port), ``--clock-step ID@S:STEP`` (that daemon's wall
+clock steps by STEP seconds) and ``--start-again S`` (the operator's new
 start command: a clearable stop runs again, docs/daemon.md). Times are seconds after the fleet's start.
 """
 
@@ -14,9 +15,17 @@ from typing import Any, Literal
 
 from hil_mock.fleet.options import ROUTER, FleetOptions
 
-ActionKind = Literal["kill", "freeze", "thaw", "fault", "router_restart", "start"]
+ActionKind = Literal["kill", "freeze", "thaw", "fault", "clock_step", "router_restart", "start"]
 
-_ORDER: dict[str, int] = {"thaw": 0, "kill": 1, "freeze": 2, "fault": 3, "router_restart": 4, "start": 5}
+_ORDER: dict[str, int] = {
+    "thaw": 0,
+    "kill": 1,
+    "freeze": 2,
+    "fault": 3,
+    "clock_step": 4,
+    "router_restart": 5,
+    "start": 6,
+}
 """Ties at one instant: a thaw before a new freeze of the same robot, the operator's start last."""
 
 
@@ -42,6 +51,8 @@ def actions(opts: FleetOptions) -> list[Action]:
         out.append(Action(at + dur, "thaw", rid))
     for rid, at, cmd in opts.faults:
         out.append(Action(at, "fault", rid, dict(cmd)))
+    for rid, at, step in opts.clock_step:
+        out.append(Action(at, "clock_step", rid, {"step_s": step}))
     for at in opts.router_restart:
         out.append(Action(at, "router_restart", ROUTER))
     for at in opts.start_again:
