@@ -1,29 +1,57 @@
-"""The virtual plant: one skid-steer vehicle, eq. (1) and (3) of the paper, at a fixed physics step.
+"""The virtual plant: one skid-steer vehicle, eq. (1) and (3) of the paper with friction, fixed physics step.
 
 Model (the paper's Section II-A, with the nonholonomic constraint eliminated):
 
-    ẋ_c = v cos θ,  ẏ_c = v sin θ,  θ̇ = ω                                 (1)
-    m v̇  = (τ_L + τ_R) / r            + (d_L + d_R) / r                    (3), first row
-    I_z ω̇ = l (τ_R - τ_L) / r          + l (d_R - d_L) / r                 (3), second row
+    ẋ_c = v cos θ,  ẏ_c = v sin θ,  θ̇ = ω                                                  (1)
+    m v̇   = (τ_L + τ_R) / r   + (d_L + d_R) / r   + F_L + F_R        - b v                  (3), first row
+    I_z ω̇ = l (τ_R - τ_L) / r + l (d_R - d_L) / r + l (F_R - F_L)    - b_w ω                (3), second row
 
-τ_L = τ_fl + τ_rl and τ_R = τ_fr + τ_rr are the side totals of the four wheel torques, each wheel
-saturated at ``torque_limit_nm`` first. The disturbance τ_d of eq. (3) is modelled as an extra
-torque per side, τ_d = B [d_L, d_R]ᵀ, so it has the units of a wheel torque and is bounded: |d_L|,
-|d_R| ≤ ``disturbance_nm`` at every instant (a sum of three sinusoids around ``disturbance_hz`` with
-seeded phases; smooth, so the integrator stays accurate).
+that is M v̇ = B τ + τ_d + τ_f: eq. (3) with C = 0 as in the paper, plus the friction τ_f (the last two
+columns), which the controllers do not model: to them it is part of the unknown disturbance τ_d.
+
+τ_L = τ_fl + τ_rl and τ_R = τ_fr + τ_rr are the side totals of the four wheel torques, each wheel saturated at
+``torque_limit_nm`` first. The disturbance τ_d of eq. (3) is modelled as an extra torque per side,
+τ_d = B [d_L, d_R]ᵀ, so it has the units of a wheel torque and is bounded: |d_L|, |d_R| ≤ ``disturbance_nm``
+at every instant (a sum of three sinusoids around ``disturbance_hz`` with seeded phases; smooth, so the
+integrator stays accurate).
+
+Friction (``rolling_resistance`` c_rr, ``drag_n_per_mps`` b, ``yaw_drag_nm_per_radps`` b_w; all zero by
+default here, the fleet file's ``plant`` section gives the mocks and the simulator theirs):
+
+- Rolling resistance, a Coulomb force per side: each side carries half the weight, F_max = c_rr m g / 2
+  (g = 9.80665 m/s²), against that side's wheel-ground speed v_L = v - l ω, v_R = v + l ω:
+  F_s = -F_max sgn(v_s) while v_s ≠ 0; at v_s = 0 the side sticks (F_s is whatever holds v_s = 0) as long as
+  that force is within ±F_max, and breaks away (F_s = ±F_max against the motion it starts) beyond.
+  With f_s = (τ_s + d_s) / r + F_s, the side accelerations are
+      v̇_L = A f_L + C f_R - β v + l γ ω,   v̇_R = C f_L + A f_R - β v - l γ ω,
+      A = 1/m + l²/I_z,  C = 1/m - l²/I_z,  β = b/m,  γ = b_w/I_z;
+  A > |C|, so the stick/slip problem of the two sides has exactly one solution, found by trying the four
+  stick/slide cases (``_both_at_rest``).
+- Viscous drag b v (N per m/s) and b_w ω (N·m per rad/s): the drivetrain's speed-proportional losses.
 
 There is no lateral velocity at any time (the state has no lateral component: A(q) q̇ = 0 holds by
-construction), no wheel slip (slip belongs to the sensor models), and C = 0 as in the paper.
+construction), hence no lateral scrub when turning, and no wheel slip (slip belongs to the sensor models).
 
-Integrator: within one physics sub-step h (at most ``max_step_s``, default 1 ms) the accelerations
-are held at their value at the sub-step's midpoint, so v(t) and ω(t) are exactly linear and θ(t)
-exactly quadratic in t; the position integral ∫ v cos θ dt is taken with Simpson's rule on those
-exact v(t), θ(t) (local error O(h⁵) with constant torques). Wheel angles (v ∓ l ω)/r integrate
-exactly. ``step(dt_s, torques)`` splits dt into ceil(dt / max_step_s) equal sub-steps; plain floats
-throughout (this is the simulator's inner loop).
+Integrator: within one physics sub-step h (at most ``max_step_s``, default 1 ms) the torques, the disturbance
+(at the sub-step's midpoint) and the Coulomb forces are held, so v̇ = a_v - β v and ω̇ = a_w - γ ω with
+constant a_v, a_w, solved exactly:
 
-True parameters: the plant has its own :class:`VehicleParams` (default the nominal ones); passing
-different ones is how model mismatch is tested.
+    v(t) = v₀ e^(-βt) + a_v E_β(t),          E_β(t) = (1 - e^(-βt)) / β    (t for β = 0)
+    θ(t) = θ₀ + ω₀ E_γ(t) + a_w F_γ(t),      F_γ(t) = (t - E_γ(t)) / γ     (t²/2 for γ = 0)
+
+(ω like v; the coefficients are computed once per sub-step length, by series for small βh). The position
+integral ∫ v cos θ dt is taken with Simpson's rule on those exact v(t), θ(t) (local error O(h⁵) with constant
+inputs); wheel angles (v ∓ l ω)/r integrate exactly (∫ v dt = v₀ E_β + a_v F_β). When a rolling side's speed
+reaches or crosses zero within a sub-step, the sub-step ends with that side at zero (the other side's speed
+kept; first-order accurate for that one sub-step: a speed error below h c_rr g, 0.2 mm/s at 1 ms) and the side
+sticks from there: a stuck side is held exactly at zero (both stuck: v = ω = 0 exactly and the pose does not
+change at all), so a robot at rest under a drive below the breakaway stays at rest, without chatter. While one
+side sticks (a pivot) its holding force is computed at the sub-step's start and held. ``step(dt_s, torques)``
+splits dt into ceil(dt / max_step_s) equal sub-steps; plain floats throughout (this is the simulator's inner
+loop).
+
+True parameters: the plant has its own :class:`VehicleParams` (default the nominal ones); passing different
+ones is how model mismatch is tested.
 """
 
 from __future__ import annotations
@@ -33,6 +61,7 @@ import random
 from dataclasses import dataclass
 
 from onboard.core.config import FleetConfig
+from onboard.core.imu import GRAVITY_MPS2
 from onboard.core.model import Pose, RobotState, VehicleParams, WheelTorques
 
 __all__ = ["DEFAULT_MAX_STEP_S", "Disturbance", "Plant", "PlantState"]
@@ -116,12 +145,34 @@ class Disturbance:
         return (dl, dr)
 
 
+def _decay_coefficients(k_per_s: float, t_s: float) -> tuple[float, float, float]:
+    """(e^(-kt), E_k(t), F_k(t)) with E_k(t) = ∫₀ᵗ e^(-ks) ds and F_k(t) = ∫₀ᵗ E_k(s) ds (module docstring).
+
+    x = v₀ e^(-kt) + a E_k(t) solves ẋ = a - k x, and ∫₀ᵗ x = v₀ E_k(t) + a F_k(t). By series for small kt
+    (the closed forms lose digits there), exact to rounding either way.
+    """
+    z = k_per_s * t_s
+    if z < 1e-2:
+        # E = t Σ (-z)ⁿ/(n+1)!, F = t² Σ (-z)ⁿ/(n+2)!, n = 0..6 (the first term left out is below 1e-18)
+        e_sum = f_sum = 0.0
+        for n in range(6, -1, -1):
+            e_sum = 1.0 / math.factorial(n + 1) - z * e_sum
+            f_sum = 1.0 / math.factorial(n + 2) - z * f_sum
+        return math.exp(-z), t_s * e_sum, t_s * t_s * f_sum
+    e = -math.expm1(-z) / k_per_s
+    return math.exp(-z), e, (t_s - e) / k_per_s
+
+
 class Plant:
-    """One vehicle: true parameters, state, saturating wheels, optional disturbance.
+    """One vehicle: true parameters, state, saturating wheels, friction, optional disturbance.
 
     ``step(dt_s, wheel_torques)`` holds the torques for dt (zero-order hold) and integrates; for the fast
     simulator, ``set_torques`` once per control tick then ``advance(h)`` per physics step does the same with
     less overhead.
+
+    rolling_resistance: c_rr (dimensionless); drag_n_per_mps: b; yaw_drag_nm_per_radps: b_w (module
+    docstring). Their defaults here are zero (the paper's frictionless eq. (3)); :meth:`from_config` takes the
+    fleet file's.
     """
 
     def __init__(
@@ -136,27 +187,56 @@ class Plant:
         seed: int = 0,
         max_step_s: float = DEFAULT_MAX_STEP_S,
         t0_s: float = 0.0,
+        rolling_resistance: float = 0.0,
+        drag_n_per_mps: float = 0.0,
+        yaw_drag_nm_per_radps: float = 0.0,
     ) -> None:
         if not torque_limit_nm > 0.0:
             raise ValueError(f"torque limit must be > 0, got {torque_limit_nm}")
         if not 0.0 < max_step_s <= DEFAULT_MAX_STEP_S:
             raise ValueError(f"physics step must be in (0, {DEFAULT_MAX_STEP_S}] s, got {max_step_s}")
+        for name, value in (
+            ("rolling_resistance", rolling_resistance),
+            ("drag_n_per_mps", drag_n_per_mps),
+            ("yaw_drag_nm_per_radps", yaw_drag_nm_per_radps),
+        ):
+            if not (value >= 0.0 and math.isfinite(value)):
+                raise ValueError(f"{name} must be finite and >= 0, got {value}")
+        if not (math.isfinite(v0_mps) and math.isfinite(omega0_radps)):
+            raise ValueError(f"initial speeds must be finite, got v {v0_mps}, ω {omega0_radps}")
         self.params = params
         self.torque_limit_nm = torque_limit_nm
         self.max_step_s = max_step_s
         self.disturbance = Disturbance(disturbance_nm, disturbance_hz, seed)
+        self.rolling_resistance = rolling_resistance
+        self.drag_n_per_mps = drag_n_per_mps
+        self.yaw_drag_nm_per_radps = yaw_drag_nm_per_radps
         m, iz, ll, r = params.mass_kg, params.inertia_kgm2, params.half_track_m, params.wheel_radius_m
         # v̇ = kv (τ_L + τ_R), ω̇ = kw (τ_R - τ_L): eq. (3) with M = diag(m, I_z), B = [[1, 1], [-l, l]] / r.
         self._kv = 1.0 / (m * r)
         self._kw = ll / (iz * r)
         self._l_over_r = ll / r
         self._inv_r = 1.0 / r
+        self._half_track = ll
+        # friction (module docstring): F_max per side, β, γ, and the side-acceleration matrix [[A, C], [C, A]]
+        self._f_max = 0.5 * rolling_resistance * m * GRAVITY_MPS2
+        self._beta = drag_n_per_mps / m
+        self._gamma = yaw_drag_nm_per_radps / iz
+        self._a_side = 1.0 / m + ll * ll / iz
+        self._c_side = 1.0 / m - ll * ll / iz
+        self._coef_h = math.nan  # the sub-step length _coef is for
+        self._coef = (1.0, 0.0, 0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0)
         self.t_s = t0_s
         self._x = pose.x_m
         self._y = pose.y_m
         self._th = pose.yaw_rad
         self._v = v0_mps
         self._w = omega0_radps
+        # direction of each side's wheel-ground speed: +1, -1, or 0 when it sticks (only with c_rr > 0)
+        self._sl = _sign(v0_mps - ll * omega0_radps) if self._f_max > 0.0 else 1
+        self._sr = _sign(v0_mps + ll * omega0_radps) if self._f_max > 0.0 else 1
+        if self._sl == 0 and self._sr == 0:
+            self._v = self._w = 0.0
         self._phi_l = 0.0
         self._phi_r = 0.0
         self._cos = math.cos(self._th)
@@ -172,20 +252,24 @@ class Plant:
         """The plant of robot ``robot_id``.
 
         True parameters from ``params``, else ``cfg.plant.vehicle``, else the nominal ``cfg.vehicle``; initial
-        pose and velocities, torque limit and disturbance from the fleet file.
+        pose and velocities, torque limit, friction and disturbance from the fleet file.
         """
         rc = cfg.robot(robot_id)
         true = params or cfg.plant.vehicle or cfg.vehicle
+        pc = cfg.plant
         return Plant(
             true,
             rc.initial_pose,
             v0_mps=rc.initial_v_mps,
             omega0_radps=rc.initial_omega_radps,
             torque_limit_nm=cfg.controller.torque_limit_nm,
-            disturbance_nm=cfg.plant.disturbance_nm,
-            disturbance_hz=cfg.plant.disturbance_hz,
-            seed=cfg.plant.seed * 1000 + robot_id,
+            disturbance_nm=pc.disturbance_nm,
+            disturbance_hz=pc.disturbance_hz,
+            seed=pc.seed * 1000 + robot_id,
             max_step_s=min(DEFAULT_MAX_STEP_S, 1.0 / cfg.rates.physics_hz),
+            rolling_resistance=pc.rolling_resistance,
+            drag_n_per_mps=pc.drag_n_per_mps,
+            yaw_drag_nm_per_radps=pc.yaw_drag_nm_per_radps,
         )
 
     # ------------------------------------------------------------------ inputs and integration
@@ -211,6 +295,44 @@ class Plant:
         self._aw = self._kw * self._diff_rl
         return self._applied
 
+    def _coulomb(
+        self, av0: float, aw0: float, v: float, w: float, sl: int, sr: int
+    ) -> tuple[float, float, int, int]:
+        """The accelerations a_v, a_w (drive plus rolling resistance, viscous drag not included) to hold over
+        the next sub-step, and the sides' directions (+1, -1; 0 sticks) over it.
+
+        av0, aw0: the drive's accelerations (torques and disturbance); v, w: the state; sl, sr: the sides'
+        directions so far. A rolling side keeps its Coulomb force; a side at zero sticks if the force that
+        holds it (given the other side) is within ±F_max, otherwise it breaks away (module docstring).
+        """
+        fmax = self._f_max
+        m, iz, ll = self.params.mass_kg, self.params.inertia_kgm2, self._half_track
+        a, c = self._a_side, self._c_side
+        # the drive as side forces g_s = (τ_s + d_s) / r
+        common, differential = m * av0, iz * aw0 / ll  # g_L + g_R, g_R - g_L
+        gl, gr = 0.5 * (common - differential), 0.5 * (common + differential)
+        if sl and sr:
+            fl, fr = -fmax * sl, -fmax * sr
+        elif sr:  # the left side sticks: the force that keeps v̇_L = 0, with v̇_L of the module docstring
+            fr = -fmax * sr
+            hold = -gl - (c * (gr + fr) - self._beta * v + ll * self._gamma * w) / a
+            fl, sl = _stick_or_break(hold, fmax)
+        elif sl:
+            fl = -fmax * sl
+            hold = -gr - (c * (gl + fl) - self._beta * v - ll * self._gamma * w) / a
+            fr, sr = _stick_or_break(hold, fmax)
+        else:  # both stick: v = ω = 0, no drag; the four stick/slide cases, the one consistent one wins
+            fl, fr, sl, sr = _both_at_rest(gl, gr, fmax, a, c)
+        return av0 + (fl + fr) / m, aw0 + ll * (fr - fl) / iz, sl, sr
+
+    def _set_step(self, h: float) -> None:
+        ev1, pv1, qv1 = _decay_coefficients(self._beta, h)
+        ev2, pv2, _ = _decay_coefficients(self._beta, 0.5 * h)
+        ew1, pw1, qw1 = _decay_coefficients(self._gamma, h)
+        _, pw2, qw2 = _decay_coefficients(self._gamma, 0.5 * h)
+        self._coef = (ev1, pv1, qv1, ev2, pv2, ew1, pw1, qw1, pw2, qw2)
+        self._coef_h = h
+
     def advance(self, h: float) -> None:
         """Integrate one physics sub-step of h seconds (h ≤ max_step_s) with the held torques."""
         self.advance_n(1, h)
@@ -223,43 +345,95 @@ class Plant:
         """
         if h > self.max_step_s * (1.0 + 1e-9):
             raise ValueError(f"sub-step {h} s exceeds the physics step {self.max_step_s} s")
+        if h != self._coef_h:
+            self._set_step(h)
+        ev1, pv1, qv1, ev2, pv2, ew1, pw1, qw1, pw2, qw2 = self._coef
         x, y, th, v, w = self._x, self._y, self._th, self._v, self._w
         c0, s0 = self._cos, self._sin
         phi_l, phi_r = self._phi_l, self._phi_r
-        av, aw = self._av, self._aw
-        hh = 0.5 * h
-        k6 = h / 6.0
-        inv_r_h = self._inv_r * h
-        l_r_h = self._l_over_r * h
         head = self.params.head_offset_m
-        dist = self.disturbance if self.disturbance.amplitude_nm else None
         t = self.t_s
         xs: list[float] = []
         ys: list[float] = []
         cs: list[float] = []
         ss: list[float] = []
+        # sl, sr: the sides' directions (always 1 without rolling resistance: no side ever sticks then)
+        sl, sr = self._sl, self._sr
+        kv, kw = self._kv, self._kw
+        sum_lr, diff_rl = self._sum_lr, self._diff_rl
+        av0, aw0 = self._av, self._aw  # the drive's accelerations
+        dist = self.disturbance if self.disturbance.amplitude_nm else None
+        if not (sl or sr) and dist is None and self._coulomb(av0, aw0, 0.0, 0.0, 0, 0)[2:] == (0, 0):
+            # at rest under a constant drive below the breakaway: nothing moves for the n sub-steps
+            for _ in range(n):
+                t += h  # as the loop below would (batching changes nothing)
+            self.t_s = t
+            if record:
+                hx, hy = x + head * c0, y + head * s0
+                return [hx] * n, [hy] * n, [c0] * n, [s0] * n
+            return xs, ys, cs, ss
+        coulomb = self._f_max > 0.0
+        # rolling resistance on two rolling sides, as accelerations
+        fv, fw = self._f_max / self.params.mass_kg, self._half_track * self._f_max / self.params.inertia_kgm2
+        fav, faw = -fv * (sl + sr), -fw * (sr - sl)
+        av, aw = av0 + fav, aw0 + faw
+        hh = 0.5 * h
+        k6 = h / 6.0
+        k4 = 4.0 * k6
+        ll = self._half_track
+        # The sub-step's solution (module docstring) is affine in the state, v(h) = e^(-βh) v + a_v E_β(h) and
+        # so on; the a-terms are constant while the accelerations are (recomputed where those change).
+        pv1r, l_r = pv1 * self._inv_r, self._l_over_r
+        qv1r = qv1 * self._inv_r
+        cvm, cv1, cw1, cthm, cth1, csv = av * pv2, av * pv1, aw * pw1, aw * qw2, aw * qw1, av * qv1r
         cos, sin = math.cos, math.sin
         for _ in range(n):
             if dist is not None:
                 dl, dr = dist(t + hh)
-                av = self._kv * (self._sum_lr + dl + dr)
-                aw = self._kw * (self._diff_rl + dr - dl)
-            vm = v + av * hh
-            v1 = v + av * h
-            wm = w + aw * hh
-            thm = th + (w + 0.25 * aw * h) * hh  # θ(t + h/2) = θ + ω h/2 + ω̇ h²/8
-            th = th + wm * h  # θ(t + h) = θ + ω h + ω̇ h²/2
+                av0 = kv * (sum_lr + dl + dr)
+                aw0 = kw * (diff_rl + dr - dl)
+                av, aw = av0 + fav, aw0 + faw
+                cvm, cv1, cw1, cthm, cth1, csv = av * pv2, av * pv1, aw * pw1, aw * qw2, aw * qw1, av * qv1r
+            if not (sl and sr):  # a side sticks: its holding force, or the breakaway
+                av, aw, sl, sr = self._coulomb(av0, aw0, v, w, sl, sr)
+                if sl and sr:  # both roll from here on
+                    fav, faw = -fv * (sl + sr), -fw * (sr - sl)
+                elif not (sl or sr):  # at rest and staying there: nothing moves
+                    t += h
+                    if record:
+                        xs.append(x + head * c0)
+                        ys.append(y + head * s0)
+                        cs.append(c0)
+                        ss.append(s0)
+                    continue
+                cvm, cv1, cw1, cthm, cth1, csv = av * pv2, av * pv1, aw * pw1, aw * qw2, aw * qw1, av * qv1r
+            vm = v * ev2 + cvm
+            v1 = v * ev1 + cv1
+            w1 = w * ew1 + cw1
+            thm = th + w * pw2 + cthm
+            th1 = th + w * pw1 + cth1
             cm, sm = cos(thm), sin(thm)
-            c1, s1 = cos(th), sin(th)
-            x += k6 * (v * c0 + 4.0 * vm * cm + v1 * c1)
-            y += k6 * (v * s0 + 4.0 * vm * sm + v1 * s1)
-            # ∫v dt and ∫ω dt are exact for linear v, ω.
-            dv = vm * inv_r_h
-            dw = wm * l_r_h
+            c1, s1 = cos(th1), sin(th1)
+            vmk = k4 * vm
+            x += k6 * (v * c0 + v1 * c1) + vmk * cm
+            y += k6 * (v * s0 + v1 * s1) + vmk * sm
+            # ∫ v dt and ∫ ω dt = θ(h) - θ are exact: the wheel angles ∫ (v ∓ l ω) dt / r
+            dv = v * pv1r + csv
+            dw = (th1 - th) * l_r
             phi_l += dv - dw
             phi_r += dv + dw
-            v = v1
-            w = w + aw * h
+            if coulomb:
+                lw = ll * w1
+                if (v1 - lw) * sl <= 0.0 or (v1 + lw) * sr <= 0.0:
+                    # a side reached or crossed zero (the sub-step ends with it there), or sticks (held there)
+                    vl1, vr1 = v1 - lw, v1 + lw
+                    if vl1 * sl <= 0.0:
+                        sl, vl1 = 0, 0.0
+                    if vr1 * sr <= 0.0:
+                        sr, vr1 = 0, 0.0
+                    v1 = 0.5 * (vl1 + vr1)
+                    w1 = 0.5 * (vr1 - vl1) / ll
+            v, w, th = v1, w1, th1
             c0, s0 = c1, s1
             t += h
             if record:
@@ -270,6 +444,7 @@ class Plant:
         self._x, self._y, self._th, self._v, self._w = x, y, th, v, w
         self._cos, self._sin = c0, s0
         self._phi_l, self._phi_r = phi_l, phi_r
+        self._sl, self._sr = sl, sr
         self.t_s = t
         return xs, ys, cs, ss
 
@@ -318,11 +493,16 @@ class Plant:
         """A frozen snapshot of the true state."""
         if self.disturbance.amplitude_nm:
             dist = self.disturbance(self.t_s)
-            av = self._kv * (self._sum_lr + dist[0] + dist[1])
-            aw = self._kw * (self._diff_rl + dist[1] - dist[0])
+            av0 = self._kv * (self._sum_lr + dist[0] + dist[1])
+            aw0 = self._kw * (self._diff_rl + dist[1] - dist[0])
         else:
             dist = (0.0, 0.0)
-            av, aw = self._av, self._aw
+            av0, aw0 = self._av, self._aw
+        av, aw = av0, aw0
+        if self._f_max > 0.0:
+            av, aw, _, _ = self._coulomb(av0, aw0, self._v, self._w, self._sl, self._sr)
+        av -= self._beta * self._v
+        aw -= self._gamma * self._w
         return PlantState(
             t_s=self.t_s,
             x_m=self._x,
@@ -337,3 +517,45 @@ class Plant:
             wheel_torques=self._applied,
             disturbance_nm=dist,
         )
+
+
+def _sign(x: float) -> int:
+    return 1 if x > 0.0 else -1 if x < 0.0 else 0
+
+
+def _stick_or_break(hold_n: float, f_max_n: float) -> tuple[float, int]:
+    """A side at zero speed that needs ``hold_n`` to stay there: (its friction force, its direction from now
+    on): it sticks (0) within ±F_max; beyond, it breaks away against the holding force, friction ±F_max
+    opposing that motion."""
+    if -f_max_n <= hold_n <= f_max_n:
+        return hold_n, 0
+    return (f_max_n, -1) if hold_n > 0.0 else (-f_max_n, 1)
+
+
+def _both_at_rest(gl: float, gr: float, f_max: float, a: float, c: float) -> tuple[float, float, int, int]:
+    """Both sides at zero speed (v = ω = 0) under the side drive forces gl, gr: (F_L, F_R, dir_L, dir_R).
+
+    With f_s = g_s + F_s the side accelerations are (A f_L + C f_R, C f_L + A f_R) (module docstring); a side
+    sticks (zero acceleration, |F_s| ≤ F_max) or slides (F_s = -F_max dir_s, acceleration along dir_s). The
+    four cases are tried in turn; A > |C| makes exactly one consistent.
+    """
+    if -f_max <= gl <= f_max and -f_max <= gr <= f_max:
+        return -gl, -gr, 0, 0  # both stick: friction holds the drive
+    if abs(gl) > f_max:  # the left side slides along its drive, the right one sticks?
+        d = _sign(gl)
+        fl = -f_max * d
+        hold = -gr - c * (gl + fl) / a
+        if -f_max <= hold <= f_max:
+            return fl, hold, d, 0
+    if abs(gr) > f_max:
+        d = _sign(gr)
+        fr = -f_max * d
+        hold = -gl - c * (gr + fr) / a
+        if -f_max <= hold <= f_max:
+            return hold, fr, 0, d
+    for dl in (1, -1):  # both slide
+        for dr in (1, -1):
+            fl, fr = gl - f_max * dl, gr - f_max * dr  # the net side forces
+            if (a * fl + c * fr) * dl >= 0.0 and (c * fl + a * fr) * dr >= 0.0:
+                return -f_max * dl, -f_max * dr, dl, dr
+    return max(-f_max, min(f_max, -gl)), max(-f_max, min(f_max, -gr)), 0, 0  # not reached (rounding)

@@ -84,5 +84,8 @@ sensors:
   fusion: kalman
   calibration_s: 2.0
   seed: 0
-plant: {disturbance_nm: 0.0, disturbance_hz: 0.5, seed: 0}
+# Frictionless plant, the paper's eq. (3): the controllers' claims are measured on it; with the default
+# rolling resistance and drag they do not all hold yet (docs/fleet-file.md, plant).
+plant: {rolling_resistance: 0.0, drag_n_per_mps: 0.0, yaw_drag_nm_per_radps: 0.0, disturbance_nm: 0.0,
+        disturbance_hz: 0.5, seed: 0}
 network: {delay_s: 0.0, jitter_s: 0.0, loss: 0.0, seed: 0}

@@ -245,9 +245,19 @@ class SensorsConfig:
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """The virtual plant's own true parameters (default: the nominal ones) and its disturbances."""
+    """The virtual plant's own true parameters (default: the nominal ones), its friction and its disturbances.
+
+    Friction (hil_mock/plant.py; the controllers do not model it, to them it is part of τ_d of eq. 3):
+    rolling_resistance: c_rr, a Coulomb force c_rr m g / 2 per side against that side's wheel-ground speed,
+    with stiction at zero speed; drag_n_per_mps: b, the viscous force b v; yaw_drag_nm_per_radps: b_w, the
+    viscous moment b_w ω. The defaults are a lab floor's (docs/fleet-file.md): a robot at 0.1 m/s given zero
+    torque stops in half a second.
+    """
 
     vehicle: VehicleParams | None = None
+    rolling_resistance: float = 0.02
+    drag_n_per_mps: float = 1.0
+    yaw_drag_nm_per_radps: float = 0.01
     disturbance_nm: float = 0.0
     disturbance_hz: float = 0.5
     seed: int = 0

@@ -177,7 +177,14 @@ _CHECKS: dict[type, dict[str, _Check]] = {
         "seed": _NON_NEGATIVE,
         "calibration_s": _POSITIVE,
     },
-    PlantConfig: {"disturbance_nm": _NON_NEGATIVE, "disturbance_hz": _NON_NEGATIVE, "seed": _NON_NEGATIVE},
+    PlantConfig: {
+        "rolling_resistance": _NON_NEGATIVE,
+        "drag_n_per_mps": _NON_NEGATIVE,
+        "yaw_drag_nm_per_radps": _NON_NEGATIVE,
+        "disturbance_nm": _NON_NEGATIVE,
+        "disturbance_hz": _NON_NEGATIVE,
+        "seed": _NON_NEGATIVE,
+    },
     NetworkConfig: {
         "delay_s": _NON_NEGATIVE,
         "jitter_s": _NON_NEGATIVE,
