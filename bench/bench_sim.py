@@ -14,14 +14,29 @@ import time
 
 from hil_mock.plant import Plant
 from hil_mock.sim import SimOptions, Simulator
+from onboard.core.config import PlantConfig
 from onboard.core.model import Pose, VehicleParams, WheelTorques
 from onboard.fleetfile import load_scenario
 
 
-def bench_plant(n: int = 200_000) -> float:
-    """µs per physics sub-step of one plant (recording the head point, as the simulator does)."""
-    p = Plant(VehicleParams(), Pose(0.0, 0.0, 0.0), 0.1, 0.0)
-    p.set_torques(WheelTorques(0.01, 0.01, 0.02, 0.02))
+def bench_plant(n: int = 200_000, friction: bool = False) -> float:
+    """µs per physics sub-step of one plant (recording the head point, as the simulator does); frictionless,
+    or with the fleet file's default friction (rolling and turning)."""
+    pc = (
+        PlantConfig()
+        if friction
+        else PlantConfig(rolling_resistance=0.0, drag_n_per_mps=0.0, yaw_drag_nm_per_radps=0.0)
+    )
+    p = Plant(
+        VehicleParams(),
+        Pose(0.0, 0.0, 0.0),
+        0.1,
+        0.0,
+        rolling_resistance=pc.rolling_resistance,
+        drag_n_per_mps=pc.drag_n_per_mps,
+        yaw_drag_nm_per_radps=pc.yaw_drag_nm_per_radps,
+    )
+    p.set_torques(WheelTorques(0.06, 0.06, 0.07, 0.07))
     t0 = time.perf_counter()
     for _ in range(n // 10):
         p.advance_n(10, 1e-3, record=True)
@@ -66,7 +81,10 @@ def main() -> None:
     args = ap.parse_args()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average {load:.2f} on {os.cpu_count()} CPUs")
-    print(f"plant: {bench_plant():.2f} µs per physics sub-step")
+    print(
+        f"plant: {bench_plant():.2f} µs per physics sub-step "
+        f"({bench_plant(friction=True):.2f} µs with the default friction)"
+    )
     for name in args.scenario or ["paper-experiment", "paper-simulation"]:
         bench_sim(name, args.duration, args.rate)
 
