@@ -28,17 +28,22 @@ The daemon's Zenoh session talks TCP to the router, so the impairment must be on
   connection): every connection open that long into an outage is reset.
 
 :class:`Impairment` and :class:`DirectionSchedule` are the pure core (no I/O; time is the caller's, any clock
-consistent with the start time). :class:`NetProxy` is the shell: an asyncio TCP proxy forwarding both
-directions of every accepted connection through its own schedules. ``hil-mock netproxy``
+consistent with the start time). :class:`NetProxy` is the shell: a TCP proxy on one selector thread
+forwarding both directions of every accepted connection through its own schedules. ``hil-mock netproxy``
 (hil_mock/netproxy_cli.py) runs one.
 """
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
+import errno
+import heapq
 import math
 import random
+import selectors
+import socket
+import struct
+import threading
 import time
 from collections import deque
 from collections.abc import Callable
@@ -242,129 +247,59 @@ ScheduleFactory = Callable[[int, Direction], DirectionSchedule]
 
 # ------------------------------------------------------------------------------------------------ the shell
 
-_HIGH_WATER_BYTES = 1 << 20  # held bytes of one direction beyond which its source is not read (TCP's window)
+_HIGH_WATER_BYTES = 1 << 20  # held or unsent bytes of one direction beyond which its source is not read
 _LOW_WATER_BYTES = 1 << 18
-_SLACK_S = 0.0005  # chunks due within this are written together
+_SLACK_S = 0.0005  # timers due within this run together (chunks due together are written together)
+_READ = selectors.EVENT_READ
+_WRITE = selectors.EVENT_WRITE
 
 
-class _Side(asyncio.Protocol):
-    """One socket of a proxied connection (the accepted client's or the upstream's)."""
+class _Timer:
+    __slots__ = ("cancelled", "fn")
 
-    def __init__(self, conn: _Connection, name: Direction) -> None:
+    def __init__(self, fn: Callable[[], None]) -> None:
+        self.fn = fn
+        self.cancelled = False
+
+    def cancel(self) -> None:
+        self.cancelled = True
+
+
+class _Side:
+    """One socket of a proxied connection: the accepted client's (its data goes ``up``) or the upstream's
+    (``down``); what is written to it and not yet taken by the kernel waits in ``out``."""
+
+    def __init__(self, conn: _Connection, name: Direction, sock: socket.socket) -> None:
         self.conn = conn
-        self.name = name  # the direction this side's data goes: client "up", upstream "down"
-        self.transport: asyncio.Transport | None = None
+        self.name = name
+        self.sock = sock
+        self.connected = False
+        self.dead = False  # failed (reset): neither read nor written any more
+        self.eof = False  # nothing more to read
+        self.out = bytearray()
+        self.shutdown_pending = False  # send a FIN once ``out`` is written
+        self.mask = 0
 
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
-        self.transport = transport
-        self.conn.side_made(self)
-
-    def data_received(self, data: bytes) -> None:
-        self.conn.pipes[self.name].push(data)
-
-    def eof_received(self) -> bool:
-        self.conn.pipes[self.name].push(None)
-        return True  # half-closed: the other direction goes on
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self.conn.side_lost(self)
-
-    def pause_writing(self) -> None:  # this socket's send buffer is full: stop reading what is sent to it
-        self.conn.pipes[_other(self.name)].peer_backpressure(True)
-
-    def resume_writing(self) -> None:
-        self.conn.pipes[_other(self.name)].peer_backpressure(False)
-
-
-def _other(d: Direction) -> Direction:
-    return "down" if d == "up" else "up"
+    def on_event(self, mask: int) -> None:
+        if mask & _WRITE:
+            self.conn.writable(self)
+        if mask & _READ and not self.conn.closed:
+            self.conn.readable(self)
 
 
 class _Pipe:
-    """One direction: chunks from ``src`` held until their forward time, then written to ``dst``."""
+    """One direction: chunks read from ``src`` held until their forward time, then written to ``dst``."""
 
-    def __init__(self, conn: _Connection, schedule: DirectionSchedule) -> None:
-        self.conn = conn
+    def __init__(self, schedule: DirectionSchedule, src: _Side, dst: _Side) -> None:
         self.schedule = schedule
+        self.src = src
+        self.dst = dst
         self.queue: deque[tuple[float, bytes | None]] = deque()
         self.queued_bytes = 0
-        self.timer: asyncio.TimerHandle | None = None
-        self.src: asyncio.Transport | None = None
-        self.dst: asyncio.Transport | None = None
-        self.eof_in = False  # the source ended (FIN or gone)
+        self.timer: _Timer | None = None
+        self.eof_in = False  # the source ended (FIN, or gone)
         self.done = False  # the end was forwarded, or nothing more can be
-        self._paused_for_queue = False
-        self._paused_for_peer = False
-
-    def push(self, data: bytes | None) -> None:
-        if self.eof_in:
-            return
-        clock = self.conn.proxy.clock
-        now = clock()
-        t = self.schedule.forward_at(now, len(data) if data is not None else 0)
-        if data is None:
-            self.eof_in = True
-        elif not self.queue and t <= now and self.dst is not None:
-            self.dst.write(data)  # nothing held and nothing to wait for: at once
-            return
-        self.queue.append((t, data))
-        if data is not None:
-            self.queued_bytes += len(data)
-            if self.queued_bytes > _HIGH_WATER_BYTES and not self._paused_for_queue:
-                self._paused_for_queue = True
-                self._update_reading()
-        if self.timer is None:
-            self._arm(t - now)
-
-    def _arm(self, delay_s: float) -> None:
-        self.timer = self.conn.proxy.loop.call_later(max(0.0, delay_s), self._flush)
-
-    def _flush(self) -> None:
-        self.timer = None
-        now = self.conn.proxy.clock()
-        out: list[bytes] = []
-        eof = False
-        q = self.queue
-        while q and q[0][0] <= now + _SLACK_S:
-            _, data = q.popleft()
-            if data is None:
-                eof = True
-                break
-            out.append(data)
-        dst = self.dst
-        if out:
-            n = sum(len(b) for b in out)
-            self.queued_bytes -= n
-            if dst is not None:
-                dst.write(out[0] if len(out) == 1 else b"".join(out))
-        if eof:
-            self.done = True
-            if dst is not None and dst.can_write_eof():
-                with contextlib.suppress(OSError, RuntimeError):
-                    dst.write_eof()
-            self.conn.maybe_close()
-            return
-        if q:
-            self._arm(q[0][0] - now)
-        if self._paused_for_queue and self.queued_bytes < _LOW_WATER_BYTES:
-            self._paused_for_queue = False
-            self._update_reading()
-
-    def peer_backpressure(self, paused: bool) -> None:
-        """The destination's send buffer is full (or has room again): stop (resume) reading the source."""
-        self._paused_for_peer = paused
-        self._update_reading()
-
-    def _update_reading(self) -> None:
-        src = self.src
-        if src is None or src.is_closing():
-            return
-        with contextlib.suppress(RuntimeError):
-            if self._paused_for_queue or self._paused_for_peer:
-                src.pause_reading()
-            elif self.conn.reading:
-                src.resume_reading()
+        self.full = False  # too much held or unsent: the source is not read
 
     def drop(self) -> None:
         """Nothing more can be delivered: forget what is held."""
@@ -379,91 +314,229 @@ class _Pipe:
 class _Connection:
     """A proxied connection: the accepted client, its upstream connection and the two pipes."""
 
-    def __init__(self, proxy: NetProxy, index: int) -> None:
+    def __init__(self, proxy: NetProxy, index: int, client: socket.socket) -> None:
         self.proxy = proxy
         self.index = index
         self.opened_s = proxy.clock()
         self.closed_s: float | None = None
-        self.pipes: dict[Direction, _Pipe] = {
-            d: _Pipe(self, proxy.schedule_factory(index, d)) for d in ("up", "down")
-        }
-        if proxy.start_s is not None:
-            for p in self.pipes.values():
-                p.schedule.set_start(proxy.start_s)
-        for begin, duration in proxy.extra_outages:
-            for p in self.pipes.values():
-                p.schedule.add_window(begin, duration)
-        self.client: _Side | None = None
-        self.upstream: _Side | None = None
-        self.reading = False  # the client is read once upstream is connected
-        self.cut = False
-        self._cut_timers: list[asyncio.TimerHandle] = []
-        self._connect_task: asyncio.Task[None] | None = None
-        self._defer: asyncio.TimerHandle | None = None
         self.closed = False
+        self.cut = False
+        self.client = _Side(self, "up", client)
+        self.client.connected = True
+        self.upstream = _Side(self, "down", socket.socket(proxy.upstream_family, socket.SOCK_STREAM))
+        self.pipes: dict[Direction, _Pipe] = {
+            "up": _Pipe(proxy.schedule_factory(index, "up"), self.client, self.upstream),
+            "down": _Pipe(proxy.schedule_factory(index, "down"), self.upstream, self.client),
+        }
+        for p in self.pipes.values():
+            if proxy.start_s is not None:
+                p.schedule.set_start(proxy.start_s)
+            for begin, duration in proxy.extra_outages:
+                p.schedule.add_window(begin, duration)
+        self._cut_timers: list[_Timer] = []
+        self._defer: _Timer | None = None
+        self.arm_cuts()
+        now = proxy.clock()
+        end = self.pipes["up"].schedule.outage_end(now)
+        if end is None:
+            self.connect()
+        else:  # the SYN would be lost: connect upstream once the outage is over
+            proxy.counts["deferred"] += 1
+            self._defer = proxy.call_at(end, self.connect)
 
-    def side_made(self, side: _Side) -> None:
-        if side.name == "up":
-            self.client = side
-            assert side.transport is not None
-            side.transport.pause_reading()
-            self.pipes["up"].src = side.transport
-            self.pipes["down"].dst = side.transport
-            self.arm_cuts()
-            now = self.proxy.clock()
-            end = self.pipes["up"].schedule.outage_end(now)
-            if end is None:
-                self._connect()
-            else:  # the SYN would be lost: connect upstream once the outage is over
-                self.proxy.counts["deferred"] += 1
-                self._defer = self.proxy.loop.call_later(end - now, self._connect)
-        else:
-            self.upstream = side
-            assert side.transport is not None
-            self.pipes["down"].src = side.transport
-            self.pipes["up"].dst = side.transport
-            self.reading = True
-            for p in self.pipes.values():
-                p._update_reading()
-
-    def _connect(self) -> None:
+    # -- set-up
+    def connect(self) -> None:
         self._defer = None
         if self.closed:
             return
-        self._connect_task = self.proxy.loop.create_task(self._open_upstream())
-
-    async def _open_upstream(self) -> None:
-        proxy = self.proxy
-        try:
-            await proxy.loop.create_connection(
-                lambda: _Side(self, "down"), proxy.upstream_host, proxy.upstream_port
-            )
-        except OSError:
-            proxy.counts["upstream_failed"] += 1
+        s = self.upstream.sock
+        s.setblocking(False)
+        err = s.connect_ex(self.proxy.upstream_address)
+        if err not in (0, errno.EINPROGRESS):
+            self.proxy.counts["upstream_failed"] += 1
             self.abort()
+            return
+        self.set_mask(self.upstream, _WRITE)  # writable: connected (or failed)
+
+    def connected(self) -> None:
+        up = self.upstream
+        err = up.sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+        if err:
+            self.proxy.counts["upstream_failed"] += 1
+            self.abort()
+            return
+        up.connected = True
+        _nodelay(up.sock)
+        self.update(self.client)
+        self.update(up)
+
+    # -- events
+    def readable(self, side: _Side) -> None:
+        try:
+            data = side.sock.recv(65536)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:  # reset
+            self.side_lost(side)
+            return
+        if data:
+            self.push(self.pipes[side.name], data)
+        else:
+            side.eof = True
+            self.push(self.pipes[side.name], None)
+            self.update(side)
+
+    def writable(self, side: _Side) -> None:
+        if not side.connected:
+            self.connected()
+            return
+        self.flush_out(side)
 
     def side_lost(self, side: _Side) -> None:
-        if self.closed:
+        """The socket failed: what it sent ends like a FIN; nothing more can be written to it."""
+        if side.dead:
             return
-        mine = self.pipes[side.name]  # what this side sent: its end goes through like a FIN
+        side.dead = side.eof = True
         theirs = self.pipes[_other(side.name)]
-        theirs.dst = None
-        theirs.drop()  # nothing can reach a closed socket
+        theirs.drop()
+        side.out.clear()
+        mine = self.pipes[side.name]
         if not mine.eof_in:
-            mine.push(None)
+            self.push(mine, None)
+        self.update(side)
         self.maybe_close()
 
+    # -- the pipes
+    def push(self, pipe: _Pipe, data: bytes | None) -> None:
+        if pipe.eof_in:
+            return
+        proxy = self.proxy
+        now = proxy.clock()
+        t = pipe.schedule.forward_at(now, len(data) if data is not None else 0)
+        if data is None:
+            pipe.eof_in = True
+        elif not pipe.queue and t <= now + _SLACK_S:
+            self.write(pipe.dst, data)  # nothing held and nothing to wait for: at once
+            return
+        pipe.queue.append((t, data))
+        if data is not None:
+            pipe.queued_bytes += len(data)
+            if pipe.queued_bytes > _HIGH_WATER_BYTES and not pipe.full:
+                pipe.full = True
+                self.update(pipe.src)
+        if pipe.timer is None:
+            pipe.timer = proxy.call_at(t, lambda: self.release(pipe))
+
+    def release(self, pipe: _Pipe) -> None:
+        """Write what is due of ``pipe``; re-arm for the rest."""
+        pipe.timer = None
+        now = self.proxy.clock()
+        q = pipe.queue
+        out: list[bytes] = []
+        eof = False
+        while q and q[0][0] <= now + _SLACK_S:
+            _, data = q.popleft()
+            if data is None:
+                eof = True
+                break
+            out.append(data)
+        if out:
+            pipe.queued_bytes -= sum(len(b) for b in out)
+            self.write(pipe.dst, out[0] if len(out) == 1 else b"".join(out))
+        if eof:
+            pipe.done = True
+            pipe.dst.shutdown_pending = True
+            self.flush_out(pipe.dst)
+            self.maybe_close()
+            return
+        if q:
+            pipe.timer = self.proxy.call_at(q[0][0], lambda: self.release(pipe))
+        if pipe.full and pipe.queued_bytes < _LOW_WATER_BYTES:
+            pipe.full = False
+            self.update(pipe.src)
+
+    def write(self, side: _Side, data: bytes) -> None:
+        if self.closed or side.dead or not side.connected:
+            return
+        if side.out:
+            side.out += data
+        else:
+            try:
+                n = side.sock.send(data)
+            except (BlockingIOError, InterruptedError):
+                n = 0
+            except OSError:
+                self.side_lost(side)
+                return
+            if n < len(data):
+                side.out += data[n:]
+        if side.out:
+            self.update(side)
+            self.update(self.pipes[_other(side.name)].src)
+
+    def flush_out(self, side: _Side) -> None:
+        if self.closed or side.dead:
+            return
+        if side.out:
+            try:
+                n = side.sock.send(side.out)
+            except (BlockingIOError, InterruptedError):
+                n = 0
+            except OSError:
+                self.side_lost(side)
+                return
+            del side.out[:n]
+        if not side.out and side.shutdown_pending:
+            side.shutdown_pending = False
+            with contextlib.suppress(OSError):
+                side.sock.shutdown(socket.SHUT_WR)
+        self.update(side)
+        self.update(self.pipes[_other(side.name)].src)
+        if not side.out:
+            self.maybe_close()
+
+    def update(self, side: _Side) -> None:
+        """Register the socket for what it is waiting for: reading (unless ended or its pipe is full) and
+        writing (while something is unsent)."""
+        if self.closed:
+            return
+        pipe = self.pipes[side.name]
+        mask = 0
+        if side.dead:
+            pass
+        elif not side.connected:
+            if side is self.upstream and self._defer is None:
+                mask = _WRITE  # connecting
+        else:
+            if self.upstream.connected and not side.eof and not pipe.full:
+                mask |= _READ if len(pipe.dst.out) < _HIGH_WATER_BYTES else 0
+            if side.out:
+                mask |= _WRITE
+        self.set_mask(side, mask)
+
+    def set_mask(self, side: _Side, mask: int) -> None:
+        sel = self.proxy.selector
+        if mask == side.mask:
+            return
+        if side.mask == 0:
+            sel.register(side.sock, mask, side)
+        elif mask == 0:
+            sel.unregister(side.sock)
+        else:
+            sel.modify(side.sock, mask, side)
+        side.mask = mask
+
+    # -- the end
     def maybe_close(self) -> None:
-        if all(p.done for p in self.pipes.values()):
+        if all(p.done for p in self.pipes.values()) and not self.client.out and not self.upstream.out:
             self.close()
 
     def arm_cuts(self) -> None:
         for h in self._cut_timers:
             h.cancel()
         now = self.proxy.clock()
-        loop = self.proxy.loop
         times = self.pipes["up"].schedule.cut_times()
-        self._cut_timers = [loop.call_later(t - now, self.reset) for t in times if t > now]
+        self._cut_timers = [self.proxy.call_at(t, self.reset) for t in times if t > now]
 
     def reset(self) -> None:
         """Cut: both sockets reset (RST), whatever is held is lost."""
@@ -475,13 +548,16 @@ class _Connection:
 
     def abort(self) -> None:
         for side in (self.client, self.upstream):
-            if side is not None and side.transport is not None:
-                side.transport.abort()
+            with contextlib.suppress(OSError):
+                side.sock.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
         self.close()
 
     def close(self) -> None:
         if self.closed:
             return
+        for side in (self.client, self.upstream):
+            self.set_mask(side, 0)
+            side.sock.close()
         self.closed = True
         self.closed_s = self.proxy.clock()
         for p in self.pipes.values():
@@ -490,11 +566,6 @@ class _Connection:
             h.cancel()
         if self._defer is not None:
             self._defer.cancel()
-        if self._connect_task is not None and not self._connect_task.done():
-            self._connect_task.cancel()
-        for side in (self.client, self.upstream):
-            if side is not None and side.transport is not None and not side.transport.is_closing():
-                side.transport.close()
         self.proxy.connection_closed(self)
 
     def to_data(self) -> dict[str, Any]:
@@ -507,15 +578,26 @@ class _Connection:
         }
 
 
+def _other(d: Direction) -> Direction:
+    return "down" if d == "up" else "up"
+
+
+def _nodelay(sock: socket.socket) -> None:
+    with contextlib.suppress(OSError):
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+
+
 class NetProxy:
     """A TCP proxy: every connection accepted on ``listen_host:listen_port`` is connected to
     ``upstream_host:upstream_port``, both directions forwarded through schedules of ``schedule_factory``
-    (``Impairment(...).schedule``). ``clock``: the time of the schedules and of :meth:`set_start` (unix
-    seconds by default). Run it on an asyncio loop: ``await start()``, ..., ``await close()``.
+    (``Impairment(...).schedule``). ``clock``: the time of the schedules, the timers and :meth:`set_start`
+    (unix seconds by default).
 
-    ``listen_port`` 0 picks a free port (:attr:`port` once started). Outages need the start time:
-    :meth:`set_start` (the fleet's start, often known only once the run is under way) or a ``start_at``
-    :meth:`control` command; :meth:`add_outage` adds one at run time."""
+    One thread does all the I/O (a selector; the cheapest a Python proxy can be: one wake-up per chunk, two
+    when it is held). :meth:`start` binds (``listen_port`` 0: a free port, :attr:`port`); then :meth:`run`
+    in this thread until :meth:`stop`, or :meth:`start_thread`. :meth:`set_start`, :meth:`add_outage`,
+    :meth:`control`, :meth:`stats` and :meth:`close` may be called from any thread. Outages need the start
+    time (the fleet's start, often known only once the run is under way)."""
 
     def __init__(
         self,
@@ -536,31 +618,151 @@ class NetProxy:
         self.start_s: float | None = None
         self.extra_outages: list[tuple[float, float]] = []
         self.counts = {"accepted": 0, "closed": 0, "cut": 0, "deferred": 0, "upstream_failed": 0}
+        self.selector = selectors.DefaultSelector()
+        self.upstream_family = socket.AF_INET
+        self.upstream_address: tuple[Any, ...] = (upstream_host, upstream_port)
         self._open: dict[int, _Connection] = {}
         self._closed: deque[_Connection] = deque(maxlen=100)
         self._totals: dict[Direction, DirectionStats] = {"up": DirectionStats(), "down": DirectionStats()}
-        self._server: asyncio.Server | None = None
-        self._loop: asyncio.AbstractEventLoop | None = None
+        self._timers: list[tuple[float, int, _Timer]] = []
+        self._timer_seq = 0
+        self._lock = threading.RLock()
+        self._listener: socket.socket | None = None
+        self._wake_r, self._wake_w = socket.socketpair()
+        self._wake_r.setblocking(False)
+        self._wake_w.setblocking(False)
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+        self._readers: dict[int, Callable[[], None]] = {}
 
-    @property
-    def loop(self) -> asyncio.AbstractEventLoop:
-        assert self._loop is not None, "NetProxy.start() first"
-        return self._loop
+    # -- life cycle
+    def start(self) -> None:
+        """Resolve the upstream address and listen (OSError if either fails)."""
+        family, _, _, _, addr = socket.getaddrinfo(
+            self.upstream_host, self.upstream_port, type=socket.SOCK_STREAM
+        )[0]
+        self.upstream_family, self.upstream_address = family, addr
+        lfamily, _, _, _, laddr = socket.getaddrinfo(self.listen_host, self.port, type=socket.SOCK_STREAM)[0]
+        ls = socket.socket(lfamily, socket.SOCK_STREAM)
+        try:
+            ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            ls.bind(laddr)
+            ls.listen(16)
+        except OSError:
+            ls.close()
+            raise
+        ls.setblocking(False)
+        self._listener = ls
+        self.port = ls.getsockname()[1]
+        self.selector.register(ls, _READ, self._accept)
+        self.selector.register(self._wake_r, _READ, self._drain_wake)
 
-    async def start(self) -> None:
-        """Listen (OSError if the address cannot be bound)."""
-        self._loop = asyncio.get_running_loop()
-        self._server = await self._loop.create_server(
-            self._accept, self.listen_host, self.port, reuse_address=True
-        )
-        self.port = self._server.sockets[0].getsockname()[1]
+    def start_thread(self) -> threading.Thread:
+        """:meth:`start`, then :meth:`run` in a daemon thread (stopped by :meth:`close`)."""
+        self.start()
+        self._thread = threading.Thread(target=self.run, name="netproxy", daemon=True)
+        self._thread.start()
+        return self._thread
 
-    def _accept(self) -> _Side:
-        index = self.counts["accepted"]
-        self.counts["accepted"] += 1
-        conn = _Connection(self, index)
-        self._open[index] = conn
-        return _Side(conn, "up")
+    def add_reader(self, sock: socket.socket, callback: Callable[[], None]) -> None:
+        """Call ``callback`` on the I/O thread whenever ``sock`` is readable (e.g. a control socket)."""
+        with self._lock:
+            self._readers[sock.fileno()] = callback
+            self.selector.register(sock, _READ, callback)
+        self._wake()
+
+    def run(self) -> None:
+        """Serve until :meth:`stop`; then reset every open connection (what is held is lost)."""
+        sel = self.selector
+        while not self._stopping:
+            with self._lock:
+                timeout = None
+                if self._timers:
+                    timeout = max(0.0, self._timers[0][0] - self.clock())
+            events = sel.select(timeout)
+            with self._lock:
+                for key, mask in events:
+                    cb = key.data
+                    if isinstance(cb, _Side):
+                        cb.on_event(mask)
+                    else:
+                        cb()
+                self._run_timers()
+        with self._lock:
+            for conn in list(self._open.values()):
+                conn.abort()
+            for fd in list(self._readers):
+                with contextlib.suppress(KeyError, ValueError):
+                    sel.unregister(fd)
+            if self._listener is not None:
+                sel.unregister(self._listener)
+                self._listener.close()
+                self._listener = None
+
+    def stop(self) -> None:
+        """Make :meth:`run` return (safe from a signal handler and from any thread)."""
+        self._stopping = True
+        self._wake()
+
+    def close(self) -> None:
+        """Stop, wait for the I/O thread, release everything."""
+        self.stop()
+        if self._thread is not None and self._thread is not threading.current_thread():
+            self._thread.join(5.0)
+        if self._listener is not None:  # never ran
+            self._listener.close()
+            self._listener = None
+        self.selector.close()
+        self._wake_r.close()
+        self._wake_w.close()
+
+    def __enter__(self) -> NetProxy:
+        self.start_thread()
+        return self
+
+    def __exit__(self, *_exc: object) -> None:
+        self.close()
+
+    # -- the I/O thread's helpers
+    def call_at(self, t_s: float, fn: Callable[[], None]) -> _Timer:
+        timer = _Timer(fn)
+        self._timer_seq += 1
+        heapq.heappush(self._timers, (t_s, self._timer_seq, timer))
+        return timer
+
+    def _run_timers(self) -> None:
+        timers = self._timers
+        if not timers:
+            return
+        now = self.clock() + _SLACK_S
+        while timers and timers[0][0] <= now:
+            _, _, timer = heapq.heappop(timers)
+            if not timer.cancelled:
+                timer.fn()
+
+    def _wake(self) -> None:
+        with contextlib.suppress(OSError):
+            self._wake_w.send(b"\0")
+
+    def _drain_wake(self) -> None:
+        with contextlib.suppress(OSError):
+            while self._wake_r.recv(4096):
+                pass
+
+    def _accept(self) -> None:
+        assert self._listener is not None
+        while True:
+            try:
+                sock, _ = self._listener.accept()
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # e.g. out of file descriptors: the client is not answered
+                return
+            sock.setblocking(False)
+            _nodelay(sock)
+            index = self.counts["accepted"]
+            self.counts["accepted"] += 1
+            self._open[index] = _Connection(self, index, sock)
 
     def connection_closed(self, conn: _Connection) -> None:
         if self._open.pop(conn.index, None) is None:
@@ -570,23 +772,28 @@ class NetProxy:
             self._totals[d].add(p.schedule.stats)
         self._closed.append(conn)
 
+    # -- commands (any thread)
     def set_start(self, unix_s: float) -> None:
         """The start time the outages are relative to (also for the connections open now)."""
-        self.start_s = unix_s
-        for conn in self._open.values():
-            for p in conn.pipes.values():
-                p.schedule.set_start(unix_s)
-            conn.arm_cuts()
+        with self._lock:
+            self.start_s = unix_s
+            for conn in self._open.values():
+                for p in conn.pipes.values():
+                    p.schedule.set_start(unix_s)
+                conn.arm_cuts()
+        self._wake()
 
     def add_outage(self, begin_s: float, duration_s: float) -> None:
         """An outage [begin_s, begin_s + duration_s) on the clock (for every connection, also later ones)."""
         if not (math.isfinite(begin_s) and math.isfinite(duration_s) and duration_s > 0):
             raise ValueError(f"expected a finite begin and a duration > 0, got {begin_s}, {duration_s}")
-        self.extra_outages.append((begin_s, duration_s))
-        for conn in self._open.values():
-            for p in conn.pipes.values():
-                p.schedule.add_window(begin_s, duration_s)
-            conn.arm_cuts()
+        with self._lock:
+            self.extra_outages.append((begin_s, duration_s))
+            for conn in self._open.values():
+                for p in conn.pipes.values():
+                    p.schedule.add_window(begin_s, duration_s)
+                conn.arm_cuts()
+        self._wake()
 
     def control(self, command: dict[str, Any]) -> dict[str, Any]:
         """A control command (hil_mock/control_socket.py): ``{"start_at": UNIX_S}``, ``{"outage_s": S}``
@@ -609,37 +816,20 @@ class NetProxy:
 
     def stats(self) -> dict[str, Any]:
         """Counters: connections, and per direction (``up``: client -> upstream) the sum over all."""
-        totals: dict[Direction, DirectionStats] = {}
-        for d in ("up", "down"):
-            s = DirectionStats()
-            s.add(self._totals[d])
-            for conn in self._open.values():
-                s.add(conn.pipes[d].schedule.stats)
-            totals[d] = s
-        return {
-            "listen": f"{self.listen_host}:{self.port}",
-            "upstream": f"{self.upstream_host}:{self.upstream_port}",
-            "start_unix_s": self.start_s,
-            "connections": {**self.counts, "open": len(self._open)},
-            "up": totals["up"].to_data(),
-            "down": totals["down"].to_data(),
-            "per_connection": [c.to_data() for c in [*self._closed, *self._open.values()]],
-        }
-
-    async def close(self) -> None:
-        """Stop listening and reset every open connection (what is held is lost)."""
-        if self._server is not None:
-            self._server.close()
-        for conn in list(self._open.values()):
-            conn.abort()
-        if self._server is not None:
-            await self._server.wait_closed()
-            self._server = None
-        await asyncio.sleep(0)
-
-    async def __aenter__(self) -> NetProxy:
-        await self.start()
-        return self
-
-    async def __aexit__(self, *_exc: object) -> None:
-        await self.close()
+        with self._lock:
+            totals: dict[Direction, DirectionStats] = {}
+            for d in ("up", "down"):
+                s = DirectionStats()
+                s.add(self._totals[d])
+                for conn in self._open.values():
+                    s.add(conn.pipes[d].schedule.stats)
+                totals[d] = s
+            return {
+                "listen": f"{self.listen_host}:{self.port}",
+                "upstream": f"{self.upstream_host}:{self.upstream_port}",
+                "start_unix_s": self.start_s,
+                "connections": {**self.counts, "open": len(self._open)},
+                "up": totals["up"].to_data(),
+                "down": totals["down"].to_data(),
+                "per_connection": [c.to_data() for c in [*self._closed, *self._open.values()]],
+            }

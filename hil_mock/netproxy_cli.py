@@ -16,12 +16,12 @@ be listened on: one line, exit 1.
 from __future__ import annotations
 
 import argparse
-import asyncio
-import contextlib
+import functools
 import json
 import math
 import os
 import signal
+import socket
 import sys
 from dataclasses import asdict
 from typing import TYPE_CHECKING, Any
@@ -176,7 +176,7 @@ def run(args: argparse.Namespace) -> int:
         return config_error(PROG, str(e))
     if args.stats_json and not os.path.isdir(os.path.dirname(args.stats_json) or "."):
         return config_error(PROG, f"--stats-json {args.stats_json}: no such directory")
-    return asyncio.run(_serve(args, imp))
+    return _serve(args, imp)
 
 
 def _fail(message: str) -> int:
@@ -184,42 +184,45 @@ def _fail(message: str) -> int:
     return 1
 
 
-async def _serve(args: argparse.Namespace, imp: Impairment) -> int:
+def _serve(args: argparse.Namespace, imp: Impairment) -> int:
     from hil_mock.control_socket import ControlSocket
     from hil_mock.netproxy import NetProxy
 
-    loop = asyncio.get_running_loop()
     host, port = args.listen
     up_host, up_port = args.upstream
+    try:
+        socket.getaddrinfo(up_host, up_port, type=socket.SOCK_STREAM)
+    except OSError as e:
+        return _fail(f"--upstream {up_host}:{up_port}: {e.strerror or e}")
     proxy = NetProxy(port, up_host, up_port, imp.schedule, listen_host=host)
     try:
-        await proxy.start()
+        proxy.start()
     except OSError as e:
+        proxy.close()
         return _fail(f"--listen {host}:{port}: {e.strerror or e}")
     if args.start_at is not None:
         proxy.set_start(args.start_at)
-    stop = asyncio.Event()
-    for sig in (signal.SIGTERM, signal.SIGINT):
-        loop.add_signal_handler(sig, stop.set)
     control = None
     if args.control:
         try:
             control = ControlSocket(args.control)
         except OSError as e:
-            await proxy.close()
+            proxy.close()
             return _fail(f"--control {args.control}: {e.strerror or e}")
         assert control.sock is not None
-        loop.add_reader(control.sock, control.serve, proxy.control)
+        proxy.add_reader(control.sock, functools.partial(control.serve, proxy.control))
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda _signum, _frame: proxy.stop())
+    if args.duration is not None:
+        proxy.call_at(proxy.clock() + args.duration, proxy.stop)
     shown = f"[{host}]" if ":" in host else host
     print(f"tcp/{shown}:{proxy.port}", flush=True)
     try:
-        with contextlib.suppress(asyncio.TimeoutError):
-            await asyncio.wait_for(stop.wait(), timeout=args.duration)
+        proxy.run()
     finally:
         stats = proxy.stats()
-        await proxy.close()
-        if control is not None and control.sock is not None:
-            loop.remove_reader(control.sock)
+        proxy.close()
+        if control is not None:
             control.close()
     if args.stats_json:
         stats["impairment"] = asdict(imp)

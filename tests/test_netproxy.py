@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import asyncio
 import contextlib
 import itertools
 import json
@@ -13,17 +12,16 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
-from collections.abc import Awaitable, Callable
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 import pytest
 
 from hil_mock import cli
 from hil_mock.netproxy import RTO_MAX_S, DirectionSchedule, Impairment, ImpairmentError, NetProxy
-
-T = TypeVar("T")
 
 
 def sched(connection: int = 0, **kw: Any) -> DirectionSchedule:
@@ -166,196 +164,163 @@ def test_impairment_ranges(kw: dict[str, Any], field: str) -> None:
 # --------------------------------------------------------------------------------------- the proxy, loopback
 
 
-def run(coro: Callable[[], Awaitable[T]], timeout_s: float = 10.0) -> T:
-    async def bounded() -> T:
-        return await asyncio.wait_for(coro(), timeout_s)
-
-    return asyncio.run(bounded())
-
-
 class Upstream:
-    """A loopback server: echoes what it gets (``echo``) and notes when each connection came and what it read
-    when."""
+    """A loopback server on a thread: echoes what it reads (``echo``), notes when each connection came and
+    what it read when, and answers the end of the stream with ``bye``."""
 
     def __init__(self, echo: bool = True) -> None:
         self.echo = echo
         self.accepted_s: list[float] = []
         self.reads: list[tuple[float, bytes]] = []
         self.eof_s: float | None = None
-        self.server: asyncio.Server | None = None
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.sock.settimeout(5.0)
+        self.port = self.sock.getsockname()[1]
+        self.thread = threading.Thread(target=self._serve, daemon=True)
+        self.thread.start()
 
-    async def start(self) -> int:
-        self.server = await asyncio.start_server(self._serve, "127.0.0.1", 0)
-        return int(self.server.sockets[0].getsockname()[1])
-
-    async def _serve(self, r: asyncio.StreamReader, w: asyncio.StreamWriter) -> None:
-        self.accepted_s.append(time.time())
-        with contextlib.suppress(ConnectionError):
-            while data := await r.read(65536):
-                self.reads.append((time.time(), data))
-                if self.echo:
-                    w.write(data)
-                    await w.drain()
-            self.eof_s = time.time()
-            w.write(b"bye")
-            await w.drain()
-            w.close()
+    def _serve(self) -> None:
+        with contextlib.suppress(OSError):
+            conn, _ = self.sock.accept()
+            self.accepted_s.append(time.time())
+            with conn:
+                conn.settimeout(5.0)
+                while data := conn.recv(65536):
+                    self.reads.append((time.time(), data))
+                    if self.echo:
+                        conn.sendall(data)
+                self.eof_s = time.time()
+                conn.sendall(b"bye")
 
     def close(self) -> None:
-        assert self.server is not None
-        self.server.close()
+        self.sock.close()
+        self.thread.join(5.0)
+
+
+@contextlib.contextmanager
+def proxied(imp: Impairment, echo: bool = True) -> Iterator[tuple[NetProxy, Upstream]]:
+    up = Upstream(echo)
+    with NetProxy(0, "127.0.0.1", up.port, imp.schedule) as proxy:
+        yield proxy, up
+    up.close()
+
+
+def client(proxy: NetProxy) -> socket.socket:
+    c = socket.create_connection(("127.0.0.1", proxy.port), timeout=5.0)
+    c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+    return c
+
+
+def read_all(c: socket.socket) -> bytes:
+    out = b""
+    while chunk := c.recv(65536):
+        out += chunk
+    return out
 
 
 def test_bytes_arrive_intact_and_in_order_both_ways() -> None:
-    async def go() -> tuple[bytes, bytes, dict[str, Any]]:
-        up = Upstream()
-        port = await up.start()
-        imp = Impairment(delay_s=0.002, jitter_s=0.004, loss=0.05, rto_s=0.01, seed=4)
-        async with NetProxy(0, "127.0.0.1", port, imp.schedule) as proxy:
-            r, w = await asyncio.open_connection("127.0.0.1", proxy.port)
-            rng = random.Random(1)
-            sent = b"".join(rng.randbytes(rng.randrange(1, 3000)) for _ in range(300))
-            for k in range(0, len(sent), 4000):
-                w.write(sent[k : k + 4000])
-                await asyncio.sleep(0.001)
-            w.write_eof()
-            back = await r.read(-1)  # the echo, then "bye" after the end of the stream went through
-            stats = proxy.stats()
-        up.close()
-        return sent, back, stats
-
-    sent, back, stats = run(go)
+    imp = Impairment(delay_s=0.002, jitter_s=0.004, loss=0.05, rto_s=0.01, seed=4)
+    rng = random.Random(1)
+    sent = b"".join(rng.randbytes(rng.randrange(1, 3000)) for _ in range(300))
+    with proxied(imp) as (proxy, _up), client(proxy) as c:
+        for k in range(0, len(sent), 4000):
+            c.sendall(sent[k : k + 4000])
+            time.sleep(0.001)
+        c.shutdown(socket.SHUT_WR)
+        back = read_all(c)  # the echo, then "bye" once the end of the stream went through
+        time.sleep(0.05)
+        stats = proxy.stats()
     assert back == sent + b"bye"
     assert stats["up"]["bytes"] == stats["down"]["bytes"] - 3 == len(sent)
     assert stats["up"]["held_by_loss"] > 0 and stats["down"]["held_by_loss"] > 0
-    assert stats["connections"]["accepted"] == 1
+    assert stats["connections"] == {**stats["connections"], "accepted": 1, "closed": 1, "open": 0}
 
 
 def test_every_chunk_is_delayed_by_at_least_the_delay() -> None:
     delay = 0.06
-
-    async def go() -> list[tuple[float, float]]:
-        up = Upstream(echo=False)
-        port = await up.start()
-        async with NetProxy(0, "127.0.0.1", port, Impairment(delay_s=delay).schedule) as proxy:
-            _, w = await asyncio.open_connection("127.0.0.1", proxy.port)
-            sent = []
-            for k in range(5):
-                sent.append(time.time())
-                w.write(b"%d" % k)
-                await asyncio.sleep(0.1)  # one chunk at a time
-            w.close()
-        up.close()
-        return [(t, got) for t, (got, _) in zip(sent, up.reads, strict=True)]
-
-    pairs = run(go)
-    assert len(pairs) == 5
-    for sent_s, got_s in pairs:
+    sent = []
+    with proxied(Impairment(delay_s=delay), echo=False) as (_proxy, up), client(_proxy) as c:
+        for k in range(5):
+            sent.append(time.time())
+            c.sendall(b"%d" % k)
+            time.sleep(0.1)  # one chunk at a time
+    assert [d for _, d in up.reads] == [b"0", b"1", b"2", b"3", b"4"]
+    for sent_s, (got_s, _) in zip(sent, up.reads, strict=True):
         assert delay <= got_s - sent_s < delay + 0.03
 
 
 def test_an_outage_holds_the_data_and_delivers_it_after() -> None:
-    async def go() -> tuple[float, list[tuple[float, bytes]], dict[str, Any]]:
-        up = Upstream(echo=False)
-        port = await up.start()
-        imp = Impairment(outages=((0.2, 0.3),), rto_s=0.05)
-        async with NetProxy(0, "127.0.0.1", port, imp.schedule) as proxy:
-            _, w = await asyncio.open_connection("127.0.0.1", proxy.port)
-            await asyncio.sleep(0.05)
-            t0 = time.time()
-            proxy.set_start(t0)  # the connection is already open: it gets the outage too
-            w.write(b"before")
-            await asyncio.sleep(0.25)
-            w.write(b"during")  # at 0.25 s: retransmitted at 0.30, 0.40, 0.60 s
-            await asyncio.sleep(0.5)
-            stats = proxy.stats()
-            w.close()
-        up.close()
-        return t0, up.reads, stats
-
-    t0, reads, stats = run(go)
-    assert reads[0][1] == b"before" and reads[0][0] - t0 < 0.05
-    assert reads[1][1] == b"during"
-    assert 0.55 <= reads[1][0] - t0 < 0.65
+    imp = Impairment(outages=((0.2, 0.3),), rto_s=0.05)
+    with proxied(imp, echo=False) as (proxy, up), client(proxy) as c:
+        time.sleep(0.05)
+        t0 = time.time()
+        proxy.set_start(t0)  # the connection is already open: it gets the outage too
+        c.sendall(b"before")
+        time.sleep(0.25)
+        c.sendall(b"during")  # at 0.25 s: retransmitted at 0.30, 0.40, 0.60 s
+        time.sleep(0.5)
+        stats = proxy.stats()
+    assert up.reads[0][1] == b"before" and up.reads[0][0] - t0 < 0.05
+    assert up.reads[1][1] == b"during" and 0.55 <= up.reads[1][0] - t0 < 0.65
     assert stats["up"]["held_by_outage"] == 1 and stats["up"]["retransmissions"] == 3
 
 
 def test_a_connection_in_an_outage_is_connected_after_it_and_a_long_one_is_cut() -> None:
-    async def go() -> tuple[float, Upstream, bytes, dict[str, Any]]:
-        up = Upstream()
-        port = await up.start()
-        imp = Impairment(outages=((0.0, 0.15), (0.5, 2.0)), cut_after_s=0.2)
-        async with NetProxy(0, "127.0.0.1", port, imp.schedule) as proxy:
-            t0 = time.time()
-            proxy.control({"start_at": t0})
-            r, w = await asyncio.open_connection("127.0.0.1", proxy.port)  # in the first outage
-            w.write(b"hello")
-            echoed = await r.readexactly(5)
+    imp = Impairment(outages=((0.0, 0.15), (0.5, 2.0)), cut_after_s=0.2)
+    with proxied(imp) as (proxy, up):
+        t0 = time.time()
+        proxy.control({"start_at": t0})
+        with client(proxy) as c:  # in the first outage
+            c.sendall(b"hello")
+            echoed = c.recv(5)
             try:  # the second outage lasts longer than cut_after_s: reset 0.2 s into it
-                echoed += await r.read(100)
+                echoed += read_all(c)
             except ConnectionResetError:
                 echoed += b"<reset>"
-            stats = proxy.stats()
-        up.close()
-        return t0, up, echoed, stats
-
-    t0, up, echoed, stats = run(go)
+            cut_s = time.time() - t0
+        stats = proxy.stats()
     assert up.accepted_s[0] - t0 >= 0.15  # not before the first outage was over
-    assert echoed in (b"hello<reset>", b"hello")  # (a reset may also read as the end)
+    assert echoed == b"hello<reset>" and 0.7 <= cut_s < 0.8
     assert stats["connections"]["cut"] == 1 and stats["connections"]["deferred"] == 1
     assert stats["connections"]["open"] == 0 and stats["per_connection"][0]["cut"]
 
 
 def test_the_end_of_the_stream_goes_through_the_schedule_too() -> None:
-    async def go() -> tuple[float, float | None, bytes]:
-        up = Upstream(echo=False)
-        port = await up.start()
-        async with NetProxy(0, "127.0.0.1", port, Impairment(delay_s=0.1).schedule) as proxy:
-            r, w = await asyncio.open_connection("127.0.0.1", proxy.port)
-            await asyncio.sleep(0.02)
-            t0 = time.time()
-            w.write_eof()
-            tail = await r.read(-1)  # the server's "bye" after it saw the end, 0.1 s later each way
-            done = time.time()
-        up.close()
-        return t0, up.eof_s, tail + b"@%.2f" % (done - t0)
-
-    t0, eof_s, tail = run(go)
-    assert eof_s is not None and 0.1 <= eof_s - t0 < 0.15
-    assert tail.startswith(b"bye@") and 0.2 <= float(tail[4:]) < 0.3
+    with proxied(Impairment(delay_s=0.1), echo=False) as (proxy, up), client(proxy) as c:
+        time.sleep(0.02)
+        t0 = time.time()
+        c.shutdown(socket.SHUT_WR)
+        tail = read_all(c)  # the server's "bye" after it saw the end: 0.1 s each way
+        done_s = time.time() - t0
+    assert up.eof_s is not None and 0.1 <= up.eof_s - t0 < 0.15
+    assert tail == b"bye" and 0.2 <= done_s < 0.3
 
 
 def test_an_unreachable_upstream_closes_the_client() -> None:
-    async def go() -> tuple[bytes, dict[str, Any]]:
-        with socket.socket() as s:
-            s.bind(("127.0.0.1", 0))
-            dead = s.getsockname()[1]  # bound, not listening: refused
-            async with NetProxy(0, "127.0.0.1", dead, Impairment().schedule) as proxy:
-                r, _ = await asyncio.open_connection("127.0.0.1", proxy.port)
-                try:
-                    got = await r.read(-1)
-                except ConnectionResetError:
-                    got = b""
-                return got, proxy.stats()
-
-    got, stats = run(go)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        dead = s.getsockname()[1]  # bound, not listening: refused
+        with NetProxy(0, "127.0.0.1", dead, Impairment().schedule) as proxy:
+            try:  # (the reset may come before the client's connect returns)
+                with client(proxy) as c:
+                    got = read_all(c)
+            except ConnectionResetError:
+                got = b""
+            time.sleep(0.05)
+            stats = proxy.stats()
     assert got == b"" and stats["connections"]["upstream_failed"] == 1
 
 
 def test_control_commands() -> None:
-    async def go() -> None:
-        proxy = NetProxy(0, "127.0.0.1", 1, Impairment(outages=((5.0, 1.0),)).schedule, clock=lambda: 1000.0)
-        await proxy.start()
-        reply = proxy.control({"start_at": 990.0, "status": True})
-        assert reply["start_unix_s"] == 990.0 and reply["connections"]["open"] == 0
-        proxy.control({"outage_s": 2.5})
-        assert proxy.extra_outages == [(1000.0, 2.5)]
-        for bad in ({"start_at": "soon"}, {"outage_s": -1}, {"reboot": True}):
-            with pytest.raises(ValueError):
-                proxy.control(bad)
-        await proxy.close()
-
-    run(go)
+    proxy = NetProxy(0, "127.0.0.1", 1, Impairment(outages=((5.0, 1.0),)).schedule, clock=lambda: 1000.0)
+    reply = proxy.control({"start_at": 990.0, "status": True})
+    assert reply["start_unix_s"] == 990.0 and reply["connections"]["open"] == 0
+    proxy.control({"outage_s": 2.5})
+    assert proxy.extra_outages == [(1000.0, 2.5)]
+    for bad in ({"start_at": "soon"}, {"outage_s": -1}, {"reboot": True}):
+        with pytest.raises(ValueError):
+            proxy.control(bad)
+    proxy.close()
 
 
 # --------------------------------------------------------------------------------------- the command line
