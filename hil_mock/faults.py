@@ -33,14 +33,20 @@ from typing import Any
 
 from hil_mock.fleet.options import ROUTER, FleetOptions
 from hil_mock.report import Trace
-from onboard.core.config import FleetConfig
+from onboard.core.config import FleetConfig, PlantConfig, fleet_to_data, parse_fleet
 from onboard.fleetfile import load_scenario
 
 FAULT_AT_S = 8.0
 ROBOT = 2  # reads the leader, read by robot 3
 TAIL_S = 4.0
+END_MARGIN_S = 0.5  # stops this close to the run's end are the end's (duration reached, stop command)
 STANDSTILL_MPS = 0.005
 DURATION_S = 24.0
+PLANT = {
+    k: getattr(PlantConfig, k) for k in ("rolling_resistance", "drag_n_per_mps", "yaw_drag_nm_per_radps")
+}
+"""The faults run on a plant with the default friction: the shipped scenarios are frictionless (the paper's
+eq. (3)), where a stopped robot would coast on and could not calibrate again at standstill."""
 
 
 @dataclass(frozen=True)
@@ -53,7 +59,7 @@ class FaultCase:
     options: dict[str, Any]
     robot: int | None = ROBOT
     recover_at_s: float | None = None
-    fleet_file: dict[str, Any] = field(default_factory=dict)  # overrides of the fleet file's sections
+    fleet_file: dict[str, dict[str, Any]] = field(default_factory=dict)  # fleet file sections' overrides
 
     def fleet_options(self, base: FleetOptions) -> FleetOptions:
         kw = dict(self.options)
@@ -94,6 +100,12 @@ CASES: tuple[FaultCase, ...] = (
         {"faults": ((ROBOT, T, {"rx_corrupt": 1e-4, "tx_corrupt": 1e-4}),)},
     ),
     FaultCase("mcu-reset", "MCU reset", {"faults": ((ROBOT, T, {"reset": True}),)}, recover_at_s=T + 5),
+    FaultCase(
+        "clock-ahead", "wall clock stepped +5 s", {"clock_step": ((ROBOT, T, 5.0),)}, recover_at_s=T + 5
+    ),
+    FaultCase(
+        "clock-behind", "wall clock stepped -5 s", {"clock_step": ((ROBOT, T, -5.0),)}, recover_at_s=T + 5
+    ),
 )
 QUICK = ("kill-restart", "router-restart")
 
@@ -111,6 +123,7 @@ class FaultRow:
     max_abs_eta_tail_m: float | None
     max_edge_error_m: float | None
     processes: dict[str, str]  # process -> how it ended, where not cleanly
+    crc_errors: int  # serial frames the daemons rejected, all robots
     exit_code: int
 
     @property
@@ -131,33 +144,33 @@ def summarise(
     """The case's row from a fleet report and its true-state trace (t = 0 at the first start)."""
     t0 = float(report["start_at_unix_s"])
     fault_unix = t0 + FAULT_AT_S
-    stopped: dict[str, str] = {}
-    stop_at: dict[str, float] = {}
-    recovered: list[str] = []
+    t_end = t0 + float(report.get("sim_s") or 0.0) - END_MARGIN_S  # the end of the run's own stops
     events = report.get("events", [])
     again = [e for e in events if e.get("event") == "start" and "t_s" in e]  # not the first start
     again_unix = float(again[0]["at_unix_s"]) if again else None  # the new t = 0
+    # a robot's journal is in its own wall clock: undo a clock step of the case (entries after it)
+    steps = {str(rid): (t0 + at, step) for rid, at, step in case.options.get("clock_step", ())}
+    candidates: dict[str, list[tuple[float, str]]] = {}
     run_again: dict[str, float] = {}
     for rid, r in report["robots"].items():
         for tr in r.get("transitions") or []:
-            at = tr.get("at_unix_s") or 0.0
-            if at < fault_unix:
-                continue
-            if tr.get("src") == "RUNNING" and rid not in stopped:
-                stopped[rid] = str(tr.get("cause") or "")
-                stop_at[rid] = at
-            if (
-                tr.get("dst") == "RUNNING"
-                and again_unix is not None
-                and at >= again_unix
-                and rid not in run_again
-            ):
-                run_again[rid] = at
+            at = float(tr.get("at_unix_s") or 0.0)
+            if rid in steps and at >= steps[rid][0] + steps[rid][1]:
+                at -= steps[rid][1]
+            if tr.get("src") == "RUNNING":
+                candidates.setdefault(rid, []).append((at, str(tr.get("cause") or "")))
+            if tr.get("dst") == "RUNNING" and again_unix is not None and at >= again_unix - 0.5:
+                run_again.setdefault(rid, at)
     for e in events:  # a daemon that died stops its robot through the MCU's watchdog
         rid = str(e.get("robot"))
-        if e.get("event") == "exit" and rid in report["robots"] and rid not in stopped:
-            stopped[rid] = f"daemon {e.get('how')}"
-            stop_at[rid] = float(e["unix_s"])
+        if e.get("event") == "exit" and rid in report["robots"]:
+            candidates.setdefault(rid, []).append((float(e["unix_s"]), f"daemon {e.get('how')}"))
+    stopped: dict[str, str] = {}
+    stop_at: dict[str, float] = {}
+    for rid, cs in candidates.items():
+        after = sorted(c for c in cs if fault_unix <= c[0] < t_end)
+        if after:
+            stop_at[rid], stopped[rid] = after[0]
     recovered = sorted(run_again)
     t = trace["t_s"]
     k0 = _first(t, lambda k: t[k] >= FAULT_AT_S, 0) or 0
@@ -207,6 +220,7 @@ def summarise(
         max_abs_eta_tail_m=None if eta is None else round(eta, 4),
         max_edge_error_m=None if edge is None else round(edge, 4),
         processes=procs,
+        crc_errors=sum(int(r.get("crc_errors") or 0) for r in report["robots"].values()),
         exit_code=exit_code,
     )
 
@@ -235,9 +249,9 @@ def format_faults(rows: Sequence[FaultRow]) -> str:
 
     head = (
         "| fault | detect (s) | zero torque (s) | standstill (s) | stopped (first cause) | recovery "
-        "| max abs η last 4 s (m) | max edge err (m) |"
+        "| max abs η last 4 s (m) | max edge err (m) | CRC errors |"
     )
-    lines = [head, "| --- | --- | --- | --- | --- | --- | --- | --- |"]
+    lines = [head, "| --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
     for r in rows:
         stopped = ", ".join(f"{k}: {_short(v)}" for k, v in sorted(r.stopped.items())) or "none"
         if not r.stopped:
@@ -250,9 +264,18 @@ def format_faults(rows: Sequence[FaultRow]) -> str:
             rec = "none"
         lines.append(
             f"| {r.name}: {r.description} | {s(r.detect_s)} | {s(r.zero_torque_s)} | {s(r.standstill_s)} "
-            f"| {stopped} | {rec} | {s(r.max_abs_eta_tail_m, '.3f')} | {s(r.max_edge_error_m, '.3f')} |"
+            f"| {stopped} | {rec} | {s(r.max_abs_eta_tail_m, '.3f')} | {s(r.max_edge_error_m, '.3f')} "
+            f"| {r.crc_errors} |"
         )
     return "\n".join(lines)
+
+
+def fault_fleet(case: FaultCase, scenario: str = "paper-experiment") -> FleetConfig:
+    """The scenario with the plant's default friction (:data:`PLANT`) and the case's overrides."""
+    data = fleet_to_data(load_scenario(scenario))
+    for section, values in {"plant": PLANT, **case.fleet_file}.items():
+        data[section] = {**(data.get(section) or {}), **values}
+    return parse_fleet(data, f"{scenario} ({case.name})")
 
 
 def run_case(
@@ -261,7 +284,7 @@ def run_case(
     """One case as a fleet run; its run directory (logs, recordings) is kept in ``out_dir / case.name``."""
     from hil_mock.fleet import run_fleet
 
-    cfg = load_scenario(scenario)
+    cfg = fault_fleet(case, scenario)
     run_dir = out_dir / case.name
     opts = case.fleet_options(base)
     opts.run_dir = run_dir

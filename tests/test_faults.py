@@ -53,6 +53,7 @@ def _robot(transitions: list[tuple[float, str, str, str]]) -> dict[str, Any]:
 def _report(robots: dict[str, Any], events: list[dict[str, Any]]) -> dict[str, Any]:
     return {
         "start_at_unix_s": T0,
+        "sim_s": 24.0,
         "robots": robots,
         "events": [{"event": "start", "at_unix_s": T0, "sent_unix_s": T0 - 2}, *events],
         "edges": {"0-1": {"final_error_m": 0.012}, "0-2": {"final_error_m": 0.02}},
@@ -115,6 +116,27 @@ def test_a_fleet_that_did_not_recover_reports_no_accuracy() -> None:
     assert len(row.stopped) == 4 and row.recovered == [] and not row.fleet_recovered
     assert row.max_abs_eta_tail_m is None and row.max_edge_error_m is None
     assert "| none |" in format_faults([row])
+
+
+def test_the_runs_own_end_is_not_a_stop_and_a_stepped_clock_is_undone() -> None:
+    f = FAULT_AT_S
+    robots = {
+        str(k): _robot(
+            [(0.0, "READY", "RUNNING", "start"), (23.8, "RUNNING", "STOPPING", "scenario duration")]
+        )
+        for k in range(4)
+    }
+    assert summarise(CASES[0], CFG, _report(robots, []), _trace(None)).stopped == {}
+    # robot 2's clock went 5 s ahead at the fault: its journal says f + 5.02, truly f + 0.02
+    robots["2"] = _robot(
+        [(0.0, "READY", "RUNNING", "start"), (f + 5.02, "RUNNING", "STOPPING", "in-nb stale")]
+    )
+    robots["1"] = _robot(
+        [(0.0, "READY", "RUNNING", "start"), (f + 0.05, "RUNNING", "STOPPING", "fleet halt")]
+    )
+    case = FaultCase("clock", "clock +5 s", {"clock_step": ((2, f, 5.0),)})
+    row = summarise(case, CFG, _report(robots, []), _trace(f + 0.05))
+    assert set(row.stopped) == {"1", "2"} and row.detect_s == pytest.approx(0.02)
 
 
 def test_unknown_cases_and_short_runs_are_usage_errors() -> None:
