@@ -21,6 +21,7 @@ from typing import Any
 import pytest
 
 from hil_mock import cli
+from hil_mock.control_socket import send_control
 from hil_mock.netproxy import RTO_MAX_S, DirectionSchedule, Impairment, ImpairmentError, NetProxy
 
 
@@ -365,26 +366,32 @@ def test_a_taken_port_is_one_line_and_exit_1(capsys: pytest.CaptureFixture[str])
 
 
 def test_the_command_forwards_and_writes_its_counters_on_sigterm(tmp_path: Path) -> None:
-    stats_path = tmp_path / "proxy.json"
+    stats_path, control = tmp_path / "proxy.json", tmp_path / "proxy.sock"
     with socket.socket() as server:
         server.bind(("127.0.0.1", 0))
         server.listen()
         up_port = server.getsockname()[1]
         argv = [sys.executable, "-m", "hil_mock.cli", "netproxy", "--listen", "127.0.0.1:0"]
         argv += ["--upstream", f"tcp/127.0.0.1:{up_port}", "--delay", "0.01", "--outage", "100:1"]
-        argv += ["--start-at", str(time.time()), "--id", "3", "--stats-json", str(stats_path)]
+        argv += ["--id", "3", "--stats-json", str(stats_path), "--control", str(control)]
         env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)}
         proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
         try:
             assert proc.stdout is not None
             line = proc.stdout.readline().strip()
             assert line.startswith("tcp/127.0.0.1:")
+            start = time.time()
+            reply = send_control(str(control), {"start_at": start})
+            assert reply["ok"] and reply["start_unix_s"] == start
             with socket.create_connection(("127.0.0.1", int(line.rsplit(":", 1)[1])), timeout=5) as c:
                 conn, _ = server.accept()
                 with conn:
                     conn.settimeout(5)
                     c.sendall(b"ping")
                     assert conn.recv(16) == b"ping"
+                    status = send_control(str(control), {"status": True})
+                    assert status["up"]["bytes"] == 4 and status["connections"]["open"] == 1
+                    assert not send_control(str(control), {"reboot": True})["ok"]
                     proc.send_signal(signal.SIGTERM)
                     assert proc.wait(timeout=5) == 0
         finally:
@@ -393,5 +400,7 @@ def test_the_command_forwards_and_writes_its_counters_on_sigterm(tmp_path: Path)
     assert proc.stderr is not None and proc.stderr.read() == ""
     stats = json.loads(stats_path.read_text())
     assert stats["up"]["bytes"] == 4 and stats["connections"]["accepted"] == 1
+    assert stats["start_unix_s"] == start
     assert stats["impairment"]["delay_s"] == 0.01 and stats["impairment"]["outages"] == [[100.0, 1.0]]
     assert stats["impairment"]["robot_id"] == 3
+    assert not control.exists()
