@@ -14,7 +14,8 @@ The daemon's Zenoh session talks TCP to the router, so the impairment must be on
   application until it is filled (head-of-line blocking). So a lost segment holds its chunk and everything
   behind it by one RTO. Fast retransmit (three duplicate ACKs) and the tail-loss probe can repair a loss
   sooner when enough data follows; with one small state message every 10 ms they often cannot, and the RTO
-  is the case that matters. Lost ACKs are not modelled (cumulative ACKs repair them).
+  is the case that matters. The segments of a chunk are lost independently and retransmitted together
+  (SACK): the chunk waits for the last of them. Lost ACKs are not modelled (cumulative ACKs repair them).
 - **outages** ``(at_s, duration_s)`` after the start (:meth:`DirectionSchedule.set_start`): nothing is
   forwarded in the window. A transmission that would be in the network during the window is lost and
   retransmitted with the same backoff (RTO, 2·RTO, 4·RTO, ... after the first transmission), so data held
@@ -167,7 +168,6 @@ class DirectionSchedule:
         self._extra_windows: list[tuple[float, float]] = []
         self.windows: tuple[tuple[float, float], ...] = ()
         """Outage windows [begin_s, end_s), absolute (the clock of the start time), sorted."""
-        self._segment_ok = 1.0 - impairment.loss
 
     def set_start(self, start_s: float) -> None:
         """Place the impairment's outages: ``at_s`` after ``start_s``."""
@@ -201,6 +201,19 @@ class DirectionSchedule:
         """Whether [begin_s, end_s] (one transmission in the network) meets an outage window."""
         return any(b <= end_s and begin_s < e for b, e in self.windows)
 
+    def _random_failures(self, nbytes: int) -> int:
+        """How many transmissions of the chunk's worst segment are lost at random: its segments are lost
+        independently and retransmitted together (SACK), and the chunk waits for the last of them. With n
+        segments, P(at most j failures) = (1 - loss^(j+1))^n; one draw per chunk."""
+        n = -(-nbytes // self.impairment.mss_bytes)
+        if n == 0:
+            return 0
+        u, p = self._rng.random(), self.impairment.loss
+        j = 0
+        while j < _MAX_TRANSMISSIONS and u > (1.0 - p ** (j + 1)) ** n:
+            j += 1
+        return j
+
     def forward_at(self, t_s: float, nbytes: int) -> float:
         """The time a chunk of ``nbytes`` arriving at ``t_s`` is forwarded (>= every earlier chunk's).
 
@@ -211,13 +224,14 @@ class DirectionSchedule:
         latency = imp.delay_s + (imp.jitter_s * rng.random() if imp.jitter_s else 0.0)
         tx = t_s
         if imp.loss or self.windows:
-            p_ok = self._segment_ok ** (-(-nbytes // imp.mss_bytes)) if imp.loss else 1.0
+            failures = self._random_failures(nbytes) if imp.loss else 0
             rto = imp.rto_s
             by_loss = by_outage = False
             for _ in range(_MAX_TRANSMISSIONS):
                 if self.windows and self._in_outage(tx, tx + latency):
                     by_outage = True
-                elif p_ok < 1.0 and rng.random() >= p_ok:
+                elif failures:
+                    failures -= 1
                     by_loss = True
                 else:
                     break

@@ -85,9 +85,18 @@ def test_a_lost_segment_holds_its_chunk_by_the_rto_and_everything_behind_it() ->
 
 def test_loss_is_per_segment_and_an_end_of_stream_is_never_lost() -> None:
     n = 20000
-    big = sched(loss=0.1, seed=2, mss_bytes=1000)
-    feed(big, [k * 1.0 for k in range(n)], nbytes=3000)  # three segments: 1 - 0.9^3 = 27 % held
-    assert big.stats.held_by_loss / n == pytest.approx(0.271, abs=0.015)
+    three = sched(loss=0.1, seed=2, mss_bytes=1000)
+    feed(three, [k * 1.0 for k in range(n)], nbytes=3000)  # three segments: 1 - 0.9^3 = 27 % held
+    assert three.stats.held_by_loss / n == pytest.approx(0.271, abs=0.015)
+    # 45 segments at 5 %: 90 % of the chunks lose one, retransmitted together after one RTO; a second
+    # RTO only when one of the retransmissions is lost too: 1 - (1 - 0.05^2)^45 = 10.7 %, not 90 %
+    big = sched(loss=0.05, seed=2)
+    holds = [
+        f - t for t, f in zip(range(n), feed(big, [k * 1.0 for k in range(n)], nbytes=45 * 1448), strict=True)
+    ]
+    assert sum(h > 0 for h in holds) / n == pytest.approx(1 - 0.95**45, abs=0.01)
+    assert sum(h > 0.5 for h in holds) / n == pytest.approx(1 - (1 - 0.05**2) ** 45, abs=0.01)
+    assert max(holds) <= 3.0
     fin = sched(loss=0.5)
     assert feed(fin, [k * 1.0 for k in range(100)], nbytes=0) == [k * 1.0 for k in range(100)]
 
