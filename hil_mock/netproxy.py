@@ -648,6 +648,7 @@ class NetProxy:
         self._stopping = False
         self._thread: threading.Thread | None = None
         self._readers: dict[int, Callable[[], None]] = {}
+        self.datagram_links: list[DatagramLink] = []  # the UDP side, when there is one
 
     # -- life cycle
     def start(self) -> None:
@@ -727,6 +728,8 @@ class NetProxy:
             self._listener.close()
             self._listener = None
         self.selector.close()
+        for link in self.datagram_links:
+            link.close()
         self._wake_r.close()
         self._wake_w.close()
 
@@ -791,6 +794,8 @@ class NetProxy:
         """The start time the outages are relative to (also for the connections open now)."""
         with self._lock:
             self.start_s = unix_s
+            for link in self.datagram_links:
+                link.set_start(unix_s)
             for conn in self._open.values():
                 for p in conn.pipes.values():
                     p.schedule.set_start(unix_s)
@@ -803,6 +808,8 @@ class NetProxy:
             raise ValueError(f"expected a finite begin and a duration > 0, got {begin_s}, {duration_s}")
         with self._lock:
             self.extra_outages.append((begin_s, duration_s))
+            for link in self.datagram_links:
+                link.add_window(begin_s, duration_s)
             for conn in self._open.values():
                 for p in conn.pipes.values():
                     p.schedule.add_window(begin_s, duration_s)
@@ -846,4 +853,154 @@ class NetProxy:
                 "up": totals["up"].to_data(),
                 "down": totals["down"].to_data(),
                 "per_connection": [c.to_data() for c in [*self._closed, *self._open.values()]],
+                "udp": [link.stats() for link in self.datagram_links],
             }
+
+
+# -- the best-effort link: datagrams ---------------------------------------------------------------------
+
+
+@dataclass
+class DatagramStats:
+    """Counters of one direction of the UDP link."""
+
+    datagrams: int = 0
+    bytes: int = 0
+    lost_by_loss: int = 0
+    lost_by_outage: int = 0
+    forwarded: int = 0
+    send_errors: int = 0
+    latency_sum_s: float = 0.0
+
+    def to_data(self) -> dict[str, Any]:
+        out = asdict(self)
+        out["latency_mean_s"] = self.latency_sum_s / self.forwarded if self.forwarded else 0.0
+        return out
+
+
+class DatagramSchedule:
+    """Whether and when each datagram of one direction of the UDP link is forwarded. Pure: time is the
+    caller's. The datagram view of the same :class:`Impairment` (as the simulator's hil_mock/network.py):
+    lost with probability ``loss``, lost when it would be in the network during an outage, else forwarded
+    ``delay_s + jitter_s·U`` after it arrived; datagrams may overtake each other (nothing holds them)."""
+
+    def __init__(self, impairment: Impairment, key: str) -> None:
+        self.impairment = impairment
+        self.stats = DatagramStats()
+        self._rng = random.Random(key)
+        self._start_windows: tuple[tuple[float, float], ...] = ()
+        self._extra_windows: list[tuple[float, float]] = []
+
+    def set_start(self, start_s: float) -> None:
+        self._start_windows = tuple((start_s + a, start_s + a + d) for a, d in self.impairment.outages)
+
+    def add_window(self, begin_s: float, duration_s: float) -> None:
+        self._extra_windows.append((begin_s, begin_s + duration_s))
+
+    def forward_at(self, t_s: float, nbytes: int) -> float | None:
+        """The time to forward a datagram of ``nbytes`` that arrived at ``t_s``, or None: it is lost."""
+        imp, st = self.impairment, self.stats
+        st.datagrams += 1
+        st.bytes += nbytes
+        u = self._rng.random()  # drawn for every datagram: the stream does not depend on the outages
+        lost = imp.loss > 0.0 and self._rng.random() < imp.loss
+        at = t_s + imp.delay_s + imp.jitter_s * u
+        if any(b <= at and t_s < e for b, e in (*self._start_windows, *self._extra_windows)):
+            st.lost_by_outage += 1
+            return None
+        if lost:
+            st.lost_by_loss += 1
+            return None
+        st.forwarded += 1
+        st.latency_sum_s += at - t_s
+        return at
+
+
+class DatagramLink:
+    """The UDP side of one robot's link, run by a :class:`NetProxy`'s I/O thread: datagrams from the one
+    client (the robot's Zenoh UDP link) to ``upstream`` and back, through a :class:`DatagramSchedule` per
+    direction. :meth:`NetProxy.set_start` and :meth:`NetProxy.add_outage` reach it as they reach the TCP
+    connections."""
+
+    def __init__(
+        self,
+        proxy: NetProxy,
+        impairment: Impairment,
+        upstream: tuple[str, int],
+        *,
+        listen_host: str = "127.0.0.1",
+        listen_port: int = 0,
+    ) -> None:
+        self.proxy = proxy
+        self.listen = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.listen.bind((listen_host, listen_port))
+        self.listen.setblocking(False)
+        self.port = int(self.listen.getsockname()[1])
+        self.up = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.up.connect(upstream)
+        self.up.setblocking(False)
+        self.client: Any = None
+        key = f"netproxy-udp:{impairment.seed}:{impairment.robot_id}"
+        self.schedules: dict[Direction, DatagramSchedule] = {
+            "up": DatagramSchedule(impairment, f"{key}:up"),
+            "down": DatagramSchedule(impairment, f"{key}:down"),
+        }
+        proxy.datagram_links.append(self)
+        if proxy.start_s is not None:
+            self.set_start(proxy.start_s)
+        proxy.add_reader(self.listen, self._from_client)
+        proxy.add_reader(self.up, self._from_upstream)
+
+    def set_start(self, start_s: float) -> None:
+        for s in self.schedules.values():
+            s.set_start(start_s)
+
+    def add_window(self, begin_s: float, duration_s: float) -> None:
+        for s in self.schedules.values():
+            s.add_window(begin_s, duration_s)
+
+    def _pass(self, direction: Direction, data: bytes) -> None:
+        at = self.schedules[direction].forward_at(self.proxy.clock(), len(data))
+        if at is not None:
+            self.proxy.call_at(at, lambda: self._send(direction, data))
+
+    def _send(self, direction: Direction, data: bytes) -> None:
+        try:
+            if direction == "up":
+                self.up.send(data)
+            elif self.client is not None:
+                self.listen.sendto(data, self.client)
+        except OSError:  # the router is restarting (ECONNREFUSED), a full buffer: a datagram lost
+            self.schedules[direction].stats.send_errors += 1
+
+    def _from_client(self) -> None:
+        while True:
+            try:
+                data, addr = self.listen.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                continue
+            self.client = addr
+            self._pass("up", data)
+
+    def _from_upstream(self) -> None:
+        while True:
+            try:
+                data = self.up.recv(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:  # ICMP port unreachable while the router restarts
+                continue
+            self._pass("down", data)
+
+    def stats(self) -> dict[str, Any]:
+        return {
+            "listen": f"{self.listen.getsockname()[0]}:{self.port}",
+            "up": self.schedules["up"].stats.to_data(),
+            "down": self.schedules["down"].stats.to_data(),
+        }
+
+    def close(self) -> None:
+        self.listen.close()
+        self.up.close()

@@ -155,6 +155,14 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--start-at", type=_unix_s, metavar="UNIX_S", help="the start the outages refer to")
     p.add_argument("--control", metavar="SOCKET", help="UNIX socket for start_at, outage_s and status")
     p.add_argument("--stats-json", metavar="FILE", help="write the counters (JSON) here at exit")
+    p.add_argument(
+        "--udp-upstream",
+        type=lambda t: _address(t.removeprefix("udp/"), any_port=False),
+        metavar="HOST:PORT",
+        help="also relay the robot's best-effort UDP link to this address (the router's udp/ endpoint), "
+        "each datagram lost, dropped in an outage or delayed as the impairment says; the second stdout "
+        "line is the udp/ address to connect to",
+    )
     p.add_argument("--duration", type=_positive_seconds, metavar="S", help="exit after S wall seconds")
 
 
@@ -216,7 +224,17 @@ def _serve(args: argparse.Namespace, imp: Impairment) -> int:
     if args.duration is not None:
         proxy.call_at(proxy.clock() + args.duration, proxy.stop)
     shown = f"[{host}]" if ":" in host else host
-    print(f"tcp/{shown}:{proxy.port}", flush=True)
+    udp_line = ""
+    if args.udp_upstream is not None:
+        from hil_mock.netproxy import DatagramLink
+
+        try:
+            link = DatagramLink(proxy, imp, args.udp_upstream, listen_host=host)
+        except OSError as e:
+            proxy.close()
+            return _fail(f"--udp-upstream {args.udp_upstream[0]}:{args.udp_upstream[1]}: {e.strerror or e}")
+        udp_line = f"\nudp/{shown}:{link.port}"
+    print(f"tcp/{shown}:{proxy.port}{udp_line}", flush=True)
     try:
         proxy.run()
     finally:

@@ -278,3 +278,19 @@ def test_send_command_waits_for_a_subscriber(router: ZenohConfig) -> None:
 
     cmds, matched = asyncio.run(main())
     assert matched and cmds == [("stop", b'{"reason": "test"}')]
+
+
+def test_a_best_effort_link_is_a_second_locator_of_the_same_session() -> None:
+    from onboard.bus.config import client_config_data, router_config
+    from onboard.core.config import ZenohConfig
+
+    z = ZenohConfig()
+    plain = client_config_data(z, connect=["tcp/10.0.0.1:7447"])
+    assert plain["connect"]["endpoints"] == ["tcp/10.0.0.1:7447"] and "unicast" not in plain["transport"]
+    both = client_config_data(z, connect=["tcp/10.0.0.1:7447"], best_effort="udp/10.0.0.1:7447")
+    assert both["connect"]["endpoints"] == [
+        {"strategy": "allOf", "locators": ["tcp/10.0.0.1:7447?rel=1", "udp/10.0.0.1:7447?rel=0"]}
+    ]
+    assert both["transport"]["unicast"] == {"max_links": 2}
+    zenoh.Config.from_json5(json.dumps(both))  # Zenoh takes it
+    assert json.loads(router_config(z).get_json("transport/unicast/max_links")) == 2

@@ -22,7 +22,15 @@ import pytest
 
 from hil_mock import cli
 from hil_mock.control_socket import send_control
-from hil_mock.netproxy import RTO_MAX_S, DirectionSchedule, Impairment, ImpairmentError, NetProxy
+from hil_mock.netproxy import (
+    RTO_MAX_S,
+    DatagramLink,
+    DatagramSchedule,
+    DirectionSchedule,
+    Impairment,
+    ImpairmentError,
+    NetProxy,
+)
 
 
 def sched(connection: int = 0, **kw: Any) -> DirectionSchedule:
@@ -413,3 +421,60 @@ def test_the_command_forwards_and_writes_its_counters_on_sigterm(tmp_path: Path)
     assert stats["impairment"]["delay_s"] == 0.01 and stats["impairment"]["outages"] == [[100.0, 1.0]]
     assert stats["impairment"]["robot_id"] == 3
     assert not control.exists()
+
+
+# -- the best-effort (UDP) link ---------------------------------------------------------------------------
+
+
+def test_a_datagram_is_lost_or_forwarded_after_its_latency_and_may_overtake() -> None:
+    s = DatagramSchedule(Impairment(delay_s=0.02, jitter_s=0.02, loss=0.1, seed=3), "k")
+    got = [s.forward_at(k * 0.01, 150) for k in range(2000)]
+    kept = [(k * 0.01, at) for k, at in enumerate(got) if at is not None]
+    assert all(0.02 <= at - t < 0.04 for t, at in kept)
+    assert 0.07 < s.stats.lost_by_loss / 2000 < 0.13 and s.stats.forwarded == len(kept)
+    assert any(b[1] < a[1] for a, b in itertools.pairwise(kept))  # no head-of-line blocking: reordering
+    again = DatagramSchedule(Impairment(delay_s=0.02, jitter_s=0.02, loss=0.1, seed=3), "k")
+    assert [again.forward_at(k * 0.01, 150) for k in range(2000)] == got  # seeded
+
+
+def test_an_outage_loses_what_would_be_in_the_network_and_nothing_after_it() -> None:
+    s = DatagramSchedule(Impairment(delay_s=0.01, outages=((1.0, 0.5),)), "k")
+    assert s.forward_at(1.2, 10) is not None  # outages count from the start only
+    s.set_start(100.0)
+    assert s.forward_at(100.985, 10) is not None  # arrives at 100.995, before it
+    assert s.forward_at(100.995, 10) is None  # would arrive at 101.005: in the outage
+    assert s.forward_at(101.3, 10) is None
+    assert s.forward_at(101.5, 10) == pytest.approx(101.51)  # at once after it: no retransmission backlog
+    assert s.stats.lost_by_outage == 2
+
+
+def test_the_udp_link_relays_both_ways_through_the_proxy_thread() -> None:
+    server = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    server.bind(("127.0.0.1", 0))
+    server.settimeout(2.0)
+    proxy = NetProxy(0, "127.0.0.1", 1, Impairment(delay_s=0.01).schedule)
+    proxy.start()
+    link = DatagramLink(proxy, Impairment(delay_s=0.01), server.getsockname())
+    th = threading.Thread(target=proxy.run, daemon=True)
+    th.start()
+    client = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    client.settimeout(2.0)
+    try:
+        t0 = time.monotonic()
+        client.sendto(b"state", ("127.0.0.1", link.port))
+        data, back = server.recvfrom(100)
+        assert data == b"state" and time.monotonic() - t0 >= 0.01
+        server.sendto(b"reply", back)
+        assert client.recvfrom(100)[0] == b"reply"
+        proxy.add_outage(time.time(), 0.3)
+        client.sendto(b"lost", ("127.0.0.1", link.port))
+        time.sleep(0.35)
+        client.sendto(b"after", ("127.0.0.1", link.port))
+        assert server.recvfrom(100)[0] == b"after"
+        st = proxy.stats()["udp"][0]
+        assert st["up"]["forwarded"] == 2 and st["up"]["lost_by_outage"] == 1 and st["down"]["forwarded"] == 1
+    finally:
+        proxy.close()
+        th.join(2.0)
+        client.close()
+        server.close()

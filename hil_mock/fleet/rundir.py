@@ -25,7 +25,10 @@ def fleet_file_for_run(cfg: FleetConfig, endpoint: str, duration_s: float, path:
     return load_fleet(path)
 
 
-def zenoh_client_config(cfg: FleetConfig, endpoint: str) -> dict[str, Any]:
+def zenoh_client_config(cfg: FleetConfig, endpoint: str, best_effort: str | None = None) -> dict[str, Any]:
     """The daemons' ``--zenoh-config``, for this run's router: the configuration deploy renders for a
-    robot (onboard.bus.config.client_config_data), without TLS."""
-    return client_config_data(cfg.zenoh, mode="client", connect=[endpoint], listen=())
+    robot (onboard.bus.config.client_config_data), without TLS; ``best_effort``: a second (UDP) link for
+    the best-effort states."""
+    return client_config_data(
+        cfg.zenoh, mode="client", connect=[endpoint], listen=(), best_effort=best_effort
+    )

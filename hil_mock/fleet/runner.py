@@ -154,6 +154,8 @@ class FleetRun:
         cmd = console_script("onboard-router")
         if cmd is not None:
             argv = [*cmd, "--listen", self.endpoint, "--config", str(self.fleet_path), "--log-format", "json"]
+            if self.impaired():  # the robots' best-effort links (docs/hil.md, "TCP or best effort")
+                argv += ["--listen", f"udp/127.0.0.1:{self.port}"]
         else:
             argv = [sys.executable, "-c", INLINE_ROUTER, self.endpoint]
         self.router = Child(
@@ -209,6 +211,8 @@ class FleetRun:
                 str(self.run_dir / f"net{rid}.sock"),
                 "--stats-json",
                 str(self.run_dir / f"net{rid}.json"),
+                "--udp-upstream",
+                f"127.0.0.1:{self.port}",
             ]
             for o in n.outages:
                 if o.robot_id == rid:
@@ -223,13 +227,14 @@ class FleetRun:
             )
         for rid, child in self.proxies.items():
             line = _readline(child, 20.0).strip()
-            if not line.startswith("tcp/"):
+            udp = _readline(child, 5.0).strip()
+            if not line.startswith("tcp/") or not udp.startswith("udp/"):
                 raise FleetError(
                     f"network proxy {rid} printed no address (exit {child.popen.poll()}): "
                     f"see {child.log_path}"
                 )
             path = self.run_dir / f"zenoh-client{rid}.json5"
-            path.write_text(json.dumps(zenoh_client_config(self.cfg, line), indent=1))
+            path.write_text(json.dumps(zenoh_client_config(self.cfg, line, best_effort=udp), indent=1))
             self._zenoh_paths[rid] = path
 
     def _proxies_start_at(self, at_unix_s: float) -> None:

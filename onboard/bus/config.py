@@ -49,6 +49,7 @@ def client_config_data(
     root_ca: str | None = None,
     certificate: str | None = None,
     private_key: str | None = None,
+    best_effort: str | None = None,
 ) -> dict[str, Any]:
     """The one Zenoh configuration of a robot's (or the operator's) session, as plain JSON5 data: what the
     daemon opens from the fleet file, what the HIL fleet runner writes for its daemons and what deploy
@@ -57,10 +58,16 @@ def client_config_data(
     Client (default) or peer; endpoints from ``zenoh.connect``/``zenoh.listen`` unless given; a client keeps
     trying until the router answers (``connect/timeout_ms`` -1: it may come up after the robot; ``open()``
     runs off the loop); multicast scouting off; the transport lease from ``zenoh.lease_ms``; TLS files from
-    the arguments, else from ``zenoh.tls_*``."""
+    the arguments, else from ``zenoh.tls_*``. ``best_effort``: a second endpoint of the same router for the
+    best-effort traffic (a ``udp/`` one): the session opens both links (``allOf``, Zenoh >= 1.10), the first
+    for the reliable messages (``?rel=1``), this one for the best-effort states (docs/hil.md, "TCP or best
+    effort for the states")."""
     m = mode or z.mode
     lst = list(z.listen if listen is None else listen)
-    connect_section: dict[str, Any] = {"endpoints": list(z.connect if connect is None else connect)}
+    endpoints: list[Any] = list(z.connect if connect is None else connect)
+    if best_effort is not None:
+        endpoints = [{"strategy": "allOf", "locators": [f"{endpoints[0]}?rel=1", f"{best_effort}?rel=0"]}]
+    connect_section: dict[str, Any] = {"endpoints": endpoints}
     if m == "client":
         connect_section["timeout_ms"] = -1
     data: dict[str, Any] = {"mode": m, "connect": connect_section}
@@ -77,6 +84,8 @@ def client_config_data(
     if tls:
         link["tls"] = tls
     data["transport"] = {"link": link}
+    if best_effort is not None:
+        data["transport"]["unicast"] = {"max_links": 2}
     return data
 
 
@@ -111,6 +120,7 @@ def router_config(z: ZenohConfig, *, listen: Sequence[str] | None = None, file: 
     _insert(cfg, "scouting/multicast/enabled", False)
     _insert(cfg, "scouting/delay", 0)
     _insert(cfg, "transport/link/tx/lease", int(z.lease_ms))
+    _insert(cfg, "transport/unicast/max_links", 2)  # a client may add a best-effort link to its reliable one
     tls = tls_section(z.tls_root_ca, z.tls_certificate, z.tls_private_key, side="listen")
     if tls:
         _insert(cfg, "transport/link/tls", tls)

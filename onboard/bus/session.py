@@ -148,11 +148,16 @@ class Bus:
         """Declare everything on a freshly opened session (runs on the opener thread)."""
         k = self.keys
         d = self._declared
+        # States and heartbeats are best effort (docs/hil.md, "TCP or best effort for the states"): a late
+        # state is worth less than the next one 10 ms later, and a retransmitted one holds up the newer ones
+        # behind it. On a session with a best-effort link (UDP beside TCP, or QUIC with mixed reliability)
+        # they take it; on one reliable link (TCP) they go over it as before.
         self._state_pub = session.declare_publisher(
             k.state(self.robot_id),
             congestion_control=zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME,
             express=True,
+            reliability=zenoh.Reliability.BEST_EFFORT,
         )
         self._status_pub = session.declare_publisher(k.status(self.robot_id))
         self._beat_pub = session.declare_publisher(
@@ -160,6 +165,7 @@ class Bus:
             congestion_control=zenoh.CongestionControl.DROP,
             priority=zenoh.Priority.REAL_TIME,
             express=True,
+            reliability=zenoh.Reliability.BEST_EFFORT,
         )
         self._halt_pub = session.declare_publisher(
             k.halt(self.robot_id),
