@@ -882,7 +882,11 @@ class DatagramSchedule:
     """Whether and when each datagram of one direction of the UDP link is forwarded. Pure: time is the
     caller's. The datagram view of the same :class:`Impairment` (as the simulator's hil_mock/network.py):
     lost with probability ``loss``, lost when it would be in the network during an outage, else forwarded
-    ``delay_s + jitter_s·U`` after it arrived; datagrams may overtake each other (nothing holds them)."""
+    ``delay_s + jitter_s·U`` after it arrived, but not before the datagram ahead of it: a radio link is a
+    queue, its jitter delays, it does not reorder. (Reordering matters: Zenoh's best-effort transport drops
+    a frame older than the last one received on the link, and a robot's heartbeats share that sequence with
+    every state of the link: with independent 0-20 ms jitter per datagram, 10-25 % of the 10 Hz heartbeats
+    were dropped as overtaken, and five in a row, a neighbour's timeout, within seconds.)"""
 
     def __init__(self, impairment: Impairment, key: str) -> None:
         self.impairment = impairment
@@ -890,6 +894,7 @@ class DatagramSchedule:
         self._rng = random.Random(key)
         self._start_windows: tuple[tuple[float, float], ...] = ()
         self._extra_windows: list[tuple[float, float]] = []
+        self._last_s = -math.inf
 
     def set_start(self, start_s: float) -> None:
         self._start_windows = tuple((start_s + a, start_s + a + d) for a, d in self.impairment.outages)
@@ -904,7 +909,7 @@ class DatagramSchedule:
         st.bytes += nbytes
         u = self._rng.random()  # drawn for every datagram: the stream does not depend on the outages
         lost = imp.loss > 0.0 and self._rng.random() < imp.loss
-        at = t_s + imp.delay_s + imp.jitter_s * u
+        at = max(t_s + imp.delay_s + imp.jitter_s * u, self._last_s)
         if any(b <= at and t_s < e for b, e in (*self._start_windows, *self._extra_windows)):
             st.lost_by_outage += 1
             return None
@@ -913,6 +918,7 @@ class DatagramSchedule:
             return None
         st.forwarded += 1
         st.latency_sum_s += at - t_s
+        self._last_s = at
         return at
 
 

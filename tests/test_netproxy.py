@@ -426,13 +426,16 @@ def test_the_command_forwards_and_writes_its_counters_on_sigterm(tmp_path: Path)
 # -- the best-effort (UDP) link ---------------------------------------------------------------------------
 
 
-def test_a_datagram_is_lost_or_forwarded_after_its_latency_and_may_overtake() -> None:
+def test_a_datagram_is_lost_or_forwarded_after_its_latency_and_never_overtakes() -> None:
     s = DatagramSchedule(Impairment(delay_s=0.02, jitter_s=0.02, loss=0.1, seed=3), "k")
     got = [s.forward_at(k * 0.01, 150) for k in range(2000)]
     kept = [(k * 0.01, at) for k, at in enumerate(got) if at is not None]
-    assert all(0.02 <= at - t < 0.04 for t, at in kept)
+    assert all(0.02 <= at - t < 0.04 for t, at in kept)  # at 100 Hz the queue adds nothing beyond the jitter
     assert 0.07 < s.stats.lost_by_loss / 2000 < 0.13 and s.stats.forwarded == len(kept)
-    assert any(b[1] < a[1] for a, b in itertools.pairwise(kept))  # no head-of-line blocking: reordering
+    assert all(a[1] <= b[1] for a, b in itertools.pairwise(kept))  # a queue: no reordering
+    burst = DatagramSchedule(Impairment(delay_s=0.0, jitter_s=0.02, seed=1), "b")
+    ats = [burst.forward_at(0.0, 10) for _ in range(50)]
+    assert ats == sorted(ats)  # type: ignore[type-var]
     again = DatagramSchedule(Impairment(delay_s=0.02, jitter_s=0.02, loss=0.1, seed=3), "k")
     assert [again.forward_at(k * 0.01, 150) for k in range(2000)] == got  # seeded
 
