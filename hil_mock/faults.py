@@ -72,6 +72,19 @@ _BASE_FIELDS = ("duration_s", "run_dir", "record_dir", "keep", "realtime", "prog
 
 T = FAULT_AT_S
 CASES: tuple[FaultCase, ...] = (
+    FaultCase(
+        "outage-short",
+        "robot cut off the network for 0.25 s (< neighbour_timeout_s - heartbeat period - latency)",
+        {},
+        fleet_file={"network": {"outages": [{"robot_id": ROBOT, "at_s": T, "duration_s": 0.25}]}},
+    ),
+    FaultCase(
+        "outage-long",
+        "robot cut off the network for 2 s (> zenoh.lease_ms)",
+        {},
+        fleet_file={"network": {"outages": [{"robot_id": ROBOT, "at_s": T, "duration_s": 2.0}]}},
+        recover_at_s=T + 5,
+    ),
     FaultCase("freeze-short", "daemon SIGSTOPped 0.3 s", {"freeze": ((ROBOT, T, 0.3),)}, recover_at_s=T + 5),
     FaultCase(
         "freeze-long",
@@ -107,7 +120,7 @@ CASES: tuple[FaultCase, ...] = (
         "clock-behind", "wall clock stepped -5 s", {"clock_step": ((ROBOT, T, -5.0),)}, recover_at_s=T + 5
     ),
 )
-QUICK = ("kill-restart", "router-restart")
+QUICK = ("outage-short", "kill-restart", "router-restart")
 
 
 @dataclass(frozen=True)
@@ -121,6 +134,7 @@ class FaultRow:
     recovered: list[str]  # robots RUNNING again after the new start
     recovery_s: float | None  # from the new start's t = 0 to every robot RUNNING
     max_abs_eta_tail_m: float | None
+    funnel_held: bool | None  # on the true states, where nothing stopped (a restart starts a new funnel)
     max_edge_error_m: float | None
     processes: dict[str, str]  # process -> how it ended, where not cleanly
     crc_errors: int  # serial frames the daemons rejected, all robots
@@ -218,6 +232,7 @@ def summarise(
             else None
         ),
         max_abs_eta_tail_m=None if eta is None else round(eta, 4),
+        funnel_held=bool(report.get("funnel_held")) if not stopped else None,
         max_edge_error_m=None if edge is None else round(edge, 4),
         processes=procs,
         crc_errors=sum(int(r.get("crc_errors") or 0) for r in report["robots"].values()),
@@ -255,7 +270,7 @@ def format_faults(rows: Sequence[FaultRow]) -> str:
     for r in rows:
         stopped = ", ".join(f"{k}: {_short(v)}" for k, v in sorted(r.stopped.items())) or "none"
         if not r.stopped:
-            rec = "ran through"
+            rec = "ran through, funnel " + ("held" if r.funnel_held else "NOT held")
         elif r.recovery_s is not None:
             rec = f"all RUNNING at new t = 0 + {r.recovery_s:.2f} s"
         elif r.recovered:

@@ -57,6 +57,7 @@ def _report(robots: dict[str, Any], events: list[dict[str, Any]]) -> dict[str, A
         "robots": robots,
         "events": [{"event": "start", "at_unix_s": T0, "sent_unix_s": T0 - 2}, *events],
         "edges": {"0-1": {"final_error_m": 0.012}, "0-2": {"final_error_m": 0.02}},
+        "funnel_held": True,
         "processes": {"daemon-2": {"exit_code": -9}, "daemon-2.1": {"exit_code": 0}},
     }
 
@@ -103,7 +104,7 @@ def test_a_fault_the_fleet_runs_through_has_no_stop_and_keeps_its_accuracy() -> 
     row = summarise(CASES[0], CFG, _report(robots, []), _trace(None))
     assert row.stopped == {} and row.detect_s is None and row.zero_torque_s is None and row.recovery_s is None
     assert row.max_abs_eta_tail_m == pytest.approx(0.03)
-    assert "ran through" in format_faults([row])
+    assert row.funnel_held and "ran through, funnel held" in format_faults([row])
 
 
 def test_a_fleet_that_did_not_recover_reports_no_accuracy() -> None:
@@ -171,7 +172,9 @@ def test_the_quick_fault_matrix_stops_safely_and_recovers(tmp_path: Path) -> Non
     )
     assert r.returncode == 0, r.stderr[-3000:]
     rows = {row["name"]: row for row in json.loads(out.read_text())}
-    assert set(rows) == set(QUICK)
+    assert set(rows) == set(QUICK) and "outage-short" in rows
+    short = rows.pop("outage-short")  # shorter than the neighbours' timeout allows: the fleet runs through
+    assert short["stopped"] == {} and short["funnel_held"], short
     for name, row in rows.items():
         # every robot stopped (the fleet-wide stop policy), fast, and its wheels were unpowered at once
         assert set(row["stopped"]) == {"0", "1", "2", "3"}, (name, row)
@@ -180,6 +183,7 @@ def test_the_quick_fault_matrix_stops_safely_and_recovers(tmp_path: Path) -> Non
         assert row["standstill_s"] is not None and row["standstill_s"] < 3.0, (name, row)
         # the operator's new start ran the whole fleet again, on time, and it formed again
         assert row["recovered"] == ["0", "1", "2", "3"] and row["recovery_s"] < 0.5, (name, row)
-        assert row["max_abs_eta_tail_m"] < 0.15 and row["max_edge_error_m"] < 0.15, (name, row)
+        # forming again (the faults' plant has friction: it settles slower than the frictionless paper run)
+        assert row["max_abs_eta_tail_m"] < 0.3 and row["max_edge_error_m"] < 0.3, (name, row)
     assert rows["kill-restart"]["processes"] == {"daemon-2": "-9"}
     assert rows["router-restart"]["processes"] == {}
