@@ -272,6 +272,28 @@ def test_a_killed_router_stops_every_robot_the_leader_included(tmp_path: Path) -
     assert "out-neighbour" in r["robots"]["0"]["stop_cause"], r["robots"]["0"]
 
 
+@pytest.mark.hil
+def test_the_paper_experiment_holds_its_funnel_over_an_impaired_network(tmp_path: Path) -> None:
+    """20 ms + uniform [0, 20 ms) on every robot's link, both ways (a state crosses two): through one
+    hil-mock netproxy per robot, the states best effort on a UDP link, the rest on TCP (docs/hil.md)."""
+    rc, r, err = _run(tmp_path, "--delay", "0.02", "--jitter", "0.02", timeout_s=300)
+    assert rc == 0, (err[-3000:], r.get("processes"))
+    _assert_clean(r)
+    net = r["network"]
+    assert net["impaired"] and set(net["proxies"]) == {"0", "1", "2", "3"}
+    for rid, p in net["proxies"].items():
+        udp = p["udp"][0]["up"]  # the states went over the datagram link, delayed as asked
+        assert udp["forwarded"] > 0.5 * EXPERIMENT.duration_s * EXPERIMENT.rates.control_hz * 0.1, rid
+        assert 0.02 <= udp["latency_mean_s"] < 0.045 and udp["lost_by_loss"] == 0, (rid, udp)
+    assert r["funnel_held"], {k: a["min_funnel_margin"] for k, a in r["axes"].items()}
+    for key, edge in r["edges"].items():
+        assert edge["final_error_m"] < 0.03 * SIDE_M, (key, edge)
+    for rid, robot in r["robots"].items():
+        assert robot["stopped_at_unix_s"] >= r["start_at_unix_s"] + EXPERIMENT.duration_s - 0.1, robot
+        if rid != str(EXPERIMENT.leader_id):  # two links of 20-40 ms each, and up to a period's wait
+            assert 40.0 <= robot["neighbour_age_p50_ms"] < 100.0, (rid, robot["neighbour_age_p50_ms"])
+
+
 # ------------------------------------------------------------------------------------------------------------
 # The runner's pieces (fast)
 
