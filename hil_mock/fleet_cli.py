@@ -19,6 +19,7 @@ import math
 import signal
 import sys
 import threading
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -55,32 +56,29 @@ def _fault_spec(text: str) -> tuple[int, float, dict[str, Any]]:
     return rid, at, cmd
 
 
-def _freeze_spec(text: str) -> tuple[int, float, float]:
-    head, sep, dur = text.partition(":")
+def _robot_time_value(text: str, ok: Callable[[float], bool], expected: str) -> tuple[int, float, float]:
+    """``ID@SECONDS:VALUE`` with a robot id, SECONDS >= 0 and a finite VALUE that ``ok`` accepts."""
+    head, sep, value = text.partition(":")
     try:
         rid, at = _kill_spec(head)
-        seconds = float(dur)
-        if not sep or rid < 0 or not (at >= 0.0 and seconds > 0.0):
+        v = float(value)
+        if not sep or rid < 0 or not at >= 0.0 or not math.isfinite(v) or not ok(v):
             raise ValueError
     except (argparse.ArgumentTypeError, ValueError):
-        raise argparse.ArgumentTypeError(
-            f"expected ID@SECONDS:DURATION with SECONDS >= 0 and DURATION > 0 (e.g. 2@15:3), got {text!r}"
-        ) from None
-    return rid, at, seconds
+        raise argparse.ArgumentTypeError(f"expected {expected}, got {text!r}") from None
+    return rid, at, v
+
+
+def _freeze_spec(text: str) -> tuple[int, float, float]:
+    return _robot_time_value(
+        text, lambda d: d > 0.0, "ID@SECONDS:DURATION with SECONDS >= 0 and DURATION > 0 (e.g. 2@15:3)"
+    )
 
 
 def _step_spec(text: str) -> tuple[int, float, float]:
-    head, sep, step = text.partition(":")
-    try:
-        rid, at = _kill_spec(head)
-        seconds = float(step)
-        if not sep or rid < 0 or not at >= 0.0 or not math.isfinite(seconds) or seconds == 0.0:
-            raise ValueError
-    except (argparse.ArgumentTypeError, ValueError):
-        raise argparse.ArgumentTypeError(
-            f"expected ID@SECONDS:STEP with a non-zero STEP in seconds (e.g. 2@10:+5), got {text!r}"
-        ) from None
-    return rid, at, seconds
+    return _robot_time_value(
+        text, lambda d: d != 0.0, "ID@SECONDS:STEP with a non-zero STEP in seconds (e.g. 2@10:+5)"
+    )
 
 
 def _probability(text: str) -> float:

@@ -435,3 +435,12 @@ def test_cli_errors_are_one_line_exit_2() -> None:
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
     r = subprocess.run(_fleet_cmd("--kill", "7@3"), capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "7" in r.stderr
+    for flag, bad, named in (
+        ("--freeze", "2@5:0", "DURATION > 0"),
+        ("--outage", "2@x:1", "ID@SECONDS:DURATION"),
+        ("--clock-step", "2@5:0", "non-zero STEP"),
+        ("--loss", "1.5", "probability"),
+        ("--outage", "9@5:1", "no robot with id 9"),
+    ):
+        r = subprocess.run(_fleet_cmd(flag, bad), capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and named in r.stderr and "Traceback" not in r.stderr, (flag, r.stderr)
