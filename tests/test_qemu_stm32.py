@@ -123,9 +123,10 @@ chain pty, mock, socket, QEMU runs late whenever the host does: in the project's
 beside one busy process, a neighbour state once took 503 ms (> 0.5 s)."""
 
 
-def _two_robot_fleet(tmp_path: Path) -> Path:
+def _two_robot_fleet(tmp_path: Path, **overrides: dict[str, Any]) -> Path:
     """The paper's experiment cut to the leader and robot 1 (edge (0, 1)): two emulated boards fit on two
-    cores beside their daemons, where four do not; timeouts widened by ``PIL_MARGIN``."""
+    cores beside their daemons, where four do not; timeouts widened by ``PIL_MARGIN``; ``overrides``:
+    sections' keys to change."""
     import yaml
 
     from onboard.core.config import fleet_to_data
@@ -138,6 +139,8 @@ def _two_robot_fleet(tmp_path: Path) -> Path:
     data["serial"]["watchdog_ms"] = round(data["serial"]["watchdog_ms"] * PIL_MARGIN)
     for key in ("link_timeout_s", "neighbour_timeout_s"):
         data["failsafe"][key] = data["failsafe"][key] * PIL_MARGIN
+    for section, values in overrides.items():
+        data[section] = {**data[section], **values}
     path = tmp_path / "pil-two.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
     return path
@@ -293,18 +296,26 @@ def test_schema_hash_mismatch_refuses_to_arm(tmp_path: Path, elf: Path) -> None:
 
 def test_qemu_restart_is_noticed_and_the_robot_rearms_only_on_command(tmp_path: Path, elf: Path) -> None:
     """QEMU restarted 4 s into the run (the MCU's reset): the daemon notices (the link goes quiet while QEMU
-    starts, or the handshake is forgotten) and stops, and the board is never armed again in this run (no new
-    start command). On the two-robot fleet (it fits on two cores). A robot reset while RUNNING ends in
-    STOPPED, which is terminal (docs/daemon.md): it goes back through the handshake and the calibration only
-    when the reset comes before the start (tests/test_daemon.py, test_mcu_reset_...)."""
-    _rc, _report, err = _fleet(
+    starts, or the handshake is forgotten) and stops, and the board is not armed again until the operator's
+    next start command (at 9 s, for 4 s later): then the daemon goes through the handshake, the Config and the
+    calibration again (the robot stands still: the plant has friction), the board is armed and the robot
+    runs. On the two-robot fleet (it fits on two cores)."""
+    start_delay_s, again_s = 4.0, 9.0
+    fleet = _two_robot_fleet(
+        tmp_path,
+        plant={"rolling_resistance": 0.02, "drag_n_per_mps": 1.0, "yaw_drag_nm_per_radps": 0.01},
+        failsafe={"start_delay_s": start_delay_s},
+    )
+    _rc, report, err = _fleet(
         tmp_path,
         "--duration",
-        "12",
+        "18",
         "--fault",
         '1@4:{"reset": true}',
+        "--start-again",
+        str(again_s),
         timeout_s=240,
-        scenario=str(_two_robot_fleet(tmp_path)),
+        scenario=str(fleet),
     )
     run = tmp_path / "run"
     assert (run / "daemon1.log").exists(), err[-3000:]
@@ -324,11 +335,20 @@ def test_qemu_restart_is_noticed_and_the_robot_rearms_only_on_command(tmp_path: 
     assert before and before[-1][0] == "RUNNING", f"the run was not running at the reset: {before[-2:]}"
     # noticed (the link lost, or the handshake forgotten), and a controlled stop
     assert after and after[0][0] in ("LINK", "STOPPING"), after
-    assert after[-1][0] == "STOPPED", after
     assert "handshake" in after[0][1] or "link" in after[0][1], after
+    dst = [d for d, _ in after]
+    i = dst.index("STOPPED")
+    # nothing until the new start; then the handshake, the Config and the calibration again, and RUNNING
+    assert dst[i + 1 : i + 5] == ["LINK", "CALIBRATE", "READY", "RUNNING"], after
+    assert "restart: new start command" in after[i + 1][1], after[i + 1]
     summary = json.loads((run / "mock1.json").read_text())
     assert summary["board"]["resets"] == 1 and summary["board"]["starts"] == 2, summary["board"]
+    (again,) = [e for e in report["events"] if e["event"] == "start" and "t_s" in e]
     rows = [json.loads(ln) for ln in (run / "truth1.jsonl").read_text().splitlines()[1:]]
-    later = [row for row in rows if row[0] > reset_wall + 0.5]
-    assert later and all(row[7] == 0 for row in later), "armed again without a start command"
-    assert all(tau == 0.0 for row in later for tau in row[6]), "torque after the reset"
+    between = [row for row in rows if reset_wall + 0.5 < row[0] < again["at_unix_s"] - 1.0]
+    assert between and all(row[7] == 0 for row in between), "armed again before the start command"
+    assert all(tau == 0.0 for row in between for tau in row[6]), "torque after the reset"
+    end = report["start_at_unix_s"] + 18.0  # the run's end: the runner's stop disarms every board
+    driven = [row for row in rows if again["at_unix_s"] + 0.5 < row[0] < end - 0.5]
+    assert driven and all(row[7] == 1 for row in driven), "not armed again after the new start"
+    assert any(tau != 0.0 for row in driven for tau in row[6]), "no torque after the new start"
