@@ -12,4 +12,5 @@ def test_the_licence_is_an_spdx_expression_and_its_text_is_shipped() -> None:
     assert md["License-Expression"] == "Apache-2.0"
     assert md.get_all("License-File") == ["LICENSE"]
     text = (ROOT / "LICENSE").read_text(encoding="utf-8")
-    assert "Apache License" in text and "Version 2.0, January 2004" in text and "END OF TERMS AND CONDITIONS" in text
+    for line in ("Apache License", "Version 2.0, January 2004", "END OF TERMS AND CONDITIONS"):
+        assert line in text, line
