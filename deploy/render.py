@@ -20,7 +20,9 @@ from deploy.inventory import DEFAULT_PREFIX, FTDI_VENDOR, Bridge, Inventory
 from onboard.core.config import FleetConfig
 
 REPO = Path(__file__).resolve().parents[1]
-UNITS_DIR = REPO / "systemd"
+UNITS_DIR = Path(str(importlib.resources.files("deploy") / "units"))
+"""The unit files: the repository's ``systemd/`` (``deploy/units`` links to it), shipped in the wheel as the
+package data ``deploy/units/`` so that an installed ``onboard-deploy`` renders without a checkout."""
 ETC = "/etc/onboard"
 CERTS = f"{ETC}/certs"
 RECORDINGS = "/var/lib/onboard/recordings"  # the unit's one writable place (StateDirectory=)
