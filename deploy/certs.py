@@ -35,6 +35,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
+from onboard import __version__
+
 ROUTER_CN = "router"
 OPERATOR_CN = "operator"
 DEFAULT_ROUTER_NAMES = ("localhost", "127.0.0.1")
@@ -261,6 +263,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         description="Make the fleet's CA, the router's certificate and one client certificate per robot and "
         "for the operator (idempotent).",
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     p.add_argument("--fleet", required=True, help="the fleet file (robot ids and fleet name come from it)")
     p.add_argument("--out", required=True, help="PKI directory (created); keep ca.key here, never on a robot")
     p.add_argument(

@@ -55,6 +55,7 @@ from deploy.inventory import load_inventory
 from deploy.remote import build_wheel, install_commands
 from deploy.render import Sources, render
 from deploy.stage import apply
+from onboard import __version__
 from onboard.fleetfile import load_scenario
 
 
@@ -68,6 +69,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="onboard-deploy", description=__doc__.split("\n\n")[0] if __doc__ else None
     )
+    p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
     for name, what in (
         ("render", "render every host's files into the staging root"),

@@ -14,7 +14,7 @@ from collections.abc import Callable, Sequence
 from typing import NoReturn, cast
 
 from hil_mock import faults, fleet_cli, matrix, netproxy_cli, plot_cli, sim_cli, stm32_cli
-from onboard.cli import OneLineParser, run_entry
+from onboard.cli import OneLineParser, __version__, run_entry
 
 Register = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
 
@@ -34,6 +34,7 @@ def build_parser() -> argparse.ArgumentParser:
         prog="hil-mock",
         description="Hardware-in-the-loop mock of the formation fleet: simulator, mock STM32, fleet runner.",
     )
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     sub = cast(
         "argparse._SubParsersAction[argparse.ArgumentParser]",
         parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=OneLineParser),

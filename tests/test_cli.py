@@ -242,3 +242,19 @@ def test_hostile_fleet_file_is_one_line_in_every_command(tmp_path: Path, command
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1 and len(lines[0]) < 400, r.stderr[-500:]
     assert path in lines[0] and "Traceback" not in r.stderr
+
+
+def test_every_command_says_its_version() -> None:
+    from onboard import __version__
+
+    for module, prog in (
+        ("onboard.cli", "onboard"),
+        ("onboard.router", "onboard-router"),
+        ("onboard.ctl", "onboard-ctl"),
+        ("deploy.provision", "onboard-deploy"),
+        ("deploy.certs", "onboard-certs"),
+        ("hil_mock.cli", "hil-mock"),
+    ):
+        code = f"import sys, {module} as m; sys.argv[0] = {prog!r}; sys.exit(m.main(['--version']))"
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and r.stdout.strip() == f"{prog} {__version__}", (prog, r.stdout, r.stderr)
