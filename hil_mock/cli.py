@@ -14,7 +14,8 @@ from collections.abc import Callable, Sequence
 from typing import NoReturn, cast
 
 from hil_mock import faults, fleet_cli, matrix, netproxy_cli, plot_cli, sim_cli, stm32_cli
-from onboard.cli import OneLineParser, __version__, run_entry
+from onboard import __version__
+from onboard.cli import OneLineParser, run_entry
 
 Register = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], None]
 

@@ -33,6 +33,7 @@ from typing import Any
 
 from hil_mock.fleet.options import ROUTER, FleetOptions
 from hil_mock.report import Trace
+from onboard.cli import DocHelpFormatter
 from onboard.core.config import FleetConfig, PlantConfig, fleet_to_data, parse_fleet
 from onboard.fleetfile import load_scenario
 
@@ -315,7 +316,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "faults",
         help="run a matrix of faults on the paper experiment (HIL fleet) and print one table",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=DocHelpFormatter,
     )
     p.add_argument("--quick", action="store_true", help=f"only the CI subset: {', '.join(QUICK)}")
     p.add_argument(

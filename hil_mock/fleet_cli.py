@@ -24,6 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from hil_mock.options import DURATION_S, READY_TIMEOUT_S
+from onboard.cli import DocHelpFormatter
 from onboard.core.config import FleetConfig, FleetConfigError, Outage, fleet_to_data, parse_fleet
 from onboard.fleetfile import load_scenario
 
@@ -106,7 +107,7 @@ def register(sub: Any) -> None:
         "fleet",
         help="run the fleet as real processes against mock STM32s, in real time",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=DocHelpFormatter,
     )
     p.add_argument(
         "--scenario", required=True, metavar="NAME|FILE", help="a shipped scenario or a fleet file"

@@ -277,7 +277,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "matrix",
         help="run a scenario matrix (scenario x mode x condition x seed) and print one table",
         description="Run every scenario in mode paper and robust under each condition (ideal: true states; "
-        "noise: encoder + MPU6050 estimates; delay+loss: estimates plus 30 ms ± 10 ms delay and 2%% loss) on "
+        "noise: encoder + MPU6050 estimates; delay+loss: estimates plus 30 ms ± 10 ms delay and 2% loss) on "
         "each seed, in parallel, and print the worst over the seeds per row (docs/robustness.md).",
     )
     p.add_argument(

@@ -26,7 +26,7 @@ import sys
 from dataclasses import asdict
 from typing import TYPE_CHECKING, Any
 
-from onboard.cli import config_error
+from onboard.cli import DocHelpFormatter, config_error
 
 if TYPE_CHECKING:
     from hil_mock.netproxy import Impairment
@@ -261,7 +261,7 @@ def register(subparsers: Any) -> None:
         "netproxy",
         help="run one robot's impaired TCP link to the router (delay, jitter, loss, outages)",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=DocHelpFormatter,
     )
     add_arguments(p)
     p.set_defaults(func=run)

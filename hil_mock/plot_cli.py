@@ -12,7 +12,7 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "plot",
         help="plot a recorded trace (JSON lines) like the paper's Figs. 5-7",
-        description="Plot a trace written by `hil-mock sim --trace` (or a recording in the same format). The "
+        description="Plot a trace written by hil-mock sim --trace (or a recording in the same format). The "
         "fleet comes from the trace's metadata unless --scenario is given.",
     )
     p.add_argument("--trace", required=True, type=Path, metavar="FILE", help="the trace (JSON lines)")

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import re
 import sys
 import time
 from collections.abc import Sequence
@@ -48,6 +49,21 @@ class OneLineParser(argparse.ArgumentParser):
     def error(self, message: str) -> NoReturn:
         print(f"{self.prog}: error: {message} (see --help)", file=sys.stderr)
         sys.exit(EXIT_CONFIG)
+
+
+class DocHelpFormatter(argparse.RawDescriptionHelpFormatter):
+    """A command's module docstring as its ``--help`` description: line breaks kept, the reStructuredText
+    and Markdown backticks of the source (````name````, ```name```) dropped, and every help string too."""
+
+    @staticmethod
+    def _plain(text: str) -> str:
+        return re.sub(r"`{1,2}([^`]*)`{1,2}", r"\1", text)
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        return super()._fill_text(self._plain(text), width, indent)
+
+    def _expand_help(self, action: argparse.Action) -> str:
+        return self._plain(super()._expand_help(action))
 
 
 def config_error(prog: str, message: str) -> int:

@@ -258,3 +258,17 @@ def test_every_command_says_its_version() -> None:
         code = f"import sys, {module} as m; sys.argv[0] = {prog!r}; sys.exit(m.main(['--version']))"
         r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and r.stdout.strip() == f"{prog} {__version__}", (prog, r.stdout, r.stderr)
+
+
+def test_help_texts_have_no_source_markup() -> None:
+    """The subcommands' descriptions are their module docstrings: the backticks of the source and a
+    doubled per cent sign (a description is not %-formatted) do not belong on a terminal."""
+    for sub in ("fleet", "faults", "netproxy", "stm32", "matrix", "sim", "plot"):
+        r = subprocess.run(
+            [sys.executable, "-m", "hil_mock.cli", sub, "--help"], capture_output=True, text=True, timeout=60
+        )
+        assert r.returncode == 0 and r.stdout, sub
+        assert "`" not in r.stdout and "%%" not in r.stdout, (
+            sub,
+            [ln for ln in r.stdout.splitlines() if "`" in ln or "%%" in ln],
+        )
