@@ -14,6 +14,7 @@ import json
 import sys
 from typing import Any
 
+from onboard.cli import DocHelpFormatter
 from onboard.core.config import FleetConfigError
 from onboard.fleetfile import load_scenario
 
@@ -175,7 +176,7 @@ def register(subparsers: Any) -> None:
         "stm32",
         help="run a mock STM32 motor board on a pseudo-terminal",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        formatter_class=DocHelpFormatter,
     )
     add_stm32_arguments(p)
     p.set_defaults(func=run_stm32)
