@@ -110,7 +110,12 @@ def register(sub: Any) -> None:
         formatter_class=DocHelpFormatter,
     )
     p.add_argument(
-        "--scenario", required=True, metavar="NAME|FILE", help="a shipped scenario or a fleet file"
+        "--fleet",
+        "--scenario",
+        dest="scenario",
+        required=True,
+        metavar="NAME|FILE",
+        help="a shipped scenario or a fleet file (--scenario is the same)",
     )
     p.add_argument(
         "--duration", type=DURATION_S, metavar="S", help="seconds after the start (default: the file's)"

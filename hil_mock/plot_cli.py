@@ -17,7 +17,13 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--trace", required=True, type=Path, metavar="FILE", help="the trace (JSON lines)")
     p.add_argument("--out", required=True, type=Path, metavar="DIR", help="write the PNGs here")
-    p.add_argument("--scenario", metavar="NAME|FILE", help="the fleet (default: the trace's own metadata)")
+    p.add_argument(
+        "--fleet",
+        "--scenario",
+        dest="scenario",
+        metavar="NAME|FILE",
+        help="the fleet (default: the trace's own metadata; --scenario is the same)",
+    )
     p.add_argument("--json", type=Path, metavar="OUT", help="also write the JSON report built from the trace")
     p.set_defaults(func=run)
 

@@ -26,7 +26,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "claims: funnel held, shape converged, leader in front.",
     )
     p.add_argument(
-        "--scenario", required=True, metavar="NAME|FILE", help="a shipped scenario or a fleet file"
+        "--fleet",
+        "--scenario",
+        dest="scenario",
+        required=True,
+        metavar="NAME|FILE",
+        help="a shipped scenario or a fleet file (--scenario is the same)",
     )
     p.add_argument(
         "--rate", type=o.CONTROL_HZ, metavar="HZ", help="control rate, 1..1000 (default: the fleet file's)"

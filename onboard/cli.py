@@ -74,13 +74,17 @@ def config_error(prog: str, message: str) -> int:
 def load_fleet_or_exit(path: str | None, *, prog: str = "onboard") -> FleetConfig:
     """The fleet file at ``path`` (or the embedded default); on any error one line and exit 2."""
     from onboard.core.config import FleetConfigError
-    from onboard.fleetfile import load_fleet, load_scenario
+    from onboard.fleetfile import load_fleet, load_scenario, scenario_names
 
     try:
         if path is None:
             return load_scenario(DEFAULT_SCENARIO)
         if not os.path.exists(path):
-            raise FleetConfigError(f"{path}: no such file")
+            if path in scenario_names():
+                return load_scenario(path)
+            raise FleetConfigError(
+                f"{path}: no such file (nor a shipped scenario: {', '.join(scenario_names())})"
+            )
         return load_fleet(path)
     except FleetConfigError as e:
         sys.exit(config_error(prog, str(e)))
@@ -101,9 +105,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--id", type=int, metavar="N", help="this robot's id in the fleet file")
     p.add_argument(
+        "--fleet",
         "--config",
-        metavar="FLEET.yaml",
-        help=f"fleet file (default: the embedded {DEFAULT_SCENARIO} fleet, the paper's Section V experiment)",
+        dest="config",
+        metavar="NAME|FILE",
+        help=f"fleet file or shipped scenario (default: the embedded {DEFAULT_SCENARIO} fleet, the paper's "
+        "Section V experiment); --config is the same",
     )
     p.add_argument(
         "--serial", metavar="DEV", help="serial device of the motor board (default: serial.device)"

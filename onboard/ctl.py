@@ -248,7 +248,11 @@ def status_document(
 def build_parser() -> argparse.ArgumentParser:
     p = OneLineParser(prog="onboard-ctl", description="Operate the formation fleet over its Zenoh router.")
     p.add_argument(
-        "--config", metavar="FLEET.yaml", help="fleet file (default: the embedded paper-experiment)"
+        "--fleet",
+        "--config",
+        dest="config",
+        metavar="NAME|FILE",
+        help="fleet file or shipped scenario (default: the embedded paper-experiment); --config is the same",
     )
     p.add_argument("--zenoh-config", metavar="FILE", help="the operator's Zenoh client configuration (JSON5)")
     p.add_argument(

@@ -42,7 +42,11 @@ def build_parser() -> argparse.ArgumentParser:
         "default: the fleet file's zenoh.router_listen",
     )
     p.add_argument(
-        "--config", metavar="FLEET.yaml", help="fleet file (default: the embedded paper-experiment)"
+        "--fleet",
+        "--config",
+        dest="config",
+        metavar="NAME|FILE",
+        help="fleet file or shipped scenario (default: the embedded paper-experiment); --config is the same",
     )
     p.add_argument("--zenoh-config", metavar="FILE", help="a full Zenoh configuration file (JSON5)")
     p.add_argument("--log-format", choices=("json", "console"), default="json")

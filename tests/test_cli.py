@@ -272,3 +272,27 @@ def test_help_texts_have_no_source_markup() -> None:
             sub,
             [ln for ln in r.stdout.splitlines() if "`" in ln or "%%" in ln],
         )
+
+
+def test_one_fleet_flag_in_every_command_with_the_old_ones_as_aliases() -> None:
+    import onboard.cli
+    import onboard.ctl
+    import onboard.router
+    from hil_mock.cli import build_parser as hil_parser
+
+    for parser, dest, extra in (
+        (onboard.cli.build_parser(), "config", []),
+        (onboard.ctl.build_parser(), "config", ["status"]),
+        (onboard.router.build_parser(), "config", []),
+    ):
+        for flag in ("--fleet", "--config"):
+            assert getattr(parser.parse_args([flag, "wedge-5", *extra]), dest) == "wedge-5", (
+                parser.prog,
+                flag,
+            )
+    for sub in ("fleet", "sim", "plot"):
+        extra = ["--trace", "t.jsonl", "--out", "o"] if sub == "plot" else []
+        for flag in ("--fleet", "--scenario"):
+            assert hil_parser().parse_args([sub, flag, "wedge-5", *extra]).scenario == "wedge-5", (sub, flag)
+    # and a shipped scenario's name is a fleet for the daemon's commands too, not only a file
+    assert onboard.cli.load_fleet_or_exit("wedge-5").name == load_scenario("wedge-5").name
