@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from hil_mock.stm32 import MockOptions
+    from hil_mock.board_shell import MockOptions
     from onboard.core.config import FleetConfig
 
 
@@ -58,9 +58,9 @@ def fleet_mock_args(robot_ids: list[int]) -> dict[int, list[str]]:
 def run(args: argparse.Namespace, cfg: FleetConfig, opts: MockOptions) -> int:
     """``hil-mock stm32 --firmware ELF``: the board ``opts`` (built and checked by hil_mock.stm32_cli) on the
     firmware under QEMU."""
+    from hil_mock.board_shell import install_signal_handlers, json_logger
     from hil_mock.firmware import FirmwareError
     from hil_mock.qemu_stm32 import QemuError, QemuStm32, qemu_missing
-    from hil_mock.stm32 import install_signal_handlers, json_logger
 
     if opts.time_scale != 1.0:
         print("hil-mock stm32: --firmware runs on QEMU's clock: --time-scale must be 1", file=sys.stderr)

@@ -25,10 +25,8 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import dataclasses
-import json
 import math
 import os
-import random
 import selectors
 import shutil
 import signal
@@ -38,7 +36,7 @@ import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import IO, Any
+from typing import Any
 
 from firmware_protocol import (
     FAULT_NAMES,
@@ -51,11 +49,8 @@ from firmware_protocol import (
     TorqueCommand,
 )
 from hil_mock import bridge as br
-from hil_mock.control_socket import ControlSocket
-from hil_mock.plant import Plant
-from hil_mock.pty_throttle import ThrottledPty
+from hil_mock.board_shell import SWITCH_KEYS, BoardShell, MockOptions
 from hil_mock.sensors import SensorSuite
-from hil_mock.stm32 import FaultSwitches, MockOptions, impair
 from onboard.core.config import FleetConfig
 from onboard.core.model import WheelTorques
 
@@ -80,8 +75,7 @@ _MPU_CONFIG = {
 _GYRO_FS = {250: 0, 500: 1, 1000: 2, 2000: 3}
 _ACCEL_FS = {2: 0, 4: 1, 8: 2, 16: 3}
 _QEMU_FAULTS = ("imu", "undervoltage", "encoder")
-_SWITCH_KEYS = ("tx_drop", "tx_corrupt", "rx_drop", "rx_corrupt", "silent")
-_CONTROL_KEYS = (*_SWITCH_KEYS, "unplug", "plug", "reset")
+_CONTROL_KEYS = (*SWITCH_KEYS, "unplug", "plug", "reset")
 _CONTROL_KEYS_ALL = (*_CONTROL_KEYS, "fault", "clear_fault", "status", "stop")
 
 
@@ -149,8 +143,14 @@ class QemuCounters:
     first_torque_wall_s: float | None = None
 
 
-class QemuStm32:
-    """One emulated motor board (see the module docstring): ``run()`` blocks until stopped."""
+class QemuStm32(BoardShell):
+    """One emulated motor board (see the module docstring): ``run()`` blocks until stopped.
+
+    QEMU and the plant bridge are this class; the pseudo-terminal, the fault switches, the plant's stepping
+    and the control socket are the shell's (:class:`~hil_mock.board_shell.BoardShell`), as for the Python
+    mock."""
+
+    counters: QemuCounters
 
     def __init__(
         self,
@@ -168,37 +168,11 @@ class QemuStm32:
         missing = qemu_missing(qemu)
         if missing is not None:
             raise QemuError(missing)
-        self.cfg, self.opts, self.firmware, self.qemu_bin = cfg, opts, firmware, qemu
+        super().__init__(cfg, opts, log, fault_seed="qemu-faults")
+        self.firmware, self.qemu_bin = firmware, qemu
         self.sensors_by_file = sensors_by_file
-        self.robot_id = opts.robot_id
-        cfg.robot(opts.robot_id)
-        rest = dataclasses.replace(
-            cfg,
-            robots=tuple(
-                dataclasses.replace(r, initial_v_mps=0.0, initial_omega_radps=0.0) for r in cfg.robots
-            ),
-        )
-        self.plant = Plant.from_config(rest, opts.robot_id)
-        self.vehicle = cfg.plant.vehicle or cfg.vehicle
-        self.faults: FaultSwitches = opts.faults
         self.hw_faults: set[str] = set()
         self.counters = QemuCounters()
-        self._log = log or (lambda rec: None)
-        self._rng = random.Random(f"qemu-faults:{opts.seed}:{opts.robot_id}")
-        self.pty = ThrottledPty(opts.baud or cfg.serial.baud, opts.link, throttle=opts.throttle)
-        self._dt = 1.0 / cfg.rates.physics_hz
-        self._trace_every = max(1, round(cfg.rates.physics_hz / opts.trace_hz)) if opts.trace_hz > 0 else 0
-        self._trace_file: IO[str] | None = None
-        if opts.trace:
-            self._trace_file = open(opts.trace, "w", encoding="utf-8")  # noqa: SIM115 (closed in close())
-        self._mono0 = time.monotonic()
-        self._wall0 = time.time()
-        self._steps = 0
-        self._stop = False
-        self._replug_at: float | None = None
-        self._schedule = sorted(opts.schedule, key=lambda s: s[0])
-        self._sel = selectors.DefaultSelector()
-        self._registered_pty: int | None = None
         self._tmp = Path(tempfile.mkdtemp(prefix="hil-qemu-"))
         self._sensors_fd = os.open(self._tmp / "sensors.bin", os.O_RDWR | os.O_CREAT, 0o600)
         self._proc: subprocess.Popen[bytes] | None = None
@@ -209,33 +183,13 @@ class QemuStm32:
         self._qemu_cpu_done_s = 0.0
         self._qemu_started_mono = 0.0
         self._qemu_wall_s = 0.0
-        self.last_cmd: TorqueCommand | None = None
-        self.last_cmd_wall_s: float | None = None
         self.telemetry: Telemetry | None = None
         self.stats: McuStats | None = None
         self.mpu_config: dict[str, int] = {}
         self.mpu_config_errors: list[str] = []
         self._seen_status = 0
         self._seen_faults = 0
-        self._ctl: ControlSocket | None = None
-        if opts.control:
-            self._ctl = ControlSocket(opts.control)
-            self._sel.register(self._ctl.sock, selectors.EVENT_READ, "ctl")  # type: ignore[arg-type]
-        self._watch_pty()
-        if self._trace_file:
-            header = {
-                "robot_id": self.robot_id,
-                "head_offset_m": self.vehicle.head_offset_m,
-                "physics_hz": cfg.rates.physics_hz,
-                "trace_hz": cfg.rates.physics_hz / max(1, self._trace_every),
-                "wall0_s": self._wall0,
-                "time_scale": 1.0,
-                "fields": ["wall_s", "x_m", "y_m", "yaw_rad", "v_mps", "omega_radps", "tau_nm", "armed"],
-                "mcu": "qemu",
-                "firmware": str(firmware),
-            }
-            self._trace_file.write(json.dumps(header) + "\n")
-            self._trace_sample()
+        self._open(time_scale=1.0, mcu="qemu", firmware=str(firmware))
         _raise_priority()
         self._start_qemu(self._mono0)
         self._last_pass = time.monotonic()
@@ -351,15 +305,14 @@ class QemuStm32:
                 wall += time.monotonic() - self._qemu_started_mono
         return 100.0 * cpu / wall if wall > 0 else None
 
-    # -- time ---------------------------------------------------------------------------------------------
-    def _wall(self, mono: float) -> float:
-        return self._wall0 + (mono - self._mono0)
+    def _restart(self, mono: float) -> None:
+        """Power-cycle the MCU: QEMU is restarted with the same firmware."""
+        self._kill_qemu()
+        self._start_qemu(time.monotonic())
+        self._last_pass = time.monotonic()  # QEMU's start is not a late pass
 
-    def stop(self) -> None:
-        self._stop = True
-
-    def request(self, cmd: dict[str, Any]) -> None:
-        self._schedule.insert(0, (0.0, cmd))
+    def _is_armed(self) -> bool:
+        return bool(self._seen_status & STATUS_ARMED)
 
     # -- physics: duty -> torque through the motor model, per physics step ---------------------------------
     def _torques(self, mono: float) -> tuple[float, float, float, float]:
@@ -379,43 +332,21 @@ class QemuStm32:
             m.torque_nm(b.motor_sign(3) * d.duty[3] / br.DUTY_FULL, supply_v, speeds[3]),
         )
 
-    def _advance(self, mono: float) -> None:
-        target = int((mono - self._mono0) / self._dt)
-        if target <= self._steps:
-            return
+    def _before_steps(self, mono: float) -> None:
         if self.drive.enabled and mono - self._drive_mono > DRIVE_TIMEOUT_S:
             self.counters.drive_timeouts += 1
             self.drive = br.Drive((0, 0, 0, 0), False)
-        every = self._trace_every
-        self.counters.physics_steps += target - self._steps
-        while self._steps < target:
-            step_mono = self._mono0 + self._steps * self._dt
-            t = self._torques(step_mono)
-            if t != self._applied:
-                self._applied = t
-                self.plant.set_torques(WheelTorques(*t))
-                if self.counters.first_torque_wall_s is None and any(t):
-                    self.counters.first_torque_wall_s = self._wall(step_mono)
-            n = min(target - self._steps, TORQUE_HOLD_STEPS)
-            if every:
-                n = min(n, every - self._steps % every)
-            self.plant.advance_n(n, self._dt)
-            self._steps += n
-            if every and self._steps % every == 0:
-                self._trace_sample()
 
-    def _trace_sample(self) -> None:
-        if self._trace_file is None:
-            return
-        p = self.plant
-        pose = p.pose
-        tau = p.applied_torques
-        wall = self._wall0 + self._steps * self._dt
-        armed = int(bool(self._seen_status & STATUS_ARMED))
-        self._trace_file.write(
-            f"[{wall:.6f},{pose.x_m:.6f},{pose.y_m:.6f},{pose.yaw_rad:.6f},{p.v_mps:.6f},{p.omega_radps:.6f},"
-            f"[{tau.fl_nm:.4f},{tau.rl_nm:.4f},{tau.fr_nm:.4f},{tau.rr_nm:.4f}],{armed}]\n"
-        )
+    def _hold_torques(self, steps: int) -> int:
+        """The motor model's torques at the next step, held for at most TORQUE_HOLD_STEPS."""
+        step_mono = self._mono0 + self._steps * self._dt
+        t = self._torques(step_mono)
+        if t != self._applied:
+            self._applied = t
+            self.plant.set_torques(WheelTorques(*t))
+            if self.counters.first_torque_wall_s is None and any(t):
+                self.counters.first_torque_wall_s = self._wall(step_mono)
+        return min(steps, TORQUE_HOLD_STEPS)
 
     def _supply_mv(self) -> int:
         return UNDERVOLTAGE_MV if "undervoltage" in self.hw_faults else SUPPLY_MV
@@ -521,12 +452,7 @@ class QemuStm32:
                 self._note_status(m.status, m.faults, mono)
             elif isinstance(m, McuStats):
                 self.stats = m
-        if self.faults.silent or not self.pty.plugged:
-            return
-        data, d, c = impair(data, self.faults.tx_drop, self.faults.tx_corrupt, self._rng)
-        self.counters.bytes_dropped_tx += d
-        self.counters.bytes_corrupted_tx += c
-        self.pty.write(data)
+        self._to_host(data)
 
     def _note_status(self, status: int, faults: int, mono: float) -> None:
         if (status ^ self._seen_status) & STATUS_ARMED:
@@ -539,35 +465,15 @@ class QemuStm32:
 
     def _on_host(self, data: bytes, mono: float) -> None:
         """Host -> firmware."""
-        if self.faults.silent:
-            self.counters.bytes_ignored_silent += len(data)
+        received = self._from_host(data)
+        if received is None:
             return
-        data, d, c = impair(data, self.faults.rx_drop, self.faults.rx_corrupt, self._rng)
-        self.counters.bytes_dropped_rx += d
-        self.counters.bytes_corrupted_rx += c
-        for m in self._host_dec.feed(data):
+        for m in self._host_dec.feed(received):
             if isinstance(m, TorqueCommand):
                 self.counters.commands += 1
                 self.last_cmd, self.last_cmd_wall_s = m, self._wall(mono)
-        self._link_out += data
+        self._link_out += received
         self._flush(self._link, self._link_out)
-
-    def _watch_pty(self) -> None:
-        fd = self.pty.fd
-        if fd == self._registered_pty:
-            return
-        if self._registered_pty is not None:
-            with contextlib.suppress(KeyError, ValueError):
-                self._sel.unregister(self._registered_pty)
-        self._registered_pty = fd
-        if fd is not None:
-            self._sel.register(fd, selectors.EVENT_READ, "pty")
-
-    def _plug(self) -> None:
-        self._replug_at = None
-        dev = self.pty.plug()
-        self._watch_pty()
-        self._log({"event": "plugged", "device": dev})
 
     # -- control --------------------------------------------------------------------------------------------
     def control(self, cmd: dict[str, Any]) -> dict[str, Any]:
@@ -576,13 +482,7 @@ class QemuStm32:
         unknown = [k for k in cmd if k not in _CONTROL_KEYS_ALL]
         if unknown:
             raise ValueError(f"unknown command key(s) {unknown}; known: {', '.join(_CONTROL_KEYS_ALL)}")
-        self.faults.update(
-            {
-                k: v
-                for k, v in cmd.items()
-                if k in ("tx_drop", "tx_corrupt", "rx_drop", "rx_corrupt", "silent")
-            }
-        )
+        self.faults.update({k: v for k, v in cmd.items() if k in SWITCH_KEYS})
         for key in ("fault", "clear_fault"):
             if key in cmd and cmd[key] not in _QEMU_FAULTS:
                 raise ValueError(f"{key}: expected one of {', '.join(_QEMU_FAULTS)}, got {cmd[key]!r}")
@@ -593,41 +493,18 @@ class QemuStm32:
             self.hw_faults.discard(cmd["clear_fault"])
             if cmd["clear_fault"] == "encoder":
                 self._encoder_glitch = 0
-        if "unplug" in cmd:
-            unplug_s = cmd["unplug"]
-            self.pty.unplug()
-            self._watch_pty()
-            self._replug_at = None if not unplug_s else mono + float(unplug_s)
-            self._log({"event": "unplugged", "for_s": unplug_s})
-        if cmd.get("plug"):
-            self._plug()
-        if cmd.get("reset"):
-            self.reset(mono)
-        if cmd.get("stop"):
-            self.stop()
+        self._control_shell(cmd, mono, cmd.get("unplug"))
         return self.status()
 
-    def reset(self, mono: float | None = None) -> None:
-        """Power-cycle the MCU: QEMU is restarted with the same firmware."""
-        mono = time.monotonic() if mono is None else mono
-        self._advance(mono)
-        self.counters.resets += 1
-        self._kill_qemu()
-        self._start_qemu(time.monotonic())
-        self._last_pass = time.monotonic()  # QEMU's start is not a late pass
-        self._log({"event": "reset", "wall_s": self._wall(mono)})
-
     def status(self) -> dict[str, Any]:
-        t, last, st = self.telemetry, self.last_cmd, self.stats
+        t, st = self.telemetry, self.stats
         status = t.status if t else 0
         return {
             "robot_id": self.robot_id,
             "mcu": "qemu",
             "firmware": str(self.firmware),
             "firmware_id": None if self.boot is None else f"{self.boot.firmware_id:08x}",
-            "device": self.pty.device if self.pty.plugged else None,
-            "link": self.opts.link,
-            "plugged": self.pty.plugged,
+            **self._link_status(),
             "armed": bool(status & STATUS_ARMED),
             "enabled": bool(status & STATUS_ENABLED),
             "hello_ok": bool(status & STATUS_HELLO_OK),
@@ -636,14 +513,7 @@ class QemuStm32:
             "duty": list(self.drive.duty),
             "drivers_enabled": self.drive.enabled,
             "wheel_torque_nm": list(self._applied),
-            "last_command": None
-            if last is None
-            else {
-                "seq": last.seq,
-                "torque_mnm": list(last.torque_mnm),
-                "enable": last.enable,
-                "wall_s": self.last_cmd_wall_s,
-            },
+            "last_command": self._last_command_status(),
             "watchdog_trips": None if st is None else st.watchdog_trips,
             "mcu_stats": None if st is None else dataclasses.asdict(st),
             "decoder": self._mcu_dec.counters.as_dict(),
@@ -665,85 +535,44 @@ class QemuStm32:
         if gap_ms > timeout_s * 1e3 + 50.0:  # the wait itself is at most timeout_s
             self.counters.loop_gaps_over_50ms += 1
         self.counters.max_loop_gap_ms = max(self.counters.max_loop_gap_ms, round(gap_ms, 1))
-        deadlines = [now + timeout_s]
-        d = self.pty.next_deadline(now)
-        if d is not None:
-            deadlines.append(d)
-        if self._replug_at is not None:
-            deadlines.append(self._replug_at)
-        if self._schedule:
-            deadlines.append(self._mono0 + self._schedule[0][0])
-        for key, _ in self._sel.select(max(0.0, min(deadlines) - now)):
-            mono = time.monotonic()
-            if key.data == "pty":
-                if not self.pty.read_ready():
-                    self.pty.unplug()
-                    self._watch_pty()
-            elif key.data == "ctl" and self._ctl is not None:
-                self._ctl.serve(self.control)
-            elif key.data in ("link", "bridge"):
-                sock = self._link if key.data == "link" else self._bridge
-                if sock is None:
-                    continue
-                try:
-                    data = sock.recv(65536)
-                except BlockingIOError:
-                    continue
-                except OSError:
-                    data = b""
-                if not data:
-                    self._log(
-                        {"event": "qemu_exited", "code": None if self._proc is None else self._proc.poll()}
-                    )
-                    self._kill_qemu()
-                    self._start_qemu(time.monotonic())
-                    continue
-                if key.data == "link":
-                    self._on_link(data, mono)
-                else:
-                    self._on_bridge(data, mono)
+        self._wait(now, [now + timeout_s])
         mono = time.monotonic()
-        self._advance(mono)
-        while self._schedule and mono >= self._mono0 + self._schedule[0][0]:
-            _, cmd = self._schedule.pop(0)
-            self._log({"event": "command", "command": cmd})
-            self.control(cmd)
-        if self._replug_at is not None and mono >= self._replug_at:
-            self._plug()
-        data = self.pty.pump(mono)
-        if data:
-            self._on_host(data, mono)
+        self._catch_up(mono)
         self._flush(self._link, self._link_out)
         self._flush(self._bridge, self._bridge_out)
         self.pty.pump(mono)
 
-    def run(self) -> None:
-        try:
-            while not self._stop:
-                self.run_once()
-        finally:
-            self.close()
-
-    def close(self) -> None:
+    def _on_ready(self, tag: str) -> None:
+        """QEMU's side of USART1 (the link) or USART2 (the plant bridge) has bytes, or has closed (QEMU ended:
+        it is started again)."""
         mono = time.monotonic()
-        self._advance(mono)
+        sock = self._link if tag == "link" else self._bridge
+        if sock is None:
+            return
+        try:
+            data = sock.recv(65536)
+        except BlockingIOError:
+            return
+        except OSError:
+            data = b""
+        if not data:
+            self._log({"event": "qemu_exited", "code": None if self._proc is None else self._proc.poll()})
+            self._kill_qemu()
+            self._start_qemu(time.monotonic())
+            return
+        if tag == "link":
+            self._on_link(data, mono)
+        else:
+            self._on_bridge(data, mono)
+
+    def _final_status(self) -> dict[str, Any]:
         summary = self.status()
         self._kill_qemu()
         summary["qemu_cpu_percent"] = self.qemu_cpu_percent()
         summary["qemu_pid"] = None
-        if self._trace_file is not None:
-            self._trace_sample()
-            self._trace_file.close()
-            self._trace_file = None
-        if self.opts.summary:
-            tmp = self.opts.summary + ".tmp"
-            with open(tmp, "w", encoding="utf-8") as f:
-                json.dump(summary, f, indent=1)
-            os.replace(tmp, self.opts.summary)
-        self.pty.close()
-        if self._ctl is not None:
-            self._ctl.close()
-            self._ctl = None
-        self._sel.close()
+        return summary
+
+    def close(self) -> None:
+        super().close()
         os.close(self._sensors_fd)
         shutil.rmtree(self._tmp, ignore_errors=True)
