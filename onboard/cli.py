@@ -1,7 +1,7 @@
 """``onboard``: the robot daemon's command line.
 
     onboard --role leader|follower --id N [--config FLEET.yaml] [--serial DEV] [--baud B]
-            [--zenoh-config FILE] [--record FILE] [--log-format json|console]
+            [--zenoh-config FILE] [--record FILE] [--log-format auto|json|console]
     onboard --check-config FLEET.yaml
     onboard --version | --help
 
@@ -126,7 +126,10 @@ def build_parser() -> argparse.ArgumentParser:
         "recording.directory when the fleet file's recording.enabled is true)",
     )
     p.add_argument(
-        "--log-format", choices=("json", "console"), default="json", help="default: json (journald)"
+        "--log-format",
+        choices=("auto", "json", "console"),
+        default="auto",
+        help="auto (default): console on a terminal, JSON lines otherwise (journald)",
     )
     p.add_argument("--log-level", choices=("debug", "info", "warning", "error"), default="info")
     p.add_argument(

@@ -1,7 +1,7 @@
 """``onboard-router``: the fleet's Zenoh router (eclipse-zenoh in router mode; no separate binary needed).
 
     onboard-router [--listen ENDPOINT ...] [--config FLEET.yaml] [--zenoh-config FILE]
-                   [--log-format json|console]
+                   [--log-format auto|json|console]
 
 Endpoints: ``--listen`` (repeatable) wins; else the fleet file's ``zenoh.router_listen``; else the embedded
 default fleet's (``tcp/127.0.0.1:7447``). Multicast scouting is off, ``scouting/delay`` is 0 (``open()``
@@ -49,7 +49,12 @@ def build_parser() -> argparse.ArgumentParser:
         help="fleet file or shipped scenario (default: the embedded paper-experiment); --config is the same",
     )
     p.add_argument("--zenoh-config", metavar="FILE", help="a full Zenoh configuration file (JSON5)")
-    p.add_argument("--log-format", choices=("json", "console"), default="json")
+    p.add_argument(
+        "--log-format",
+        choices=("auto", "json", "console"),
+        default="auto",
+        help="auto (default): console on a terminal, JSON lines otherwise (journald)",
+    )
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     return p
 
