@@ -207,7 +207,11 @@ def _load_text(text: str, source: str) -> FleetConfig:
         line = _line_of(root, e.field_path)
         if line is None:
             raise
-        raise FleetConfigError(f"{source}:{line}: {e.problem}", e.field_path, e.problem) from None
+        more = [f"line {n}: {what}" if (n := _line_of(root, path)) else what for path, what in e.problems[1:]]
+        tail = f" (and {len(more)} more: {'; '.join(more)})" if more else ""
+        raise FleetConfigError(
+            f"{source}:{line}: {e.problem}{tail}", e.field_path, e.problem, e.problems
+        ) from None
 
 
 def _line_of(root: yaml.Node | None, path: str) -> int | None:

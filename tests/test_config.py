@@ -439,7 +439,25 @@ def test_top_level_not_a_mapping() -> None:
 
 def test_source_in_message() -> None:
     with pytest.raises(FleetConfigError, match=r"^f\.yaml: name: required$"):
-        parse_fleet({"robots": [], "shape": {}}, source="f.yaml")
+        parse_fleet({"robots": [], "shape": {"slots": {}, "edges": []}}, source="f.yaml")
+
+
+def test_every_problem_of_a_file_is_reported_at_once() -> None:
+    """Before: only the first problem, so a file with three mistakes took three runs to fix."""
+    with pytest.raises(FleetConfigError) as e:
+        parse_fleet(
+            {"robots": [], "shape": {}, "rates": {"control_hz": -1, "telemetry_hz": "x"}}, source="f.yaml"
+        )
+    assert [path for path, _ in e.value.problems] == [
+        "name",
+        "shape.slots",
+        "shape.edges",
+        "rates.telemetry_hz",  # a wrong type is found while parsing, a value out of range after it
+        "rates.control_hz",
+    ]
+    assert str(e.value).startswith("f.yaml: name: required (and 4 more: shape.slots: required; ")
+    assert e.value.field_path == "name" and e.value.problem == "name: required"
+    assert "\n" not in str(e.value)  # one line, as every command prints it
 
 
 def test_error_is_a_value_error() -> None:

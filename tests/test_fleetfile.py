@@ -148,7 +148,11 @@ def test_error_names_the_line(tmp_path: Path) -> None:
     path.write_text(text.replace("[-1, -1, 0]", "[-1, -1]") + "controller:\n  k_s: 0.5\n  alpah: 1\n")
     with pytest.raises(FleetConfigError) as info:
         load_fleet(path)
-    assert str(info.value) == f"{path}:{pose_line}: robots[2].initial_pose: expected 3 numbers, got 2"
+    first = f"{path}:{pose_line}: robots[2].initial_pose: expected 3 numbers, got 2"
+    # both problems at once, each with its line
+    assert str(info.value).startswith(
+        f"{first} (and 1 more: line {len(lines) + 3}: controller.alpah: unknown key"
+    )
     path.write_text(text + "controller:\n  k_s: 0.5\n  alpah: 1\n")
     with pytest.raises(FleetConfigError, match=rf"f\.yaml:{len(lines) + 3}: controller\.alpah: unknown key"):
         load_fleet(path)
@@ -328,3 +332,14 @@ def test_fuzz_yaml_text_raises_only_fleet_config_error(text: str) -> None:
         _load_text(text, "fuzz.yaml")
     except FleetConfigError as e:
         assert str(e).startswith("fuzz.yaml") and "\n" not in str(e)
+
+
+def test_every_problem_of_a_file_comes_with_its_line(tmp_path: Path) -> None:
+    path = tmp_path / "bad.yaml"
+    path.write_text("name: x\nrobots: []\nshape: {}\nrates:\n  control_hz: -1\n", encoding="utf-8")
+    with pytest.raises(FleetConfigError) as e:
+        load_fleet(path)
+    msg = str(e.value)
+    assert msg.startswith(f"{path}:3: shape.slots: required (and 2 more: line 3: shape.edges: required; ")
+    assert "line 5: rates.control_hz: expected a value > 0, got -1.0)" in msg
+    assert [p for p, _ in e.value.problems] == ["shape.slots", "shape.edges", "rates.control_hz"]

@@ -59,10 +59,19 @@ class FleetConfigError(ValueError):
     field's); problem: the message without its source (``<field path>: <what was expected>``), for a reader
     that knows more of where the field is (onboard.fleetfile adds the YAML line)."""
 
-    def __init__(self, message: str, field_path: str = "", problem: str = "") -> None:
+    def __init__(
+        self,
+        message: str,
+        field_path: str = "",
+        problem: str = "",
+        problems: tuple[tuple[str, str], ...] = (),
+    ) -> None:
         super().__init__(message)
         self.field_path = field_path
         self.problem = problem or message
+        self.problems = problems or ((field_path, self.problem),)
+        """Every problem found, ``(field path, "<field path>: <what was expected>")``: the first is the one
+        above; a file with several bad fields reports them all at once."""
 
 
 _MAX_INT = 2**63 - 1
@@ -204,11 +213,25 @@ _MIN_SLOT_DISTANCE_M = 1e-6
 
 
 class _FieldError(Exception):
-    """Internal: a validation failure at a field path; parse_fleet turns it into a FleetConfigError."""
+    """Internal: a validation failure at a field path; parse_fleet turns it into a FleetConfigError.
+    ``more``: further failures found beside it (the fields of one mapping are all checked)."""
 
-    def __init__(self, path: str, what: str) -> None:
+    def __init__(self, path: str, what: str, more: tuple[_FieldError, ...] = ()) -> None:
         super().__init__(f"{path}: {what}" if path else what)
         self.path = path
+        self.what = what
+        self.more = more
+
+    def all(self) -> list[_FieldError]:
+        """This failure and every one beside it, each once, in the order found."""
+        return [_FieldError(self.path, self.what), *(leaf for e in self.more for leaf in e.all())]
+
+
+def _raise_all(errors: list[_FieldError]) -> None:
+    """Raise the first of ``errors`` carrying the others (nothing if there are none)."""
+    if errors:
+        first, *rest = [leaf for e in errors for leaf in e.all()]
+        raise _FieldError(first.path, first.what, tuple(rest))
 
 
 def _fail(path: str, what: str) -> NoReturn:
@@ -342,15 +365,22 @@ def _parse_dataclass(cls: type[_T], value: object, path: str) -> _T:
         if key not in names:
             _fail(_join(path, _key_text(key)), f"unknown key (expected one of {', '.join(names)})")
     kwargs: dict[str, Any] = {}
+    errors: list[_FieldError] = []
     for f in fields(cls):  # type: ignore[arg-type]
-        if f.name in value:
-            kwargs[f.name] = _parse_value(hints[f.name], value[f.name], _join(path, f.name))
-        elif f.default is MISSING and f.default_factory is MISSING:
-            _fail(_join(path, f.name), "required")
+        try:
+            if f.name in value:
+                kwargs[f.name] = _parse_value(hints[f.name], value[f.name], _join(path, f.name))
+            elif f.default is MISSING and f.default_factory is MISSING:
+                _fail(_join(path, f.name), "required")
+        except _FieldError as e:  # every field of the mapping is checked: all its problems at once
+            errors.append(e)
     checks = _CHECKS.get(cls, {})
     for name, check in checks.items():
         if name in kwargs and kwargs[name] is not None and not check.ok(kwargs[name]):
-            _fail(_join(path, name), f"expected {check.expect}, got {_describe(kwargs[name])}")
+            errors.append(
+                _FieldError(_join(path, name), f"expected {check.expect}, got {_describe(kwargs[name])}")
+            )
+    _raise_all(errors)
     return cls(**kwargs)
 
 
@@ -570,7 +600,12 @@ def parse_fleet(data: object, source: str = "<fleet>") -> FleetConfig:
     try:
         return _validate(data)
     except _FieldError as e:
-        raise FleetConfigError(f"{source}: {e}", e.path, str(e)) from None
+        found = e.all()
+        problems = tuple((x.path, str(x)) for x in found)
+        more = (
+            f" (and {len(found) - 1} more: {'; '.join(str(x) for x in found[1:])})" if len(found) > 1 else ""
+        )
+        raise FleetConfigError(f"{source}: {e}{more}", e.path, str(e), problems) from None
 
 
 def _validate(data: object) -> FleetConfig:
@@ -583,15 +618,25 @@ def _validate(data: object) -> FleetConfig:
     if not _NAME_RE.fullmatch(cfg.name):
         _fail("name", f"expected letters, digits, '_', '-', '.' (one Zenoh key chunk), got {cfg.name!r}")
     leader = _check_robots(cfg.robots)
-    _check_shape(cfg.shape, [r.id for r in cfg.robots], leader)
-    _check_controller(cfg.controller)
-    _check_funnel(cfg.funnel)
-    _check_leader(cfg.leader)
-    _check_zenoh(cfg.zenoh)
-    _check_motor_board(cfg)
-    _check_rates(cfg)
-    _check_failsafe(cfg.failsafe)
-    _check_outages(cfg.network.outages, [r.id for r in cfg.robots])
+    ids = [r.id for r in cfg.robots]
+    errors: list[_FieldError] = []
+    checks: tuple[Callable[[], object], ...] = (
+        lambda: _check_shape(cfg.shape, ids, leader),
+        lambda: _check_controller(cfg.controller),
+        lambda: _check_funnel(cfg.funnel),
+        lambda: _check_leader(cfg.leader),
+        lambda: _check_zenoh(cfg.zenoh),
+        lambda: _check_motor_board(cfg),
+        lambda: _check_rates(cfg),
+        lambda: _check_failsafe(cfg.failsafe),
+        lambda: _check_outages(cfg.network.outages, ids),
+    )
+    for check in checks:  # independent sections: every one's problem at once
+        try:
+            check()
+        except _FieldError as e:
+            errors.append(e)
+    _raise_all(errors)
     return cfg
 
 
