@@ -46,8 +46,14 @@ def _probability(text: str) -> float:
 
 def add_stm32_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group()
-    src.add_argument("--scenario", help="shipped scenario name or fleet file (default paper-experiment)")
-    src.add_argument("--config", help="fleet file (same as --scenario FILE)")
+    src.add_argument(
+        "--fleet",
+        "--scenario",
+        dest="scenario",
+        metavar="NAME|FILE",
+        help="shipped scenario name or fleet file (default paper-experiment; --scenario is the same)",
+    )
+    src.add_argument("--config", help="fleet file (same as --fleet FILE)")
     p.add_argument("--id", type=int, required=True, help="robot id in the fleet file")
     p.add_argument("--link", help="stable symbolic link to the pseudo-terminal (re-pointed after an unplug)")
     p.add_argument(

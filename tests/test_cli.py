@@ -290,8 +290,8 @@ def test_one_fleet_flag_in_every_command_with_the_old_ones_as_aliases() -> None:
                 parser.prog,
                 flag,
             )
-    for sub in ("fleet", "sim", "plot"):
-        extra = ["--trace", "t.jsonl", "--out", "o"] if sub == "plot" else []
+    for sub in ("fleet", "sim", "plot", "stm32"):
+        extra = {"plot": ["--trace", "t.jsonl", "--out", "o"], "stm32": ["--id", "1"]}.get(sub, [])
         for flag in ("--fleet", "--scenario"):
             assert hil_parser().parse_args([sub, flag, "wedge-5", *extra]).scenario == "wedge-5", (sub, flag)
     # and a shipped scenario's name is a fleet for the daemon's commands too, not only a file
