@@ -153,17 +153,13 @@ class DirectionStats:
         return out
 
 
-class DirectionSchedule:
-    """When each chunk of one direction of one TCP connection is forwarded. Pure: time is the caller's.
+class _OutageWindows:
+    """The outage windows of one direction's schedule (TCP chunks or datagrams): the impairment's, placed by
+    :meth:`set_start`, and any added at run time. Before :meth:`set_start` none applies (their times are
+    relative to the start)."""
 
-    Before :meth:`set_start` no outage applies (their times are relative to the start); delay, jitter and
-    loss do from the first chunk."""
-
-    def __init__(self, impairment: Impairment, key: str) -> None:
+    def __init__(self, impairment: Impairment) -> None:
         self.impairment = impairment
-        self.stats = DirectionStats()
-        self._rng = random.Random(key)
-        self._last_s = -math.inf
         self._start_windows: tuple[tuple[float, float], ...] = ()
         self._extra_windows: list[tuple[float, float]] = []
         self.windows: tuple[tuple[float, float], ...] = ()
@@ -182,6 +178,22 @@ class DirectionSchedule:
     def _update(self) -> None:
         self.windows = tuple(sorted(self._start_windows + tuple(self._extra_windows)))
 
+    def _in_outage(self, begin_s: float, end_s: float) -> bool:
+        """Whether [begin_s, end_s] (one transmission in the network) meets an outage window."""
+        return any(b <= end_s and begin_s < e for b, e in self.windows)
+
+
+class DirectionSchedule(_OutageWindows):
+    """When each chunk of one direction of one TCP connection is forwarded. Pure: time is the caller's.
+
+    Before :meth:`set_start` no outage applies; delay, jitter and loss do from the first chunk."""
+
+    def __init__(self, impairment: Impairment, key: str) -> None:
+        super().__init__(impairment)
+        self.stats = DirectionStats()
+        self._rng = random.Random(key)
+        self._last_s = -math.inf
+
     def outage_end(self, t_s: float) -> float | None:
         """The end of the outage t_s is in (of back-to-back ones, the last), or None."""
         end = None
@@ -196,10 +208,6 @@ class DirectionSchedule:
         if cut is None:
             return ()
         return tuple(begin + cut for begin, end in self.windows if end - begin > cut)
-
-    def _in_outage(self, begin_s: float, end_s: float) -> bool:
-        """Whether [begin_s, end_s] (one transmission in the network) meets an outage window."""
-        return any(b <= end_s and begin_s < e for b, e in self.windows)
 
     def _random_failures(self, nbytes: int) -> int:
         """How many transmissions of the chunk's worst segment are lost at random: its segments are lost
@@ -878,7 +886,7 @@ class DatagramStats:
         return out
 
 
-class DatagramSchedule:
+class DatagramSchedule(_OutageWindows):
     """Whether and when each datagram of one direction of the UDP link is forwarded. Pure: time is the
     caller's. The datagram view of the same :class:`Impairment` (as the simulator's hil_mock/network.py):
     lost with probability ``loss``, lost when it would be in the network during an outage, else forwarded
@@ -889,18 +897,10 @@ class DatagramSchedule:
     were dropped as overtaken, and five in a row, a neighbour's timeout, within seconds.)"""
 
     def __init__(self, impairment: Impairment, key: str) -> None:
-        self.impairment = impairment
+        super().__init__(impairment)
         self.stats = DatagramStats()
         self._rng = random.Random(key)
-        self._start_windows: tuple[tuple[float, float], ...] = ()
-        self._extra_windows: list[tuple[float, float]] = []
         self._last_s = -math.inf
-
-    def set_start(self, start_s: float) -> None:
-        self._start_windows = tuple((start_s + a, start_s + a + d) for a, d in self.impairment.outages)
-
-    def add_window(self, begin_s: float, duration_s: float) -> None:
-        self._extra_windows.append((begin_s, begin_s + duration_s))
 
     def forward_at(self, t_s: float, nbytes: int) -> float | None:
         """The time to forward a datagram of ``nbytes`` that arrived at ``t_s``, or None: it is lost."""
@@ -910,7 +910,7 @@ class DatagramSchedule:
         u = self._rng.random()  # drawn for every datagram: the stream does not depend on the outages
         lost = imp.loss > 0.0 and self._rng.random() < imp.loss
         at = max(t_s + imp.delay_s + imp.jitter_s * u, self._last_s)
-        if any(b <= at and t_s < e for b, e in (*self._start_windows, *self._extra_windows)):
+        if self._in_outage(t_s, at):
             st.lost_by_outage += 1
             return None
         if lost:
