@@ -21,7 +21,6 @@ true-state trace in, figures out):
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import math
 import sys
@@ -202,7 +201,7 @@ def summarise(
             still.append(t[ks] - FAULT_AT_S)
     followers = [r.id for r in cfg.robots if r.role == "follower"]
     tail = [k for k in range(len(t)) if t[k] >= t[-1] - TAIL_S]
-    continued = not stopped or (bool(stopped) and len(recovered) == len(report["robots"]))
+    continued = not stopped or len(recovered) == len(report["robots"])
     eta = None
     if continued and tail:
         eta = max(
@@ -379,6 +378,9 @@ def run(args: argparse.Namespace) -> int:
     print(format_faults(rows))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
-        with contextlib.suppress(OSError):
+        try:
             args.json.write_text(json.dumps([asdict(r) for r in rows], indent=1) + "\n", encoding="utf-8")
+        except OSError as e:
+            print(f"hil-mock faults: --json {args.json}: {e.strerror or e}", file=sys.stderr)
+            return 1
     return code

@@ -35,7 +35,8 @@ def journal_stream(out: Any, environ: dict[str, str] | None = None) -> bool:
         return False
 
 
-def resolve_format(fmt: LogFormat, out: Any) -> Literal["json", "console"]:
+def resolve_format(fmt: str, out: Any) -> str:
+    """``auto``: the console format on a terminal, JSON otherwise; any other format as it is."""
     if fmt == "auto":
         return "console" if hasattr(out, "isatty") and out.isatty() else "json"
     return fmt
@@ -52,7 +53,7 @@ def configure(fmt: LogFormat = "json", level: str = "info", stream: Any = None) 
     """Configure structlog once per process. ``stream`` defaults to stdout."""
     out = sys.stdout if stream is None else stream
     renderer: Any
-    resolved = resolve_format(fmt, out) if fmt in ("json", "console", "auto") else fmt
+    resolved = resolve_format(fmt, out)
     if resolved == "json":
         renderer = structlog.processors.JSONRenderer(ensure_ascii=False)
         if journal_stream(out):

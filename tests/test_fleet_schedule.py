@@ -9,6 +9,7 @@ def test_every_flag_becomes_one_action_in_time_order_with_a_thaw_after_each_free
         faults=((3, 5.0, {"unplug": 1}),),
         router_restart=(12.0,),
         start_again=(8.0,),
+        clock_step=((2, 9.0, -5.0),),
     )
     got = [(a.at_s, a.kind, a.robot) for a in actions(opts)]
     assert got == [
@@ -17,9 +18,10 @@ def test_every_flag_becomes_one_action_in_time_order_with_a_thaw_after_each_free
         (8.0, "thaw", 2),
         (8.0, "start", None),  # the operator's start comes after whatever else falls on that instant
         (9.0, "kill", 1),
+        (9.0, "clock_step", 2),
         (12.0, "router_restart", ROUTER),
     ]
-    assert actions(opts)[1].command == {"unplug": 1}
+    assert actions(opts)[1].command == {"unplug": 1} and actions(opts)[5].command == {"step_s": -5.0}
 
 
 def test_due_pops_what_is_due_and_leaves_the_rest() -> None:
@@ -27,4 +29,3 @@ def test_due_pops_what_is_due_and_leaves_the_rest() -> None:
     assert due(pending, 0.5) == []
     assert [a.at_s for a in due(pending, 2.0)] == [1.0, 2.0]
     assert [a.at_s for a in pending] == [3.0]
-    assert Action(3.0, "router_restart", ROUTER).describe() == "t=3 s router_restart router"

@@ -471,7 +471,8 @@ class FleetRun:
         self.events.append(
             {"event": event, "robot": robot, "t_s": round(t, 3), "unix_s": time.time(), **more}
         )
-        self._say(f"t={t:6.1f} s  {event} {'' if robot is None else robot} {more or ''}".rstrip())
+        shown = {k: v for k, v in more.items() if k != "unix_s"}
+        self._say(f"t={t:6.1f} s  {event} {'' if robot is None else robot} {shown or ''}".rstrip())
 
     def _act(self, a: Action, t: float) -> None:
         """One timed fault action (hil_mock/fleet/schedule.py)."""
@@ -503,8 +504,8 @@ class FleetRun:
                 ok = bool(reply.get("ok"))
             except (OSError, ValueError) as e:
                 ok, reply = False, {"error": str(e)}
-            event = {"event": "fault", "robot": rid, "command": a.command, "t_s": t, "unix_s": sent}
-            self.events.append(event if ok else {**event, "error": reply.get("error")})
+            failed = {} if ok else {"error": reply.get("error")}
+            self._event("fault", rid, t, command=a.command, unix_s=sent, **failed)
         elif a.kind == "router_restart" and self.router is not None:
             old = self.router
             self.induced.add(old.name)

@@ -34,11 +34,7 @@ class Action:
     at_s: float
     kind: ActionKind
     robot: int | None = None  # None: the router or the whole fleet
-    command: dict[str, Any] = field(default_factory=dict)  # a fault switch (kind "fault")
-
-    def describe(self) -> str:
-        who = "router" if self.robot in (None, ROUTER) else f"robot {self.robot}"
-        return f"t={self.at_s:g} s {self.kind} {who}" + (f" {self.command}" if self.command else "")
+    command: dict[str, Any] = field(default_factory=dict)  # a fault switch, or a clock step's step_s
 
 
 def actions(opts: FleetOptions) -> list[Action]:
