@@ -26,7 +26,7 @@ import math
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -65,10 +65,8 @@ class FaultCase:
         kw = dict(self.options)
         if self.recover_at_s is not None:
             kw["start_again"] = (self.recover_at_s,)
-        return FleetOptions(**{**{k: getattr(base, k) for k in _BASE_FIELDS}, **kw})
+        return replace(base, **kw)
 
-
-_BASE_FIELDS = ("duration_s", "run_dir", "record_dir", "keep", "realtime", "progress", "stop_event")
 
 T = FAULT_AT_S
 CASES: tuple[FaultCase, ...] = (

@@ -292,5 +292,7 @@ def test_a_best_effort_link_is_a_second_locator_of_the_same_session() -> None:
         {"strategy": "allOf", "locators": ["tcp/10.0.0.1:7447?rel=1", "udp/10.0.0.1:7447?rel=0"]}
     ]
     assert both["transport"]["unicast"] == {"max_links": 2}
+    with pytest.raises(ValueError, match="beside one reliable endpoint"):
+        client_config_data(z, connect=["tcp/a:1", "tcp/b:1"], best_effort="udp/a:1")
     zenoh.Config.from_json5(json.dumps(both))  # Zenoh takes it
     assert json.loads(router_config(z).get_json("transport/unicast/max_links")) == 2

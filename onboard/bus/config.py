@@ -66,6 +66,8 @@ def client_config_data(
     lst = list(z.listen if listen is None else listen)
     endpoints: list[Any] = list(z.connect if connect is None else connect)
     if best_effort is not None:
+        if len(endpoints) != 1:
+            raise ValueError(f"a best-effort link goes beside one reliable endpoint, got {endpoints}")
         endpoints = [{"strategy": "allOf", "locators": [f"{endpoints[0]}?rel=1", f"{best_effort}?rel=0"]}]
     connect_section: dict[str, Any] = {"endpoints": endpoints}
     if m == "client":
