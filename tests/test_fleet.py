@@ -37,7 +37,7 @@ from onboard.fleetfile import load_scenario
 SIDE_M = 0.9  # the experiment's rhombus
 QUIET_OTHER_CPU_PERCENT = 25.0  # CPU used by processes not of the fleet during the run (100 = one core)
 QUIET_HELD_OFF_PERCENT = 1.0  # time the stall probes could not run, beyond a period of lateness
-SPIN_CPU_PERCENT = 60.0  # one process's CPU (100 = one core); the busiest, a follower daemon, measured 15-21
+SPIN_CPU_PERCENT = 60.0  # one process's CPU (100 = one core); the busiest, a daemon, measured 14.5-20.8
 EXPERIMENT = load_scenario("paper-experiment")
 
 
@@ -145,7 +145,7 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
         assert robot["stopped_at_unix_s"] >= r["start_at_unix_s"] + EXPERIMENT.duration_s - 0.1, robot
     # Nothing spins: every process well under one core (a busy loop or a retry storm takes a whole core).
     # A bound on the sum is a timing figure, not a claim: the same code measured 111-132 % summed over the
-    # eleven processes (four daemons 15-21 % each, four mocks 10-12 %, router 6 %, two stall probes 4-5 %)
+    # eleven processes (daemons 14.5-20.8 % each, mocks 9.7-12.1 %, router 5.7-6.5 %, stall probes 3.9-5.3 %)
     # in runs on this VM, whose speed varies. bench/bench_fleet.py measures the CPU against baselines.
     for name, proc in r["processes"].items():
         assert proc["cpu_percent"] is not None and proc["cpu_percent"] < SPIN_CPU_PERCENT, (name, proc)

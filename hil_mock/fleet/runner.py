@@ -874,7 +874,8 @@ class FleetRun:
 
 
 def _readline(child: Child, timeout_s: float) -> str:
-    """The first stdout line of a child (a mock prints its device path), or '' after the timeout."""
+    """The next stdout line of a child (a mock prints its device path, a proxy its addresses), or "" after
+    the timeout."""
     assert child.popen.stdout is not None
     result: list[bytes] = []
     th = threading.Thread(target=lambda: result.append(child.popen.stdout.readline()), daemon=True)  # type: ignore[union-attr]
