@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import logging
 import os
 import queue
 import select
@@ -14,6 +15,8 @@ import tty
 from collections.abc import Callable, Coroutine
 from pathlib import Path
 from typing import Any
+
+import pytest
 
 import firmware_protocol as fp
 from firmware_protocol.mcu import McuStateMachine
@@ -372,3 +375,100 @@ def test_link_counters_include_every_decoder_counter() -> None:
     assert set(c) == {f.name for f in dataclasses.fields(LinkCounters)}
     assert c["frames_in"] == 1 and c["framing_errors"] == 1 and c["resyncs"] == 1
     assert c["bytes_in"] == 4 + len(frame)  # the bad frame's 4 bytes and the good one
+
+
+def test_second_link_on_the_same_port_is_refused_naming_it(tmp_path: Path) -> None:
+    # pyserial's exclusive open: a second daemon on the same port retries with one clear error, and gets
+    # the port as soon as the first lets it go
+    dev = tmp_path / "stm32"
+    mcu = ThreadMcu(dev)
+    mcu.start()
+    mcu.plug()
+
+    async def body() -> None:
+        first = SerialLink(str(dev))
+        second = SerialLink(str(dev), backoff_max_s=0.05)
+        t1 = asyncio.create_task(first.run())
+        assert await first.wait_connected(2.0)
+        t2 = asyncio.create_task(second.run())
+        assert await _until(lambda: second.counters.open_failures >= 2, 2.0)
+        assert not second.connected and first.connected
+        assert str(dev) in second.last_error
+        assert "in use" in second.last_error or "busy" in second.last_error, second.last_error
+        await first.close()
+        await t1
+        assert await second.wait_connected(2.0)  # the lock went with the first link
+        await second.close()
+        await t2
+
+    try:
+        run(body)
+    finally:
+        mcu.stop = True
+        mcu.join(2)
+
+
+def test_link_configures_the_port_at_its_baud_8n1_without_flow_control(tmp_path: Path) -> None:
+    import termios
+
+    dev = tmp_path / "stm32"
+    mcu = ThreadMcu(dev)
+    mcu.start()
+    mcu.plug()
+
+    async def body() -> None:
+        assert await _until(lambda: mcu.slave is not None, 2.0)
+        assert mcu.slave is not None
+        before = termios.tcgetattr(mcu.slave)
+        assert before[4] != termios.B115200  # a new pty's speed is not the one asked for
+        link = SerialLink(str(dev), 115_200)
+        task = asyncio.create_task(link.run())
+        assert await link.wait_connected(2.0)
+        iflag, _oflag, cflag, lflag, ispeed, ospeed, _cc = termios.tcgetattr(mcu.slave)
+        assert ispeed == ospeed == termios.B115200
+        assert cflag & termios.CSIZE == termios.CS8
+        assert not cflag & (termios.PARENB | termios.CSTOPB | termios.CRTSCTS)
+        assert not iflag & (termios.IXON | termios.IXOFF)
+        assert not lflag & (termios.ICANON | termios.ECHO)
+        await link.close()
+        await task
+
+    try:
+        run(body)
+    finally:
+        mcu.stop = True
+        mcu.join(2)
+
+
+def test_missing_low_latency_mode_is_logged_once_and_harmless(
+    tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    # a pseudo-terminal has no ASYNC_LOW_LATENCY (TIOCGSERIAL fails): said once, however often it reopens
+    dev = tmp_path / "stm32"
+    mcu = ThreadMcu(dev)
+    mcu.start()
+    mcu.plug()
+
+    async def body() -> None:
+        rec = HostRecorder()
+        link = SerialLink(str(dev), 1_000_000, rec.on_message, on_state=rec.on_state, backoff_max_s=0.05)
+        task = asyncio.create_task(link.run())
+        assert await link.wait_connected(2.0)
+        for _ in range(2):
+            mcu.unplug()
+            assert await _until(lambda: not link.connected, 1.0)
+            mcu.plug()
+            assert await link.wait_connected(2.0)
+        await _session_works(link, rec)
+        assert link.counters.reconnects == 2
+        await link.close()
+        await task
+
+    caplog.set_level(logging.INFO, logger="onboard.link")
+    try:
+        run(body)
+    finally:
+        mcu.stop = True
+        mcu.join(2)
+    notes = [r.getMessage() for r in caplog.records if "no low-latency mode" in r.getMessage()]
+    assert len(notes) == 1 and str(dev) in notes[0], notes

@@ -11,20 +11,24 @@ A :class:`ByteLink` is an opened, full-duplex byte stream with asyncio reads and
 - ``await close()``: idempotent; a pending ``read()`` raises :class:`LinkClosed`.
 
 Implementations: :class:`SerialByteLink` (any tty device: a USB-UART bridge, the Jetson's UART, or the slave
-side of a pseudo-terminal; file descriptor + termios + ``loop.add_reader``), :class:`PtyByteLink` (the master
-side of a pseudo-terminal it creates: what an MCU simulator holds), :class:`MemoryByteLink` (an in-process
-pair) and :class:`MemoryDevice` (a pluggable in-memory device for reconnect tests). All pass the same
-contract tests (tests/test_link_bytelink.py).
+side of a pseudo-terminal; opened and configured by pyserial, read on its descriptor with
+``loop.add_reader``), :class:`PtyByteLink` (the master side of a pseudo-terminal it creates: what an MCU
+simulator holds), :class:`MemoryByteLink` (an in-process pair) and :class:`MemoryDevice` (a pluggable
+in-memory device for reconnect tests). All pass the same contract tests (tests/test_link_bytelink.py).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import fcntl
 import os
+import stat
 import termios
 from abc import ABC, abstractmethod
+
+import serial
 
 
 class LinkError(OSError):
@@ -104,6 +108,11 @@ class _FdByteLink(ByteLink):
                 self._loop.remove_writer(self._fd)
         self._writer_registered = False
 
+    def _release(self, fd: int) -> None:
+        """Close the descriptor (a link that opened it through a library closes it there)."""
+        with contextlib.suppress(OSError):
+            os.close(fd)
+
     def _on_readable(self) -> None:
         assert self._fd is not None
         try:
@@ -173,8 +182,7 @@ class _FdByteLink(ByteLink):
             with contextlib.suppress(OSError):
                 os.write(fd, self._tx)
         self._tx.clear()
-        with contextlib.suppress(OSError):
-            os.close(fd)
+        self._release(fd)
         if self._failure is None:
             self._failure = "closed"
         self._rx_event.set()
@@ -216,9 +224,14 @@ def configure_raw(fd: int, baud: int) -> None:
 
 
 class SerialByteLink(_FdByteLink):
-    """A tty device (USB-UART bridge, on-board UART, or a pseudo-terminal's slave) opened non-blocking in raw
-    8N1 mode at ``baud``, read with ``loop.add_reader``. ``exclusive``: TIOCEXCL, so a second daemon cannot
-    open the same port (root can still)."""
+    """A tty device (USB-UART bridge, on-board UART, or a pseudo-terminal's slave) opened and configured by
+    pyserial (``serial.Serial``): ``baud`` (one termios knows), 8N1, no flow control, and ASYNC_LOW_LATENCY
+    (TIOCSSERIAL) where the driver has it (ttyUSB/ttyACM; not a pseudo-terminal: then
+    :attr:`low_latency_error` says why, and the link works without it). Read and written on the port's
+    non-blocking file descriptor with ``loop.add_reader``, so that an unplug shows at once. ``exclusive``:
+    pyserial's exclusive lock (flock; it holds against root too) and TIOCEXCL, so a second daemon, or a
+    terminal program, cannot open the same port; the second open fails with :class:`LinkUnavailable`
+    naming the port."""
 
     def __init__(
         self,
@@ -226,32 +239,88 @@ class SerialByteLink(_FdByteLink):
         baud: int = 1_000_000,
         *,
         exclusive: bool = True,
+        low_latency: bool = True,
         max_write_buffer: int = DEFAULT_MAX_WRITE_BUFFER,
     ) -> None:
         super().__init__(device, max_write_buffer)
         self.device = device
         self.baud = baud
         self.exclusive = exclusive
+        self.low_latency = low_latency
+        self.low_latency_error: str | None = None
+        """After :meth:`open`: why low-latency mode could not be set (None: set, or not asked for)."""
+        self._port: serial.Serial | None = None
 
     async def open(self) -> None:
         if self._fd is not None:
             await self.close()
+        if self.baud not in _BAUDS:
+            raise LinkUnavailable(
+                f"{self.device}: unsupported baud rate {self.baud} (termios has {sorted(_BAUDS)[-6:]}...)"
+            )
         try:
-            fd = os.open(self.device, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK | os.O_CLOEXEC)
+            mode = os.stat(self.device).st_mode
         except OSError as e:
             raise LinkUnavailable(f"{self.device}: {e.strerror or e}") from None
+        if not stat.S_ISCHR(mode):
+            raise LinkUnavailable(f"{self.device}: not a tty (not a character device)")
+        port = serial.Serial(
+            None,  # not opened yet: configured first, then opened (and configured) by open()
+            self.baud,
+            bytesize=serial.EIGHTBITS,
+            parity=serial.PARITY_NONE,
+            stopbits=serial.STOPBITS_ONE,
+            timeout=0,
+            xonxoff=False,
+            rtscts=False,
+            dsrdtr=False,
+            exclusive=self.exclusive,
+        )
+        port.port = self.device
         try:
+            port.open()
+        except serial.SerialException as e:
+            raise LinkUnavailable(_open_error(self.device, e)) from None
+        try:
+            fd = port.fileno()
             if not os.isatty(fd):
                 raise LinkUnavailable(f"{self.device}: not a tty")
-            configure_raw(fd, self.baud)
+            os.set_blocking(fd, False)
             if self.exclusive:
                 fcntl.ioctl(fd, termios.TIOCEXCL)
-        except (OSError, termios.error) as e:
-            os.close(fd)
+        except OSError as e:
+            with contextlib.suppress(OSError):
+                port.close()
             if isinstance(e, LinkUnavailable):
                 raise
-            raise LinkUnavailable(f"{self.device}: {e}") from None
+            raise LinkUnavailable(f"{self.device}: {e.strerror or e}") from None
+        self.low_latency_error = None
+        if self.low_latency:
+            try:
+                port.set_low_latency_mode(True)
+            except ValueError as e:  # pyserial's report of a failed TIOCGSERIAL/TIOCSSERIAL
+                self.low_latency_error = str(e)
+        self._port = port
         self._attach(fd)
+
+    def _release(self, fd: int) -> None:
+        port, self._port = self._port, None
+        if port is None:
+            super()._release(fd)
+            return
+        with contextlib.suppress(OSError):
+            port.close()
+
+
+def _open_error(device: str, e: serial.SerialException) -> str:
+    """One line for a failed pyserial open: the device, then what is wrong."""
+    if e.errno in (errno.EAGAIN, errno.EWOULDBLOCK):  # the exclusive flock is held
+        return f"{device}: in use: another process (a second daemon?) holds it exclusively"
+    if e.errno == errno.EBUSY:  # TIOCEXCL of another process
+        return f"{device}: busy: another process holds it exclusively (TIOCEXCL)"
+    if e.errno is not None:
+        return f"{device}: {os.strerror(e.errno)}"
+    return f"{device}: {e}"
 
 
 class PtyByteLink(_FdByteLink):

@@ -13,6 +13,10 @@ Each received message is passed to ``on_message`` (a plain function, called on t
 (EOF/EIO on read, EIO on write) is noticed as soon as the kernel reports it; the link then reopens the device
 with exponential backoff (``backoff_min_s`` doubling up to ``backoff_max_s``) until it is back. Frames are
 never queued while disconnected: a late torque command is worse than none.
+
+The default device is a :class:`SerialByteLink`: opened by pyserial with an exclusive lock (a second daemon
+on the same port gets ``cannot open: DEVICE: in use ...`` and keeps retrying), 8N1, no flow control, and the
+driver's low-latency mode where it has one (said once in the log where it has not, as on a pseudo-terminal).
 """
 
 from __future__ import annotations
@@ -102,6 +106,7 @@ class SerialLink:
         """time.monotonic() of the last frame received (None before the first)."""
         self.last_error = ""
         self._tasks: set[asyncio.Task[None]] = set()
+        self._low_latency_noted = False
 
     # -- state
     @property
@@ -196,6 +201,7 @@ class SerialLink:
                 was_connected = True
                 self._connected.set()
                 log.info("serial link: connected to %s at %d baud", self.device, self.baud)
+                self._note_low_latency(link)
                 self._notify(True, "opened")
                 reason = await self._read_loop(link)
                 await self._drop_link(link, reason)
@@ -248,6 +254,13 @@ class SerialLink:
             self._notify(False, reason)
         with contextlib.suppress(OSError):
             await link.close()
+
+    def _note_low_latency(self, link: ByteLink) -> None:
+        """Say once per link (not on every reopen) that the device has no low-latency mode (a pty has not)."""
+        why = link.low_latency_error if isinstance(link, SerialByteLink) else None
+        if why is not None and not self._low_latency_noted:
+            self._low_latency_noted = True
+            log.info("serial link: %s: no low-latency mode (%s); running without it", self.device, why)
 
     def _notify(self, connected: bool, reason: str) -> None:
         if self.on_state is not None:
