@@ -3,6 +3,7 @@
     onboard --role leader|follower --id N [--config FLEET.yaml] [--serial DEV] [--baud B]
             [--zenoh-config FILE] [--record FILE] [--log-format auto|json|console]
     onboard --check-config FLEET.yaml
+    onboard --list-ports
     onboard --version | --help
 
 Without ``--config`` the embedded ``paper-experiment`` fleet is used; without ``--serial`` the fleet file's
@@ -135,6 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--check-config", metavar="FLEET.yaml", help="validate a fleet file, print a summary, exit"
     )
+    p.add_argument(
+        "--list-ports",
+        action="store_true",
+        help="list the serial ports (VID:PID, serial number, description), mark the STM32 bridges, exit",
+    )
     p.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     return p
 
@@ -167,6 +173,11 @@ def summary(cfg: FleetConfig, source: str) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
     p = build_parser()
     args = p.parse_args(argv)
+    if args.list_ports:
+        from onboard.link.ports import list_ports, port_lines
+
+        print("\n".join(port_lines(list_ports())))
+        return 0
     if args.check_config is not None:
         others = [f"--{n.replace('_', '-')}" for n in ("role", "id", "config", "serial", "baud", "record")]
         used = [o for o in others if getattr(args, o[2:].replace("-", "_")) is not None]
