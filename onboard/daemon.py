@@ -58,6 +58,7 @@ from onboard.core.robot import FollowerController, LeaderController, StepOutput
 from onboard.core.statemachine import StartRefused, State, StateMachine, Transition
 from onboard.core.stats import LogHistogram
 from onboard.hardware import BoardEvent, BoardLimits, LinkFactory, MotorBoard, fault_names
+from onboard.health import HEALTH_EVERY_S, health_payload
 from onboard.loop import FixedRateLoop, LoopSnapshot, Overrun
 from onboard.recording import Recorder, columns
 
@@ -258,6 +259,7 @@ class Daemon:
         # in-neighbour ages at arrival on the loop (Zenoh's one-way delay plus our hand-over), while RUNNING
         self._arrival_ages = LogHistogram()
         self._run_anchor: tuple[float, float] | None = None  # (t_s, monotonic) at the RUNNING transition
+        self._health_late_s, self._health_next = 0.0, 0.0  # the live view's 10 Hz health (onboard/health.py)
 
     # ---------------------------------------------------------------------------------- logging
 
@@ -545,6 +547,7 @@ class Daemon:
         if sm.state is State.RUNNING:
             self._ages.extend(v.age_s for v in views.values())
         self._last_out = out
+        self._publish_health(now, now_mono, lateness, t_s, out, views)
         if lateness < self.loop.period_s:  # a healthy tick (STOPPED included: the loop still runs)
             self.notifier.watchdog()
 
@@ -769,6 +772,36 @@ class Daemon:
                 "publish_errors": self.bus.publish_errors,
             },
         }
+
+    def _publish_health(
+        self,
+        now: float,
+        now_mono: float,
+        late_s: float,
+        t_s: float | None,
+        out: StepOutput | None,
+        views: dict[int, NeighbourView],
+    ) -> None:
+        """The 10 Hz health message (onboard/health.py): its lateness is the largest since the last one."""
+        self._health_late_s = max(self._health_late_s, late_s)
+        if now_mono < self._health_next:
+            return
+        self._health_next = max(self._health_next + HEALTH_EVERY_S, now_mono + HEALTH_EVERY_S / 2)
+        fo = out if self.follower is not None else None  # η, ρ: a follower's
+        payload = health_payload(
+            robot_id=self.rid,
+            unix_s=now,
+            state=self.sm.state.name,
+            t_s=t_s,
+            eta_m=None if fo is None else fo.eta,
+            rho_m=None if fo is None else fo.rho_m,
+            margin=None if fo is None else fo.margin,
+            late_max_s=self._health_late_s,
+            overruns=self.loop.stats.overruns,
+            ages_s={j: (views[j].age_s if j in views else None) for j in self.in_neighbours},
+        )
+        self.bus.publish_status(payload, health=True)
+        self._health_late_s = 0.0
 
     async def _status_task(self) -> None:
         while True:

@@ -7,6 +7,7 @@ Prefix ``<zenoh.key_prefix>/<fleet name>`` (default ``formation/<name>``):
 - ``<prefix>/robot/<id>/heartbeat`` the same binary state, every :data:`HEARTBEAT_EVERY`-th tick (~10 Hz):
   what the robots that only watch robot <id> (those it reads) subscribe to
 - ``<prefix>/robot/<id>/status``  JSON, ~2 Hz (state machine state, counters, ages, formation errors)
+- ``<prefix>/robot/<id>/health``  compact JSON, 10 Hz (η, ρ, lateness, neighbour ages: onboard/health.py)
 - ``<prefix>/robot/<id>/halt``    JSON ``{"robot": id, "cause": str, "at_unix_s": float}``: robot <id> stopped
   for a fault of its own, or missed the start; under ``failsafe.stop_policy: fleet`` every robot stops
 - ``<prefix>/cmd/start``          JSON ``{"at_unix_s": float}``
@@ -56,6 +57,17 @@ class Keys:
 
     def status(self, robot_id: int) -> str:
         return f"{self.prefix}/robot/{robot_id}/status"
+
+    def health(self, robot_id: int) -> str:
+        return f"{self.prefix}/robot/{robot_id}/health"
+
+    @property
+    def health_all(self) -> str:
+        return f"{self.prefix}/robot/*/health"
+
+    @property
+    def heartbeat_all(self) -> str:
+        return f"{self.prefix}/robot/*/heartbeat"
 
     def halt(self, robot_id: int) -> str:
         return f"{self.prefix}/robot/{robot_id}/halt"

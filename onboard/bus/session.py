@@ -72,6 +72,7 @@ class Bus:
         self._declared: list[Any] = []
         self._state_pub: Any = None
         self._status_pub: Any = None
+        self._health_pub: Any = None
         self._lock = threading.Lock()
         self._closed = False
         self.published = 0
@@ -160,6 +161,7 @@ class Bus:
             reliability=zenoh.Reliability.BEST_EFFORT,
         )
         self._status_pub = session.declare_publisher(k.status(self.robot_id))
+        self._health_pub = session.declare_publisher(k.health(self.robot_id))
         self._beat_pub = session.declare_publisher(
             k.heartbeat(self.robot_id),
             congestion_control=zenoh.CongestionControl.DROP,
@@ -173,7 +175,7 @@ class Bus:
             priority=zenoh.Priority.REAL_TIME,
             express=True,
         )
-        d += [self._state_pub, self._status_pub, self._beat_pub, self._halt_pub]
+        d += [self._state_pub, self._status_pub, self._health_pub, self._beat_pub, self._halt_pub]
         d.append(session.liveliness().declare_token(k.alive(self.robot_id)))
         for j in self.in_neighbours + self.watched:
             key = k.state(j) if j in self.in_neighbours else k.heartbeat(j)
@@ -262,8 +264,9 @@ class Bus:
             return False
         return True
 
-    def publish_status(self, payload: bytes) -> None:
-        pub = self._status_pub
+    def publish_status(self, payload: bytes, health: bool = False) -> None:
+        """The 2 Hz status, or (``health``) the 10 Hz health message (onboard/health.py); both JSON."""
+        pub = self._health_pub if health else self._status_pub
         if pub is None or self._closed:
             return
         try:
