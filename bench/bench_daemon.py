@@ -4,8 +4,10 @@
 
 1. wire codec: encode and decode+validate rates of the 100-byte state message;
 2. one follower control step (robot 3 of paper-experiment: frame, η, FT-PPC, allocation) and one leader step;
-3. the fixed-rate loop at 100 Hz on the real clock running the follower step, against a bare asyncio loop
-   (absolute deadlines, no work) measured in the same run: lateness p50/p99/max, overruns, p99 ratio;
+3. the fixed-rate loop at 100 Hz on the real clock running the follower step, with each sleeper (asyncio's
+   timers, the timerfd, the timerfd with the daemon's short spin), against a bare asyncio loop (absolute
+   deadlines, no work) measured in the same run: lateness p50/p99/max, overruns, CPU, p99 ratio. Run it as
+   the daemons run (``chrt -f 50`` where permitted) to see their conditions;
 4. the status message's neighbour-age quantiles: sorting every age seen (the old way) against LogHistogram;
 5. neighbour state through a real router on 127.0.0.1 (client -> router -> client), 100 Hz for S seconds:
    one-way delay from the sender's wall time (same host, same clock) p50/p99/max and losses.
@@ -15,9 +17,12 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import os
+import resource
 import socket
 import statistics
 import time
+from collections.abc import Callable
 
 import zenoh
 
@@ -29,6 +34,11 @@ from onboard.core.neighbours import NeighbourState
 from onboard.core.robot import FollowerController, LeaderController
 from onboard.fleetfile import load_scenario
 from onboard.loop import FixedRateLoop
+from onboard.timer import TICK_SPIN_S, AsyncioSleeper, Sleeper, TimerFdSleeper
+
+
+def sched_name() -> str:
+    return {os.SCHED_OTHER: "SCHED_OTHER", os.SCHED_FIFO: "SCHED_FIFO"}.get(os.sched_getscheduler(0), "other")
 
 
 def rate(fn, n: int) -> float:  # type: ignore[no-untyped-def]
@@ -110,20 +120,41 @@ def main() -> None:
     )
 
     ticks = int(args.seconds * 100)
+
+    def cpu_s() -> float:
+        r = resource.getrusage(resource.RUSAGE_SELF)
+        return r.ru_utime + r.ru_stime
+
+    c0, w0 = cpu_s(), time.monotonic()
     bare = asyncio.run(bare_loop(100.0, ticks))
-    lp = FixedRateLoop(100.0, lambda now, dt, late: fstep())  # the daemon's loop with a real follower step
-    asyncio.run(lp.run(max_ticks=ticks))
-    snap = lp.stats.snapshot()
+    bare_cpu = (cpu_s() - c0) / (time.monotonic() - w0) * 100
     print(
         f"bare asyncio loop 100 Hz, {ticks} ticks (baseline): lateness p50 {pct(bare, 0.5):.0f} µs, "
-        f"p99 {pct(bare, 0.99):.0f} µs, max {max(bare):.0f} µs"
+        f"p99 {pct(bare, 0.99):.0f} µs, max {max(bare):.0f} µs; CPU {bare_cpu:.2f} % of a core "
+        f"(scheduling: {sched_name()})"
     )
-    print(
-        f"FixedRateLoop 100 Hz with the follower step, {snap.ticks} ticks: {snap.loop_hz:.2f} Hz, "
-        f"lateness p50 {snap.lateness_p50_us:.0f} µs, p99 {snap.lateness_p99_us:.0f} µs, "
-        f"max {snap.lateness_max_us:.0f} µs, overruns {snap.overruns}; "
-        f"p99 ratio to the bare loop {snap.lateness_p99_us / max(pct(bare, 0.99), 1.0):.2f}x"
-    )
+    sleepers: list[tuple[str, Callable[[], Sleeper]]] = [
+        ("asyncio timers (the loop before timerfd)", AsyncioSleeper),
+        ("timerfd", TimerFdSleeper),
+        (
+            f"timerfd + {TICK_SPIN_S * 1e6:.0f} µs spin (the daemon's)",
+            lambda: TimerFdSleeper(spin_s=TICK_SPIN_S),
+        ),
+    ]
+    for name, make in sleepers:
+        sl = make()
+        lp = FixedRateLoop(100.0, lambda now, dt, late: fstep(), sleeper=sl)  # with a real follower step
+        c0, w0 = cpu_s(), time.monotonic()
+        asyncio.run(lp.run(max_ticks=ticks))
+        cpu = (cpu_s() - c0) / (time.monotonic() - w0) * 100
+        sl.close()
+        snap = lp.stats.snapshot()
+        print(
+            f"FixedRateLoop 100 Hz + follower step, {name}: {snap.loop_hz:.2f} Hz, "
+            f"lateness p50 {snap.lateness_p50_us:.0f} µs, p99 {snap.lateness_p99_us:.0f} µs, "
+            f"max {snap.lateness_max_us:.0f} µs, overruns {snap.overruns}; CPU {cpu:.2f} %; "
+            f"p99 / bare loop {snap.lateness_p99_us / max(pct(bare, 0.99), 1.0):.2f}x"
+        )
 
     with socket.socket() as sk:
         sk.bind(("127.0.0.1", 0))

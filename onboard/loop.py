@@ -6,18 +6,31 @@ more later deadlines, those periods are skipped whole (the loop never runs two t
 and counted: ``overruns`` ticks, ``skipped`` periods. The lateness of each wake-up (actual start - deadline)
 is kept in a window for percentiles, and a summary goes to ``on_stats`` every ``stats_every_s``.
 
+The wait for a deadline is a :class:`onboard.timer.Sleeper` (the daemon's is a timerfd: wake-ups to the
+kernel timer's precision instead of asyncio's whole milliseconds).
+
+A :class:`TickGate` (a follower's :class:`ArrivalGate`) turns deadline k into a window: the tick is released
+at ``t0 + k·period`` if its inputs (every in-neighbour's state of this period) are there, otherwise as soon
+as the last one arrives, and at ``t0 + k·period + max_wait_s`` at the latest. The rate and the absolute
+deadlines stay; what the controller uses is a state that arrived just before, not one that waited most of a
+period (docs/daemon.md, "The tick's timing"). Lateness is then measured from the moment the tick was due:
+the release, the arrival that completed the inputs, or the end of the window.
+
 The clock and the sleep are parameters, so the tests drive the loop with a fake clock.
 """
 
 from __future__ import annotations
 
 import asyncio
+import threading
 import time
 from collections import deque
-from collections.abc import Awaitable, Callable
+from collections.abc import Awaitable, Callable, Iterable
 from dataclasses import dataclass
+from typing import Protocol
 
 from onboard.core.stats import percentile
+from onboard.timer import AsyncioSleeper, Sleeper
 
 
 @dataclass(frozen=True)
@@ -30,9 +43,13 @@ class LoopSnapshot:
     lateness_p99_us: float
     lateness_max_us: float  # since the start
     dt_max_ms: float  # since the start
+    gate_waits: int = 0  # ticks whose inputs were not all there at the release (waited for them)
+    gate_timeouts: int = 0  # of those, ticks released at the end of the window without them
 
     def as_dict(self) -> dict[str, float | int]:
         return {
+            "gate_waits": self.gate_waits,
+            "gate_timeouts": self.gate_timeouts,
             "ticks": self.ticks,
             "overruns": self.overruns,
             "skipped": self.skipped,
@@ -57,6 +74,8 @@ class LoopStats:
         self.skipped = 0
         self.lateness_max_s = 0.0
         self.dt_max_s = 0.0
+        self.gate_waits = 0
+        self.gate_timeouts = 0
         self._lateness: deque[float] = deque(maxlen=window)
         self._starts: deque[float] = deque(maxlen=window)
 
@@ -80,6 +99,8 @@ class LoopStats:
             lateness_p99_us=percentile(lat, 0.99) * 1e6,
             lateness_max_us=self.lateness_max_s * 1e6,
             dt_max_ms=self.dt_max_s * 1e3,
+            gate_waits=self.gate_waits,
+            gate_timeouts=self.gate_timeouts,
         )
 
 
@@ -106,6 +127,82 @@ class Overrun:
         return self.done_s - self.start_s
 
 
+class TickGate(Protocol):
+    """What a tick waits for after its release, at most ``max_wait_s`` (see the module's docstring)."""
+
+    max_wait_s: float
+
+    def bind(self, wake: Callable[[], None]) -> None:
+        """``wake``: thread-safe; ends the loop's wait for the inputs."""
+        ...
+
+    def arm(self) -> None:
+        """The loop waits for the inputs from now on: call ``wake`` once they are complete."""
+        ...
+
+    def disarm(self) -> None: ...
+
+    def ready_at(self) -> float | None:
+        """The loop-clock time at which this period's inputs were complete, or None while they are not."""
+        ...
+
+    def reset(self) -> None:
+        """A tick starts: the inputs it gets are used; wait for new ones for the next."""
+        ...
+
+
+class ArrivalGate:
+    """A follower's :class:`TickGate`: this period's inputs are complete when a state of every expected
+    in-neighbour has arrived since the last tick. :meth:`arrived` is called from the thread that receives
+    the states (Zenoh's); a wake-up is posted only when the set completes while the loop waits for it (one
+    per period at most, none while the states come before the release)."""
+
+    def __init__(self, expected: Iterable[int], max_wait_s: float) -> None:
+        if not max_wait_s >= 0:
+            raise ValueError(f"max_wait_s must be >= 0, got {max_wait_s}")
+        self.max_wait_s = max_wait_s
+        self._expected = frozenset(expected)
+        self._fresh: set[int] = set()
+        self._ready_at: float | None = None if self._expected else float("-inf")
+        self._armed = False
+        self._wake: Callable[[], None] | None = None
+        self._lock = threading.Lock()
+
+    def bind(self, wake: Callable[[], None]) -> None:
+        self._wake = wake
+
+    def arrived(self, robot_id: int, at_s: float) -> None:
+        """A state of ``robot_id`` arrived at ``at_s`` (the loop's clock). Any thread."""
+        if robot_id not in self._expected:
+            return
+        with self._lock:
+            if self._ready_at is not None:
+                return
+            self._fresh.add(robot_id)
+            if len(self._fresh) < len(self._expected):
+                return
+            self._ready_at = at_s
+            wake = self._wake if self._armed else None
+        if wake is not None:
+            wake()
+
+    def arm(self) -> None:
+        with self._lock:
+            self._armed = True
+
+    def disarm(self) -> None:
+        with self._lock:
+            self._armed = False
+
+    def ready_at(self) -> float | None:
+        return self._ready_at
+
+    def reset(self) -> None:
+        with self._lock:
+            self._fresh.clear()
+            self._ready_at = None if self._expected else float("-inf")
+
+
 class FixedRateLoop:
     def __init__(
         self,
@@ -119,21 +216,30 @@ class FixedRateLoop:
         window: int = 2000,
         phase: Callable[[], float] | None = None,
         on_overrun: Callable[[Overrun], None] | None = None,
+        sleeper: Sleeper | None = None,
+        gate: TickGate | None = None,
     ) -> None:
         """``phase``: called once at the start, returns the delay (s, in [0, period)) of the first deadline,
         e.g. to put this loop's ticks at a chosen phase of the wall clock; None: at once. ``on_overrun``: told
-        of each overrun as it happens (when, how late, how long the work took)."""
+        of each overrun as it happens (when, how late, how long the work took). ``sleeper``: how the loop
+        waits (default: asyncio's timers through ``sleep``). ``gate``: see the module's docstring; its
+        ``max_wait_s`` must be shorter than the period."""
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.period_s = 1.0 / rate_hz
         self._tick = tick
         self._clock = clock
-        self._sleep = sleep
         self._on_stats = on_stats
         self._stats_every_s = stats_every_s
         self.stats = LoopStats(window)
         self._phase = phase
         self._on_overrun = on_overrun
+        self._sleeper: Sleeper = sleeper if sleeper is not None else AsyncioSleeper(clock, sleep)
+        if gate is not None and not gate.max_wait_s < self.period_s:
+            raise ValueError(
+                f"the gate's max_wait_s ({gate.max_wait_s}) must be < the period ({self.period_s})"
+            )
+        self._gate = gate
         self._stopping = False
 
     def stop(self) -> None:
@@ -146,15 +252,27 @@ class FixedRateLoop:
         k = 0  # index of the next deadline
         prev_start: float | None = None
         next_stats = t0 + self._stats_every_s
+        sleeper, gate = self._sleeper, self._gate
+        if gate is not None:
+            loop = asyncio.get_running_loop()
+
+            def wake() -> None:  # from the thread that completed the inputs
+                loop.call_soon_threadsafe(sleeper.wake)
+
+            gate.bind(wake)
         while not self._stopping and (max_ticks is None or self.stats.ticks < max_ticks):
             deadline = t0 + k * period
-            now = self._clock()
-            if deadline > now:
-                await self._sleep(deadline - now)
+            await sleeper.sleep_until(deadline)
+            if self._stopping:
+                break
+            due = deadline
+            if gate is not None:
+                due = await self._wait_for_inputs(gate, deadline)
                 if self._stopping:
                     break
-                now = self._clock()
-            lateness = max(0.0, now - deadline)
+                gate.reset()
+            now = self._clock()
+            lateness = max(0.0, now - due)
             dt = period if prev_start is None else now - prev_start
             prev_start = now
             self.stats.record(now, lateness, dt)
@@ -172,3 +290,22 @@ class FixedRateLoop:
             if self._on_stats is not None and done >= next_stats:
                 next_stats = done + self._stats_every_s
                 self._on_stats(self.stats.snapshot())
+
+    async def _wait_for_inputs(self, gate: TickGate, release_s: float) -> float:
+        """After the release: wait until the gate's inputs are complete or its window ends; when the tick was
+        due (the release, the completing arrival, or the window's end)."""
+        if gate.ready_at() is None:
+            self.stats.gate_waits += 1
+            limit = release_s + gate.max_wait_s
+            gate.arm()
+            try:
+                if gate.ready_at() is None:
+                    await self._sleeper.sleep_until(limit, wakeable=True)
+            finally:
+                gate.disarm()
+            ready = gate.ready_at()
+            if ready is None:
+                self.stats.gate_timeouts += 1
+                return limit
+            return max(release_s, ready)
+        return release_s

@@ -2,7 +2,7 @@ import asyncio
 
 import pytest
 
-from onboard.loop import FixedRateLoop, LoopSnapshot, Overrun
+from onboard.loop import ArrivalGate, FixedRateLoop, LoopSnapshot, Overrun
 
 
 class FakeClock:
@@ -157,3 +157,116 @@ def test_phase_delays_the_first_deadline_and_all_after_it() -> None:
                        phase=lambda: 0.0234)  # fmt: skip
     run(lp, 3)
     assert [round((s - 1000.0) * 1e3, 6) for s in starts] == [3.4, 13.4, 23.4]  # 23.4 ms mod 10 ms
+
+
+# ----------------------------------------------------------------------------- the neighbour gate
+
+
+class GateSleeper:
+    """A sleeper on the fake clock that delivers scheduled state arrivals to the gate while it sleeps."""
+
+    def __init__(self, clk: FakeClock, arrivals: list[tuple[float, int]]) -> None:
+        self.clk = clk
+        self.arrivals = sorted(arrivals)
+        self.gate: ArrivalGate | None = None
+        self.woken = False
+
+    async def sleep_until(self, deadline_s: float, *, wakeable: bool = False) -> None:
+        while self.arrivals and self.arrivals[0][0] <= deadline_s:
+            t, rid = self.arrivals.pop(0)
+            self.clk.t = max(self.clk.t, t)
+            assert self.gate is not None
+            self.gate.arrived(rid, t)
+            await asyncio.sleep(0)  # the wake-up posted with call_soon_threadsafe runs here
+            if self.woken:
+                self.woken = False
+                if wakeable:
+                    return
+        self.clk.t = max(self.clk.t, deadline_s)
+
+    def wake(self) -> None:
+        self.woken = True
+
+    def close(self) -> None:
+        pass
+
+
+def gated_run(
+    arrivals: list[tuple[float, int]], n: int, max_wait_s: float = 0.004
+) -> tuple[list[float], list[float], FixedRateLoop]:
+    clk = FakeClock()
+    sl = GateSleeper(clk, arrivals)
+    gate = ArrivalGate((1, 2), max_wait_s)
+    sl.gate = gate
+    starts: list[float] = []
+    lates: list[float] = []
+
+    def tick(now: float, dt: float, late: float) -> None:
+        starts.append(round((now - 1000.0) * 1e3, 6))
+        lates.append(round(late * 1e6, 3))
+
+    lp = FixedRateLoop(100.0, tick, clock=clk, sleeper=sl, gate=gate)
+    run(lp, n)
+    return starts, lates, lp
+
+
+def on_time(k: int) -> list[tuple[float, int]]:
+    """Both in-neighbours' states of period k, arrived before its release (0.5 and 0.2 ms before)."""
+    return [(1000.0 + k * 0.01 - 0.0005, 1), (1000.0 + k * 0.01 - 0.0002, 2)]
+
+
+def test_gate_releases_at_the_deadline_when_the_states_are_there() -> None:
+    starts, lates, lp = gated_run([a for k in range(5) for a in on_time(k)], 4)
+    assert starts == [0.0, 10.0, 20.0, 30.0]
+    assert lates == [0.0] * 4
+    s = lp.stats.snapshot()
+    assert s.gate_waits == 0 and s.gate_timeouts == 0
+
+
+def test_gate_waits_for_the_last_state_and_measures_lateness_from_its_arrival() -> None:
+    # period 2: robot 2's state comes 3 ms after the release; the tick runs at its arrival, not a period later
+    arrivals = [*on_time(0), *on_time(1), (1000.0195, 1), (1000.023, 2), *on_time(3)]
+    starts, lates, lp = gated_run(arrivals, 4)
+    assert starts == [0.0, 10.0, 23.0, 30.0]  # the deadlines stay absolute: 30 ms, not 33 ms
+    assert lates == [0.0] * 4
+    s = lp.stats.snapshot()
+    assert s.gate_waits == 1 and s.gate_timeouts == 0
+
+
+def test_gate_window_ends_at_max_wait_without_the_state() -> None:
+    starts, lates, lp = gated_run([*on_time(0), (1000.0095, 1), *on_time(2)], 3)
+    assert starts == [0.0, 14.0, 20.0]  # nothing from robot 2 in period 1: released 4 ms after the deadline
+    assert lates == [0.0] * 3  # lateness counts from the window's end
+    s = lp.stats.snapshot()
+    assert s.gate_waits == 1 and s.gate_timeouts == 1
+    starts, lates, lp = gated_run(on_time(0), 3)
+    assert starts == [0.0, 14.0, 24.0]
+    assert lp.stats.snapshot().gate_timeouts == 2
+
+
+def test_gate_window_must_be_shorter_than_the_period() -> None:
+    with pytest.raises(ValueError, match="max_wait_s"):
+        FixedRateLoop(100.0, lambda now, dt, late: None, gate=ArrivalGate((1,), 0.01))
+    with pytest.raises(ValueError, match="max_wait_s"):
+        ArrivalGate((1,), -0.001)
+
+
+def test_arrival_gate_wakes_only_when_armed_and_complete() -> None:
+    woken: list[int] = []
+    g = ArrivalGate((1, 2), 0.004)
+    g.bind(lambda: woken.append(1))
+    g.arrived(1, 5.0)
+    g.arrived(1, 5.1)  # a second state of the same robot does not complete the set
+    g.arrived(7, 5.2)  # not an in-neighbour
+    assert g.ready_at() is None
+    g.arrived(2, 5.3)
+    assert g.ready_at() == 5.3 and woken == []  # complete before the loop waited: no wake-up posted
+    g.reset()
+    assert g.ready_at() is None
+    g.arm()
+    g.arrived(2, 6.0)
+    g.arrived(1, 6.1)
+    assert g.ready_at() == 6.1 and woken == [1]
+    g.arrived(1, 6.2)  # already complete: nothing more
+    assert woken == [1]
+    assert ArrivalGate((), 0.0).ready_at() == float("-inf")  # a robot without in-neighbours never waits
