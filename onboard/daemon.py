@@ -59,8 +59,9 @@ from onboard.core.statemachine import StartRefused, State, StateMachine, Transit
 from onboard.core.stats import LogHistogram
 from onboard.hardware import BoardEvent, BoardLimits, LinkFactory, MotorBoard, fault_names
 from onboard.health import HEALTH_EVERY_S, health_payload
-from onboard.loop import FixedRateLoop, LoopSnapshot, Overrun
+from onboard.loop import ArrivalGate, FixedRateLoop, LoopSnapshot, Overrun
 from onboard.recording import Recorder, columns
+from onboard.timer import TICK_SPIN_S, best_sleeper
 
 STOP_CONFIRM_S = 0.3
 SHUTDOWN_BUDGET_S = 0.6
@@ -72,6 +73,10 @@ PHASE_STEP_S = 0.002
 """Tick phase per graph hop: robot at depth d ticks at wall-clock phase d·PHASE_STEP_S of the control period,
 so that its in-neighbours' states of this period (published ~1 ms after their tick, delivered in ~0.5 ms) are
 already there: neighbour ages of ~2 ms instead of anywhere in one period."""
+NEIGHBOUR_WAIT_S = 0.004
+"""How long past its release a follower's tick waits for the last in-neighbour's state of the period
+(:class:`onboard.loop.ArrivalGate`): a state that misses the phase is used on arrival instead of a period
+later; a neighbour that sent nothing costs the tick at most this much."""
 
 
 # ------------------------------------------------------------------------------------------- hooks
@@ -212,6 +217,8 @@ class Daemon:
             clock=mono,
             on_event=self._on_board_event,
         )
+        self.gate = ArrivalGate(self.in_neighbours, NEIGHBOUR_WAIT_S) if self.in_neighbours else None
+        self.sleeper = best_sleeper(mono, TICK_SPIN_S)
         zcfg = zenoh_config
         if zcfg is None:
             zcfg = session_config(cfg.zenoh, file=opts.zenoh_config_file)
@@ -227,6 +234,7 @@ class Daemon:
             watched=self.out_neighbours,
             wall=wall,
             mono=mono,
+            on_arrival=None if self.gate is None else self.gate.arrived,
         )
         self.depth = _depths(self.formation)[self.rid]
         self._beat_every = max(1, round(cfg.rates.control_hz / HEARTBEAT_HZ))
@@ -238,6 +246,8 @@ class Daemon:
             stats_every_s=STATS_PERIOD_S,
             phase=self._phase_delay,
             on_overrun=self._on_overrun,
+            sleeper=self.sleeper,
+            gate=self.gate,
         )
         self._overrun_logged: deque[float] = deque(maxlen=OVERRUN_LOGS_PER_S)
         self.overruns_not_logged = 0
@@ -889,6 +899,7 @@ class Daemon:
             with contextlib.suppress(Exception):
                 await asyncio.wait_for(self.board.close(), 0.2)
             self.bus.close()
+            self.sleeper.close()
             if self.recorder is not None:
                 self.recorder.close()
             for sig in (signal.SIGTERM, signal.SIGINT):

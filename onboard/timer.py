@@ -224,10 +224,10 @@ class AsyncioSleeper:
         return None
 
 
-def best_sleeper(clock: Callable[[], float] = time.monotonic) -> Sleeper:
-    """A :class:`TimerFdSleeper` where the platform has timerfd and ``clock`` is the monotonic clock it
-    runs on; :class:`AsyncioSleeper` otherwise."""
+def best_sleeper(clock: Callable[[], float] = time.monotonic, spin_s: float = 0.0) -> Sleeper:
+    """A :class:`TimerFdSleeper` (with ``spin_s``) where the platform has timerfd and ``clock`` is the
+    monotonic clock it runs on; :class:`AsyncioSleeper` otherwise."""
     if clock is time.monotonic:
         with contextlib.suppress(TimerUnavailable):
-            return TimerFdSleeper(clock)
+            return TimerFdSleeper(clock, spin_s)
     return AsyncioSleeper(clock)

@@ -50,12 +50,15 @@ class Bus:
         watched: tuple[int, ...] = (),
         wall: Callable[[], float] = time.time,
         mono: Callable[[], float] = time.monotonic,
+        on_arrival: Callable[[int, float], None] | None = None,
     ) -> None:
         """``in_neighbours``: the robots whose states and liveliness this robot reads. ``watched``: robots it
         only watches (its out-neighbours): their heartbeats (the state at ~10 Hz) and liveliness, handed to
         ``on_state`` and ``on_alive`` like the others. ``on_state`` is called from :meth:`deliver_states`,
         with the wall-clock and monotonic times (``wall``, ``mono``) at which the sample arrived. ``on_halt``:
-        the fleet's halt notices (``<prefix>/robot/*/halt``, the own one excluded); None: not subscribed."""
+        the fleet's halt notices (``<prefix>/robot/*/halt``, the own one excluded); None: not subscribed.
+        ``on_arrival(robot_id, mono)``: told on Zenoh's thread of each state as it is queued (the loop's tick
+        gate, :class:`onboard.loop.ArrivalGate`); it must be thread-safe and quick."""
         self._config = config
         self.keys = keys
         self.robot_id = robot_id
@@ -82,6 +85,7 @@ class Bus:
         self._wall = wall
         self._mono = mono
         self._states: deque[tuple[int, bytes, float, float]] = deque()
+        self._on_arrival = on_arrival
 
     @property
     def is_open(self) -> bool:
@@ -96,7 +100,7 @@ class Bus:
             loop.call_soon_threadsafe(fn, *args)
 
     def _state_cb(self, rid: int) -> Callable[[Any], None]:
-        states, wall, mono = self._states, self._wall, self._mono
+        states, wall, mono, arrival = self._states, self._wall, self._mono, self._on_arrival
 
         def cb(sample: Any) -> None:
             if self._closed:
@@ -105,7 +109,10 @@ class Bus:
                 with contextlib.suppress(IndexError):
                     states.popleft()
                     self.states_dropped += 1
-            states.append((rid, sample.payload.to_bytes(), wall(), mono()))
+            t = mono()
+            states.append((rid, sample.payload.to_bytes(), wall(), t))
+            if arrival is not None:
+                arrival(rid, t)
 
         return cb
 
