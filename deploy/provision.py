@@ -50,6 +50,7 @@ import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
+from deploy import doctor
 from deploy.certs import Pki
 from deploy.inventory import load_inventory
 from deploy.remote import build_wheel, install_commands
@@ -100,11 +101,14 @@ def build_parser() -> argparse.ArgumentParser:
                 metavar="DIR",
                 help="more wheels for the hosts, preferred over PyPI's (e.g. eclipse-zenoh for glibc 2.27)",
             )
+    doctor.add_parser(sub)
     return p
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    if args.command == "doctor":
+        return doctor.run(args)
     try:
         fleet = load_scenario(args.fleet)
         inv = load_inventory(args.inventory, fleet)
