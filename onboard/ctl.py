@@ -1,7 +1,7 @@
 """``onboard-ctl``: the operator's command on the ground station, over the fleet's Zenoh router.
 
     onboard-ctl [--config FLEET.yaml] [--zenoh-config FILE] [--connect ENDPOINT] [--timeout S]
-                status [--wait S] [--json]
+                status [--wait S] [--json] [--watch [--interval S]]
     onboard-ctl ... start [--at TIME | --in SECONDS]
     onboard-ctl ... stop [--reason TEXT]
     onboard-ctl ... estop [--reason TEXT]
@@ -270,6 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     s = sub.add_parser("status", help="robots alive, their state, ages, formation errors")
     s.add_argument("--wait", type=float, default=1.5, metavar="S", help="listen for S seconds (default 1.5)")
     s.add_argument("--json", action="store_true", help="one JSON document instead of the table")
+    s.add_argument("--watch", action="store_true", help="redraw the table (with loop and link health)")
+    s.add_argument("--interval", type=float, default=1.0, metavar="S", help="--watch: every S s (default 1)")
     s = sub.add_parser("start", help="start the formation at a given wall time")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--at", metavar="TIME", help="Unix seconds or ISO 8601 (e.g. 2026-05-01T14:30:00Z)")
@@ -368,6 +370,8 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     keys = Keys.for_fleet(fleet.zenoh.key_prefix, fleet.name)
     at: float | None = None
+    if args.command == "status" and args.watch and not args.interval > 0:
+        return config_error("onboard-ctl", f"--interval {args.interval:g}: expected seconds > 0")
     if args.command == "start":
         now = time.time()
         try:
@@ -389,6 +393,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
         return config_error("onboard-ctl", f"zenoh configuration: {text}")
     try:
+        if args.command == "status" and args.watch:
+            from onboard.ctl_watch import watch
+
+            return watch(session, fleet, keys, args.interval, sys.stdout, tty=sys.stdout.isatty())
         if args.command == "status":
             views = collect(session, fleet, keys, args.wait)
             now_wall, now_mono = time.time(), time.monotonic()
