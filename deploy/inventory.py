@@ -12,6 +12,7 @@ from typing import Any
 import yaml
 
 from onboard.core.config import FleetConfig
+from onboard.link.ports import STM32_BRIDGE
 
 # The install prefix on the hosts (venv, uv, Python); the unit files in systemd/ name this one.
 DEFAULT_PREFIX = "/opt/onboard"
@@ -26,8 +27,8 @@ class InventoryError(ValueError):
 class Bridge:
     """How the STM32 is attached: a USB-UART bridge (vendor/product/serial) or a Jetson UART (``ttyTHS1``)."""
 
-    vendor: str = FTDI_VENDOR
-    product: str = "6001"
+    vendor: str = STM32_BRIDGE.vendor  # the robot's software knows the bridge IDs (onboard --list-ports)
+    product: str = STM32_BRIDGE.product
     serial: str | None = None
     uart: str | None = None
 
