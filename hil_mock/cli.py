@@ -13,7 +13,7 @@ import sys
 from collections.abc import Callable, Sequence
 from typing import NoReturn, cast
 
-from hil_mock import faults, fleet_cli, matrix, netproxy_cli, plot_cli, sim_cli, stm32_cli
+from hil_mock import export_cli, faults, fleet_cli, matrix, netproxy_cli, plot_cli, sim_cli, stm32_cli
 from onboard import __version__
 from onboard.cli import OneLineParser, run_entry
 
@@ -22,6 +22,7 @@ Register = Callable[["argparse._SubParsersAction[argparse.ArgumentParser]"], Non
 SUBCOMMANDS: tuple[Register, ...] = (
     sim_cli.register,
     plot_cli.register,
+    export_cli.register,
     stm32_cli.register,
     fleet_cli.register,
     matrix.register,

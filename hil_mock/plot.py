@@ -115,15 +115,16 @@ def _funnel_figure(plt: Any, cfg: FleetConfig, trace: Trace, followers: list[int
     return fig
 
 
-def plot_trace(cfg: FleetConfig, trace: Trace, out_dir: str | Path) -> list[Path]:
-    """Write the figures into ``out_dir`` (created); returns the paths written."""
+def plot_trace(cfg: FleetConfig, trace: Trace, out_dir: str | Path, note: str | None = None) -> list[Path]:
+    """Write the figures into ``out_dir`` (created); returns the paths written. ``note``: said in every
+    title (e.g. that the states are the robots' estimates)."""
     plt = require_matplotlib()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t = list(trace["t_s"])
     ids = [r.id for r in cfg.robots]
     followers = [r.id for r in cfg.robots if r.role != "leader"]
-    title = f"{cfg.name} ({trace.meta.get('controller', cfg.controller.kind)})"
+    title = f"{cfg.name} ({trace.meta.get('controller', cfg.controller.kind)}{'; ' + note if note else ''})"
     written: list[Path] = []
 
     def save(fig: Any, name: str) -> None:

@@ -1,5 +1,5 @@
 """``hil-mock sim``: run a scenario in the fast lockstep simulator, print a table, write the JSON report,
-optionally the trace (JSON lines) and the plots."""
+optionally the trace (MCAP or JSON lines) and the plots."""
 
 from __future__ import annotations
 
@@ -59,7 +59,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "--sensors", action="store_true", help="control on estimates from encoder + MPU6050 models (sensing)"
     )
     p.add_argument("--json", type=Path, metavar="OUT", help="write the JSON report here")
-    p.add_argument("--trace", type=Path, metavar="OUT", help="write the per-tick trace (JSON lines) here")
+    p.add_argument(
+        "--trace",
+        type=Path,
+        metavar="OUT",
+        help="write the per-tick trace here: MCAP, or JSON lines for a .jsonl OUT",
+    )
     p.add_argument("--plot", type=Path, metavar="DIR", help="write PNG plots into DIR (needs matplotlib)")
     p.add_argument("--check", action="store_true", help="exit 1 if one of the report's claims is false")
     p.add_argument("--quiet", action="store_true", help="no table on stdout")
@@ -110,7 +115,12 @@ def run(args: argparse.Namespace) -> int:
         args.json.write_text(json.dumps(report, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     if args.trace is not None:
         args.trace.parent.mkdir(parents=True, exist_ok=True)
-        result.trace.write_jsonl(args.trace)
+        if args.trace.suffix == ".jsonl":
+            result.trace.write_jsonl(args.trace)
+        else:
+            from hil_mock.recordings import write_trace_mcap
+
+            write_trace_mcap(result.trace, args.trace, result.cfg)
     if args.plot is not None:
         from hil_mock.plot import plot_trace
 

@@ -9,7 +9,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from hil_mock.report import Trace
+from hil_mock.recordings import read_trace
 from hil_mock.stallprobe import Stall, overlapping
 from onboard.core.statemachine import State
 from onboard.core.stats import percentile
@@ -43,7 +43,7 @@ def recording_stats(
     and ``late_wakeups_host_stall``, those of them during which the stall probe was held off too (``stalls``):
     the host's doing, not ours. A tick's own work takes a fraction of a millisecond, so an overrun (work
     ending past the next deadline) follows such a wake-up."""
-    trace = Trace.read_jsonl(path)
+    trace = read_trace(path)  # MCAP or JSON lines
     if not len(trace) or "t_s" not in trace:
         return {}
     t = trace["t_s"]

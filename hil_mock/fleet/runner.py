@@ -54,6 +54,7 @@ from hil_mock.fleet.processes import (
 from hil_mock.fleet.rundir import fleet_file_for_run, zenoh_client_config
 from hil_mock.fleet.schedule import Action, actions, due
 from hil_mock.fleet.truth import read_truth, truth_trace
+from hil_mock.recordings import read_trace, write_truth_mcap
 from hil_mock.report import Trace, build_report
 from hil_mock.stallprobe import ProbeJournal, Stall, overlapping, read_probe_journal
 from onboard.core.config import FleetConfig, RobotConfig
@@ -260,9 +261,12 @@ class FleetRun:
         return path
 
     def _recording(self, kind: str, rid: int, suffix: str = "") -> Path:
-        base = self.opts.record_dir if self.opts.record_dir is not None else self.run_dir
+        """A daemon's recording (``robot<id>.mcap``: in ``--record DIR`` if given), or a mock's true-state
+        trace (``truth<id>.jsonl``, in the run directory; ``--record DIR`` gets it as ``truth<id>.mcap``)."""
+        keep = self.opts.record_dir is not None and kind == "robot"
+        base = self.opts.record_dir if keep and self.opts.record_dir is not None else self.run_dir
         base.mkdir(parents=True, exist_ok=True)
-        return base / f"{kind}{rid}{suffix}.jsonl"
+        return base / f"{kind}{rid}{suffix}.{'mcap' if kind == 'robot' else 'jsonl'}"
 
     def start_mocks(self) -> None:
         cmd = console_script("hil-mock") or [sys.executable, "-m", "hil_mock.cli"]
@@ -311,7 +315,7 @@ class FleetRun:
 
     def _spawn_daemon(self, r: RobotConfig) -> Child:
         """Robot ``r``'s daemon, as systemd starts onboard@.service; a restart is a new life with its own log,
-        notify socket and recording (``daemon2.1.log``, ``robot2.1.jsonl``)."""
+        notify socket and recording (``daemon2.1.log``, ``robot2.1.mcap``)."""
         life = self.lives.get(r.id, 0)
         suffix = f".{life}" if life else ""
         cmd = console_script("onboard") or [sys.executable, "-m", "onboard.cli"]
@@ -676,8 +680,12 @@ class FleetRun:
         recordings: dict[int, Trace] = {}
         for rid in self.ids:
             with contextlib.suppress(OSError, ValueError):
-                recordings[rid] = Trace.read_jsonl(self._recording("robot", rid))
+                recordings[rid] = read_trace(self._recording("robot", rid))
         trace = truth_trace(self.cfg, truths, self.start_at, t_end, recordings=recordings)
+        if self.opts.record_dir is not None:  # the plants' true states next to the daemons' recordings
+            for rid in self.ids:
+                path = self.opts.record_dir / f"truth{rid}.mcap"
+                write_truth_mcap(path, self.cfg, rid, truths[rid], self.start_at)
         self._probe_journals = [read_probe_journal(read_journal(p.log_path)) for p in self.probes]
         self._stalls = [s for j in self._probe_journals for s in j.stalls]
         rep = build_report(self.cfg, trace)
