@@ -20,6 +20,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable
+from importlib.util import find_spec
 from pathlib import Path
 from typing import Any
 
@@ -243,6 +244,10 @@ def register(sub: Any) -> None:
         help="the motor boards: the Python mock (default) or the firmware under QEMU (builds it when missing "
         "or stale; needs gcc-arm-none-eabi, libnewlib-arm-none-eabi, qemu-system-arm)",
     )
+    p.add_argument(
+        "--foxglove", type=int, nargs="?", const=8765, metavar="PORT",
+        help="serve the live view on ws://127.0.0.1:PORT (default 8765) during the run (docs/live-view.md)",
+    )  # fmt: skip
     p.add_argument("--quiet", action="store_true", help="no progress line and no table")
     p.set_defaults(func=run)
 
@@ -267,6 +272,11 @@ def run(args: argparse.Namespace) -> int:
         return 2
     if args.duration is not None and not args.duration > 0:
         print("hil-mock fleet: --duration must be > 0", file=sys.stderr)
+        return 2
+    if args.foxglove is not None and (not 0 <= args.foxglove <= 65535 or find_spec("foxglove") is None):
+        print(
+            "hil-mock fleet: --foxglove PORT (0-65535) needs the ground extra (foxglove-sdk)", file=sys.stderr
+        )
         return 2
 
     mock_args: dict[int, list[str]] = {}
@@ -313,6 +323,7 @@ def run(args: argparse.Namespace) -> int:
         stop_event=stop,
         realtime=args.realtime,
         mock_args=mock_args,
+        foxglove_port=args.foxglove,
     )
     try:
         result = run_fleet(cfg, opts)

@@ -2,6 +2,7 @@
 
     onboard-ctl [--config FLEET.yaml] [--zenoh-config FILE] [--connect ENDPOINT] [--timeout S]
                 status [--wait S] [--json] [--watch [--interval S]]
+    onboard-ctl ... foxglove [--port 8765] [--host 127.0.0.1] [--layout FILE]
     onboard-ctl ... start [--at TIME | --in SECONDS]
     onboard-ctl ... stop [--reason TEXT]
     onboard-ctl ... estop [--reason TEXT]
@@ -272,6 +273,10 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--json", action="store_true", help="one JSON document instead of the table")
     s.add_argument("--watch", action="store_true", help="redraw the table (with loop and link health)")
     s.add_argument("--interval", type=float, default=1.0, metavar="S", help="--watch: every S s (default 1)")
+    s = sub.add_parser("foxglove", help="live view: a Foxglove WebSocket server fed from the fleet")
+    s.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0: any free port)")
+    s.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
+    s.add_argument("--layout", metavar="FILE", help="write the fleet's Foxglove layout to FILE and exit")
     s = sub.add_parser("start", help="start the formation at a given wall time")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--at", metavar="TIME", help="Unix seconds or ISO 8601 (e.g. 2026-05-01T14:30:00Z)")
@@ -372,6 +377,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     at: float | None = None
     if args.command == "status" and args.watch and not args.interval > 0:
         return config_error("onboard-ctl", f"--interval {args.interval:g}: expected seconds > 0")
+    if args.command == "foxglove" and not 0 <= args.port <= 65535:
+        return config_error("onboard-ctl", f"--port {args.port}: expected 0-65535")
+    if args.command == "foxglove" and args.layout:
+        from onboard.ground.layout import write_layout
+
+        return write_layout(fleet, args.layout)
     if args.command == "start":
         now = time.time()
         try:
@@ -393,6 +404,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 1
         return config_error("onboard-ctl", f"zenoh configuration: {text}")
     try:
+        if args.command == "foxglove":  # the ground extra's foxglove-sdk: imported only there
+            from onboard.ground.foxglove import serve
+
+            return serve(session, fleet, args.host, args.port)
         if args.command == "status" and args.watch:
             from onboard.ctl_watch import watch
 

@@ -61,6 +61,7 @@ class FleetOptions:
     realtime: Literal["auto", "on", "off"] = "auto"
     progress: Callable[[str], None] | None = None
     stop_event: threading.Event | None = None  # set it (e.g. from a signal handler) to end the run early
+    foxglove_port: int | None = None  # serve the live view (onboard.ground, docs/live-view.md) on this port
 
 
 @dataclass

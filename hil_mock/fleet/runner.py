@@ -96,6 +96,7 @@ class FleetRun:
         self.notify: dict[int, NotifyReceiver] = {}
         self.devices: dict[int, str] = {}
         self.bus: FleetBus | None = None
+        self.live: Any = None  # the live view on the operator's session (--foxglove)
         self.start_at: float | None = None
         self.events: list[dict[str, Any]] = []
         self.stopped_by: str | None = None
@@ -653,6 +654,8 @@ class FleetRun:
                 os.kill(self.daemons[rid].pid, signal.SIGCONT)
         stop_all(self.daemons.values())
         stop_all(self.mocks.values())
+        if self.live is not None:
+            self.live.close()
         if self.bus is not None:
             self.bus.close()
             self.bus = None
@@ -902,6 +905,11 @@ def run_fleet(cfg: FleetConfig, opts: FleetOptions | None = None) -> FleetResult
         run.start_proxies()
         run.start_mocks()
         run.bus = FleetBus(run.cfg, run.endpoint)
+        if opts.foxglove_port is not None:
+            from onboard.ground.foxglove import LiveView
+
+            run.live = LiveView(run.bus.session, run.cfg, port=opts.foxglove_port)
+            run._say(f"foxglove: ws://127.0.0.1:{run.live.port}")
         run.start_daemons()
         run.wait_ready()
         run.send_start()
