@@ -3,6 +3,7 @@
     onboard-ctl [--config FLEET.yaml] [--zenoh-config FILE] [--connect ENDPOINT] [--timeout S]
                 status [--wait S] [--json] [--watch [--interval S]]
     onboard-ctl ... foxglove [--port 8765] [--host 127.0.0.1] [--layout FILE]
+    onboard-ctl ... record OUT.mcap [--duration S]
     onboard-ctl ... start [--at TIME | --in SECONDS]
     onboard-ctl ... stop [--reason TEXT]
     onboard-ctl ... estop [--reason TEXT]
@@ -38,7 +39,7 @@ from dataclasses import dataclass
 from typing import Any, NoReturn
 
 from firmware_protocol.jsontext import depth_within
-from onboard import __version__
+from onboard import __version__, ctl_record
 from onboard.cli import OneLineParser, config_error, load_fleet_or_exit
 from onboard.entry import run as run_entry
 
@@ -277,6 +278,7 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--port", type=int, default=8765, help="TCP port (default 8765; 0: any free port)")
     s.add_argument("--host", default="127.0.0.1", help="address to listen on (default 127.0.0.1)")
     s.add_argument("--layout", metavar="FILE", help="write the fleet's Foxglove layout to FILE and exit")
+    ctl_record.add_parser(sub)
     s = sub.add_parser("start", help="start the formation at a given wall time")
     g = s.add_mutually_exclusive_group()
     g.add_argument("--at", metavar="TIME", help="Unix seconds or ISO 8601 (e.g. 2026-05-01T14:30:00Z)")
@@ -383,6 +385,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         from onboard.ground.layout import write_layout
 
         return write_layout(fleet, args.layout)
+    if args.command == "record" and (problem := ctl_record.args_error(args)) is not None:
+        return config_error("onboard-ctl", problem)
     if args.command == "start":
         now = time.time()
         try:
