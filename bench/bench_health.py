@@ -5,8 +5,8 @@ the bytes from the client to the router. Three phases of the same length, in thi
 keep-alives: the baseline), the robot's state stream as the daemon publishes it (104-byte states at the
 control rate, every tenth also on the heartbeat key), and the health message at 10 Hz, built by
 ``health_payload`` for a follower with two in-neighbours (the largest in the paper's fleet). Prints the
-payload sizes and each phase's bytes/s on the link, and the health message's added bytes/s against the
-state stream's.
+payload sizes, the time to build each (per message and per second of the loop), each phase's bytes/s on
+the link, and the health message's added bytes/s against the state stream's.
 
     .venv/bin/python bench/bench_health.py [--seconds 5]
 """
@@ -121,6 +121,19 @@ def main() -> None:
         health_pub.put(_health(), encoding=zenoh.Encoding.APPLICATION_JSON)
 
     print(f"health payload: {len(_health())} B (follower, 2 in-neighbours); state payload: {wire.SIZE} B")
+    n = 20000
+    t0 = time.perf_counter()
+    for _ in range(n):
+        _health()
+    t_health = (time.perf_counter() - t0) / n
+    msg = NeighbourState(3, 1, time.time_ns(), st, 4, 1234)
+    t0 = time.perf_counter()
+    for _ in range(n):
+        wire.encode(msg)
+    t_state = (time.perf_counter() - t0) / n
+    per_s_h, per_s_s = t_health / HEALTH_EVERY_S * 1e6, t_state * CONTROL_HZ * 1e6
+    print(f"building: health {t_health * 1e6:.1f} µs, a state {t_state * 1e6:.2f} µs")
+    print(f"per second of the loop: health {per_s_h:.0f} µs, states {per_s_s:.0f} µs")
     idle = phase("idle (baseline)", 0.0, None)
     states = phase(f"state stream ({CONTROL_HZ:g} Hz + heartbeat)", CONTROL_HZ, put_state)
     health = phase(f"health ({1 / HEALTH_EVERY_S:g} Hz)", 1 / HEALTH_EVERY_S, put_health)
