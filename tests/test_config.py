@@ -36,6 +36,7 @@ from onboard.core.config import (
     ProfileSegment,
     RobotConfig,
     ShapeConfig,
+    WiringConfig,
     fleet_to_data,
     parse_fleet,
 )
@@ -680,7 +681,7 @@ def test_a_default_exists_in_one_place() -> None:
     1.0 in FtppcParams), and the parameter objects built from the fleet file (FtppcParams, EstimatorParams)
     have no defaults at all (derived fields are computed from the config)."""
     schema = {c for c in _core_dataclasses() if c.__module__ == FleetConfig.__module__} | {VehicleParams}
-    assert len(schema) == 17, schema  # the 15 sections, Outage and VehicleParams
+    assert len(schema) == 18, schema  # the 15 sections, Outage, WiringConfig and VehicleParams
     keys = {f.name for c in schema for f in dataclasses.fields(c)}
     assert {"delta_hat_max", "dead_zone_xi", "fusion", "telemetry_hz"} <= keys
     doubled = [
@@ -715,3 +716,38 @@ def test_the_core_imports_no_yaml() -> None:
     )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert r.stdout.strip() == "[]"
+
+
+# --- robots[k].wiring (docs/bringup.md) ------------------------------------------------------------------
+
+
+def test_wiring_defaults_and_forms() -> None:
+    cfg = parse_fleet(_base())
+    assert cfg.robot(1).wiring == WiringConfig()
+    assert cfg.robot(1).wiring.imu_map == ((1, 0), (1, 1), (1, 2))
+    data = copy.deepcopy(_base())
+    data["robots"][1]["wiring"] = {"motor_sign": [1, -1, 1, 1], "imu_axes": "-yxz"}
+    w = parse_fleet(data).robot(1).wiring
+    assert w.motor_sign == (1, -1, 1, 1) and w.encoder_sign == (1, 1, 1, 1)
+    assert w.imu_map == ((-1, 1), (1, 0), (1, 2))
+    assert parse_fleet(fleet_to_data(parse_fleet(data))) == parse_fleet(data)
+
+
+@pytest.mark.parametrize(
+    ("wiring", "expected"),
+    [
+        (
+            {"motor_sign": [1, 0, 1, 1]},
+            "robots[1].wiring.motor_sign: expected 4 signs, each 1 or -1, got [1, 0, 1, 1]",
+        ),
+        ({"encoder_sign": [1, 1, 1]}, "robots[1].wiring.encoder_sign: expected 4 items, got 3"),
+        ({"imu_axes": "+x+x+z"}, "robots[1].wiring.imu_axes: expected a signed permutation of x, y, z"),
+        ({"imu_axes": "xy"}, "robots[1].wiring.imu_axes: expected a signed permutation of x, y, z"),
+        ({"imu_axis": "xyz"}, "robots[1].wiring.imu_axis: unknown key"),
+    ],
+)
+def test_wiring_errors_name_the_field(wiring: Data, expected: str) -> None:
+    data = copy.deepcopy(_base())
+    data["robots"][1]["wiring"] = wiring
+    message = _error(data)
+    assert expected in message and "\n" not in message, message

@@ -6,6 +6,7 @@ Pure: reading the file and its YAML is the shell's (:mod:`onboard.fleetfile`: ``
 """
 
 from onboard.core.config.schema import (
+    WHEELS,
     ControllerConfig,
     FailsafeConfig,
     FleetConfig,
@@ -23,14 +24,18 @@ from onboard.core.config.schema import (
     SensorsConfig,
     SerialConfig,
     ShapeConfig,
+    WiringConfig,
     ZenohConfig,
     fleet_to_data,
+    format_imu_axes,
+    parse_imu_axes,
 )
 from onboard.core.config.validation import SERIAL_BAUD_MAX, SERIAL_BAUD_MIN, FleetConfigError, parse_fleet
 
 __all__ = [
     "SERIAL_BAUD_MAX",
     "SERIAL_BAUD_MIN",
+    "WHEELS",
     "ControllerConfig",
     "FailsafeConfig",
     "FleetConfig",
@@ -49,7 +54,10 @@ __all__ = [
     "SensorsConfig",
     "SerialConfig",
     "ShapeConfig",
+    "WiringConfig",
     "ZenohConfig",
     "fleet_to_data",
+    "format_imu_axes",
     "parse_fleet",
+    "parse_imu_axes",
 ]

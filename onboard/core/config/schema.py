@@ -46,6 +46,55 @@ Fusion = Literal["kalman", "complementary", "encoders", "gyro"]
 """The estimator's heading sources (``sensors.fusion``; each has its class in onboard.core.estimator)."""
 
 
+WHEELS = ("front-left", "rear-left", "front-right", "rear-right")
+"""The wheels in the protocol's order (TorqueCommand, Telemetry's encoder counts)."""
+
+
+def parse_imu_axes(text: str) -> tuple[tuple[int, int], tuple[int, int], tuple[int, int]] | None:
+    """``imu_axes`` as (sign, raw axis index) for the robot's x, y, z; None unless a signed permutation of
+    x, y, z (``"xyz"``, ``"+x+y+z"``, ``"-y+x+z"``: a letter without a sign is +)."""
+    out: list[tuple[int, int]] = []
+    k = 0
+    while k < len(text):
+        sign = 1
+        if text[k] in "+-":
+            sign = -1 if text[k] == "-" else 1
+            k += 1
+        if k >= len(text) or text[k] not in "xyz":
+            return None
+        out.append((sign, "xyz".index(text[k])))
+        k += 1
+    if len(out) != 3 or sorted(a for _, a in out) != [0, 1, 2]:
+        return None
+    return (out[0], out[1], out[2])
+
+
+def format_imu_axes(axes: tuple[tuple[int, int], ...]) -> str:
+    """The inverse of :func:`parse_imu_axes` (always with signs: ``"+x+y+z"``)."""
+    return "".join(("+" if s > 0 else "-") + "xyz"[a] for s, a in axes)
+
+
+@dataclass(frozen=True)
+class WiringConfig:
+    """How this robot's motor board is wired (``robots[k].wiring``; docs/bringup.md finds the values).
+
+    motor_sign, encoder_sign: per wheel in the protocol's order (front-left, rear-left, front-right,
+    rear-right), 1 or -1: -1 reverses that wheel's torque (a motor wired backwards) or its encoder counts.
+    imu_axes: which MPU6050 axis, with which sign, is the robot's x (forward), y (left) and z (up), e.g.
+    ``"-y+x+z"``: robot x = -raw y, robot y = +raw x, robot z = +raw z (gyro and accelerometer alike).
+    The defaults are the board as the protocol describes it (nothing reversed)."""
+
+    motor_sign: tuple[int, int, int, int] = (1, 1, 1, 1)
+    encoder_sign: tuple[int, int, int, int] = (1, 1, 1, 1)
+    imu_axes: str = "+x+y+z"
+
+    @property
+    def imu_map(self) -> tuple[tuple[int, int], tuple[int, int], tuple[int, int]]:
+        """(sign, raw axis) for the robot's x, y, z (the identity if ``imu_axes`` is invalid: the
+        validation refuses such a file before anything uses it)."""
+        return parse_imu_axes(self.imu_axes) or ((1, 0), (1, 1), (1, 2))
+
+
 @dataclass(frozen=True)
 class RobotConfig:
     id: int
@@ -53,6 +102,7 @@ class RobotConfig:
     initial_pose: Pose
     initial_v_mps: float = 0.0
     initial_omega_radps: float = 0.0
+    wiring: WiringConfig = field(default_factory=WiringConfig)
 
 
 @dataclass(frozen=True)
@@ -212,12 +262,8 @@ class FailsafeConfig:
 
 @dataclass(frozen=True)
 class RecordingConfig:
-    """enabled: record every tick; directory: where; max_bytes: an MCAP recording continues in the next file
-    (``<stem>-0001.mcap`` ...) once this large (0: never)."""
-
     enabled: bool = False
     directory: str = "/var/lib/onboard/recordings"
-    max_bytes: int = 100_000_000
 
 
 @dataclass(frozen=True)

@@ -44,7 +44,9 @@ from onboard.core.config.schema import (
     SensorsConfig,
     SerialConfig,
     ShapeConfig,
+    WiringConfig,
     ZenohConfig,
+    parse_imu_axes,
 )
 from onboard.core.model import Pose, VehicleParams
 
@@ -93,6 +95,7 @@ _NON_NEGATIVE = _Check(lambda x: x >= 0, "a value >= 0")
 _UNIT_OPEN = _Check(lambda x: 0 < x < 1, "a value with 0 < value < 1")
 _UNIT_HALF_OPEN = _Check(lambda x: 0 <= x < 1, "a value with 0 <= value < 1")
 _ODD = _Check(lambda x: x > 0 and x % 2 == 1, "a positive odd integer")
+_SIGNS = _Check(lambda x: all(v in (-1, 1) for v in x), "4 signs, each 1 or -1")
 _NON_EMPTY = _Check(lambda x: len(x) > 0, "a non-empty string")
 
 
@@ -112,6 +115,14 @@ _VEHICLE_CHECKS = {
 _CHECKS: dict[type, dict[str, _Check]] = {
     VehicleParams: _VEHICLE_CHECKS,
     RobotConfig: {},
+    WiringConfig: {
+        "motor_sign": _SIGNS,
+        "encoder_sign": _SIGNS,
+        "imu_axes": _Check(
+            lambda x: parse_imu_axes(x) is not None,
+            'a signed permutation of x, y, z such as "+x+y+z" or "-y+x+z"',
+        ),
+    },
     ControllerConfig: {
         "m_s": _ODD,
         "n_s": _ODD,
@@ -172,7 +183,7 @@ _CHECKS: dict[type, dict[str, _Check]] = {
         "start_grace_s": _POSITIVE,
         "arm_lead_s": _POSITIVE,
     },
-    RecordingConfig: {"directory": _NON_EMPTY, "max_bytes": _NON_NEGATIVE},
+    RecordingConfig: {"directory": _NON_EMPTY},
     SensorsConfig: {
         "encoder_counts_per_rev": _POSITIVE,
         "wheel_slip": _NON_NEGATIVE,
@@ -254,6 +265,8 @@ def _describe(value: object) -> str:
         return "a mapping"
     if isinstance(value, list):
         return f"a list of {len(value)}"
+    if isinstance(value, tuple) and len(value) <= 8 and all(type(v) in (int, float) for v in value):
+        return "[" + ", ".join(repr(v) for v in value) + "]"  # a parsed list of numbers (wiring signs)
     return type(value).__name__
 
 
