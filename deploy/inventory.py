@@ -5,18 +5,23 @@ file (every robot has a host, and no other); the format is in :mod:`deploy.provi
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Callable
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import yaml
 
+from deploy.systemd_versions import BASELINE
 from onboard.core.config import FleetConfig
 from onboard.link.ports import STM32_BRIDGE
 
 # The install prefix on the hosts (venv, uv, Python); the unit files in systemd/ name this one.
 DEFAULT_PREFIX = "/opt/onboard"
 FTDI_VENDOR = "0403"
+ARCHITECTURES = ("aarch64", "x86_64")
+"""What ``uname -m`` says on the hosts: the robots' Jetsons (aarch64), the edge server (x86_64)."""
+ROBOT_ARCH, ROUTER_ARCH = "aarch64", "x86_64"
 
 
 class InventoryError(ValueError):
@@ -39,6 +44,8 @@ class RobotHost:
     host: str
     user: str
     bridge: Bridge
+    arch: str = ROBOT_ARCH
+    systemd: int | None = None  # None: probed over ssh (systemctl --version) before rendering
 
 
 @dataclass(frozen=True)
@@ -47,6 +54,8 @@ class RouterHost:
     user: str
     address: str
     port: int = 7447
+    arch: str = ROUTER_ARCH
+    systemd: int | None = None  # None: probed over ssh, or BASELINE without a host
 
 
 @dataclass(frozen=True)
@@ -82,6 +91,23 @@ def _hex4(value: object, where: str) -> str:
     return s
 
 
+def _arch(value: object, where: str) -> str:
+    if value not in ARCHITECTURES:
+        raise InventoryError(f"{where}: expected one of {', '.join(ARCHITECTURES)} (uname -m), got {value!r}")
+    return str(value)
+
+
+def _systemd(value: object, where: str) -> int | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int) or value < BASELINE:
+        raise InventoryError(
+            f"{where}: expected the host's systemd version, an integer >= {BASELINE} (the first number "
+            f"`systemctl --version` prints), got {value!r}"
+        )
+    return value
+
+
 def _bridge(data: dict[str, Any], base: Bridge, where: str) -> Bridge:
     unknown = set(data) - {"vendor", "product", "serial", "uart"}
     if unknown:
@@ -102,12 +128,13 @@ def parse_inventory(data: object, fleet: FleetConfig, source: str = "<inventory>
     """Validate the inventory against the fleet: every robot of the fleet has a host, and no other."""
     try:
         top = _mapping(data, "inventory")
-        known = {"ssh_user", "python", "prefix", "realtime", "bridge", "router", "time", "robots"}
+        known = {"ssh_user", "python", "prefix", "realtime", "bridge", "systemd", "router", "time", "robots"}
         unknown = set(top) - known
         if unknown:
             raise InventoryError(f"unknown key(s) {sorted(unknown)} (expected some of {sorted(known)})")
         user = _str(top.get("ssh_user", "root"), "ssh_user")
         base = _bridge(_mapping(top.get("bridge"), "bridge"), Bridge(), "bridge")
+        fleet_systemd = _systemd(top.get("systemd"), "systemd")
         robots_raw = _mapping(top.get("robots"), "robots")
         robots: dict[int, RobotHost] = {}
         for key, entry in robots_raw.items():
@@ -119,14 +146,18 @@ def parse_inventory(data: object, fleet: FleetConfig, source: str = "<inventory>
             if isinstance(entry, (str, int)) and not isinstance(entry, bool):
                 entry = {"host": entry}
             e = _mapping(entry, where)
-            unknown = set(e) - {"host", "user", "bridge"}
+            unknown = set(e) - {"host", "user", "bridge", "arch", "systemd"}
             if unknown:
-                raise InventoryError(f"{where}: unknown key(s) {sorted(unknown)} (host, user, bridge)")
+                raise InventoryError(
+                    f"{where}: unknown key(s) {sorted(unknown)} (host, user, bridge, arch, systemd)"
+                )
             robots[rid] = RobotHost(
                 id=rid,
                 host=_str(e.get("host"), f"{where}.host"),
                 user=_str(e.get("user", user), f"{where}.user"),
                 bridge=_bridge(_mapping(e.get("bridge"), f"{where}.bridge"), base, f"{where}.bridge"),
+                arch=_arch(e.get("arch", ROBOT_ARCH), f"{where}.arch"),
+                systemd=_systemd(e.get("systemd", fleet_systemd), f"{where}.systemd"),
             )
         ids = {r.id for r in fleet.robots}
         if set(robots) != ids:
@@ -137,9 +168,11 @@ def parse_inventory(data: object, fleet: FleetConfig, source: str = "<inventory>
                 + (f"; not in the fleet {extra}" if extra else "")
             )
         r = _mapping(top.get("router"), "router")
-        unknown = set(r) - {"host", "user", "address", "port"}
+        unknown = set(r) - {"host", "user", "address", "port", "arch", "systemd"}
         if unknown:
-            raise InventoryError(f"router: unknown key(s) {sorted(unknown)} (host, user, address, port)")
+            raise InventoryError(
+                f"router: unknown key(s) {sorted(unknown)} (host, user, address, port, arch, systemd)"
+            )
         rhost = None if r.get("host") is None else _str(r["host"], "router.host")
         address = _str(r.get("address", rhost), "router.address") if (r.get("address") or rhost) else None
         if address is None:
@@ -148,7 +181,12 @@ def parse_inventory(data: object, fleet: FleetConfig, source: str = "<inventory>
         if not isinstance(port, int) or isinstance(port, bool) or not 0 < port < 65536:
             raise InventoryError(f"router.port: expected a TCP port, got {port!r}")
         router = RouterHost(
-            host=rhost, user=_str(r.get("user", user), "router.user"), address=address, port=port
+            host=rhost,
+            user=_str(r.get("user", user), "router.user"),
+            address=address,
+            port=port,
+            arch=_arch(r.get("arch", ROUTER_ARCH), "router.arch"),
+            systemd=_systemd(r.get("systemd"), "router.systemd"),
         )
         t = _mapping(top.get("time"), "time")
         unknown = set(t) - {"source", "upstream", "allow"}
@@ -190,3 +228,19 @@ def load_inventory(path: str | Path, fleet: FleetConfig) -> Inventory:
     except yaml.YAMLError as e:
         raise InventoryError(f"{p}: YAML error: {' '.join(str(e).split())}") from None
     return parse_inventory(data, fleet, str(p))
+
+
+def with_systemd_versions(inv: Inventory, probe: Callable[[str, str], int]) -> Inventory:
+    """The inventory with every host's systemd version known: those it does not give are asked of the host
+    with ``probe(user@host, field)`` (``systemctl --version`` over ssh: :func:`deploy.remote.probe_systemd`);
+    a router without an ssh host (managed by hand) gets :data:`deploy.systemd_versions.BASELINE`'s units."""
+    robots = {
+        rid: rh
+        if rh.systemd is not None
+        else replace(rh, systemd=probe(f"{rh.user}@{rh.host}", f"robots.{rid}.systemd"))
+        for rid, rh in inv.robots.items()
+    }
+    r = inv.router
+    if r.systemd is None:
+        r = replace(r, systemd=BASELINE if r.host is None else probe(f"{r.user}@{r.host}", "router.systemd"))
+    return replace(inv, robots=robots, router=r)

@@ -2,23 +2,29 @@
 
     onboard-deploy render  --fleet FLEET --inventory INV.yaml --pki DIR --root DIR [--dry-run]
     onboard-deploy install --fleet FLEET --inventory INV.yaml --pki DIR --root DIR [--dry-run]
-                           [--only NAME ...] [--wheel FILE] [--uv FILE] [--wheelhouse DIR]
+                           [--only NAME ...] [--wheel FILE] [--uv ARCH=FILE ...] [--wheelhouse DIR]
 
-``render`` writes, under ``--root``, one staging tree per host, laid out like that host's filesystem:
-``<root>/robot-<id>/...`` for each robot, ``<root>/router/...`` for the router host, and ``<root>/operator/``
-(the ground station's Zenoh client configuration). A robot's tree holds ``/etc/onboard/`` (the fleet file, its
-identity ``robot.env``, its Zenoh client configuration, the CA and its own certificate and key), the udev rule
-naming its STM32 bridge ``/dev/stm32``, chrony's configuration pointing at the fleet's time source, the
-systemd units and their enablement links, and ``/opt/onboard/deploy/`` (the manifest of owners and modes, the
-host's settings and ``bootstrap.sh``, which installs all of it as root). Rendering is idempotent: a file is
-only written when its content, mode or link target differs; ``--dry-run`` prints what would change and writes
-nothing.
+Both first ask each host whose ``systemd`` version the inventory does not give for it (``ssh HOST
+systemctl --version``): the units' hardening drop-ins depend on it. ``render`` writes, under ``--root``, one
+staging tree per host, laid out like that host's filesystem: ``<root>/robot-<id>/...`` for each robot,
+``<root>/router/...`` for the router host, and ``<root>/operator/`` (the ground station's Zenoh client
+configuration). A robot's tree holds ``/etc/onboard/`` (the fleet file, its identity ``robot.env``, its Zenoh
+client configuration, the CA and its own certificate and key), the udev rule naming its STM32 bridge
+``/dev/stm32``, chrony's configuration pointing at the fleet's time source, the systemd units, their
+hardening drop-ins for the host's systemd version and their enablement links, the documentation the units
+name (``/opt/onboard/share/docs/``), and ``/opt/onboard/deploy/`` (the manifest of owners and modes, the
+host's settings, the constraints file and ``bootstrap.sh``, which installs all of it as root). Rendering is
+idempotent: a file is only written when its content, mode or link target differs; ``--dry-run`` prints what
+would change and writes nothing.
 
-``install`` renders, builds the project's wheel, then for each host: ``rsync`` its tree (and the wheel) to
-``/tmp/onboard-stage/`` and runs ``bootstrap.sh`` over ``ssh`` with sudo. bootstrap.sh creates the ``onboard``
-user (group dialout), installs chrony if missing, a uv-managed Python (3.11 by default; stock JetPack 4 has
-3.6) and the project in its own virtual environment ``/opt/onboard/venv``, copies the files, reloads udev,
-chrony and systemd, enables the units and (re)starts what changed. With ``--dry-run`` it prints the commands.
+``install`` renders, builds the project's wheel, then for each host: ``rsync`` its tree (and the wheels and
+uv of its architecture: ``--uv aarch64=FILE --uv x86_64=FILE``, and the wheels of ``--wheelhouse DIR``
+selected by their platform tag) to ``/tmp/onboard-stage/`` and runs ``bootstrap.sh`` over ``ssh`` with sudo.
+bootstrap.sh creates the ``onboard`` user (group dialout), installs chrony if missing, a uv-managed Python
+(3.11 by default; stock JetPack 4 has 3.6) and the project in its own virtual environment
+``/opt/onboard/venv`` with the versions of the constraints file (``deploy/constraints.txt``), copies the
+files, reloads udev, chrony and systemd, enables the units and (re)starts what changed. With ``--dry-run`` it
+prints the commands.
 
 The inventory (YAML)::
 
@@ -27,15 +33,19 @@ The inventory (YAML)::
     prefix: /opt/onboard             # install prefix (venv, uv, python)
     realtime: false                  # SCHED_FIFO drop-in for the daemon (systemd/onboard-realtime.conf)
     bridge: {vendor: "0403", product: "6001"}   # default STM32 bridge (FTDI FT232R); or {uart: ttyTHS1}
-    router: {host: edge.example.net, user: ubuntu, address: edge.example.net, port: 7447}
+    systemd: 237                     # the robots' systemd version (default: ask each over ssh)
+    router: {host: edge.example.net, user: ubuntu, address: edge.example.net, port: 7447,
+             arch: x86_64, systemd: 249}   # arch: x86_64 by default; systemd: asked over ssh by default
     time: {source: edge.example.net, upstream: [pool.ntp.org], allow: [all]}
     robots:                          # robot id -> host, as a string or a mapping
-      0: {host: 192.0.2.10, bridge: {serial: A10KXYZ1}}
+      0: {host: 192.0.2.10, bridge: {serial: A10KXYZ1}, arch: aarch64, systemd: 245}
       1: jetson-1.local
 
 ``router.host`` is the ssh target of the router host (omit it to manage the router yourself); ``address`` is
 the name or IP the robots dial (it must be in the router certificate: ``onboard-certs --router-name``).
-``time.source`` defaults to the router's address; the router host then serves time with chrony.
+``time.source`` defaults to the router's address; the router host then serves time with chrony. ``arch``
+(``uname -m``: aarch64 or x86_64) defaults to aarch64 for a robot and x86_64 for the router. ``systemd`` (the
+first number of ``systemctl --version``, at least 237) is the robots' at the top, or a host's own.
 """
 
 from __future__ import annotations
@@ -52,9 +62,10 @@ from pathlib import Path
 
 from deploy import doctor
 from deploy.certs import Pki
-from deploy.inventory import load_inventory
-from deploy.remote import build_wheel, install_commands
-from deploy.render import Sources, render
+from deploy.dist import assemble, parse_uv
+from deploy.inventory import load_inventory, with_systemd_versions
+from deploy.remote import build_wheel, install_commands, probe_systemd
+from deploy.render import CONSTRAINTS, Sources, render
 from deploy.stage import apply
 from onboard import __version__
 from onboard.fleetfile import load_scenario
@@ -94,12 +105,18 @@ def build_parser() -> argparse.ArgumentParser:
             )
             s.add_argument("--wheel", help="the project wheel to install (default: built from this checkout)")
             s.add_argument(
-                "--uv", metavar="FILE", help="a uv binary for the hosts (default: they download it)"
+                "--uv",
+                action="append",
+                default=[],
+                metavar="ARCH=FILE",
+                help="a uv binary for the hosts of ARCH (aarch64: robots, x86_64: the router by default; "
+                "repeatable; default: they download it)",
             )
             s.add_argument(
                 "--wheelhouse",
                 metavar="DIR",
-                help="more wheels for the hosts, preferred over PyPI's (e.g. eclipse-zenoh for glibc 2.27)",
+                help="more wheels for the hosts, preferred over PyPI's (e.g. eclipse-zenoh for glibc 2.27); "
+                "each host gets those whose platform tag is its architecture's, or any",
             )
     doctor.add_parser(sub)
     return p
@@ -111,9 +128,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         return doctor.run(args)
     try:
         fleet = load_scenario(args.fleet)
-        inv = load_inventory(args.inventory, fleet)
+        inv = with_systemd_versions(load_inventory(args.inventory, fleet), probe_systemd)
+        uvs = parse_uv(args.uv) if args.command == "install" else {}
         hosts = render(fleet, inv, Sources(_fleet_text(args.fleet), Pki(Path(args.pki))))
-    except (OSError, ValueError) as e:  # FleetConfigError and InventoryError are ValueErrors
+    except (OSError, ValueError) as e:  # FleetConfigError, InventoryError, DistError: ValueErrors; ProbeError
         print(f"onboard-deploy: {e}", file=sys.stderr)
         return 2
     root = Path(args.root)
@@ -132,22 +150,24 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            dist = Path(tmp) / "dist"
-            dist.mkdir()
+            built, dist = Path(tmp) / "build", Path(tmp) / "dist"
+            built.mkdir()
             if args.wheel:
-                shutil.copy2(args.wheel, dist)
+                shutil.copy2(args.wheel, built)
             else:
-                build_wheel(dist, run)
-            if args.uv:
-                shutil.copy2(args.uv, dist / "uv")
-            for whl in sorted(Path(args.wheelhouse).glob("*.whl")) if args.wheelhouse else ():
-                shutil.copy2(whl, dist)
+                build_wheel(built, run)
+            arches = {h.arch for h in hosts if h.ssh and (not args.only or h.name in args.only)}
+            wheels = sorted(built.glob("*.whl"))
+            wheelhouse = Path(args.wheelhouse) if args.wheelhouse else None
+            constraints = CONSTRAINTS.read_text(encoding="utf-8")
+            for arch, names in assemble(dist, arches, wheels, uvs, wheelhouse, constraints).items():
+                print(f"dist/{arch}: {' '.join(names) or '(nothing)'}")
             for cmd in install_commands(root, hosts, dist, inv.prefix, args.only):
                 run(cmd)
     except subprocess.CalledProcessError as e:
         print(f"onboard-deploy: failed ({e.returncode}): {shlex.join(e.cmd)}", file=sys.stderr)
         return 1
-    except FileNotFoundError as e:
+    except (FileNotFoundError, ValueError) as e:  # DistError is a ValueError
         print(f"onboard-deploy: {e}", file=sys.stderr)
         return 2
     return 0

@@ -1,13 +1,15 @@
 """Every host's files, as values: what a robot, the router host and the operator need (:class:`Host`, one
 :class:`StagedFile` per file or link at its absolute path on that host), rendered from the fleet file, the
 inventory, the PKI and the unit files (:class:`Sources`): the Zenoh configurations, the udev rule, chrony's
-configuration, the robot's identity, bootstrap.sh's settings and manifest. Nothing is written here
-(:mod:`deploy.stage` does that).
+configuration, the robot's identity, the units with the hardening drop-ins for the host's systemd version
+(:mod:`deploy.hardening`), the documentation the units name, the constraints file, bootstrap.sh's settings and
+manifest. Nothing is written here (:mod:`deploy.stage` does that).
 """
 
 from __future__ import annotations
 
 import importlib.resources
+import re
 import shlex
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -16,13 +18,20 @@ from string import Template
 
 from deploy import acl
 from deploy.certs import OPERATOR_CN, ROUTER_CN, Pki, load_cert, robot_cn, san_names, signed_by
-from deploy.inventory import DEFAULT_PREFIX, FTDI_VENDOR, Bridge, Inventory
+from deploy.hardening import drop_ins
+from deploy.inventory import DEFAULT_PREFIX, FTDI_VENDOR, ROBOT_ARCH, Bridge, Inventory
 from onboard.core.config import FleetConfig
 
 REPO = Path(__file__).resolve().parents[1]
 UNITS_DIR = Path(str(importlib.resources.files("deploy") / "units"))
 """The unit files: the repository's ``systemd/`` (``deploy/units`` links to it), shipped in the wheel as the
 package data ``deploy/units/`` so that an installed ``onboard-deploy`` renders without a checkout."""
+DOCS_DIR = Path(str(importlib.resources.files("deploy") / "docs"))
+"""The documentation the units name (``Documentation=``): the repository's ``docs/`` (``deploy/docs`` links to
+it), package data like the units."""
+CONSTRAINTS = Path(str(importlib.resources.files("deploy") / "constraints.txt"))
+"""The one constraints file of CI, the robots and the router (package data)."""
+SYSTEMD = "/etc/systemd/system"
 ETC = "/etc/onboard"
 CERTS = f"{ETC}/certs"
 RECORDINGS = "/var/lib/onboard/recordings"  # the unit's one writable place (StateDirectory=)
@@ -44,6 +53,7 @@ class Host:
     name: str  # robot-<id> | router | operator
     ssh: str | None  # user@host, None: not installed over ssh
     files: tuple[StagedFile, ...]
+    arch: str = ROBOT_ARCH  # the uv binary and the wheels it gets are of this architecture
 
 
 @dataclass(frozen=True)
@@ -53,6 +63,8 @@ class Sources:
     fleet_text: bytes
     pki: Pki
     units_dir: Path = UNITS_DIR
+    docs_dir: Path = DOCS_DIR
+    constraints: Path = CONSTRAINTS
 
     def pki_file(self, path: Path) -> bytes:
         if not path.exists():
@@ -64,6 +76,36 @@ class Sources:
     def unit(self, name: str, prefix: str) -> bytes:
         """A unit file of systemd/, with the install prefix ``/opt/onboard`` replaced by ``prefix``."""
         return (self.units_dir / name).read_text().replace(DEFAULT_PREFIX, prefix).encode()
+
+
+def _docs(src: Sources, inv: Inventory, files: Sequence[StagedFile]) -> list[StagedFile]:
+    """The documentation the host's units name (``Documentation=file://<prefix>/share/docs/<name>``)."""
+    share = f"{inv.prefix}/share/docs/"
+    names: set[str] = set()
+    for f in files:
+        if f.path.startswith(f"{SYSTEMD}/") and f.link is None:
+            for line in re.findall(r"^Documentation=(.*)$", f.content.decode(), flags=re.MULTILINE):
+                for uri in line.split():
+                    path = uri.removeprefix("file://")
+                    if uri.startswith("file://") and not path.startswith(share):
+                        raise ValueError(f"{f.path}: Documentation={uri}: only {share}* is installed")
+                    if uri.startswith("file://"):
+                        names.add(path.removeprefix(share))
+    return [StagedFile(f"{share}{n}", (src.docs_dir / n).read_bytes()) for n in sorted(names)]
+
+
+def _unit_with_drop_ins(
+    src: Sources, inv: Inventory, unit: str, systemd: int | None, where: str
+) -> list[StagedFile]:
+    """A unit and its hardening drop-ins for the host's systemd version."""
+    if systemd is None:
+        raise ValueError(
+            f"{where}.systemd: unknown; give it in the inventory or let onboard-deploy ask the host"
+        )
+    return [
+        StagedFile(f"{SYSTEMD}/{unit}", src.unit(unit, inv.prefix)),
+        *(StagedFile(f"{SYSTEMD}/{unit}.d/{d.name}", d.text.encode()) for d in drop_ins(unit, systemd)),
+    ]
 
 
 def _template(name: str) -> Template:
@@ -137,9 +179,11 @@ def _manifest(files: Sequence[StagedFile]) -> str:
 
 
 def _with_deploy_files(
-    inv: Inventory, files: list[StagedFile], units: Sequence[str], disable: Sequence[str]
+    src: Sources, inv: Inventory, files: list[StagedFile], units: Sequence[str], disable: Sequence[str]
 ) -> tuple[StagedFile, ...]:
     d = f"{inv.prefix}/deploy"
+    files.extend(_docs(src, inv, files))
+    files.append(StagedFile(f"{d}/constraints.txt", src.constraints.read_bytes()))
     files.append(StagedFile(f"{d}/host.env", host_env(inv, units, disable).encode()))
     bootstrap = (importlib.resources.files("deploy") / "templates" / "bootstrap.sh").read_bytes()
     files.append(StagedFile(f"{d}/bootstrap.sh", bootstrap, mode=0o755))
@@ -148,7 +192,7 @@ def _with_deploy_files(
 
 
 def _systemd_common(src: Sources, inv: Inventory) -> list[StagedFile]:
-    sysd = "/etc/systemd/system"
+    sysd = SYSTEMD
     return [
         StagedFile(f"{sysd}/onboard-timesync.service", src.unit("onboard-timesync.service", inv.prefix)),
         StagedFile(
@@ -182,7 +226,7 @@ def render(fleet: FleetConfig, inv: Inventory, src: Sources) -> list[Host]:
     _check_pki(src, [ROUTER_CN, OPERATOR_CN, *(robot_cn(i) for i in inv.robots)], inv.router.address)
     ca = src.pki_file(pki.ca_cert)
     connect = [f"tls/{inv.router.address}:{inv.router.port}"]
-    sysd = "/etc/systemd/system"
+    sysd = SYSTEMD
     hosts: list[Host] = []
     for rid, rh in inv.robots.items():
         name = robot_cn(rid)
@@ -203,7 +247,7 @@ def render(fleet: FleetConfig, inv: Inventory, src: Sources) -> list[Host]:
             StagedFile(f"{CERTS}/robot.key", src.pki_file(pki.key(name)), mode=0o640, group="onboard"),
             StagedFile("/etc/udev/rules.d/90-onboard-stm32.rules", udev_rule(rid, rh.bridge).encode()),
             StagedFile("/etc/chrony/chrony.conf", chrony_client(inv.time_source).encode()),
-            StagedFile(f"{sysd}/onboard@.service", src.unit("onboard@.service", inv.prefix)),
+            *_unit_with_drop_ins(src, inv, "onboard@.service", rh.systemd, f"robots.{rid}"),
             StagedFile(f"{sysd}/multi-user.target.wants/{unit}", link=f"{sysd}/onboard@.service"),
             *_systemd_common(src, inv),
         ]
@@ -215,7 +259,8 @@ def render(fleet: FleetConfig, inv: Inventory, src: Sources) -> list[Host]:
             )
         disable = ["systemd-timesyncd.service"] + (["nvgetty.service"] if rh.bridge.uart else [])
         units = ("onboard-timesync.service", unit)
-        hosts.append(Host(name, f"{rh.user}@{rh.host}", _with_deploy_files(inv, files, units, disable)))
+        target = f"{rh.user}@{rh.host}"
+        hosts.append(Host(name, target, _with_deploy_files(src, inv, files, units, disable), rh.arch))
 
     rcfg = acl.router_config(
         fleet,
@@ -231,7 +276,7 @@ def render(fleet: FleetConfig, inv: Inventory, src: Sources) -> list[Host]:
         StagedFile(f"{CERTS}/router.pem", src.pki_file(pki.cert(ROUTER_CN))),
         StagedFile(f"{CERTS}/router.key", src.pki_file(pki.key(ROUTER_CN)), mode=0o640, group="onboard"),
         StagedFile("/etc/chrony/chrony.conf", chrony_server(inv).encode()),
-        StagedFile(f"{sysd}/onboard-router.service", src.unit("onboard-router.service", inv.prefix)),
+        *_unit_with_drop_ins(src, inv, "onboard-router.service", inv.router.systemd, "router"),
         StagedFile(
             f"{sysd}/multi-user.target.wants/onboard-router.service", link=f"{sysd}/onboard-router.service"
         ),
@@ -239,7 +284,8 @@ def render(fleet: FleetConfig, inv: Inventory, src: Sources) -> list[Host]:
     ]
     units = ("onboard-timesync.service", "onboard-router.service")
     ssh = f"{inv.router.user}@{inv.router.host}" if inv.router.host else None
-    hosts.append(Host("router", ssh, _with_deploy_files(inv, files, units, ["systemd-timesyncd.service"])))
+    files_r = _with_deploy_files(src, inv, files, units, ["systemd-timesyncd.service"])
+    hosts.append(Host("router", ssh, files_r, inv.router.arch))
 
     op = acl.client_config(
         fleet,

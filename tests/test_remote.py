@@ -36,19 +36,20 @@ def test_install_commands_are_the_documented_ones() -> None:
     without ssh (the operator) gets none."""
     hosts = [
         Host("robot-1", "jetson@192.0.2.11", ()),
-        Host("router", "root@192.0.2.1", ()),
+        Host("router", "root@192.0.2.1", (), "x86_64"),
         Host("operator", None, ()),
     ]
     cmds = install_commands(Path("stage"), hosts, Path("/tmp/tmpXXXX/dist"), "/opt/onboard")
     assert [shlex.join(c) for c in cmds[:3]] == [
         "rsync -e 'ssh -o BatchMode=yes -o ConnectTimeout=10' --delete -rlptz --chmod=go-rwx "
         "--exclude /dist/ stage/robot-1/ jetson@192.0.2.11:/tmp/onboard-stage/",
-        "rsync -e 'ssh -o BatchMode=yes -o ConnectTimeout=10' --delete -rtz /tmp/tmpXXXX/dist/ "
+        "rsync -e 'ssh -o BatchMode=yes -o ConnectTimeout=10' --delete -rtz /tmp/tmpXXXX/dist/aarch64/ "
         "jetson@192.0.2.11:/tmp/onboard-stage/dist/",
         "ssh -o BatchMode=yes -o ConnectTimeout=10 jetson@192.0.2.11 sudo -n sh "
         "/tmp/onboard-stage/opt/onboard/deploy/bootstrap.sh /tmp/onboard-stage",
     ]
     assert len(cmds) == 6
+    assert cmds[4][-2:] == ["/tmp/tmpXXXX/dist/x86_64/", "root@192.0.2.1:/tmp/onboard-stage/dist/"]
     assert cmds[5][-4:] == ["root@192.0.2.1", "sh", "/tmp/onboard-stage/opt/onboard/deploy/bootstrap.sh",
                             "/tmp/onboard-stage"]  # fmt: skip
     only = install_commands(Path("stage"), hosts, Path("/tmp/tmpXXXX/dist"), "/opt/onboard", ["router"])

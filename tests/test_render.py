@@ -34,8 +34,11 @@ ROBOT_FILES = {
     "etc/systemd/system/onboard-timesync.service",
     "etc/systemd/system/multi-user.target.wants/onboard-timesync.service",
     "opt/onboard/deploy/bootstrap.sh",
+    "opt/onboard/deploy/constraints.txt",
     "opt/onboard/deploy/host.env",
     "opt/onboard/deploy/manifest.tsv",
+    "opt/onboard/share/docs/deploy.md",
+    "opt/onboard/share/docs/daemon.md",
 }
 ROUTER_FILES = {
     "etc/onboard/fleet.yaml",
@@ -49,8 +52,12 @@ ROUTER_FILES = {
     "etc/systemd/system/multi-user.target.wants/onboard-router.service",
     "etc/systemd/system/multi-user.target.wants/onboard-timesync.service",
     "opt/onboard/deploy/bootstrap.sh",
+    "opt/onboard/deploy/constraints.txt",
     "opt/onboard/deploy/host.env",
     "opt/onboard/deploy/manifest.tsv",
+    "opt/onboard/share/docs/deploy.md",
+    # the example's router has systemd 249: the hardening drop-ins (tests/test_systemd_versions.py)
+    *(f"etc/systemd/system/onboard-router.service.d/50-hardening-v{v}.conf" for v in (241, 242, 244, 245)),
 }
 
 

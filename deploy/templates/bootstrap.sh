@@ -16,6 +16,8 @@ HOST_ENV=$(find "$STAGE" -path '*/deploy/host.env' | head -n 1)
 # shellcheck disable=SC1090
 . "$HOST_ENV"
 MANIFEST=$(dirname "$HOST_ENV")/manifest.tsv
+# The versions of every runtime dependency, the same on every host of the fleet and in CI.
+CONSTRAINTS=$(dirname "$HOST_ENV")/constraints.txt
 
 # 1. The service user: its own, in dialout for the serial port.
 getent group onboard >/dev/null || groupadd --system onboard
@@ -81,13 +83,16 @@ fi
 # Other wheels in dist/ (a wheelhouse, e.g. eclipse-zenoh built for glibc 2.27) are installed with it.
 WHEEL=$(find "$STAGE/dist" -maxdepth 1 -name 'formation_onboard-*.whl' 2>/dev/null | sort | tail -n 1)
 if [ -n "$WHEEL" ]; then
-  sum=$(find "$STAGE/dist" -maxdepth 1 -name '*.whl' | sort | xargs cat | sha256sum | cut -d' ' -f1)
+  # a new constraints file reinstalls too
+  sum=$({ find "$STAGE/dist" -maxdepth 1 -name '*.whl' | sort; echo "$CONSTRAINTS"; } | xargs cat | sha256sum \
+    | cut -d' ' -f1)
   if [ "$(cat "$D$PREFIX/deploy/wheel.sha256" 2>/dev/null || true)" != "$sum" ]; then
     # Every wheel of dist/ is a requirement (a wheelhouse's versions win over newer ones on PyPI), and nothing
     # is built on the robot: --no-build picks the newest version of each dependency with a wheel for this
-    # glibc (e.g. numpy with manylinux_2_17 wheels on JetPack 4's glibc 2.27).
+    # glibc (e.g. numpy with manylinux_2_17 wheels on JetPack 4's glibc 2.27), within the constraints file's
+    # pins (-c: a version it does not allow is not installed; the install fails instead).
     # shellcheck disable=SC2046
-    "$UV" pip install --python "$VENV/bin/python" --no-build --find-links "$STAGE/dist" \
+    "$UV" pip install --python "$VENV/bin/python" --no-build --find-links "$STAGE/dist" -c "$CONSTRAINTS" \
       --reinstall-package formation-onboard $(find "$STAGE/dist" -maxdepth 1 -name '*.whl' | sort)
     echo "$sum" > "$D$PREFIX/deploy/wheel.sha256"
     say "installed $(basename "$WHEEL")"
