@@ -123,8 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--record",
         metavar="FILE",
-        help="record every control tick to FILE (JSON lines; default: none, or a file in "
-        "recording.directory when the fleet file's recording.enabled is true)",
+        help="record every control tick to FILE (MCAP; JSON lines if FILE ends in .jsonl; default: none, "
+        "or a file in recording.directory when the fleet file's recording.enabled is true)",
     )
     p.add_argument(
         "--log-format",
@@ -215,7 +215,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             return config_error("onboard", f"--zenoh-config {args.zenoh_config}: {e}")
     if args.record is None and cfg.recording.enabled:
         stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
-        args.record = os.path.join(cfg.recording.directory, f"{cfg.name}-robot{args.id}-{stamp}.jsonl")
+        args.record = os.path.join(cfg.recording.directory, f"{cfg.name}-robot{args.id}-{stamp}.mcap")
     if args.record is not None:
         parent = os.path.dirname(os.path.abspath(args.record))
         if not os.path.isdir(parent):

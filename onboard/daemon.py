@@ -49,7 +49,7 @@ from onboard.bus.commands import parse_command, printable
 from onboard.bus.config import describe_zenoh_error, session_config
 from onboard.bus.keys import HEARTBEAT_HZ, Keys
 from onboard.bus.session import Bus
-from onboard.core.config import FleetConfig
+from onboard.core.config import FleetConfig, fleet_to_data
 from onboard.core.estimator import CalibrationError, Calibrator, Estimator, EstimatorParams
 from onboard.core.formation import Formation
 from onboard.core.model import RawSensorFrame, RobotState, WheelTorques
@@ -60,10 +60,12 @@ from onboard.core.stats import LogHistogram
 from onboard.hardware import BoardEvent, BoardLimits, LinkFactory, MotorBoard, fault_names
 from onboard.health import HEALTH_EVERY_S, health_payload
 from onboard.loop import ArrivalGate, FixedRateLoop, LoopSnapshot, Overrun
-from onboard.recording import Recorder, columns
+from onboard.recording import HEALTH_EVERY, Recorder, columns, open_recorder
 from onboard.timer import TICK_SPIN_S, best_sleeper
 
 STOP_CONFIRM_S = 0.3
+_LINK_RECORDED = ("frames_in", "crc_errors", "resyncs", "reconnects", "tx_dropped")
+"""The link counters the recording's health channel samples (onboard/recording.py columns())."""
 SHUTDOWN_BUDGET_S = 0.6
 STATUS_PERIOD_S = 0.5
 STATS_PERIOD_S = 10.0
@@ -665,13 +667,27 @@ class Daemon:
         if self.leader is not None:
             vals += [out.v_ref_mps, out.omega_ref_radps] if out is not None else [None, None]
         elif out is not None:
-            vals += [*out.eta, *out.s, *out.xi, *out.delta_hat, *out.u, out.rho_m]
+            fs = self.follower.state if self.follower is not None else None
+            ks = [fs.k_s_x, fs.k_s_y] if fs is not None else [None, None]
+            vals += [*out.eta, *out.s, *out.xi, *out.delta_hat, *out.u, out.rho_m, *ks]
         else:
-            vals += [None] * 11
+            vals += [None] * 13
         for j in self.in_neighbours:
             v = self.cache.view(j, now, now_mono)
             vals.append(None if v is None else v.age_s)
-        vals += [lateness * 1e6, dt]
+        ls, bus = self.loop.stats, self.bus
+        vals += [lateness * 1e6, dt, ls.overruns, ls.skipped, bus.received, bus.states_dropped]
+        if rec.rows % HEALTH_EVERY == 0:  # the counters' snapshots cost more: a tenth of the ticks
+            c = self.board.counters()
+            vals += [self.cache.rejected_total()] + [c.get(n) for n in _LINK_RECORDED]
+        else:
+            vals += [None] * (1 + len(_LINK_RECORDED))
+        e = self.estimator.last if self.estimator is not None else None
+        if e is None:
+            vals += [None] * 7
+        else:
+            ec = e.counters
+            vals += [e.t_s, e.gyro_bias_radps, e.slip, e.frames, ec.rejected, ec.gaps, ec.frames_lost]
         rec.record(vals)
 
     # ---------------------------------------------------------------------------------- status
@@ -854,7 +870,7 @@ class Daemon:
             with contextlib.suppress(NotImplementedError, RuntimeError, ValueError):
                 loop.add_signal_handler(sig, self.request_shutdown, signal.Signals(sig).name)
         if self.opts.record_path is not None:
-            self.recorder = Recorder(
+            self.recorder = open_recorder(
                 self.opts.record_path,
                 columns(self.rid, self.role, self.in_neighbours),
                 {
@@ -869,7 +885,10 @@ class Daemon:
                     "leader_id": self.cfg.leader_id,
                     "version": __version__,
                     "source": "onboard",
+                    "k_eta": self.cfg.funnel.k_eta,
+                    "fleet": fleet_to_data(self.cfg),
                 },
+                max_bytes=self.cfg.recording.max_bytes or None,
             )
         self.log.info(
             "starting",

@@ -908,7 +908,10 @@ def run_fleet(cfg: FleetConfig, opts: FleetOptions | None = None) -> FleetResult
         if opts.foxglove_port is not None:
             from onboard.ground.foxglove import LiveView
 
-            run.live = LiveView(run.bus.session, run.cfg, port=opts.foxglove_port)
+            try:
+                run.live = LiveView(run.bus.session, run.cfg, port=opts.foxglove_port)
+            except Exception as e:  # foxglove's error: the port is taken (one line, not a traceback)
+                raise FleetError(f"--foxglove {opts.foxglove_port}: {e}") from None
             run._say(f"foxglove: ws://127.0.0.1:{run.live.port}")
         run.start_daemons()
         run.wait_ready()

@@ -262,8 +262,12 @@ class FailsafeConfig:
 
 @dataclass(frozen=True)
 class RecordingConfig:
+    """enabled: record every tick; directory: where; max_bytes: an MCAP recording continues in the next file
+    (``<stem>-0001.mcap`` ...) once this large (0: never)."""
+
     enabled: bool = False
     directory: str = "/var/lib/onboard/recordings"
+    max_bytes: int = 100_000_000
 
 
 @dataclass(frozen=True)

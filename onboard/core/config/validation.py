@@ -183,7 +183,7 @@ _CHECKS: dict[type, dict[str, _Check]] = {
         "start_grace_s": _POSITIVE,
         "arm_lead_s": _POSITIVE,
     },
-    RecordingConfig: {"directory": _NON_EMPTY},
+    RecordingConfig: {"directory": _NON_EMPTY, "max_bytes": _NON_NEGATIVE},
     SensorsConfig: {
         "encoder_counts_per_rev": _POSITIVE,
         "wheel_slip": _NON_NEGATIVE,
