@@ -218,6 +218,7 @@ class Daemon:
             link_factory=link_factory,
             clock=mono,
             on_event=self._on_board_event,
+            wiring=cfg.robot(self.rid).wiring,
         )
         self.gate = ArrivalGate(self.in_neighbours, NEIGHBOUR_WAIT_S) if self.in_neighbours else None
         self.sleeper = best_sleeper(mono, TICK_SPIN_S)

@@ -252,3 +252,47 @@ def test_unplug_forgets_everything_and_a_fault_report_is_an_event() -> None:
     r.link.unplug()
     assert r.board.state is BoardState.DISCONNECTED and r.board.hello is None and not r.board.armed
     assert r.kinds()[-1] == "link_down"
+
+
+# --- the fleet file's wiring, applied here only -------------------------------------------------------------
+
+
+def test_the_wiring_is_applied_to_what_is_read_and_what_is_written() -> None:
+    from onboard.core.config import WiringConfig
+    from onboard.hardware.motor_board import wired_frame
+
+    w = WiringConfig(motor_sign=(1, -1, 1, 1), encoder_sign=(1, 1, -1, 1), imu_axes="+x-y-z")
+    r = Rig()
+
+    def factory(dev: str, baud: int, on_msg: Any, on_conn: Any) -> SyncLink:
+        r.link = SyncLink(on_msg, on_conn)
+        return r.link
+
+    r.board = MotorBoard(
+        "fake", 1_000_000, LIMITS, link_factory=factory, clock=lambda: r.t, on_event=print, wiring=w
+    )
+    r.link.plug()
+    r.board.configure(r.t)
+    r.link.telemetry((10, 20, 30, -(2**31)))
+    (f,) = r.board.read(r.t)
+    assert f.encoder_counts == (10, 20, -30, -(2**31))
+    assert f.gyro_raw == (1, -2, -3) and f.accel_raw == (0, 0, -16384)
+    assert r.board.write(r.t, WheelTorques(0.1, 0.2, 0.3, 0.4), enable=True)
+    (cmd,) = r.sent(TorqueCommand)
+    assert cmd.torque_mnm == (100, -200, 300, 400)  # type: ignore[attr-defined]
+    # wraps and saturates like the wire's types; a swap of axes moves the values
+    raw = RawSensorFrame(0, (-(2**31), 0, 0, 0), (-32768, 5, 7), (-32768, 1, 2))
+    swapped = wired_frame(raw, WiringConfig(encoder_sign=(-1, 1, 1, 1), imu_axes="-y+x+z"))
+    assert swapped.encoder_counts[0] == -(2**31)
+    assert swapped.gyro_raw == (-5, -32768, 7) and swapped.accel_raw == (-1, -32768, 2)
+    neg = wired_frame(raw, WiringConfig(imu_axes="-x+y+z"))
+    assert neg.gyro_raw[0] == 32767 and neg.accel_raw[0] == 32767
+
+
+def test_the_default_wiring_changes_nothing() -> None:
+    r = configured_rig()
+    r.link.telemetry((1, 2, 3, 4))
+    (f,) = r.board.read(r.t)
+    assert f.encoder_counts == (1, 2, 3, 4) and f.gyro_raw == (1, 2, 3) and f.accel_raw == (0, 0, 16384)
+    r.board.write(r.t, WheelTorques(0.1, 0.2, 0.3, 0.4), enable=True)
+    assert r.sent(TorqueCommand)[-1].torque_mnm == (100, 200, 300, 400)  # type: ignore[attr-defined]

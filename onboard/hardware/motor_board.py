@@ -57,6 +57,7 @@ from firmware_protocol import (
     Telemetry,
     TorqueCommand,
 )
+from onboard.core.config import WiringConfig
 from onboard.core.model import RawSensorFrame, WheelTorques
 
 HELLO_PERIOD_S = 0.5
@@ -82,6 +83,14 @@ class McuLink(Protocol):
     async def close(self) -> None: ...
 
 
+def poll_link(link: McuLink) -> None:
+    """A polled link (``poll()``: see onboard.link.SerialLink) delivers what has arrived now; other links
+    deliver on arrival by themselves."""
+    poll = getattr(link, "poll", None)
+    if poll is not None:
+        poll()
+
+
 LinkFactory = Callable[[str, int, Callable[[Message], None], Callable[[bool, str], None]], McuLink]
 """(device, baud, on_message(msg), on_connection(connected, detail)) -> McuLink."""
 
@@ -92,7 +101,8 @@ def serial_link(
     """The real link: onboard.link.SerialLink (a tty or a pseudo-terminal; reopens by itself)."""
     from onboard.link import SerialLink
 
-    return _SerialLinkAdapter(SerialLink(device, baud, on_message, on_state=on_connection))
+    # polled: the board reads the device at the tick (MotorBoard.read), not on every frame's arrival
+    return _SerialLinkAdapter(SerialLink(device, baud, on_message, on_state=on_connection, polled=True))
 
 
 class _SerialLinkAdapter:
@@ -111,6 +121,9 @@ class _SerialLinkAdapter:
 
     def send(self, msg: Message) -> bool:
         return self._link.send(msg) is not None
+
+    def poll(self) -> int:
+        return int(self._link.poll())
 
     async def close(self) -> None:
         await self._link.close()
@@ -162,9 +175,42 @@ def raw_frame(t: Telemetry) -> RawSensorFrame:
     return RawSensorFrame(t.mcu_time_us, t.encoder_counts, t.gyro_raw, t.accel_raw)
 
 
+_IDENTITY = WiringConfig()
+
+
+def _i32(n: int) -> int:
+    return ((n + (1 << 31)) % (1 << 32)) - (1 << 31)
+
+
+def _i16(n: int) -> int:
+    return max(-32768, min(32767, n))
+
+
+def wired_frame(f: RawSensorFrame, wiring: WiringConfig) -> RawSensorFrame:
+    """A frame as the robot's axes and wheels see it: the fleet file's ``wiring`` applied (encoder signs,
+    wrapping like the counters; the IMU's signed axis permutation, saturating at the int16 range)."""
+    if wiring == _IDENTITY:
+        return f
+    c, e = f.encoder_counts, wiring.encoder_sign
+    counts = (_i32(c[0] * e[0]), _i32(c[1] * e[1]), _i32(c[2] * e[2]), _i32(c[3] * e[3]))
+    (sx, ax), (sy, ay), (sz, az) = wiring.imu_map
+    g, a = f.gyro_raw, f.accel_raw
+    gyro = (_i16(sx * g[ax]), _i16(sy * g[ay]), _i16(sz * g[az]))
+    accel = (_i16(sx * a[ax]), _i16(sy * a[ay]), _i16(sz * a[az]))
+    return RawSensorFrame(f.mcu_time_us, counts, gyro, accel)
+
+
+def wired_torques(t: WheelTorques, wiring: WiringConfig) -> WheelTorques:
+    """The torques to send for the wanted ``t``: each wheel's ``motor_sign`` applied."""
+    m = wiring.motor_sign
+    return WheelTorques(t.fl_nm * m[0], t.rl_nm * m[1], t.fr_nm * m[2], t.rr_nm * m[3])
+
+
 class MotorBoard:
     """The STM32 motor board behind its serial link. ``clock``: the manager's monotonic clock (for the
-    telemetry age and the retry timers, which also take the tick's time as an argument)."""
+    telemetry age and the retry timers, which also take the tick's time as an argument). ``wiring``: the
+    robot's ``robots[k].wiring`` (reversed motors and encoders, the IMU's axes), applied here and only here:
+    :meth:`read` returns frames in the robot's axes, :meth:`write` takes the torques the robot wants."""
 
     def __init__(
         self,
@@ -175,9 +221,11 @@ class MotorBoard:
         link_factory: LinkFactory | None = None,
         clock: Callable[[], float],
         on_event: Callable[[BoardEvent], None],
+        wiring: WiringConfig = _IDENTITY,
     ) -> None:
         self.device = device
         self.limits = limits
+        self.wiring = wiring
         self._clock = clock
         self._on_event = on_event
         self.link = (link_factory or serial_link)(device, baud, self._on_message, self._on_connection)
@@ -249,7 +297,9 @@ class MotorBoard:
         return not self.armed
 
     def read(self, now_mono: float) -> list[RawSensorFrame]:
-        """The telemetry frames' sensor content received since the last read, oldest first."""
+        """The telemetry frames' sensor content received since the last read, oldest first (a polled link
+        is read here: what arrived since the last tick is decoded now)."""
+        poll_link(self.link)
         out = list(self._frames)
         self._frames.clear()
         return out
@@ -258,7 +308,8 @@ class MotorBoard:
         """Send the torques (N·m, rounded to the wire's mN·m). False if not sent (link down, no handshake)."""
         if not self.link.connected or self.hello is None:
             return False
-        tq = (torques.fl_nm, torques.rl_nm, torques.fr_nm, torques.rr_nm)
+        w = wired_torques(torques, self.wiring)
+        tq = (w.fl_nm, w.rl_nm, w.fr_nm, w.rr_nm)
         return self.link.send(TorqueCommand.from_nm(tq, enable=enable))
 
     def restart(self) -> None:
@@ -374,4 +425,4 @@ class MotorBoard:
         if len(self._frames) >= READ_QUEUE:
             self._frames.popleft()
             self.frames_dropped += 1
-        self._frames.append(raw_frame(t))
+        self._frames.append(wired_frame(raw_frame(t), self.wiring))
