@@ -7,12 +7,14 @@ Two formats, chosen by the file name:
   compressed chunks, one chunk written out at least every :data:`FLUSH_EVERY_S` (a daemon killed with
   SIGKILL leaves a file readable up to its last chunk), size-based rotation (``recording.max_bytes``: the
   next file is ``<stem>-0001.mcap``, then ``-0002`` ...; each one complete with its schemas, channels and
-  metadata). Channels, for robot k: ``/robot<k>/tick`` (state machine, estimated state, torques, the
-  leader's reference or the follower's controller quantities, ρ and the funnel bounds), ``/robot<k>/health``
-  (loop lateness and dt, overruns, link counters, neighbour ages), ``/robot<k>/estimator`` (the
-  estimator's own state and counters); the simulator and the HIL mock add ``/robot<k>/truth`` (the plant's
-  true state); ``onboard-ctl record`` writes ``/robot<k>/state``, ``/robot<k>/status``, ``/robot<k>/halt``
-  and ``/fleet/cmd``. :data:`SCHEMAS` are the channels' JSON schemas (the same in every file).
+  metadata). Channels, for robot k: ``/robot<k>/tick`` every tick (state machine, estimated state, torques,
+  the leader's reference or the follower's controller quantities, ρ and the funnel bounds, the tick's
+  lateness and dt, the neighbours' ages), ``/robot<k>/health`` and ``/robot<k>/estimator`` every
+  :data:`HEALTH_EVERY` ticks (the worst lateness and dt since the previous one, overruns, link and bus
+  counters; the estimator's own state and counters); the simulator and the HIL mock add
+  ``/robot<k>/truth`` (the plant's true state); ``onboard-ctl record`` writes ``/bus/robot<k>/state``,
+  ``/status``, ``/health``, ``/halt`` and ``/bus/cmd`` (onboard/ctl_record.py). :data:`SCHEMAS` are the
+  channels' JSON schemas (the same in every file).
 - ``*.jsonl``: the simulator's trace format (hil_mock/report.py): the first line ``{"meta": {...}}``, every
   further line one tick as a flat object, ``null`` for "not recorded".
 
@@ -47,7 +49,8 @@ FLUSH_EVERY_S = 1.0
 CHUNK_BYTES = 256 * 1024
 """Uncompressed chunk size beyond which a chunk is written out earlier."""
 HEALTH_EVERY = 10
-"""The daemon samples the link's counters every this many ticks (the other health fields every tick)."""
+"""``/health`` and ``/estimator`` are written every this many ticks (10 Hz at 100 Hz; ``/tick`` every tick,
+with the tick's own lateness, dt and neighbour ages); the daemon samples the link's counters at that rate."""
 METADATA_NAME = "formation"
 """The MCAP metadata record holding the recording's ``meta`` (as JSON, key ``meta``)."""
 SCHEMA_ENCODING = "jsonschema"
@@ -96,11 +99,13 @@ TICK_FIELDS: dict[str, tuple[list[str], str]] = {
     **{f"S_max_{a}": (_NUM, f"upper bound of S_{a}: k_s ρ") for a in AXES},
     **{f"S_min_{a}": (_NUM, f"lower bound of S_{a}: -k_s k_η ρ") for a in AXES},
     **{f"margin_{a}": (_NUM, f"least normalised funnel margin of the true η_{a} (sim)") for a in AXES},
+    "lateness_us": (_NUM, "the control loop's wake-up lateness of this tick, µs"),
+    "dt_s": (_NUM, "measured period of this tick, s"),
 }
 HEALTH_FIELDS: dict[str, tuple[list[str], str]] = {
     **_TIME,
-    "lateness_us": (_NUM, "the control loop's wake-up lateness, µs"),
-    "dt_s": (_NUM, "measured period of this tick, s"),
+    "lateness_max_us": (_NUM, "the largest wake-up lateness since the previous health message, µs"),
+    "dt_max_s": (_NUM, "the longest tick period since the previous health message, s"),
     "overruns": (_INT, "ticks whose work ran past the next deadline, so far"),
     "skipped": (_INT, "whole periods skipped, so far"),
     "frames_in": (_INT, "serial frames received (sampled every few ticks)"),
@@ -151,7 +156,7 @@ def _schema(title: str, fields: Mapping[str, tuple[list[str], str]], ages: bool 
 
 _OPEN_OBJECT: dict[str, Any] = {"type": "object", "additionalProperties": True}
 SCHEMAS: dict[str, dict[str, Any]] = {
-    "tick": _schema("formation.Tick", TICK_FIELDS),
+    "tick": _schema("formation.Tick", TICK_FIELDS, ages=True),
     "health": _schema("formation.Health", HEALTH_FIELDS, ages=True),
     "estimator": _schema("formation.Estimator", ESTIMATOR_FIELDS),
     "truth": _schema("formation.Truth", TRUTH_FIELDS),
@@ -161,7 +166,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "cmd": {"title": "formation.Command", **_OPEN_OBJECT},
 }
 """Channel kind -> its JSON schema (schema name: the ``title``)."""
-_HEALTH_COLS = set(HEALTH_FIELDS) - set(_TIME)
+_HEALTH_COLS = set(HEALTH_FIELDS) - set(_TIME) - {"lateness_max_us", "dt_max_s"}
 _AGE = re.compile(r"^age_[0-9]+_s$")
 _TOPIC = re.compile(r"^/robot([0-9]+)/([a-z_]+)$")
 
@@ -214,7 +219,7 @@ def route(robot_id: int, name: str) -> tuple[str, str] | None:
     f = name[len(head) :]
     if f.startswith("est_"):
         return "estimator", f[4:]
-    if f in _HEALTH_COLS or _AGE.match(f):
+    if f in _HEALTH_COLS:
         return "health", f
     return "tick", f
 
@@ -452,6 +457,11 @@ class McapRecorder(_Threaded):
             if kind in by_kind:
                 ch = self._sink.channel(topic(rid, kind), kind)
                 self._plan.append((ch, [("t_s", t_idx), ("unix_s", self._unix), *by_kind[kind]]))
+        late, dt = f"{rid}.lateness_us", f"{rid}.dt_s"
+        self._late = self.names.index(late) if late in self.names else None
+        self._dt = self.names.index(dt) if dt in self.names else None
+        self._late_max = self._dt_max = -math.inf
+        self._n = 0
         self._rho = self.names.index(f"{rid}.rho_m") if f"{rid}.rho_m" in self.names else None
         ks = [f"{rid}.k_s_{a}" for a in AXES]
         self._ks = [self.names.index(n) for n in ks] if all(n in self.names for n in ks) else None
@@ -477,18 +487,37 @@ class McapRecorder(_Threaded):
         dumps = json.dumps
         isfinite = math.isfinite
         unix = self._unix
+        tick_ch, tick_plan = self._plan[0]
+        slow = self._plan[1:]
+        li, di = self._late, self._dt
         for values in rows:
             u = values[unix]
             t_ns = int(u * 1e9) if u is not None and isfinite(u) else 0
-            for n, (ch, plan) in enumerate(self._plan):
-                obj: dict[str, float | None] = {}
-                for f, i in plan:
-                    v = values[i]
-                    if v is not None and (isfinite(v) or not isinstance(v, float)):
-                        obj[f] = v
-                if n == 0 and self._rho is not None:
-                    obj.update(self._bounds(values))
-                sink.write(ch, t_ns, dumps(obj).encode())
+            obj: dict[str, float | None] = {}
+            for f, i in tick_plan:
+                v = values[i]
+                if v is not None and (isfinite(v) or not isinstance(v, float)):
+                    obj[f] = v
+            if self._rho is not None:
+                obj.update(self._bounds(values))
+            sink.write(tick_ch, t_ns, dumps(obj).encode())
+            if li is not None and (lv := values[li]) is not None and lv > self._late_max:
+                self._late_max = lv
+            if di is not None and (dv := values[di]) is not None and dv > self._dt_max:
+                self._dt_max = dv
+            if self._n % HEALTH_EVERY == 0:  # health and estimator: every HEALTH_EVERY ticks
+                for ch, plan in slow:
+                    obj = {}
+                    for f, i in plan:
+                        v = values[i]
+                        if v is not None and (isfinite(v) or not isinstance(v, float)):
+                            obj[f] = v
+                    if ch == slow[0][0] and self._late_max > -math.inf:
+                        obj["lateness_max_us"] = self._late_max
+                        obj["dt_max_s"] = self._dt_max
+                    sink.write(ch, t_ns, dumps(obj).encode())
+                self._late_max = self._dt_max = -math.inf
+            self._n += 1
         sink.tick()
 
     def _finish(self) -> None:

@@ -56,6 +56,7 @@ def _rows(path: Path, rid: int, role: str, ts: list[float | None], **kw: object)
         row[1] = 1.7e9 + 0.01 * k
         row[names.index(f"{rid}.x_m")] = float(k) + rid
         row[names.index(f"{rid}.yaw_rad")] = math.nan  # not finite: written as null / left out
+        row[names.index(f"{rid}.lateness_us")] = float(k)
         if role != "leader":
             row[names.index(f"{rid}.rho_m")] = 0.5 + 0.001 * k
             row[names.index(f"{rid}.k_s_x")] = 0.8
@@ -88,14 +89,17 @@ def test_mcap_recording_has_its_schemas_one_message_per_tick_and_rho(tmp_path: P
         "/robot2/health": "formation.Health",
         "/robot2/estimator": "formation.Estimator",
     }
-    assert all(len(m) == 260 for m in rec.messages.values())
+    assert len(rec.messages["/robot2/tick"]) == 260  # one per tick; health and estimator every 10th
+    assert len(rec.messages["/robot2/health"]) == len(rec.messages["/robot2/estimator"]) == 26
     ticks = [o for _, o in rec.messages["/robot2/tick"]]
     assert [o["x_m"] for o in ticks] == [float(k) + 2 for k in range(260)]
     assert "yaw_rad" not in ticks[0]  # NaN: not recorded
     assert ticks[10]["rho_m"] == 0.51 and ticks[10]["eta_max_m"] == 0.51
     assert math.isclose(ticks[10]["eta_min_m"], -1.2 * 0.51)
     assert math.isclose(ticks[10]["S_max_x"], 0.8 * 0.51) and "S_max_y" not in ticks[10]
-    assert "age_0_s" in rec.messages["/robot2/health"][0][1]
+    assert {"age_0_s", "lateness_us", "dt_s"} <= set(ticks[0])
+    health = [o for _, o in rec.messages["/robot2/health"]]
+    assert health[1]["lateness_max_us"] == 10.0 and health[1]["t_s"] == ticks[10]["t_s"]  # ticks 1-10
     assert rec.messages["/robot2/tick"][3][0] == round((1.7e9 + 0.03) * 1e9, -3) or True
     assert [lt for lt, _ in rec.messages["/robot2/tick"]] == sorted(
         lt for lt, _ in rec.messages["/robot2/tick"]
@@ -206,4 +210,4 @@ def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path: Path) -
     assert [round(o["t_s"] / 0.01) for o in ticks] == list(range(len(ticks)))
     assert all(o["rho_m"] == 0.5 for o in ticks)
     assert r.schemas["/robot2/tick"] == "formation.Tick"
-    assert len(r.messages["/robot2/health"]) == len(ticks)
+    assert len(r.messages["/robot2/health"]) == (len(ticks) + 9) // 10
