@@ -38,11 +38,13 @@ from firmware_protocol import TorqueCommand
 from hil_mock.control_socket import ControlSocket
 from hil_mock.plant import Plant
 from hil_mock.pty_throttle import ThrottledPty
-from onboard.core.config import FleetConfig
+from onboard.core.config import FleetConfig, parse_imu_axes
 
 __all__ = [
     "SWITCH_KEYS",
+    "WIRING_KEYS",
     "BoardShell",
+    "BoardWiring",
     "FaultSwitches",
     "MockOptions",
     "ShellCounters",
@@ -93,6 +95,54 @@ SWITCH_KEYS = ("tx_drop", "tx_corrupt", "rx_drop", "rx_corrupt", "silent")
 """The control commands that set a :class:`FaultSwitches` field."""
 
 
+@dataclass
+class BoardWiring:
+    """Wiring faults of the virtual board, and whether its wheels are off the ground (for bring-up).
+
+    flip_motor, flip_encoder: the wheels (0 front-left, 1 rear-left, 2 front-right, 3 rear-right) whose
+    motor is wired backwards (its torque reversed) or whose encoder counts backwards. imu_axes: what the
+    MPU6050's registers read, as a signed permutation of the robot's true axes (``"-y+x+z"``: the x register
+    reads the true -y, y the true +x, z the true +z; gyro and accelerometer alike). lifted: the robot stands
+    on a block, its wheels spin freely (each on its own: torque against the gearbox's viscous loss,
+    ``LIFTED_WHEEL_*``) and the body does not move.
+    """
+
+    flip_motor: tuple[int, ...] = ()
+    flip_encoder: tuple[int, ...] = ()
+    imu_axes: str = "+x+y+z"
+    lifted: bool = False
+
+    def update(self, values: dict[str, Any]) -> None:
+        """Set some of the fields; nothing changes if any value is invalid."""
+        new: dict[str, Any] = {}
+        for k, v in values.items():
+            if k in ("flip_motor", "flip_encoder"):
+                ok = isinstance(v, list) and all(type(i) is int and 0 <= i <= 3 for i in v)
+                if not ok:
+                    raise ValueError(f"{k}: expected a list of wheel indices 0-3, got {v!r}")
+                new[k] = tuple(sorted(set(v)))
+            elif k == "imu_axes":
+                if not isinstance(v, str) or parse_imu_axes(v) is None:
+                    raise ValueError(f'imu_axes: expected a signed permutation like "-y+x+z", got {v!r}')
+                new[k] = v
+            elif k == "lifted":
+                if not isinstance(v, bool):
+                    raise ValueError(f"lifted: expected true or false, got {v!r}")
+                new[k] = v
+            else:
+                raise ValueError(f"unknown wiring switch {k!r}")
+        for k, v in new.items():
+            setattr(self, k, v)
+
+    @property
+    def axes(self) -> tuple[tuple[int, int], ...]:
+        return parse_imu_axes(self.imu_axes) or ((1, 0), (1, 1), (1, 2))
+
+
+WIRING_KEYS = ("flip_motor", "flip_encoder", "imu_axes", "lifted")
+"""The control commands that set a :class:`BoardWiring` field (the Python mock only)."""
+
+
 def impair(data: bytes, drop_p: float, corrupt_p: float, rng: random.Random) -> tuple[bytes, int, int]:
     """Drop and bit-flip bytes independently with these probabilities. Returns (bytes, dropped, corrupted)."""
     if not data or (drop_p <= 0.0 and corrupt_p <= 0.0):
@@ -130,6 +180,7 @@ class MockOptions:
     time_scale: float = 1.0
     seed: int = 0
     faults: FaultSwitches = field(default_factory=FaultSwitches)
+    wiring: BoardWiring = field(default_factory=BoardWiring)  # the Python mock only (not under QEMU)
     schedule: tuple[tuple[float, dict[str, Any]], ...] = ()  # (seconds after start, control command)
 
 

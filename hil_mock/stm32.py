@@ -21,6 +21,11 @@ answering: nothing is sent and nothing received is acted upon; the watchdog stil
 (optionally for a time), reset the MCU (reboot: disarmed, handshake forgotten, clock and counters restart; the
 plant keeps moving).
 
+Wiring faults (:class:`~hil_mock.board_shell.BoardWiring`, for ``onboard bringup``; command line and control
+socket): a motor wired backwards (its torque reversed), an encoder counting backwards, the MPU6050 mounted
+with other axes; and ``lifted``: the robot on a block, each wheel spinning freely under its own torque
+(first order, ``LIFTED_WHEEL_TAU_S`` and ``LIFTED_WHEEL_RADPS_PER_NM``), the body still.
+
 The plant starts at rest at the robot's initial pose (a robot on the floor is still before its start; the
 daemon calibrates the gyro at standstill), whatever initial speed the fleet file gives for the paper's
 simulation.
@@ -29,6 +34,7 @@ simulation.
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -44,7 +50,9 @@ from firmware_protocol import (
 from firmware_protocol.mcu import McuStateMachine
 from hil_mock.board_shell import (
     SWITCH_KEYS,
+    WIRING_KEYS,
     BoardShell,
+    BoardWiring,
     FaultSwitches,
     MockOptions,
     impair,
@@ -53,11 +61,14 @@ from hil_mock.board_shell import (
 )
 from hil_mock.sensors import SensorSuite
 from onboard.core.config import FleetConfig
-from onboard.core.model import WheelTorques
+from onboard.core.model import RawSensorFrame, WheelTorques
 
 __all__ = [
     "FIRMWARE_ID",
+    "LIFTED_WHEEL_RADPS_PER_NM",
+    "LIFTED_WHEEL_TAU_S",
     "BoardCounters",
+    "BoardWiring",
     "FaultSwitches",
     "MockOptions",
     "MockStm32",
@@ -68,6 +79,10 @@ __all__ = [
 
 FIRMWARE_ID = 0x4D4F434B  # "MOCK"
 _U32 = 0xFFFF_FFFF
+LIFTED_WHEEL_TAU_S = 0.1
+"""A lifted wheel's speed follows its torque with this time constant (rotor and gearbox inertia over loss)."""
+LIFTED_WHEEL_RADPS_PER_NM = 50.0
+"""A lifted wheel's steady speed per N·m of torque (the gearbox's viscous loss)."""
 
 
 @dataclass
@@ -90,7 +105,17 @@ class BoardCounters:
 
 
 _FAULT_BITS = {name: bit for bit, name in FAULT_NAMES.items()}
-_CONTROL_KEYS = (*SWITCH_KEYS, "unplug", "plug", "reset", "fault", "clear_fault", "status", "stop")
+_CONTROL_KEYS = (
+    *SWITCH_KEYS,
+    *WIRING_KEYS,
+    "unplug",
+    "plug",
+    "reset",
+    "fault",
+    "clear_fault",
+    "status",
+    "stop",
+)
 
 
 class MockStm32(BoardShell):
@@ -110,6 +135,13 @@ class MockStm32(BoardShell):
             raise ValueError(f"time_scale must be > 0, got {opts.time_scale}")
         super().__init__(cfg, opts, log, fault_seed="stm32-faults")
         self.counters = BoardCounters()
+        self.wiring: BoardWiring = opts.wiring
+        self._lift_radps = [0.0, 0.0, 0.0, 0.0]  # the lifted wheels' speeds
+        self._lift_rad = [0.0, 0.0, 0.0, 0.0]  # what the lifted wheels turned (added to the plant's angles)
+        self._lift_nm = [0.0, 0.0, 0.0, 0.0]
+        self._lift_sim_s = 0.0
+        if opts.wiring.lifted:
+            self.plant.set_torques(WheelTorques.zero())
         self._boot(self._mono0)
         self._open()
 
@@ -136,6 +168,8 @@ class MockStm32(BoardShell):
         self._seen_armed = False
         self._seen_faults = 0
         self._wake_late_ms = 0.0  # how late the current loop pass woke after its deadline
+        self._spin_lifted(mono)
+        self._lift_nm = [0.0, 0.0, 0.0, 0.0]
         self.plant.set_torques(WheelTorques.zero())
 
     def _restart(self, mono: float) -> None:
@@ -171,9 +205,59 @@ class MockStm32(BoardShell):
         if t == self._applied_mnm:
             return
         self._applied_mnm = t
-        self.plant.set_torques(WheelTorques(t[0] / 1000.0, t[1] / 1000.0, t[2] / 1000.0, t[3] / 1000.0))
+        self._set_wheels(mono)
         if self.counters.first_torque_wall_s is None and any(t):
             self.counters.first_torque_wall_s = self._wall(mono)
+
+    def _set_wheels(self, mono: float) -> None:
+        """The MCU's torques through the motors' wiring, to the ground or (lifted) to the free wheels."""
+        t = self._applied_mnm
+        nm = [t[k] / (-1000.0 if k in self.wiring.flip_motor else 1000.0) for k in range(4)]
+        self._spin_lifted(mono)
+        if self.wiring.lifted:
+            self._lift_nm = nm
+            self.plant.set_torques(WheelTorques.zero())
+        else:
+            self._lift_nm = [0.0, 0.0, 0.0, 0.0]
+            self._lift_radps = [0.0, 0.0, 0.0, 0.0]
+            self.plant.set_torques(WheelTorques(nm[0], nm[1], nm[2], nm[3]))
+
+    def _spin_lifted(self, mono: float) -> None:
+        """Bring the lifted wheels up to ``mono`` (their torques held since the last call: exact solution)."""
+        now = self._sim_s(mono)
+        dt = now - self._lift_sim_s
+        self._lift_sim_s = now
+        if dt <= 0.0 or not self.wiring.lifted:
+            return
+        tau = LIFTED_WHEEL_TAU_S
+        decay = math.exp(-dt / tau)
+        for k in range(4):
+            w_ss = self._lift_nm[k] * LIFTED_WHEEL_RADPS_PER_NM
+            w0 = self._lift_radps[k]
+            self._lift_rad[k] += w_ss * dt + (w0 - w_ss) * tau * (1.0 - decay)
+            self._lift_radps[k] = w_ss + (w0 - w_ss) * decay
+
+    def _wired_sample(self, t_s: float, mono: float) -> RawSensorFrame:
+        """The sensors as the board's wiring delivers them."""
+        self._spin_lifted(mono)
+        state = self.plant.state
+        if any(self._lift_rad):
+            a = state.wheel_angles_rad
+            lifted = tuple(a[k] + self._lift_rad[k] for k in range(4))
+            state = dataclasses.replace(state, wheel_angles_rad=lifted)  # type: ignore[arg-type]
+        s = self.sensors.sample(t_s, state)
+        w = self.wiring
+        if not (w.flip_encoder or w.flip_motor) and w.imu_axes == "+x+y+z":
+            return s
+        c = [
+            ((-n + 0x8000_0000) & _U32) - 0x8000_0000 if k in w.flip_encoder else n
+            for k, n in enumerate(s.encoder_counts)
+        ]
+        g = [max(-32768, min(32767, sg * s.gyro_raw[a])) for sg, a in w.axes]
+        ac = [max(-32768, min(32767, sg * s.accel_raw[a])) for sg, a in w.axes]
+        return RawSensorFrame(
+            s.mcu_time_us, (c[0], c[1], c[2], c[3]), (g[0], g[1], g[2]), (ac[0], ac[1], ac[2])
+        )
 
     # -- serial -------------------------------------------------------------------------------------------
     def _emit(self, msgs: list[Message]) -> None:
@@ -218,9 +302,16 @@ class MockStm32(BoardShell):
         mono = time.monotonic()
         self._advance(mono)
         switches = {k: v for k, v in cmd.items() if k in SWITCH_KEYS}
+        wiring = {k: v for k, v in cmd.items() if k in WIRING_KEYS}
+        if wiring:
+            self._spin_lifted(mono)  # the lifted wheels up to now, with the wiring until now
+            self.wiring.update(wiring)  # validated before anything changes
         if switches:
             self.faults.update(switches)
             self._log({"event": "switches", **dataclasses.asdict(self.faults)})
+        if wiring:
+            self._set_wheels(mono)
+            self._log({"event": "wiring", **dataclasses.asdict(self.wiring)})
         if "fault" in cmd:  # a fault condition appears: latched, reported, and it keeps Arm refused
             bit = _FAULT_BITS[cmd["fault"]]
             self.mcu.active_faults |= bit
@@ -249,6 +340,7 @@ class MockStm32(BoardShell):
             "last_command": self._last_command_status(),
             "watchdog_trips": mcu.watchdog_trips,
             "switches": dataclasses.asdict(self.faults),
+            "wiring": dataclasses.asdict(self.wiring),
             "sim_s": self._steps * self._dt,
             "decoder": self.decoder.counters.as_dict(),
             "board": dataclasses.asdict(self.counters),
@@ -286,7 +378,7 @@ class MockStm32(BoardShell):
             out.append(tick.fault_report)
         if tick.telemetry:
             t_s = (mono - self._boot_mono) * self.opts.time_scale
-            s = self.sensors.sample(t_s, self.plant.state)
+            s = self._wired_sample(t_s, mono)
             out.append(self.mcu.telemetry(s.mcu_time_us, s.encoder_counts, s.gyro_raw, s.accel_raw))
             self.counters.telemetry += 1
         if tick.stats:

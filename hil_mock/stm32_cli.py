@@ -2,6 +2,10 @@
 
     hil-mock stm32 --scenario paper-experiment --id 1 [--link /tmp/robot1.tty] [--control /tmp/robot1.sock]
     hil-mock stm32-ctl /tmp/robot1.sock tx_drop=0.01 unplug=2     # prints the board's status as JSON
+    hil-mock stm32 --id 1 --lifted --flip-motor 0 --flip-encoder 2 --imu-axes=+x-y-z   # wiring faults
+
+Wiring faults (a motor or an encoder reversed, the IMU mounted otherwise) and --lifted (wheels off the
+ground) are for onboard bringup (docs/bringup.md); the Python mock only, not --firmware.
 
 The first line on stdout is the device path to open (the ``--link`` path if given, else /dev/pts/N); events
 are JSON lines on stderr. See docs/hil.md.
@@ -44,6 +48,24 @@ def _probability(text: str) -> float:
     return p
 
 
+def _wheel(text: str) -> int:
+    if text not in ("0", "1", "2", "3"):
+        raise argparse.ArgumentTypeError(
+            f"expected a wheel index 0-3 (front-left, rear-left, front-right, rear-right), got {text!r}"
+        )
+    return int(text)
+
+
+def _imu_axes(text: str) -> str:
+    from onboard.core.config import parse_imu_axes
+
+    if parse_imu_axes(text) is None:
+        raise argparse.ArgumentTypeError(
+            f"expected a signed permutation of x, y, z like -y+x+z, got {text!r}"
+        )
+    return text
+
+
 def add_stm32_arguments(p: argparse.ArgumentParser) -> None:
     src = p.add_mutually_exclusive_group()
     src.add_argument(
@@ -78,6 +100,35 @@ def add_stm32_arguments(p: argparse.ArgumentParser) -> None:
             help=f"fault switch {name}: per-byte probability",
         )
     p.add_argument("--silent", action="store_true", help="start silent (not answering)")
+    p.add_argument(
+        "--flip-motor",
+        type=_wheel,
+        action="append",
+        default=[],
+        metavar="W",
+        help="wiring fault: wheel W's motor reversed (0 front-left, 1 rear-left, 2 front-right, 3 rear-right;"
+        " repeatable)",
+    )
+    p.add_argument(
+        "--flip-encoder",
+        type=_wheel,
+        action="append",
+        default=[],
+        metavar="W",
+        help="wiring fault: wheel W's encoder counts backwards (repeatable)",
+    )
+    p.add_argument(
+        "--imu-axes",
+        "--swap-imu-axes",
+        type=_imu_axes,
+        default="+x+y+z",
+        metavar="AXES",
+        help="wiring fault: what the IMU's x, y, z registers read of the true axes, e.g. +x-y-z (upside "
+        "down) or -y+x+z (turned 90 degrees); write it as --imu-axes=-y+x+z",
+    )
+    p.add_argument(
+        "--lifted", action="store_true", help="the wheels off the ground: they spin freely, the body is still"
+    )
     from hil_mock import qemu_cli
 
     qemu_cli.add_arguments(p)
@@ -93,7 +144,14 @@ def add_stm32_arguments(p: argparse.ArgumentParser) -> None:
 
 def run_stm32(args: argparse.Namespace) -> int:
     from hil_mock import options as o
-    from hil_mock.stm32 import FaultSwitches, MockOptions, MockStm32, install_signal_handlers, json_logger
+    from hil_mock.stm32 import (
+        BoardWiring,
+        FaultSwitches,
+        MockOptions,
+        MockStm32,
+        install_signal_handlers,
+        json_logger,
+    )
 
     try:
         cfg = load_scenario(args.config or args.scenario or "paper-experiment")
@@ -112,6 +170,19 @@ def run_stm32(args: argparse.Namespace) -> int:
             print(f"hil-mock stm32: {problem}", file=sys.stderr)
             return 2
     switches = FaultSwitches(**{n: getattr(args, n) for n in _SWITCHES}, silent=args.silent)
+    wiring = BoardWiring(
+        flip_motor=tuple(sorted(set(args.flip_motor))),
+        flip_encoder=tuple(sorted(set(args.flip_encoder))),
+        imu_axes=args.imu_axes,
+        lifted=args.lifted,
+    )
+    if args.firmware and wiring != BoardWiring():
+        print(
+            "hil-mock stm32: --flip-motor, --flip-encoder, --imu-axes and --lifted need the Python mock "
+            "(not --firmware)",
+            file=sys.stderr,
+        )
+        return 2
     schedule = list(args.at)
     if args.duration is not None:
         schedule.append((args.duration, {"stop": True}))
@@ -127,6 +198,7 @@ def run_stm32(args: argparse.Namespace) -> int:
         time_scale=args.time_scale,
         seed=args.seed,
         faults=switches,
+        wiring=wiring,
         schedule=tuple(schedule),
     )
     if args.firmware:  # the same board options, the firmware under QEMU instead of the Python MCU
@@ -194,7 +266,8 @@ def register(subparsers: Any) -> None:
         "command",
         nargs="*",
         help="key=value (tx_drop=P, tx_corrupt=P, rx_drop=P, rx_corrupt=P, silent=true, unplug=S, "
-        "plug, reset, status) or a JSON object",
+        "plug, reset, status; the Python mock's wiring: flip_motor=[0], flip_encoder=[2], imu_axes=+x-y-z, "
+        "lifted=true) or a JSON object",
     )
     c.set_defaults(func=run_stm32_ctl)
 

@@ -31,6 +31,7 @@ from firmware_protocol import (
     Arm,
     Config,
     Decoder,
+    Disarm,
     Encoder,
     FaultReport,
     Hello,
@@ -460,3 +461,89 @@ def test_cli_numeric_options_are_refused_in_one_line(option: str, value: str, ex
     assert len(r.stderr.strip().splitlines()) == 1, r.stderr
     assert r.stderr.startswith("hil-mock stm32: ") and expected in r.stderr, r.stderr
     assert r.stdout == ""
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Wiring faults and lifted wheels (for onboard bringup)
+
+
+def _armed_pulse(host: Host, nm: tuple[float, float, float, float], seconds: float) -> list[Telemetry]:
+    host.send(HELLO, Config(watchdog_ms=100, torque_limit_mnm=2000, telemetry_hz=200), Arm())
+    host.read(0.05)
+    tel: list[Telemetry] = []
+    end = time.monotonic() + seconds
+    while time.monotonic() < end:
+        host.send(TorqueCommand.from_nm(nm, True))
+        tel += _telemetry(host.read(0.01))
+    host.send(Disarm())
+    return tel + _telemetry(host.read(0.05))
+
+
+def test_lifted_wheels_spin_alone_and_the_body_stays(board: MockStm32, tmp_path: Path) -> None:
+    board.control({"lifted": True})
+    host = Host(str(tmp_path / "tty"))
+    try:
+        tel = _armed_pulse(host, (0.0, 0.0, 0.2, 0.0), 0.4)
+        d = [b - a for a, b in zip(tel[0].encoder_counts, tel[-1].encoder_counts, strict=True)]
+        assert d[2] > 300 and d[0] == d[1] == d[3] == 0, d  # front-right alone
+        assert board.plant.v_mps == 0.0 and board.plant.omega_radps == 0.0
+    finally:
+        host.close()
+
+
+def test_a_flipped_motor_drives_its_wheel_backwards(board: MockStm32, tmp_path: Path) -> None:
+    board.control({"flip_motor": [1]})
+    host = Host(str(tmp_path / "tty"))
+    try:
+        _armed_pulse(host, (0.5, 0.5, 0.5, 0.5), 0.1)
+        assert board.plant.applied_torques == WheelTorques(0.0, 0.0, 0.0, 0.0)  # disarmed at the end
+        assert list(board.status()["wiring"]["flip_motor"]) == [1]
+        board.control({"lifted": True})
+        tel = _armed_pulse(host, (0.0, 0.3, 0.0, 0.0), 0.3)
+        d = [b - a for a, b in zip(tel[0].encoder_counts, tel[-1].encoder_counts, strict=True)]
+        assert d[1] < -100, d
+    finally:
+        host.close()
+
+
+def test_flipped_encoder_and_imu_axes_in_the_telemetry(board: MockStm32, tmp_path: Path) -> None:
+    board.control({"lifted": True, "flip_encoder": [0], "imu_axes": "-z+y+x"})
+    host = Host(str(tmp_path / "tty"))
+    try:
+        tel = _armed_pulse(host, (0.2, 0.0, 0.0, 0.2), 0.3)
+        d = [b - a for a, b in zip(tel[0].encoder_counts, tel[-1].encoder_counts, strict=True)]
+        assert d[0] < -100 and d[3] > 100, d
+        ax, _ay, az = tel[-1].accel_raw
+        assert ax < -15000 and abs(az) < 2000, tel[-1].accel_raw  # x reads the true -z: -1 g at rest
+    finally:
+        host.close()
+
+
+@pytest.mark.parametrize(
+    ("cmd", "expected"),
+    [
+        ({"flip_motor": [4]}, "flip_motor: expected a list of wheel indices 0-3"),
+        ({"flip_encoder": 1}, "flip_encoder: expected a list of wheel indices 0-3"),
+        ({"imu_axes": "+x+x+z"}, "imu_axes: expected a signed permutation"),
+        ({"lifted": 1}, "lifted: expected true or false"),
+    ],
+)
+def test_wiring_switch_errors_change_nothing(board: MockStm32, cmd: dict[str, object], expected: str) -> None:
+    with pytest.raises(ValueError, match=expected):
+        board.control({"flip_encoder": [2], **cmd})
+    assert list(board.status()["wiring"]["flip_encoder"]) == []
+
+
+@pytest.mark.parametrize(
+    ("args", "expected"),
+    [
+        (["--flip-motor", "4"], "expected a wheel index 0-3"),
+        (["--imu-axes=xxz"], "expected a signed permutation of x, y, z"),
+        (["--lifted", "--firmware", "x.elf"], "need the Python mock (not --firmware)"),
+    ],
+)
+def test_cli_wiring_flag_errors(args: list[str], expected: str) -> None:
+    r = subprocess.run(
+        [*_hil_mock(), "stm32", "--id", "1", *args], capture_output=True, text=True, timeout=30
+    )
+    assert r.returncode == 2 and expected in r.stderr.splitlines()[-1], r.stderr
