@@ -135,7 +135,8 @@ def test_a_fleet_recording_folder_plots_and_exports(tmp_path: Path) -> None:
     assert not r2.truncated  # closed properly by the daemon's SIGTERM path
     assert set(r2.schemas) == {"/robot2/tick", "/robot2/health", "/robot2/estimator"}
     ticks = r2.messages["/robot2/tick"]
-    assert len(ticks) == len(r2.messages["/robot2/health"]) == len(r2.messages["/robot2/estimator"])
+    n_slow = (len(ticks) + 9) // 10  # every 10th tick
+    assert len(r2.messages["/robot2/health"]) == len(r2.messages["/robot2/estimator"]) == n_slow
     running = [o for _, o in ticks if o.get("t_s") is not None and o["t_s"] >= 0 and "rho_m" in o]
     assert len(running) > 300 and all(o["eta_min_m"] < 0 < o["eta_max_m"] for o in running)
     truth = read_mcap(rec / "truth2.mcap")
