@@ -108,7 +108,7 @@ def assemble(
     wheelhouse's wheels of that architecture or pure. Returns {arch: the file names}."""
     for w in wheels:
         if wheel_arch(w.name, "--wheel") is not None:
-            raise DistError(f"--wheel {w}: the project's wheel must be pure Python (platform tag any)")
+            raise DistError(f"--wheel {w.name}: the project's wheel must be pure Python (platform tag any)")
     for arch, uv in uvs.items():
         check_uv(arch, uv)
     house: list[tuple[Path, str | None]] = []

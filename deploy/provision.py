@@ -62,7 +62,7 @@ from pathlib import Path
 
 from deploy import doctor
 from deploy.certs import Pki
-from deploy.dist import assemble, parse_uv
+from deploy.dist import assemble, check_uv, parse_uv
 from deploy.inventory import load_inventory, with_systemd_versions
 from deploy.remote import build_wheel, install_commands, probe_systemd
 from deploy.render import CONSTRAINTS, Sources, render
@@ -130,6 +130,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         fleet = load_scenario(args.fleet)
         inv = with_systemd_versions(load_inventory(args.inventory, fleet), probe_systemd)
         uvs = parse_uv(args.uv) if args.command == "install" else {}
+        for arch, uv in uvs.items():
+            check_uv(arch, uv)  # before anything is rendered or built
         hosts = render(fleet, inv, Sources(_fleet_text(args.fleet), Pki(Path(args.pki))))
     except (OSError, ValueError) as e:  # FleetConfigError, InventoryError, DistError: ValueErrors; ProbeError
         print(f"onboard-deploy: {e}", file=sys.stderr)

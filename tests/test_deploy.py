@@ -150,6 +150,7 @@ def test_cli_refuses_inputs_of_another_architecture_or_version(tmp_path: Path, p
     out = deploy_cli("install", *common, "--uv", f"aarch64={uv}")
     assert out.returncode == 2 and len(out.stderr.strip().splitlines()) == 1, out.stderr
     assert f"--uv aarch64={uv}: an executable for x86_64, not for aarch64" in out.stderr
+    assert not (tmp_path / "stage").exists()  # refused before rendering anything
     out = deploy_cli("install", *common, "--uv", str(uv))
     assert out.returncode == 2 and "--uv: expected ARCH=FILE" in out.stderr
     for name, says in (
