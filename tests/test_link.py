@@ -472,3 +472,50 @@ def test_missing_low_latency_mode_is_logged_once_and_harmless(
         mcu.join(2)
     notes = [r.getMessage() for r in caplog.records if "no low-latency mode" in r.getMessage()]
     assert len(notes) == 1 and str(dev) in notes[0], notes
+
+
+def test_polled_link_delivers_only_at_poll_and_reconnects_polled(tmp_path: Path) -> None:
+    """polled=True (the daemon's board): nothing is decoded between polls; a 10 ms poller (the tick) runs the
+    whole session; an unplug is noticed at a poll, and the reopened device is polled too."""
+    dev = tmp_path / "stm32"
+    mcu = ThreadMcu(dev)
+    mcu.start()
+    mcu.plug()
+
+    async def body() -> None:
+        rec = HostRecorder()
+        link = SerialLink(str(dev), 1_000_000, rec.on_message, on_state=rec.on_state, backoff_max_s=0.1,
+                          polled=True)  # fmt: skip
+        task = asyncio.create_task(link.run())
+        assert await link.wait_connected(2.0)
+        link.send(HOST_HELLO)
+        await asyncio.sleep(0.1)
+        assert rec.messages == []  # the Hello reply waits in the kernel until a poll
+        assert link.poll() >= 1 and rec.of(fp.Hello)
+        polls = 0
+
+        async def ticker() -> None:
+            nonlocal polls
+            while True:
+                link.poll()
+                polls += 1
+                await asyncio.sleep(0.01)
+
+        tick = asyncio.create_task(ticker())
+        await _session_works(link, rec)
+        mcu.unplug()
+        assert await _until(lambda: not link.connected, 1.0)
+        await asyncio.sleep(0.05)
+        mcu.plug()
+        assert await link.wait_connected(2.0)
+        await _session_works(link, rec)  # the reopened device is read by the polls as well
+        assert link.counters.reconnects == 1 and link.counters.crc_errors == 0
+        tick.cancel()
+        await link.close()
+        await asyncio.wait_for(task, 1.0)
+
+    try:
+        run(body)
+    finally:
+        mcu.stop = True
+        mcu.join(2)

@@ -18,6 +18,7 @@ from onboard.link import (
     LinkUnavailable,
     MemoryByteLink,
     MemoryDevice,
+    PolledReads,
     PtyByteLink,
     SerialByteLink,
 )
@@ -191,5 +192,49 @@ def test_pty_survives_daemon_reopening() -> None:
             await asyncio.sleep(0.01)
             assert pty.is_open
         await pty.close()
+
+    run(body)
+
+
+# ----------------------------------------------------------------------------- polled reads (fd links)
+
+
+def test_polled_link_reads_only_when_asked_and_still_latches_a_vanished_device() -> None:
+    async def body() -> None:
+        async with make_pair("pty") as (link, peer):
+            assert isinstance(link, PolledReads) and isinstance(peer, PolledReads)
+            link.set_reading_paused(True)
+            assert link.read_nowait() == b""
+            peer.write(b"\x00abc\x00")
+            pending = asyncio.create_task(link.read())
+            await asyncio.sleep(0.05)
+            assert not pending.done()  # paused: the arrival did not wake the reader
+            assert link.read_nowait() == b"\x00abc\x00"  # the bytes waited in the kernel
+            assert link.read_nowait() == b""
+            peer.write(b"more")
+            await asyncio.sleep(0.02)
+            assert link.read_nowait() == b"more"
+            await peer.close()  # unplug: noticed by the next poll
+            await asyncio.sleep(0.02)
+            assert link.is_open  # nobody has looked yet
+            assert link.read_nowait() == b""
+            assert not link.is_open
+            with pytest.raises(LinkClosed):
+                await asyncio.wait_for(pending, 1.0)
+
+    run(body)
+
+
+def test_resumed_reading_delivers_on_arrival_again() -> None:
+    async def body() -> None:
+        async with make_pair("pty") as (link, peer):
+            assert isinstance(link, PolledReads)
+            link.set_reading_paused(True)
+            peer.write(b"one")
+            await asyncio.sleep(0.02)
+            link.set_reading_paused(False)
+            assert await read_exactly(link, 3) == b"one"
+            peer.write(b"two")
+            assert await read_exactly(link, 3) == b"two"
 
     run(body)

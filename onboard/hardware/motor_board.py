@@ -83,6 +83,14 @@ class McuLink(Protocol):
     async def close(self) -> None: ...
 
 
+def poll_link(link: McuLink) -> None:
+    """A polled link (``poll()``: see onboard.link.SerialLink) delivers what has arrived now; other links
+    deliver on arrival by themselves."""
+    poll = getattr(link, "poll", None)
+    if poll is not None:
+        poll()
+
+
 LinkFactory = Callable[[str, int, Callable[[Message], None], Callable[[bool, str], None]], McuLink]
 """(device, baud, on_message(msg), on_connection(connected, detail)) -> McuLink."""
 
@@ -93,7 +101,8 @@ def serial_link(
     """The real link: onboard.link.SerialLink (a tty or a pseudo-terminal; reopens by itself)."""
     from onboard.link import SerialLink
 
-    return _SerialLinkAdapter(SerialLink(device, baud, on_message, on_state=on_connection))
+    # polled: the board reads the device at the tick (MotorBoard.read), not on every frame's arrival
+    return _SerialLinkAdapter(SerialLink(device, baud, on_message, on_state=on_connection, polled=True))
 
 
 class _SerialLinkAdapter:
@@ -112,6 +121,9 @@ class _SerialLinkAdapter:
 
     def send(self, msg: Message) -> bool:
         return self._link.send(msg) is not None
+
+    def poll(self) -> int:
+        return int(self._link.poll())
 
     async def close(self) -> None:
         await self._link.close()
@@ -285,7 +297,9 @@ class MotorBoard:
         return not self.armed
 
     def read(self, now_mono: float) -> list[RawSensorFrame]:
-        """The telemetry frames' sensor content received since the last read, oldest first."""
+        """The telemetry frames' sensor content received since the last read, oldest first (a polled link
+        is read here: what arrived since the last tick is decoded now)."""
+        poll_link(self.link)
         out = list(self._frames)
         self._frames.clear()
         return out

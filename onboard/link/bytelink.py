@@ -10,6 +10,11 @@ A :class:`ByteLink` is an opened, full-duplex byte stream with asyncio reads and
   :class:`LinkClosed` when the device vanished (EIO) or the link is closed;
 - ``await close()``: idempotent; a pending ``read()`` raises :class:`LinkClosed`.
 
+The descriptor links (:class:`SerialByteLink`, :class:`PtyByteLink`) can also be *polled*
+(:class:`PolledReads`): ``set_reading_paused(True)`` stops reading on every arrival (no event-loop wake-up per
+frame), and ``read_nowait()`` returns what has arrived, from the caller's own schedule (the daemon's tick);
+a vanished device is still latched, and the pending ``read()`` then raises :class:`LinkClosed`.
+
 Implementations: :class:`SerialByteLink` (any tty device: a USB-UART bridge, the Jetson's UART, or the slave
 side of a pseudo-terminal; opened and configured by pyserial, read on its descriptor with
 ``loop.add_reader``), :class:`PtyByteLink` (the master side of a pseudo-terminal it creates: what an MCU
@@ -24,9 +29,11 @@ import contextlib
 import errno
 import fcntl
 import os
+import select
 import stat
 import termios
 from abc import ABC, abstractmethod
+from typing import Protocol, runtime_checkable
 
 import serial
 
@@ -66,6 +73,15 @@ class ByteLink(ABC):
     def is_open(self) -> bool: ...
 
 
+@runtime_checkable
+class PolledReads(Protocol):
+    """A byte link that can be read on the caller's schedule instead of on every arrival."""
+
+    def set_reading_paused(self, paused: bool) -> None: ...
+
+    def read_nowait(self) -> bytes: ...
+
+
 class _FdByteLink(ByteLink):
     """Shared machinery of the file-descriptor links: reader callback, bounded write buffer, failure latch."""
 
@@ -79,6 +95,8 @@ class _FdByteLink(ByteLink):
         self._max_tx = max_write_buffer
         self._failure: str | None = None  # set once: why the link is unusable
         self._writer_registered = False
+        self._paused = False  # polled: no reader callback (see set_reading_paused)
+        self._poller: select.poll | None = None  # polled: readiness of the descriptor, without waiting
 
     @property
     def is_open(self) -> bool:
@@ -93,7 +111,49 @@ class _FdByteLink(ByteLink):
         self._fd = fd
         self._failure = None
         self._rx_event = asyncio.Event()
-        self._loop.add_reader(fd, self._on_readable)
+        self._poller = None
+        if not self._paused:
+            self._loop.add_reader(fd, self._on_readable)
+
+    def set_reading_paused(self, paused: bool) -> None:
+        """Polled mode: True stops the reader callback (bytes wait in the kernel for :meth:`read_nowait`);
+        False reads on every arrival again. Holds across reopen."""
+        if paused == self._paused:
+            return
+        self._paused = paused
+        if self._fd is None or self._failure is not None or self._loop is None or self._loop.is_closed():
+            return
+        if paused:
+            self._loop.remove_reader(self._fd)
+        else:
+            self._loop.add_reader(self._fd, self._on_readable)
+
+    def read_nowait(self) -> bytes:
+        """What has arrived (bytes already buffered, then the descriptor's pending ones), without waiting;
+        b"" if nothing. EOF or a read error latches the failure as :meth:`read` would (the bytes before it
+        are returned, the pending :meth:`read` raises :class:`LinkClosed`)."""
+        out = bytes(self._rx)
+        self._rx.clear()
+        fd = self._fd
+        if fd is None or self._failure is not None:
+            return out
+        if self._poller is None:
+            self._poller = select.poll()
+            self._poller.register(fd, select.POLLIN | select.POLLERR | select.POLLHUP)
+        # a tty in raw mode (VMIN 0) reads 0 bytes both when idle and at EOF: read only what poll calls ready
+        if not self._poller.poll(0):
+            return out
+        try:
+            data = os.read(fd, 65536)
+        except (BlockingIOError, InterruptedError):
+            return out
+        except OSError as e:
+            self._fail(f"read: {e.strerror or e}")
+            return out
+        if not data:
+            self._fail("read: end of file")
+            return out
+        return out + data if out else data
 
     def _fail(self, why: str) -> None:
         if self._failure is None:

@@ -9,6 +9,10 @@
     link.counters.as_dict()
 
 Each received message is passed to ``on_message`` (a plain function, called on the event loop; keep it short).
+``polled=True``: the device is read only when :meth:`SerialLink.poll` is called (the daemon's tick: telemetry
+is consumed there anyway), not on every frame's arrival: one event-loop wake-up fewer per frame (200 a second
+at the paper's telemetry rate; docs/daemon.md, "CPU"); a vanished device is then noticed at the next poll.
+Links that cannot be polled (not :class:`~onboard.link.bytelink.PolledReads`) are read on arrival.
 ``on_state(connected: bool, reason: str)`` is called on every connect and disconnect. A vanished device
 (EOF/EIO on read, EIO on write) is noticed as soon as the kernel reports it; the link then reopens the device
 with exponential backoff (``backoff_min_s`` doubling up to ``backoff_max_s``) until it is back. Frames are
@@ -30,7 +34,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from firmware_protocol import Ack, Decoder, Encoder, Hello, Message, Ping, Pong, encode
-from onboard.link.bytelink import ByteLink, LinkClosed, LinkUnavailable, SerialByteLink
+from onboard.link.bytelink import ByteLink, LinkClosed, LinkUnavailable, PolledReads, SerialByteLink
 
 log = logging.getLogger("onboard.link")
 
@@ -86,6 +90,7 @@ class SerialLink:
         link_factory: Callable[[], ByteLink] | None = None,
         backoff_min_s: float = 0.05,
         backoff_max_s: float = 1.0,
+        polled: bool = False,
     ) -> None:
         self.device = device
         self.baud = baud
@@ -107,6 +112,7 @@ class SerialLink:
         self.last_error = ""
         self._tasks: set[asyncio.Task[None]] = set()
         self._low_latency_noted = False
+        self.polled = polled
 
     # -- state
     @property
@@ -194,6 +200,8 @@ class SerialLink:
                     continue
                 backoff = self.backoff_min_s
                 self._decoder.reset()
+                if self.polled and isinstance(link, PolledReads):
+                    link.set_reading_paused(True)
                 self._link = link
                 self._c.connects += 1
                 if was_connected:
@@ -218,10 +226,25 @@ class SerialLink:
                 return str(e)
             except OSError as e:  # anything else the device throws at us
                 return f"{type(e).__name__}: {e}"
-            for msg in self._decoder.feed(data):
-                self.last_rx_monotonic = time.monotonic()
-                self._dispatch(msg)
+            self._deliver(data)
         return "closed"
+
+    def _deliver(self, data: bytes) -> int:
+        n = 0
+        for msg in self._decoder.feed(data):
+            self.last_rx_monotonic = time.monotonic()
+            self._dispatch(msg)
+            n += 1
+        return n
+
+    def poll(self) -> int:
+        """Polled mode: decode and dispatch whatever has arrived, now; the number of messages. 0 when not
+        polled (the read loop delivers on arrival) or not connected."""
+        link = self._link
+        if not self.polled or link is None or not isinstance(link, PolledReads):
+            return 0
+        data = link.read_nowait()
+        return self._deliver(data) if data else 0
 
     def _dispatch(self, msg: Message) -> None:
         for entry in list(self._pending):
