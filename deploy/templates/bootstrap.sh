@@ -62,6 +62,16 @@ while read -r kind mode group path target; do
     /etc/systemd/*) changed_systemd=1 ;;
   esac
 done < "$MANIFEST"
+# Hardening drop-ins of another systemd version (the inventory's version corrected): not in the manifest, so
+# removed; a drop-in with settings the host's systemd does not know would be logged and ignored on each load.
+for f in "$D"/etc/systemd/system/*.service.d/50-hardening-v*.conf; do
+  [ -e "$f" ] || continue
+  p=${f#"$D"}
+  awk -v p="$p" '$1 == "file" && $4 == p { found = 1 } END { exit !found }' "$MANIFEST" && continue
+  rm -f "$f"
+  say "removed $p"
+  changed_systemd=1 changed_any=1
+done
 
 # 4. A modern Python (uv-managed; JetPack 4 ships 3.6) and the project in its own virtual environment.
 UV="$D$PREFIX/bin/uv"
