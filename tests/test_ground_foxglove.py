@@ -53,6 +53,60 @@ def test_scene_update_and_transforms_encode() -> None:
     )
 
 
+class _Sample:
+    def __init__(self, key: str, payload: bytes) -> None:
+        self.key_expr, self._p = key, payload
+        self.payload = self
+
+    def to_bytes(self) -> bytes:
+        return self._p
+
+
+class _Session:
+    """Enough of a Zenoh session for LiveView: it keeps the callbacks."""
+
+    def __init__(self) -> None:
+        self.callbacks: dict[str, Any] = {}
+
+    def declare_subscriber(self, key: str, cb: Any, **_kw: Any) -> Any:
+        self.callbacks[key] = cb
+        return self
+
+    def liveliness(self) -> Any:
+        return self
+
+    def undeclare(self) -> None:
+        pass
+
+
+def test_what_the_network_sends_is_untrusted() -> None:
+    """Junk on every key is dropped and counted; nothing raises on Zenoh's thread; a good state is kept."""
+    from onboard import wire
+    from onboard.core.neighbours import NeighbourState
+    from onboard.ground.foxglove import LiveView
+
+    cfg = load_scenario("paper-experiment")
+    sess = _Session()
+    view = LiveView(sess, cfg, port=0)
+    try:
+        p = "formation/paper-experiment/robot"
+        beat, health, status = (sess.callbacks[f"{p}/*/{k}"] for k in ("heartbeat", "health", "status"))
+        good = wire.encode(NeighbourState(1, 7, time.time_ns(), initial_states(cfg)[1], 4, 99))
+        beat(_Sample(f"{p}/1/heartbeat", good))
+        beat(_Sample(f"{p}/2/heartbeat", good))  # robot 1's state on robot 2's key
+        beat(_Sample(f"{p}/3/heartbeat", b"FS\x02"))
+        beat(_Sample(f"{p}/9/heartbeat", good))  # not of the fleet: ignored, not counted
+        health(_Sample(f"{p}/1/health", b"[" * 100 + b"]" * 100))
+        health(_Sample(f"{p}/1/health", b'{"eta_m": [1e999, 0]}'))
+        status(_Sample(f"{p}/1/status", b"\xff"))
+        status(_Sample(f"{p}/1/status", json.dumps({"state": "RUNNING"}).encode()))
+        health(_Sample(f"{p}/1/health", json.dumps({"eta_m": [0.1, 0.2], "rho_m": 0.5}).encode()))
+        assert view.dropped == 5
+        assert list(view._states) == [1]
+    finally:
+        view.close()
+
+
 def _free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
