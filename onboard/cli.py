@@ -3,6 +3,7 @@
     onboard --role leader|follower --id N [--config FLEET.yaml] [--serial DEV] [--baud B]
             [--zenoh-config FILE] [--record FILE] [--log-format auto|json|console]
     onboard --check-config FLEET.yaml
+    onboard bringup --id N --i-have-lifted-the-wheels [--fleet NAME|FILE] [--port DEV]   (docs/bringup.md)
     onboard --list-ports
     onboard --version | --help
 
@@ -171,6 +172,11 @@ def summary(cfg: FleetConfig, source: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["bringup"]:  # onboard bringup --id N ... (onboard/bringup.py, docs/bringup.md)
+        from onboard.bringup import main as bringup
+
+        return bringup(argv[1:])
     p = build_parser()
     args = p.parse_args(argv)
     if args.list_ports:
