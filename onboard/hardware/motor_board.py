@@ -299,10 +299,16 @@ class MotorBoard:
     def read(self, now_mono: float) -> list[RawSensorFrame]:
         """The telemetry frames' sensor content received since the last read, oldest first (a polled link
         is read here: what arrived since the last tick is decoded now)."""
-        poll_link(self.link)
+        self.poll()
         out = list(self._frames)
         self._frames.clear()
         return out
+
+    def poll(self) -> None:
+        """Decode and handle what the board sent since the last poll (the link is polled: nothing is read
+        between calls). :meth:`read` polls; a caller that waits for a state change without reading frames
+        (a handshake loop) calls this each round."""
+        poll_link(self.link)
 
     def write(self, now_mono: float, torques: WheelTorques, *, enable: bool) -> bool:
         """Send the torques (N·m, rounded to the wire's mN·m). False if not sent (link down, no handshake)."""
