@@ -33,4 +33,4 @@ def split_sides(tau_l_nm: float, tau_r_nm: float) -> WheelTorques:
     """Each side's total split equally between its front and rear wheel."""
     hl = 0.5 * tau_l_nm
     hr = 0.5 * tau_r_nm
-    return WheelTorques(fl_nm=hl, rl_nm=hl, fr_nm=hr, rr_nm=hr)
+    return WheelTorques(hl, hl, hr, hr)  # fl, rl, fr, rr (positional: the faster call)

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from dataclasses import replace
 
 from onboard.core.model import RobotState
 
@@ -54,15 +53,17 @@ def extrapolate_state(
     vx = v * c - h * w * s
     vy = v * s + h * w * c
     wf, af = state.frame_omega_radps, state.frame_alpha_radps2
-    return replace(
-        state,
-        x_m=state.x_m + vx * tau + ax * half_t2,
-        y_m=state.y_m + vy * tau + ay * half_t2,
-        yaw_rad=th + w * tau + dw * half_t2,
-        v_mps=v + dv * tau,
-        omega_radps=w + dw * tau,
-        frame_yaw_rad=state.frame_yaw_rad + wf * tau + af * half_t2,
-        frame_omega_radps=wf + af * tau,
+    return RobotState(  # x, y, yaw, v, omega, frame yaw, frame omega, ax, ay, frame alpha
+        state.x_m + vx * tau + ax * half_t2,
+        state.y_m + vy * tau + ay * half_t2,
+        th + w * tau + dw * half_t2,
+        v + dv * tau,
+        w + dw * tau,
+        state.frame_yaw_rad + wf * tau + af * half_t2,
+        wf + af * tau,
+        ax,
+        ay,
+        af,
     )
 
 

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Literal
 
 from onboard.core.config import FleetConfigError, ShapeConfig
 from onboard.core.model import RobotState, VehicleParams
+from onboard.core.values import fast_frozen
 
 if TYPE_CHECKING:
     from onboard.core.config import FleetConfig
@@ -232,6 +233,7 @@ def formation_frame_alpha(
     return sum(neighbours[e.j].frame_alpha_radps2 for e in edges) / len(edges)
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class FormationError:
     """η_i, η̇_i, g_i, J_i of eq. (6)-(7) for one follower; η̈ = g + J τ + δ, τ = (τ_L, τ_R).
@@ -352,19 +354,20 @@ def formation_error(
     iz = veh.inertia_kgm2
     hlm = h * veh.half_track_m * m
     k = 1.0 / (iz * m * veh.wheel_radius_m)
+    # positional, in the field order (eta, eta_dot, g, J, f): a keyword call costs more than the rest here
     return FormationError(
-        eta_x=own.x_m - inv_n * sum_px,
-        eta_y=own.y_m - inv_n * sum_py,
-        eta_dot_x=v * c - h * w * s - inv_n * sum_vx,
-        eta_dot_y=v * s + h * w * c - inv_n * sum_vy,
-        g_x=f_x - inv_n * sum_ax,
-        g_y=f_y - inv_n * sum_ay,
-        j_xl=(iz * c + hlm * s) * k,
-        j_xr=(iz * c - hlm * s) * k,
-        j_yl=(iz * s - hlm * c) * k,
-        j_yr=(iz * s + hlm * c) * k,
-        f_x=f_x,
-        f_y=f_y,
+        own.x_m - inv_n * sum_px,
+        own.y_m - inv_n * sum_py,
+        v * c - h * w * s - inv_n * sum_vx,
+        v * s + h * w * c - inv_n * sum_vy,
+        f_x - inv_n * sum_ax,
+        f_y - inv_n * sum_ay,
+        (iz * c + hlm * s) * k,
+        (iz * c - hlm * s) * k,
+        (iz * s - hlm * c) * k,
+        (iz * s + hlm * c) * k,
+        f_x,
+        f_y,
     )
 
 

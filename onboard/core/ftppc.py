@@ -57,6 +57,7 @@ from onboard.core.allocation import saturate, split_sides
 from onboard.core.formation import FormationError
 from onboard.core.model import WheelTorques
 from onboard.core.powers import odd_ratio, spow
+from onboard.core.values import fast_frozen
 
 if TYPE_CHECKING:
     from onboard.core.config import FleetConfig
@@ -181,6 +182,7 @@ class FtppcParams:
         )
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class FtppcState:
     """Controller state of one follower: δ̂ and the effective k_s per axis, the start time t0.
@@ -204,6 +206,7 @@ class FtppcState:
         return FtppcState(params.delta_hat0, params.delta_hat0, params.k_s, params.k_s)
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class ControlOutput:
     """One controller step, everything worth recording. Per axis values have _x/_y suffixes.
@@ -356,59 +359,34 @@ def finish_step(
     """Common tail of a controller step: τ = J⁻¹u, saturation, split, δ̂ update, output (also used by .ft)."""
     ux, sx, xix, zx, mux, cx = rx
     uy, sy, xiy, zy, muy, cy = ry
-    det = err.j_xl * err.j_yr - err.j_xr * err.j_yl
-    tl_raw = (err.j_yr * ux - err.j_xr * uy) / det
-    tr_raw = (-err.j_yl * ux + err.j_xl * uy) / det
-    ok = math.isfinite(tl_raw) and math.isfinite(tr_raw) and math.isfinite(zx) and math.isfinite(zy)
+    j_xl, j_xr, j_yl, j_yr = err.j_xl, err.j_xr, err.j_yl, err.j_yr
+    det = j_xl * j_yr - j_xr * j_yl
+    tl_raw = (j_yr * ux - j_xr * uy) / det
+    tr_raw = (-j_yl * ux + j_xl * uy) / det
+    isfinite = math.isfinite
+    ok = isfinite(tl_raw) and isfinite(tr_raw) and isfinite(zx) and isfinite(zy)
     tl, tr, saturated = saturate(tl_raw, tr_raw, params.torque_limit_nm)
+    clipped = cx or cy
     if ok:
         new_state = FtppcState(
-            delta_hat_x=adapt(params, state.delta_hat_x, zx, dt_s, saturated, xix),
-            delta_hat_y=adapt(params, state.delta_hat_y, zy, dt_s, saturated, xiy),
-            k_s_x=state.k_s_x,
-            k_s_y=state.k_s_y,
-            initialised=state.initialised,
-            t0_s=state.t0_s,
-            xi_clips=state.xi_clips + (1 if (cx or cy) else 0),
-            notes=state.notes,
+            adapt(params, state.delta_hat_x, zx, dt_s, saturated, xix),
+            adapt(params, state.delta_hat_y, zy, dt_s, saturated, xiy),
+            state.k_s_x,
+            state.k_s_y,
+            state.initialised,
+            state.t0_s,
+            state.xi_clips + (1 if clipped else 0),
+            state.notes,
         )
     else:
         new_state = state
-    ax = err.f_x + err.j_xl * tl + err.j_xr * tr
-    ay = err.f_y + err.j_yl * tl + err.j_yr * tr
+    # positional, in ControlOutput's field order (this runs every tick for every follower)
     out = ControlOutput(
-        t_s=t_s,
-        eta_x=err.eta_x,
-        eta_y=err.eta_y,
-        eta_dot_x=err.eta_dot_x,
-        eta_dot_y=err.eta_dot_y,
-        s_x=sx,
-        s_y=sy,
-        xi_x=xix,
-        xi_y=xiy,
-        rho=rho,
-        rho_dot=rho_dot,
-        delta_hat_x=state.delta_hat_x,
-        delta_hat_y=state.delta_hat_y,
-        u_x=ux,
-        u_y=uy,
-        mu_x=mux,
-        mu_y=muy,
-        zeta_x=zx,
-        zeta_y=zy,
-        tau_l=tl,
-        tau_r=tr,
-        tau_l_raw=tl_raw,
-        tau_r_raw=tr_raw,
-        wheels=split_sides(tl, tr),
-        saturated=saturated,
-        xi_clipped=cx or cy,
-        k_s_x=state.k_s_x,
-        k_s_y=state.k_s_y,
-        ax_cmd=ax,
-        ay_cmd=ay,
-        ok=ok,
-    )
+        t_s, err.eta_x, err.eta_y, err.eta_dot_x, err.eta_dot_y, sx, sy, xix, xiy, rho, rho_dot,
+        state.delta_hat_x, state.delta_hat_y, ux, uy, mux, muy, zx, zy, tl, tr, tl_raw, tr_raw,
+        split_sides(tl, tr), saturated, clipped, state.k_s_x, state.k_s_y,
+        err.f_x + j_xl * tl + j_xr * tr, err.f_y + j_yl * tl + j_yr * tr, ok,
+    )  # fmt: skip
     return new_state, out
 
 

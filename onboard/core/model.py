@@ -11,6 +11,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from onboard.core.values import fast_frozen
+
 
 @dataclass(frozen=True)
 class VehicleParams:
@@ -27,6 +29,7 @@ class VehicleParams:
     wheel_radius_m: float = 0.075
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class Pose:
     """Centroid pose q_c = [x_c, y_c, θ] of eq. (1)."""
@@ -36,6 +39,7 @@ class Pose:
     yaw_rad: float
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class RobotState:
     """What a robot knows of itself and shares with its out-neighbours.
@@ -99,6 +103,7 @@ class RawSensorFrame:
     accel_raw: tuple[int, int, int]
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class WheelTorques:
     """Torques of the four wheels, N·m (front-left, rear-left, front-right, rear-right)."""

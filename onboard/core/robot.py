@@ -36,10 +36,12 @@ from onboard.core.laws import FollowerLaw, follower_law
 from onboard.core.leader import leader_reference, leader_torques
 from onboard.core.model import RobotState, WheelTorques
 from onboard.core.shaping import ReferenceShaper
+from onboard.core.values import fast_frozen
 
 NAN = math.nan
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class StepOutput:
     """One tick's decision. ``published``: the own state to publish (with θ_F, ω_F and the feed-forward
@@ -82,15 +84,13 @@ class LeaderController:
         h, w = p.head_offset_m, own.omega_radps
         along = a_v - h * w * w
         across = own.v_mps * w + h * a_w
-        pub = replace(
-            own,
-            frame_yaw_rad=own.yaw_rad,
-            frame_omega_radps=own.omega_radps,
-            ax_mps2=c * along - s * across,
-            ay_mps2=s * along + c * across,
-            frame_alpha_radps2=a_w,
-        )
-        return StepOutput(split_sides(tl, tr), pub, v_ref_mps=ref.v_mps, omega_ref_radps=ref.omega_radps)
+        # own with frame = own heading and rate and the commanded accelerations (a constructor, not
+        # dataclasses.replace: this runs every tick)
+        pub = RobotState(
+            own.x_m, own.y_m, own.yaw_rad, own.v_mps, own.omega_radps, own.yaw_rad, own.omega_radps,
+            c * along - s * across, s * along + c * across, a_w,
+        )  # fmt: skip
+        return StepOutput(split_sides(tl, tr), pub, ref.v_mps, ref.omega_radps)
 
     def idle(self, own: RobotState) -> RobotState:
         """What to publish while not running: own state, frame = own heading, no acceleration."""
@@ -117,7 +117,10 @@ class FollowerController:
     def framed(self, own: RobotState, neighbours: Mapping[int, RobotState]) -> RobotState:
         """``own`` with the formation frame taken from the in-neighbours (docs/design.md §4.1)."""
         th_f, w_f = formation_frame(self.formation, self.i, own, neighbours)
-        return replace(own, frame_yaw_rad=th_f, frame_omega_radps=w_f)
+        return RobotState(
+            own.x_m, own.y_m, own.yaw_rad, own.v_mps, own.omega_radps, th_f, w_f,
+            own.ax_mps2, own.ay_mps2, own.frame_alpha_radps2,
+        )  # fmt: skip
 
     def idle(self, own: RobotState, neighbours: Mapping[int, RobotState]) -> RobotState:
         """What to publish while not running (the frame still propagates along the graph)."""
@@ -159,20 +162,27 @@ class FollowerController:
         )
         self.state, out = self.law.step(self.params, self.state, t_s, dt_s, err)
         alpha_f = formation_frame_alpha(self.formation, self.i, 0.0, neighbours)
-        pub = replace(own, ax_mps2=out.ax_cmd, ay_mps2=out.ay_cmd, frame_alpha_radps2=alpha_f)
-        k_eta = self.params.k_eta
+        pub = RobotState(
+            own.x_m, own.y_m, own.yaw_rad, own.v_mps, own.omega_radps, own.frame_yaw_rad,
+            own.frame_omega_radps, out.ax_cmd, out.ay_cmd, alpha_f,
+        )  # fmt: skip
         margin = NAN
-        if out.rho > 0:
-            margin = min(min(1.0 - e / out.rho, 1.0 + e / (k_eta * out.rho)) for e in (out.eta_x, out.eta_y))
-        return StepOutput(
-            torques=out.wheels,
-            published=pub,
-            eta=(out.eta_x, out.eta_y),
-            s=(out.s_x, out.s_y),
-            xi=(out.xi_x, out.xi_y),
-            delta_hat=(out.delta_hat_x, out.delta_hat_y),
-            u=(out.u_x, out.u_y),
-            rho_m=out.rho,
-            margin=margin,
-            ok=out.ok,
+        rho = out.rho
+        if rho > 0:
+            lo = self.params.k_eta * rho
+            ex, ey = out.eta_x, out.eta_y
+            margin = min(min(1.0 - ex / rho, 1.0 + ex / lo), min(1.0 - ey / rho, 1.0 + ey / lo))
+        return StepOutput(  # positional, in the field order (the faster call; this runs every tick)
+            out.wheels,
+            pub,
+            NAN,
+            NAN,
+            (out.eta_x, out.eta_y),
+            (out.s_x, out.s_y),
+            (out.xi_x, out.xi_y),
+            (out.delta_hat_x, out.delta_hat_y),
+            (out.u_x, out.u_y),
+            out.rho,
+            margin,
+            out.ok,
         )
