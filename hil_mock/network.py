@@ -33,6 +33,7 @@ from dataclasses import dataclass
 from typing import Generic, TypeVar
 
 from onboard.core.config import NetworkConfig, Outage
+from onboard.core.values import fast_frozen
 
 __all__ = ["Delivered", "LinkStats", "Network"]
 
@@ -40,6 +41,7 @@ M = TypeVar("M")
 _EPS_S = 1e-9
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class Delivered(Generic[M]):
     """A message as the receiver holds it: payload, sender's sequence number, send and arrival times."""
@@ -139,6 +141,7 @@ class Network(Generic[M]):
         seq = self._seq.get(sender, 0) + 1
         self._seq[sender] = seq
         sender_cut = bool(self._outages) and self.cut_off(sender, t_s)
+        now = Delivered(message, seq, t_s, t_s) if self._ideal else None  # frozen: one for every link
         for dst in self._out.get(sender, ()):
             link = (sender, dst)
             st = self.stats[link]
@@ -147,9 +150,9 @@ class Network(Generic[M]):
                 st.lost += 1
                 st.outage_lost += 1
                 continue
-            if self._ideal:
+            if now is not None:
                 st.delivered += 1
-                self._latest[link] = Delivered(message, seq, t_s, t_s)
+                self._latest[link] = now
                 continue
             rng = self._rng[link]
             if self.loss and rng.random() < self.loss:

@@ -58,13 +58,17 @@ from __future__ import annotations
 
 import math
 import random
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
 
 from onboard.core.config import FleetConfig
 from onboard.core.imu import GRAVITY_MPS2
 from onboard.core.model import Pose, RobotState, VehicleParams, WheelTorques
 
-__all__ = ["DEFAULT_MAX_STEP_S", "Disturbance", "Plant", "PlantState"]
+__all__ = ["DEFAULT_MAX_STEP_S", "Disturbance", "Plant", "PlantState", "advance_plants"]
 
 DEFAULT_MAX_STEP_S = 1e-3
 _TWO_PI = 2.0 * math.pi
@@ -448,6 +452,14 @@ class Plant:
         self.t_s = t
         return xs, ys, cs, ss
 
+    def closed_form(self, h: float) -> bool:
+        """Whether :func:`advance_plants` may integrate this plant over sub-steps of h in one vectorised
+        pass: no rolling resistance, no drag (e^(-βh) = e^(-γh) = 1 exactly), no disturbance."""
+        if h != self._coef_h:
+            self._set_step(h)
+        c = self._coef
+        return self._f_max == 0.0 and not self.disturbance.amplitude_nm and c[0] == 1.0 and c[5] == 1.0
+
     def step(self, dt_s: float, wheel_torques: WheelTorques) -> PlantState:
         """Hold ``wheel_torques`` (saturated) for dt_s; integrate in equal sub-steps of at most max_step_s."""
         if not dt_s >= 0.0:
@@ -464,6 +476,11 @@ class Plant:
     def pose(self) -> Pose:
         """Centroid pose q_c (yaw unwrapped: it accumulates over turns)."""
         return Pose(self._x, self._y, self._th)
+
+    @property
+    def yaw_rad(self) -> float:
+        """θ (unwrapped), as ``pose.yaw_rad`` without building the Pose."""
+        return self._th
 
     @property
     def v_mps(self) -> float:
@@ -559,3 +576,87 @@ def _both_at_rest(gl: float, gr: float, f_max: float, a: float, c: float) -> tup
             if (a * fl + c * fr) * dl >= 0.0 and (c * fl + a * fr) * dr >= 0.0:
                 return -f_max * dl, -f_max * dr, dl, dr
     return max(-f_max, min(f_max, -gl)), max(-f_max, min(f_max, -gr)), 0, 0  # not reached (rounding)
+
+
+Records = tuple["np.ndarray[Any, np.dtype[np.float64]]", ...]
+
+
+def advance_plants(plants: Sequence[Plant], n: int, h: float) -> Records:
+    """``Plant.advance_n(n, h, record=True)`` for every plant, the records as four arrays of shape
+    (len(plants), n): head point x, y, cos θ, sin θ after every sub-step (the simulator's physics).
+
+    The plants for which :meth:`Plant.closed_form` holds (frictionless, no drag, no disturbance: the shipped
+    scenarios) are integrated together, vectorised over plants and sub-steps, with the very operations of
+    ``advance_n`` in the same order, so that the result is the same to the last bit: with e^(-βh) = 1,
+    v_(k+1) = v_k + a_v h and ω_(k+1) = ω_k + a_ω h are running sums (``np.add.accumulate`` adds in
+    sequence, like the loop), θ_(k+1) = (θ_k + ω_k h) + a_ω h²/2 a running sum over the interleaved terms,
+    and x, y and the wheel angles running sums of their per-step increments (Simpson's rule on the exact
+    v(t), θ(t), as in ``advance_n``; numpy's cos and sin are the C library's, as :mod:`math`'s). The other
+    plants run their own ``advance_n``.
+    """
+    for p in plants:
+        if h > p.max_step_s * (1.0 + 1e-9):
+            raise ValueError(f"sub-step {h} s exceeds the physics step {p.max_step_s} s")
+    fast = [k for k, p in enumerate(plants) if p.closed_form(h)]
+    if len(fast) < len(plants) or n == 0:
+        out = tuple(np.empty((len(plants), n)) for _ in range(4))
+        slow = set(range(len(plants))) - set(fast)
+        for k in sorted(slow):
+            for arr, lst in zip(out, plants[k].advance_n(n, h, record=True), strict=True):
+                arr[k] = lst
+        if fast and n:
+            recs = advance_plants([plants[k] for k in fast], n, h)
+            for arr, block in zip(out, recs, strict=True):
+                arr[fast] = block
+        return out
+    ps = list(plants)
+    # per plant: state, held accelerations, coefficients (the names of advance_n)
+    st = np.array([(p._x, p._y, p._th, p._v, p._w, p._cos, p._sin, p._phi_l, p._phi_r) for p in ps])
+    x0, y0, th0, v0, w0, c00, s00, phl0, phr0 = (st[:, c : c + 1] for c in range(9))
+    co = np.array([p._coef for p in ps])
+    pv1, qv1, pv2, pw1, qw1, pw2, qw2 = (co[:, c : c + 1] for c in (1, 2, 4, 6, 7, 8, 9))
+    kk = np.array([(p._av, p._aw, p._inv_r, p._l_over_r, p.params.head_offset_m) for p in ps])
+    av, aw, inv_r, l_r, head = (kk[:, c : c + 1] for c in range(5))
+    cvm, cv1, cw1, cthm, cth1 = av * pv2, av * pv1, aw * pw1, aw * qw2, aw * qw1
+    csv = av * (qv1 * inv_r)
+    m = len(ps)
+    acc = np.add.accumulate
+    # v_k, ω_k for k = 0..n: v*1.0 + c = v + c, in sequence
+    v = acc(np.concatenate([v0, np.broadcast_to(cv1, (m, n))], axis=1), axis=1)
+    w = acc(np.concatenate([w0, np.broadcast_to(cw1, (m, n))], axis=1), axis=1)
+    # θ_k: (θ + ω_k pω1) + cθ1, in sequence: a running sum over [θ0, ω_0 pω1, cθ1, ω_1 pω1, cθ1, ...]
+    terms = np.empty((m, 2 * n + 1))
+    terms[:, :1] = th0
+    terms[:, 1::2] = w[:, :n] * pw1
+    terms[:, 2::2] = cth1
+    th = acc(terms, axis=1)[:, ::2]
+    vs, ws, ths = v[:, :n], w[:, :n], th[:, :n]  # at the sub-steps' starts
+    v1, th1 = v[:, 1:], th[:, 1:]
+    vm = vs * 1.0 + cvm  # v e^(-βh/2) + ..., e^(-βh/2) = 1
+    thm = ths + ws * pw2 + cthm
+    c1, s1 = np.cos(th1), np.sin(th1)
+    cm, sm = np.cos(thm), np.sin(thm)
+    c0 = np.concatenate([c00, c1[:, :-1]], axis=1)
+    s0 = np.concatenate([s00, s1[:, :-1]], axis=1)
+    k6 = h / 6.0
+    vmk = (4.0 * k6) * vm
+    x = acc(np.concatenate([x0, k6 * (vs * c0 + v1 * c1) + vmk * cm], axis=1), axis=1)[:, 1:]
+    y = acc(np.concatenate([y0, k6 * (vs * s0 + v1 * s1) + vmk * sm], axis=1), axis=1)[:, 1:]
+    dv = vs * (pv1 * inv_r) + csv
+    dw = (th1 - ths) * l_r
+    phl = acc(np.concatenate([phl0, dv - dw], axis=1), axis=1)
+    phr = acc(np.concatenate([phr0, dv + dw], axis=1), axis=1)
+    last = np.stack([x[:, -1], y[:, -1], th1[:, -1], v1[:, -1], w[:, -1], c1[:, -1], s1[:, -1],
+                     phl[:, -1], phr[:, -1]], axis=1).tolist()  # fmt: skip
+    t_end: dict[float, float] = {}  # t + h + h ... (n times), as advance_n adds it, per start time
+    for p, (px, py, pth, pv, pw, pc, psn, pl, pr) in zip(ps, last, strict=True):
+        p._x, p._y, p._th, p._v, p._w, p._cos, p._sin = px, py, pth, pv, pw, pc, psn
+        p._phi_l, p._phi_r = pl, pr
+        t = t_end.get(p.t_s)
+        if t is None:
+            t = p.t_s
+            for _ in range(n):
+                t += h
+            t_end[p.t_s] = t
+        p.t_s = t
+    return x + head * c1, y + head * s1, c1, s1

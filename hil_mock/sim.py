@@ -27,8 +27,10 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal, Protocol, TypeVar
 
+import numpy as np
+
 from hil_mock.network import Network
-from hil_mock.plant import Plant
+from hil_mock.plant import Plant, advance_plants
 from hil_mock.report import Trace, build_report
 from hil_mock.sensors import FleetSensing
 from onboard.core.config import FleetConfig, fleet_to_data
@@ -55,6 +57,11 @@ __all__ = [
 ]
 
 ControllerKind = Literal["ftppc", "ft"]
+
+VECTORISE_MIN_ROBOTS = 16
+"""From this many robots on (and without ``sensors``), the physics and the funnel check run vectorised over
+the robots (:func:`hil_mock.plant.advance_plants`, numpy); below, numpy's per-call cost outweighs it. The
+results are the same either way (tests/test_sim.py)."""
 
 
 @dataclass(frozen=True)
@@ -215,6 +222,11 @@ class Simulator:
         self._init_trace()
         self._init_true_eta()
         self._margin_since_row = {f"{i}{a}": math.inf for i in self.followers for a in AXES}
+        self.vectorised = self.sensing is None and len(self.plants) >= VECTORISE_MIN_ROBOTS
+        self._plant_list = list(self.plants.values())
+        self._plants_in_order = [self.plants[k] for k in self.order]  # the trace's column order
+        self._margin_keys = [(i, f"{i}x", f"{i}y") for i in self.followers]
+        self._init_eta_groups()
 
     # -------------------------------------------------------------------------------- trace
 
@@ -263,6 +275,30 @@ class Simulator:
         self._eta_terms: list[tuple[int, EtaTerms]] = [
             (i, eta_terms(self.formation, i, self.frame, self.leader_id)) for i in self.followers
         ]
+
+    def _init_eta_groups(self) -> None:
+        """The true-η terms as index arrays into the plants' rows, one group per in-degree (the vectorised
+        fold of :meth:`advance_physics` adds a group's edges in the order of the scalar one)."""
+        row = {k: r for r, k in enumerate(self.plants)}
+        by_degree: dict[int, list[tuple[int, EtaTerms]]] = {}
+        for i, terms in self._eta_terms:
+            by_degree.setdefault(len(terms), []).append((i, terms))
+        # per group: follower ids, their rows, per edge position (rows of j, rows of r, -dx, -dy), 1 / degree
+        self._eta_groups: list[tuple[list[int], Any, list[tuple[Any, Any, Any, Any]], float]] = []
+        for d, members in by_degree.items():
+            edges = []
+            for e in range(d):
+                col = [terms[e] for _, terms in members]
+                edges.append(
+                    (
+                        np.array([row[j] for j, _, _, _ in col]),
+                        np.array([row[r] for _, r, _, _ in col]),
+                        np.array([[dx] for _, _, dx, _ in col]),
+                        np.array([[dy] for _, _, _, dy in col]),
+                    )
+                )
+            ids = [i for i, _ in members]
+            self._eta_groups.append((ids, np.array([row[i] for i in ids]), edges, 1.0 / d))
 
     def true_eta(self) -> dict[int, tuple[float, float]]:
         """η of every follower from the true states now (onboard.core.formation.eta_from_positions)."""
@@ -314,20 +350,21 @@ class Simulator:
             # the margin at t = 0 itself
             self._check_funnel(self.t_s)
         vals: list[float] = [self.t_s, lout.v_ref_mps, lout.omega_ref_radps]
-        for k in self.order:
-            p = self.plants[k]
+        extend = vals.extend
+        for p in self._plants_in_order:
             hx, hy = p.head_xy()
-            pose = p.pose
             tq = p.applied_torques
-            vals += [hx, hy, pose.yaw_rad, p.v_mps, p.omega_radps, tq.fl_nm, tq.rl_nm, tq.fr_nm, tq.rr_nm]
-        for i in self.followers:
+            extend((hx, hy, p.yaw_rad, p.v_mps, p.omega_radps, tq.fl_nm, tq.rl_nm, tq.fr_nm, tq.rr_nm))
+        ms = self._margin_since_row
+        recorded = self.recorded
+        inf = math.inf
+        for i, kx, ky in self._margin_keys:
             o = fouts[i]
-            for q in self.recorded:
-                vals += getattr(o, q)
-            for a in AXES:
-                key = f"{i}{a}"
-                vals.append(self._margin_since_row[key])
-                self._margin_since_row[key] = math.inf
+            for q in recorded:
+                extend(getattr(o, q))
+            vals.append(ms[kx])
+            vals.append(ms[ky])
+            ms[kx] = ms[ky] = inf
         self.trace.append_values(vals)
 
     def _check_funnel(self, t_s: float) -> None:
@@ -343,6 +380,9 @@ class Simulator:
     def advance_physics(self) -> None:
         """Integrate every plant over one control period, checking the funnel after every physics step."""
         n, h = self.n_sub, self.h_s
+        if self.vectorised:
+            self._advance_vectorised(n, h)
+            return
         if self.sensing is None:
             rec = {k: p.advance_n(n, h, record=True) for k, p in self.plants.items()}
         else:  # the same records, split at the telemetry instants where the estimators are fed
@@ -386,6 +426,40 @@ class Simulator:
                 if m < my:
                     my = m
             ms[kx], ms[ky] = mx, my
+        self.k += 1
+        self.t_s = self.k * self.dt_s
+
+    def _advance_vectorised(self, n: int, h: float) -> None:
+        """:meth:`advance_physics` over numpy arrays (robots x physics steps): the same operations in the
+        same order per element, so the same margins."""
+        hx, hy, cs, ss = advance_plants(self._plant_list, n, h)
+        f = self.cfg.funnel
+        decay = math.exp(-f.k_rho_per_s * h)
+        e = (f.rho0_m - f.rho_inf_m) * math.exp(-f.k_rho_per_s * self.t_s)
+        rhos: list[float] = []
+        for _ in range(n):
+            e *= decay
+            rhos.append(e + f.rho_inf_m)
+        rho = np.array(rhos)
+        lo = f.k_eta * rho
+        ms = self._margin_since_row
+        fmin = np.fmin
+        for ids, rows, edges, inv_n in self._eta_groups:
+            sx = sy = 0.0
+            for j, r, dx, dy in edges:
+                c, sn = cs[r], ss[r]
+                sx = sx + (hx[j] - (c * dx - sn * dy))
+                sy = sy + (hy[j] - (sn * dx + c * dy))
+            ex = hx[rows] - sx * inv_n
+            ey = hy[rows] - sy * inv_n
+            mx = fmin.reduce(fmin(1.0 - ex / rho, 1.0 + ex / lo), axis=1).tolist()
+            my = fmin.reduce(fmin(1.0 - ey / rho, 1.0 + ey / lo), axis=1).tolist()
+            for i, a, b in zip(ids, mx, my, strict=True):
+                kx, ky = f"{i}x", f"{i}y"
+                if a < ms[kx]:
+                    ms[kx] = a
+                if b < ms[ky]:
+                    ms[ky] = b
         self.k += 1
         self.t_s = self.k * self.dt_s
 

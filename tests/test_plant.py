@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import itertools
 import math
+import random
 
 import pytest
 
-from hil_mock.plant import Disturbance, Plant
+from hil_mock.plant import Disturbance, Plant, advance_plants
 from onboard.core.config import PlantConfig
 from onboard.core.imu import GRAVITY_MPS2
 from onboard.core.model import Pose, VehicleParams, WheelTorques
@@ -463,3 +464,46 @@ def test_from_config_takes_the_fleet_files_friction() -> None:
     rough_cfg = replace(cfg, plant=PlantConfig())
     p = Plant.from_config(rough_cfg, 1)
     assert (p.rolling_resistance, p.drag_n_per_mps, p.yaw_drag_nm_per_radps) == (0.02, 1.0, 0.01)
+
+
+def _mixed_plants(seed: int) -> list[Plant]:
+    """Frictionless plants with different masses, poses, speeds and limits, and one each with friction and
+    with a disturbance (those take advance_n's own path in advance_plants)."""
+    rng = random.Random(seed)
+    plants = [
+        Plant(
+            VehicleParams(mass_kg=rng.uniform(5.0, 15.0), head_offset_m=rng.uniform(0.05, 0.2)),
+            Pose(rng.uniform(-3, 3), rng.uniform(-3, 3), rng.uniform(-4, 4)),
+            rng.uniform(-0.5, 0.5),
+            rng.uniform(-1.0, 1.0),
+            torque_limit_nm=2.0,
+        )
+        for _ in range(6)
+    ]
+    plants.append(
+        Plant(VehicleParams(), Pose(0, 0, 0), 0.1, 0.0, rolling_resistance=0.02, drag_n_per_mps=1.0)
+    )
+    plants.append(Plant(VehicleParams(), Pose(1, 0, 0), 0.1, 0.0, disturbance_nm=0.3, seed=4))
+    return plants
+
+
+@pytest.mark.parametrize("n_sub", [1, 10])
+def test_advance_plants_is_advance_n_to_the_last_bit(n_sub: int) -> None:
+    a, b = _mixed_plants(3), _mixed_plants(3)
+    assert [p.closed_form(1e-3) for p in a] == [True] * 6 + [False, False]
+    rng = random.Random(9)
+    for _ in range(200):
+        for p, q in zip(a, b, strict=True):
+            tq = WheelTorques(*(rng.uniform(-3.0, 3.0) for _ in range(4)))
+            p.set_torques(tq)
+            q.set_torques(tq)
+        one_by_one = [p.advance_n(n_sub, 1e-3, record=True) for p in a]
+        together = advance_plants(b, n_sub, 1e-3)
+        for k, rec in enumerate(one_by_one):
+            assert [arr[k].tolist() for arr in together] == list(rec)
+            assert a[k].state == b[k].state  # every field, t_s and the wheel angles included
+
+
+def test_advance_plants_rejects_a_step_above_the_physics_step() -> None:
+    with pytest.raises(ValueError, match="exceeds the physics step"):
+        advance_plants(_mixed_plants(1), 1, 2e-3)

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+import importlib.resources
 import math
 from dataclasses import replace
+from typing import Any
 
 import pytest
+import yaml
 
+from hil_mock.fleetgen import grid_fleet_data
 from hil_mock.report import Trace
-from hil_mock.sim import SimOptions, Simulator, run_sim
-from onboard.core.config import Outage
+from hil_mock.sim import VECTORISE_MIN_ROBOTS, SimOptions, Simulator, run_sim
+from onboard.core.config import FleetConfig, Outage, parse_fleet
 from onboard.core.formation import build_formation, formation_error
 from onboard.core.model import VehicleParams
 from onboard.fleetfile import load_scenario
@@ -229,3 +233,48 @@ def test_the_trace_records_what_the_law_names(monkeypatch: pytest.MonkeyPatch) -
     assert names[-6:] == ["3.u_x", "3.u_y", "3.eta_x_m", "3.eta_y_m", "3.margin_x", "3.margin_y"]
     row = sim.trace.row(0)
     assert math.isfinite(row["3.eta_x_m"]) and math.isfinite(row["3.u_y"])
+
+
+@pytest.mark.parametrize(
+    ("fleet", "options"),
+    [
+        (EXPERIMENT, SimOptions(duration_s=3.0)),
+        (EXPERIMENT, SimOptions(duration_s=2.0, controller="ft", delay_s=0.02, jitter_s=0.01, loss=0.1)),
+        (EXPERIMENT, SimOptions(duration_s=2.0, disturbance_nm=0.2)),  # advance_n's own path in the batch
+        (load_scenario("wedge-5"), SimOptions(duration_s=2.0)),
+    ],
+)
+def test_the_vectorised_physics_gives_the_same_trace(fleet: FleetConfig, options: SimOptions) -> None:
+    """advance_physics vectorised over the robots (used from VECTORISE_MIN_ROBOTS on) and the scalar one
+    give the same trace, every column to the last bit (the margins of the funnel check included)."""
+    traces = []
+    for vectorised in (False, True):
+        sim = Simulator(fleet, options)
+        sim.vectorised = vectorised
+        traces.append(sim.run().trace)
+    a, b = traces
+    assert a.names == b.names
+    for name in a.names:
+        assert _same(a[name].tolist(), b[name].tolist()), name
+
+
+def _same(a: list[float], b: list[float]) -> bool:
+    if len(a) != len(b):
+        return False
+    return all(x == y or (math.isnan(x) and math.isnan(y)) for x, y in zip(a, b, strict=True))
+
+
+def test_large_fleets_take_the_vectorised_path() -> None:
+    small = Simulator(EXPERIMENT, SimOptions(duration_s=0.1))
+    assert not small.vectorised
+    data = grid_fleet_data(_scenario_data("paper-experiment"), VECTORISE_MIN_ROBOTS)
+    big = Simulator(parse_fleet(data, "grid"), SimOptions(duration_s=0.1))
+    assert big.vectorised
+    assert not Simulator(parse_fleet(data, "grid"), SimOptions(duration_s=0.1, sensors=True)).vectorised
+
+
+def _scenario_data(name: str) -> dict[str, Any]:
+    data: dict[str, Any] = yaml.safe_load(
+        (importlib.resources.files("onboard") / "scenarios" / f"{name}.yaml").read_text()
+    )
+    return data
