@@ -1,6 +1,6 @@
 """The daemon in the HIL fleet against its baselines, measured in one run (prints numbers; not a test).
 
-    .venv/bin/python bench/bench_fleet.py [--duration S] [--raw-seconds S]
+    .venv/bin/python bench/bench_fleet.py [--duration S] [--raw-seconds S] [--baseline REV]
 
 1. raw Zenoh publish/subscribe between two processes through a router on 127.0.0.1 (a publisher process at
    100 Hz, the state message of onboard/wire.py; this process subscribes): one-way delay p50/p99;
@@ -12,6 +12,9 @@
    (aim ≤ 1.5x); the age the controller used
    (arrival plus the wait for the tick: the tick-phase design of docs/daemon.md) / raw Zenoh p50; CPU
    (aim ≤ 10 % of a core) and RSS (aim ≤ 100 MB); the stall probe's view of the host.
+4. ``--baseline REV``: items 2-3 first with the code of commit REV (a temporary git worktree put ahead on
+   PYTHONPATH), then with this checkout's, in the same run; the ratios per robot (before/after figures of
+   docs/daemon.md, "The tick's timing" and "CPU").
 """
 
 from __future__ import annotations
@@ -105,10 +108,85 @@ def raw_zenoh_one_way_us(seconds: float) -> tuple[list[float], int, int]:
     return delays, n, len(delays)
 
 
+def run_fleet(duration_s: float, code: Path | None) -> tuple[dict[str, Any], list[float]]:
+    """``hil-mock fleet`` for ``duration_s`` with the code at ``code`` (a checkout; None: this one), and a
+    bare asyncio loop process beside it for most of the run; (the fleet's report, the bare loop's
+    lateness)."""
+    rt = realtime_permitted()
+    env = dict(os.environ)
+    if code is not None:
+        env["PYTHONPATH"] = str(code)  # ahead of the editable install: the daemons run that checkout's code
+    with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
+        out = Path(tmp) / "fleet.json"
+        fleet = subprocess.Popen(
+            [
+                *[sys.executable, "-m", "hil_mock.cli", "fleet", "--scenario", "paper-experiment"],
+                *["--duration", str(duration_s), "--json", str(out), "--quiet"],
+            ],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+            cwd=str(code) if code is not None else None,
+        )
+        time.sleep(12.0)  # bring-up (about 5 s) and the start delay: the bare loop then runs in the run
+        bare_s = max(5.0, duration_s - 5.0)
+        bare_out = subprocess.run(
+            [sys.executable, "-c", BARE_LOOP, str(bare_s), str(DAEMON_RT_PRIORITY if rt else 0)],
+            capture_output=True,
+            text=True,
+            check=True,
+            timeout=bare_s + 60,
+        ).stdout
+        _, err = fleet.communicate(timeout=duration_s + 240)
+        if fleet.returncode != 0 or not out.exists():
+            sys.exit(f"bench_fleet: hil-mock fleet exited with {fleet.returncode}: {err[-2000:]}")
+        report: dict[str, Any] = json.loads(out.read_text())
+    return report, json.loads(bare_out)
+
+
+def print_run(label: str, report: dict[str, Any], bare: list[float], raw_p50: float) -> None:
+    bare_p99 = pct(bare, 0.99)
+    print(
+        f"[{label}] bare asyncio loop process, 100 Hz, {len(bare)} ticks during the fleet run (scheduled as "
+        f"the daemons): lateness p50 {pct(bare, 0.5):.0f} µs, p99 {bare_p99:.0f} µs, max {max(bare):.0f} µs"
+    )
+    host = report["host"]
+    print(
+        f"[{label}] host: busy {host.get('busy_cpu_percent')} %, other processes "
+        f"{host.get('other_cpu_percent')} %, load {host.get('loadavg')}"
+    )
+    print(
+        f"{'robot':>5} {'late p99 µs':>11} {'/bare':>6} {'arrival p50 ms':>14} {'/raw':>5} "
+        f"{'used p50 ms':>11} {'used p99 ms':>11} {'overruns':>8} {'cpu %':>6} {'rss MB':>6}"
+    )
+    for rid, r in sorted(report["robots"].items(), key=lambda kv: int(kv[0])):
+        arr, used, used99 = (r.get(k) for k in ("neighbour_arrival_age_p50_ms", "neighbour_age_p50_ms",
+                                                 "neighbour_age_p99_ms"))  # fmt: skip
+
+        def ratio(ms: float | None) -> str:
+            return "-" if ms is None else f"{ms * 1e3 / raw_p50:.2f}x"
+
+        def ms(x: float | None) -> str:
+            return "-" if x is None else f"{x:.3f}"
+
+        print(
+            f"{rid:>5} {r['lateness_p99_us']:>11.0f} {r['lateness_p99_us'] / max(bare_p99, 1.0):>5.2f}x "
+            f"{ms(arr):>14} {ratio(arr):>5} {ms(used):>11} {ms(used99):>11} "
+            f"{r['overruns']:>8} {r['cpu_percent']:>6.1f} {r['rss_mb']:>6.1f}"
+        )
+    print(f"[{label}] fleet total {report['cpu_percent_total']} % of one core ({os.cpu_count()} cores)")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--duration", type=float, default=30.0, help="fleet seconds after the start")
     ap.add_argument("--raw-seconds", type=float, default=10.0)
+    ap.add_argument(
+        "--baseline",
+        metavar="REV",
+        help="also run the fleet at this commit (a temporary git worktree), before this checkout's, same run",
+    )
     args = ap.parse_args()
 
     raw, sent, got = raw_zenoh_one_way_us(args.raw_seconds)
@@ -117,64 +195,43 @@ def main() -> None:
         f"raw zenoh, publisher process -> router -> this process, {sent} states at 100 Hz: received {got}, "
         f"one-way p50 {raw_p50:.0f} µs, p99 {raw_p99:.0f} µs"
     )
-
     rt = realtime_permitted()
-    with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
-        out = Path(tmp) / "fleet.json"
-        fleet = subprocess.Popen(
-            [
-                *[sys.executable, "-m", "hil_mock.cli", "fleet", "--scenario", "paper-experiment"],
-                *["--duration", str(args.duration), "--json", str(out), "--record", tmp, "--quiet"],
-            ],
-            stdout=subprocess.DEVNULL,
-            stderr=subprocess.PIPE,
-            text=True,
-        )
-        time.sleep(12.0)  # bring-up (about 5 s) and the start delay: the bare loop then runs in the run
-        bare_s = max(5.0, args.duration - 5.0)
-        bare_out = subprocess.run(
-            [sys.executable, "-c", BARE_LOOP, str(bare_s), str(DAEMON_RT_PRIORITY if rt else 0)],
-            capture_output=True,
-            text=True,
-            check=True,
-            timeout=bare_s + 60,
-        ).stdout
-        _, err = fleet.communicate(timeout=args.duration + 240)
-        if fleet.returncode != 0 or not out.exists():
-            sys.exit(f"bench_fleet: hil-mock fleet exited with {fleet.returncode}: {err[-2000:]}")
-        report: dict[str, Any] = json.loads(out.read_text())
-    bare: list[float] = json.loads(bare_out)
-    bare_p99 = pct(bare, 0.99)
-    sched = f"SCHED_FIFO {DAEMON_RT_PRIORITY}" if rt else "SCHED_OTHER"
+    print(f"daemons scheduled {'SCHED_FIFO ' + str(DAEMON_RT_PRIORITY) if rt else 'SCHED_OTHER'}")
+    runs: list[tuple[str, dict[str, Any], list[float]]] = []
+    if args.baseline:
+        repo = Path(__file__).resolve().parent.parent
+        wt = Path(tempfile.mkdtemp(prefix="bench-fleet-baseline-"))
+        subprocess.run(["git", "-C", str(repo), "worktree", "add", "-q", "--detach", str(wt), args.baseline],
+                       check=True)  # fmt: skip
+        try:
+            report, bare = run_fleet(args.duration, wt)
+            runs.append((f"baseline {args.baseline}", report, bare))
+        finally:
+            subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(wt)], check=False)
+    report, bare = run_fleet(args.duration, None)
+    runs.append(("this checkout", report, bare))
+    for label, report, bare in runs:
+        print_run(label, report, bare, raw_p50)
+    if len(runs) == 2:
+        (_, before, _), (_, after, _) = runs
+        print("this checkout / baseline, per robot:")
+        for rid in sorted(after["robots"], key=int):
+            b, a = before["robots"].get(rid), after["robots"][rid]
+            if b is None:
+                continue
+            parts = []
+            for key, name in (
+                ("cpu_percent", "CPU"),
+                ("lateness_p99_us", "lateness p99"),
+                ("neighbour_age_p99_ms", "age used p99"),
+                ("neighbour_arrival_age_p50_ms", "arrival age p50"),
+            ):
+                if b.get(key) and a.get(key) is not None:
+                    parts.append(f"{name} {a[key] / b[key]:.2f}x")
+            print(f"  robot {rid}: " + ", ".join(parts))
     print(
-        f"bare asyncio loop process, 100 Hz, {len(bare)} ticks during the fleet run ({sched}, as the "
-        "daemons): "
-        f"lateness p50 {pct(bare, 0.5):.0f} µs, p99 {bare_p99:.0f} µs, max {max(bare):.0f} µs"
-    )
-    print(f"fleet: {report['host']}")
-    print(
-        f"{'robot':>5} {'late p99 µs':>11} {'/bare':>6} {'arrival p50 ms':>14} {'/raw':>5} "
-        f"{'used p50 ms':>11} {'/raw':>5} {'overruns':>8} {'cpu %':>6} {'rss MB':>6}"
-    )
-    for rid, r in sorted(report["robots"].items(), key=lambda kv: int(kv[0])):
-        arr, used = r.get("neighbour_arrival_age_p50_ms"), r.get("neighbour_age_p50_ms")
-
-        def ratio(ms: float | None) -> str:
-            return "-" if ms is None else f"{ms * 1e3 / raw_p50:.2f}x"
-
-        print(
-            f"{rid:>5} {r['lateness_p99_us']:>11.0f} {r['lateness_p99_us'] / max(bare_p99, 1.0):>5.2f}x "
-            f"{'-' if arr is None else f'{arr:.3f}':>14} {ratio(arr):>5} "
-            f"{'-' if used is None else f'{used:.3f}':>11} {ratio(used):>5} "
-            f"{r['overruns']:>8} {r['cpu_percent']:>6.1f} {r['rss_mb']:>6.1f}"
-        )
-    print(
-        "aims (docs/design.md §3.2): lateness p99 ≤ 1.2x the bare loop, neighbour age p50 ≤ 1.5x raw Zenoh,"
-        " ≤ 10 % CPU,"
-    )
-    print(
-        f"≤ 100 MB per daemon. Fleet total {report['cpu_percent_total']} % of one core "
-        f"({os.cpu_count()} cores)."
+        "aims (issue 16): daemon CPU ≤ 8 % of a core per follower, RSS ≤ 60 MB, neighbour arrival age p50 "
+        "≤ 1.3x raw Zenoh, the age used p99 ≤ 4 ms, lateness p99 ≤ 200 µs"
     )
 
 
