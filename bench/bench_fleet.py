@@ -1,6 +1,6 @@
 """The daemon in the HIL fleet against its baselines, measured in one run (prints numbers; not a test).
 
-    .venv/bin/python bench/bench_fleet.py [--duration S] [--raw-seconds S] [--baseline REV]
+    .venv/bin/python bench/bench_fleet.py [--duration S] [--raw-seconds S] [--baseline REV] [--fleet-args A]
 
 1. raw Zenoh publish/subscribe between two processes through a router on 127.0.0.1 (a publisher process at
    100 Hz, the state message of onboard/wire.py; this process subscribes): one-way delay p50/p99;
@@ -108,7 +108,9 @@ def raw_zenoh_one_way_us(seconds: float) -> tuple[list[float], int, int]:
     return delays, n, len(delays)
 
 
-def run_fleet(duration_s: float, code: Path | None) -> tuple[dict[str, Any], list[float]]:
+def run_fleet(
+    duration_s: float, code: Path | None, extra: list[str] | None = None
+) -> tuple[dict[str, Any], list[float]]:
     """``hil-mock fleet`` for ``duration_s`` with the code at ``code`` (a checkout; None: this one), and a
     bare asyncio loop process beside it for most of the run; (the fleet's report, the bare loop's
     lateness)."""
@@ -122,6 +124,7 @@ def run_fleet(duration_s: float, code: Path | None) -> tuple[dict[str, Any], lis
             [
                 *[sys.executable, "-m", "hil_mock.cli", "fleet", "--scenario", "paper-experiment"],
                 *["--duration", str(duration_s), "--json", str(out), "--quiet"],
+                *(extra or []),
             ],
             stdout=subprocess.DEVNULL,
             stderr=subprocess.PIPE,
@@ -175,7 +178,11 @@ def print_run(label: str, report: dict[str, Any], bare: list[float], raw_p50: fl
             f"{ms(arr):>14} {ratio(arr):>5} {ms(used):>11} {ms(used99):>11} "
             f"{r['overruns']:>8} {r['cpu_percent']:>6.1f} {r['rss_mb']:>6.1f}"
         )
-    print(f"[{label}] fleet total {report['cpu_percent_total']} % of one core ({os.cpu_count()} cores)")
+    print(
+        f"[{label}] fleet total {report['cpu_percent_total']} % of one core ({os.cpu_count()} cores); "
+        f"funnel held {report['funnel_held']}, min margin {report['min_funnel_margin']:.3f}, largest edge "
+        f"error while turning {report['max_edge_error_rotation_m'] * 1e3:.2f} mm"
+    )
 
 
 def main() -> None:
@@ -187,7 +194,14 @@ def main() -> None:
         metavar="REV",
         help="also run the fleet at this commit (a temporary git worktree), before this checkout's, same run",
     )
+    ap.add_argument(
+        "--fleet-args",
+        default="",
+        metavar="ARGS",
+        help="more arguments for both fleet runs, e.g. '--delay 0.03 --jitter 0.01' (the 5G case)",
+    )
     args = ap.parse_args()
+    extra = args.fleet_args.split()
 
     raw, sent, got = raw_zenoh_one_way_us(args.raw_seconds)
     raw_p50, raw_p99 = pct(raw, 0.5), pct(raw, 0.99)
@@ -204,11 +218,11 @@ def main() -> None:
         subprocess.run(["git", "-C", str(repo), "worktree", "add", "-q", "--detach", str(wt), args.baseline],
                        check=True)  # fmt: skip
         try:
-            report, bare = run_fleet(args.duration, wt)
+            report, bare = run_fleet(args.duration, wt, extra)
             runs.append((f"baseline {args.baseline}", report, bare))
         finally:
             subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(wt)], check=False)
-    report, bare = run_fleet(args.duration, None)
+    report, bare = run_fleet(args.duration, None, extra)
     runs.append(("this checkout", report, bare))
     for label, report, bare in runs:
         print_run(label, report, bare, raw_p50)
@@ -225,10 +239,13 @@ def main() -> None:
                 ("lateness_p99_us", "lateness p99"),
                 ("neighbour_age_p99_ms", "age used p99"),
                 ("neighbour_arrival_age_p50_ms", "arrival age p50"),
+                ("rss_mb", "RSS"),
             ):
                 if b.get(key) and a.get(key) is not None:
                     parts.append(f"{name} {a[key] / b[key]:.2f}x")
             print(f"  robot {rid}: " + ", ".join(parts))
+        e0, e1 = before["max_edge_error_rotation_m"], after["max_edge_error_rotation_m"]
+        print(f"  largest edge error while turning: {e1 * 1e3:.2f} mm / {e0 * 1e3:.2f} mm = {e1 / e0:.2f}x")
     print(
         "aims (issue 16): daemon CPU ≤ 8 % of a core per follower, RSS ≤ 60 MB, neighbour arrival age p50 "
         "≤ 1.3x raw Zenoh, the age used p99 ≤ 4 ms, lateness p99 ≤ 200 µs"
