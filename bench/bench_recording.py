@@ -8,7 +8,8 @@ simulated run of S seconds (default 60: sizes per minute), or from a daemon's re
 ``hil-mock fleet --record DIR`` file). Each recorder writes the same rows into a temporary file:
 
 - CPU per row: the process's CPU time (every thread: the tick's append and the writer thread's encoding,
-  compression and writing) over the rows, divided by their number; the best of 3 runs;
+  compression and writing) over the rows, divided by their number; the least of 5 runs of each, the two
+  recorders alternating;
 - the reference tick: one follower control step (FollowerController.step), timed in the same run;
 - bytes per minute of run: the file's size scaled to 60 s at the rows' rate.
 """
@@ -78,21 +79,30 @@ def rows_from_recording(path: Path) -> tuple[list[str], list[list[float | None]]
 
 
 def cpu_per_row(kind: str, names: Sequence[str], rows: Sequence[Sequence[float | None]]) -> tuple[float, int]:
-    """(best CPU µs per row over 3 runs, file bytes)."""
-    best, size = math.inf, 0
+    """(CPU µs per row of one run, file bytes)."""
     meta = {"robot_id": RID, "role": "follower", "k_eta": 1.2, "control_hz": HZ}
-    for _ in range(3):
-        with tempfile.TemporaryDirectory() as d:
-            path = Path(d) / ("r.mcap" if kind == "mcap" else "r.jsonl")
-            c0 = time.process_time()
-            rec = McapRecorder(path, names, meta) if kind == "mcap" else JsonlRecorder(path, names, meta)
-            for r in rows:
-                rec.record(r)
-            rec.close()
-            cpu = time.process_time() - c0
-            best = min(best, cpu / len(rows) * 1e6)
-            size = sum(os.path.getsize(p) for p in Path(d).iterdir())
-    return best, size
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / ("r.mcap" if kind == "mcap" else "r.jsonl")
+        c0 = time.process_time()
+        rec = McapRecorder(path, names, meta) if kind == "mcap" else JsonlRecorder(path, names, meta)
+        for r in rows:
+            rec.record(r)
+        rec.close()
+        cpu = time.process_time() - c0
+        size = sum(os.path.getsize(p) for p in Path(d).iterdir())
+    return cpu / len(rows) * 1e6, size
+
+
+def best_of(
+    runs: int, names: Sequence[str], rows: Sequence[Sequence[float | None]]
+) -> dict[str, tuple[float, int]]:
+    """Each recorder ``runs`` times, alternating (a shared machine's load hits both alike): the least CPU."""
+    out: dict[str, tuple[float, int]] = {}
+    for _ in range(runs):
+        for kind in ("jsonl", "mcap"):
+            cpu, size = cpu_per_row(kind, names, rows)
+            out[kind] = (min(cpu, out.get(kind, (math.inf, 0))[0]), size)
+    return out
 
 
 def control_step_us(n: int = 3000) -> float:
@@ -119,8 +129,8 @@ def main() -> None:
     print(f"rows: {len(rows)} ({span_s:.1f} s at {HZ:g} Hz), {len(names)} columns")
     step = control_step_us()
     print(f"reference: one follower control step {step:.1f} µs CPU")
-    base_cpu, base_size = cpu_per_row("jsonl", names, rows)
-    mcap_cpu, mcap_size = cpu_per_row("mcap", names, rows)
+    best = best_of(5, names, rows)
+    (base_cpu, base_size), (mcap_cpu, mcap_size) = best["jsonl"], best["mcap"]
     for kind, cpu, size in (("jsonl", base_cpu, base_size), ("mcap", mcap_cpu, mcap_size)):
         per_min = size / span_s * 60.0
         print(

@@ -55,6 +55,8 @@ METADATA_NAME = "formation"
 """The MCAP metadata record holding the recording's ``meta`` (as JSON, key ``meta``)."""
 SCHEMA_ENCODING = "jsonschema"
 _MAGIC = b"\x89MCAP0\r\n"
+_ENCODE = json.JSONEncoder(check_circular=False, separators=(",", ":")).encode
+"""The messages' JSON: compact (smaller before and after compression), no cycle check (flat objects)."""
 MESSAGE_ENCODING = "json"
 
 # ------------------------------------------------------------------------------------------- channels
@@ -157,7 +159,7 @@ def _schema(title: str, fields: Mapping[str, tuple[list[str], str]], ages: bool 
 _OPEN_OBJECT: dict[str, Any] = {"type": "object", "additionalProperties": True}
 SCHEMAS: dict[str, dict[str, Any]] = {
     "tick": _schema("formation.Tick", TICK_FIELDS, ages=True),
-    "health": _schema("formation.Health", HEALTH_FIELDS, ages=True),
+    "health": _schema("formation.Health", HEALTH_FIELDS),
     "estimator": _schema("formation.Estimator", ESTIMATOR_FIELDS),
     "truth": _schema("formation.Truth", TRUTH_FIELDS),
     "state": _schema("formation.State", GROUND_STATE_FIELDS),
@@ -484,7 +486,7 @@ class McapRecorder(_Threaded):
 
     def _write_batch(self, rows: list[tuple[float | None, ...]]) -> None:
         sink = self._sink
-        dumps = json.dumps
+        dumps = _ENCODE
         isfinite = math.isfinite
         unix = self._unix
         tick_ch, tick_plan = self._plan[0]
