@@ -113,6 +113,7 @@ class SerialLink:
         self._tasks: set[asyncio.Task[None]] = set()
         self._low_latency_noted = False
         self.polled = polled
+        self._polled_link: PolledReads | None = None
 
     # -- state
     @property
@@ -200,8 +201,9 @@ class SerialLink:
                     continue
                 backoff = self.backoff_min_s
                 self._decoder.reset()
-                if self.polled and isinstance(link, PolledReads):
-                    link.set_reading_paused(True)
+                self._polled_link = link if self.polled and isinstance(link, PolledReads) else None
+                if self._polled_link is not None:
+                    self._polled_link.set_reading_paused(True)
                 self._link = link
                 self._c.connects += 1
                 if was_connected:
@@ -240,8 +242,8 @@ class SerialLink:
     def poll(self) -> int:
         """Polled mode: decode and dispatch whatever has arrived, now; the number of messages. 0 when not
         polled (the read loop delivers on arrival) or not connected."""
-        link = self._link
-        if not self.polled or link is None or not isinstance(link, PolledReads):
+        link = self._polled_link  # checked once per link: a Protocol isinstance costs ~60 µs a call
+        if link is None or self._link is None:  # not polled, or between connections
             return 0
         data = link.read_nowait()
         return self._deliver(data) if data else 0
