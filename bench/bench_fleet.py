@@ -247,8 +247,8 @@ def main() -> None:
         e0, e1 = before["max_edge_error_rotation_m"], after["max_edge_error_rotation_m"]
         print(f"  largest edge error while turning: {e1 * 1e3:.2f} mm / {e0 * 1e3:.2f} mm = {e1 / e0:.2f}x")
     print(
-        "aims (issue 16): daemon CPU ≤ 8 % of a core per follower, RSS ≤ 60 MB, neighbour arrival age p50 "
-        "≤ 1.3x raw Zenoh, the age used p99 ≤ 4 ms, lateness p99 ≤ 200 µs"
+        "aims (docs/daemon.md, CPU): daemon CPU ≤ 8 % of a core per follower, RSS ≤ 60 MB, neighbour "
+        "arrival age p50 ≤ 1.3x raw Zenoh, the age used p99 ≤ 4 ms, lateness p99 ≤ 200 µs"
     )
 
 
