@@ -296,3 +296,83 @@ def test_a_best_effort_link_is_a_second_locator_of_the_same_session() -> None:
         client_config_data(z, connect=["tcp/a:1", "tcp/b:1"], best_effort="udp/a:1")
     zenoh.Config.from_json5(json.dumps(both))  # Zenoh takes it
     assert json.loads(router_config(z).get_json("transport/unicast/max_links")) == 2
+
+
+class RecordingSession:
+    """Stands in for a zenoh.Session in Bus._declare: records every key declared, and how."""
+
+    def __init__(self) -> None:
+        self.publishers: list[str] = []
+        self.subscribers: list[str] = []
+        self.tokens: list[str] = []
+        self.alive_subscribers: list[str] = []
+
+    class _Declared:
+        def undeclare(self) -> None:
+            return None
+
+    def declare_publisher(self, key: str, **_: object) -> Any:
+        self.publishers.append(key)
+        return self._Declared()
+
+    def declare_subscriber(self, key: str, _cb: object, **_: object) -> Any:
+        self.subscribers.append(key)
+        return self._Declared()
+
+    def liveliness(self) -> Any:
+        outer = self
+
+        class _Liveliness:
+            def declare_token(self, key: str) -> Any:
+                outer.tokens.append(key)
+                return outer._Declared()
+
+            def declare_subscriber(self, key: str, _cb: object, **_: object) -> Any:
+                outer.alive_subscribers.append(key)
+                return outer._Declared()
+
+        return _Liveliness()
+
+
+def declared(in_neighbours: tuple[int, ...], watched: tuple[int, ...], halts: bool) -> RecordingSession:
+    k = Keys.for_fleet("formation", "big")
+    bus = Bus(
+        ZenohConfig(),
+        k,
+        5,
+        in_neighbours,
+        on_state=lambda *_: None,
+        on_alive=lambda *_: None,
+        on_command=lambda *_: None,
+        on_halt=(lambda *_: None) if halts else None,
+        watched=watched,
+    )
+    s = RecordingSession()
+    bus._declare(s)
+    return s
+
+
+def test_a_robot_subscribes_to_its_in_neighbours_and_watched_robots_only() -> None:
+    """What a daemon is sent is bounded by its degree (docs/daemon.md, "Network budget"): the in-neighbours'
+    states, the watched robots' heartbeats, their liveliness, the commands and the (rare) halts; no other
+    robot's key and no wildcard but the halts'."""
+    p = "formation/big"
+    s = declared((1, 2), (7, 2), halts=True)  # 2 is both: read at the full rate, not also as a heartbeat
+    assert sorted(s.subscribers) == sorted(
+        [
+            f"{p}/robot/1/state",
+            f"{p}/robot/2/state",
+            f"{p}/robot/7/heartbeat",
+            f"{p}/cmd/start",
+            f"{p}/cmd/stop",
+            f"{p}/cmd/estop",
+            f"{p}/robot/*/halt",
+        ]
+    )
+    assert sorted(s.alive_subscribers) == [f"{p}/robot/{j}/alive" for j in (1, 2, 7)]
+    assert s.tokens == [f"{p}/robot/5/alive"]
+    assert all(key.startswith(f"{p}/robot/5/") for key in s.publishers)
+    assert not any("*" in key for key in s.subscribers + s.alive_subscribers if not key.endswith("/halt"))
+    lone = declared((), (), halts=False)  # the leader of a fleet with no out-neighbours: the commands only
+    assert sorted(lone.subscribers) == [f"{p}/cmd/estop", f"{p}/cmd/start", f"{p}/cmd/stop"]
+    assert lone.alive_subscribers == []
