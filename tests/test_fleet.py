@@ -149,8 +149,8 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
     # in runs on this VM, whose speed varies. bench/bench_fleet.py measures the CPU against baselines.
     for name, proc in r["processes"].items():
         assert proc["cpu_percent"] is not None and proc["cpu_percent"] < SPIN_CPU_PERCENT, (name, proc)
-    # the recordings are in the simulator's trace format and the truth traces cover the run
-    assert (tmp_path / "rec" / "robot1.jsonl").exists()
+    # the daemons' recordings (MCAP, tests/test_recordings.py) and the mocks' truth traces cover the run
+    assert (tmp_path / "rec" / "robot1.mcap").exists()
     truths = {k: read_truth(tmp_path / "rec" / f"truth{k}.jsonl")[1] for k in range(4)}
     tr = truth_trace(EXPERIMENT, truths, r["start_at_unix_s"], 5.0)
     assert len(tr) == 501 and math.isfinite(tr["3.eta_y_m"][500])

@@ -130,7 +130,8 @@ def test_a_fleet_recording_folder_plots_and_exports(tmp_path: Path) -> None:
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
     names = {p.name for p in rec.iterdir()}
-    assert names == {f"robot{k}.mcap" for k in range(4)} | {f"truth{k}.mcap" for k in range(4)}
+    mcaps = {f"robot{k}.mcap" for k in range(4)} | {f"truth{k}.mcap" for k in range(4)}
+    assert names == mcaps | {f"truth{k}.jsonl" for k in range(4)}  # and the mocks' own truth traces
     r2 = read_mcap(rec / "robot2.mcap")
     assert not r2.truncated  # closed properly by the daemon's SIGTERM path
     assert set(r2.schemas) == {"/robot2/tick", "/robot2/health", "/robot2/estimator"}

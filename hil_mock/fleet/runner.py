@@ -262,10 +262,9 @@ class FleetRun:
         return path
 
     def _recording(self, kind: str, rid: int, suffix: str = "") -> Path:
-        """A daemon's recording (``robot<id>.mcap``: in ``--record DIR`` if given), or a mock's true-state
-        trace (``truth<id>.jsonl``, in the run directory; ``--record DIR`` gets it as ``truth<id>.mcap``)."""
-        keep = self.opts.record_dir is not None and kind == "robot"
-        base = self.opts.record_dir if keep and self.opts.record_dir is not None else self.run_dir
+        """A daemon's recording (``robot<id>.mcap``) or a mock's true-state trace (``truth<id>.jsonl``; the
+        report adds it as ``truth<id>.mcap`` in ``--record DIR``), in ``--record DIR`` if given."""
+        base = self.opts.record_dir if self.opts.record_dir is not None else self.run_dir
         base.mkdir(parents=True, exist_ok=True)
         return base / f"{kind}{rid}{suffix}.{'mcap' if kind == 'robot' else 'jsonl'}"
 
