@@ -26,13 +26,14 @@ import json
 import math
 import sys
 import time
-from collections.abc import Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Callable, Iterable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, get_type_hints
 
 from hil_mock import options as o
+from hil_mock.progress import Progress
 from hil_mock.sim import SimOptions, Simulator
 from onboard.core.config import ControllerConfig, FleetConfig, fleet_to_data, parse_fleet
 from onboard.core.formation import formation_error, residual
@@ -140,17 +141,31 @@ def cases(
     return [Case(s, m, c, seed, **kw) for s in scenarios for m in modes for c in conds for seed in seeds]
 
 
-def run_matrix(all_cases: Sequence[Case], workers: int = 2) -> list[CellResult]:
-    """Every case, in ``workers`` processes (1: in this process), in the order given."""
-    if workers <= 1 or len(all_cases) <= 1:
-        return [run_case(c) for c in all_cases]
+def run_matrix(
+    all_cases: Sequence[Case], workers: int = 2, progress: Callable[[int, int], None] | None = None
+) -> list[CellResult]:
+    """Every case, in ``workers`` processes (1: in this process), in the order given.
+
+    ``progress(done, total)``: called with the number of cases done, at the start and after each one."""
+    total = len(all_cases)
+    if progress is not None:
+        progress(0, total)
+    if workers <= 1 or total <= 1:
+        results = []
+        for c in all_cases:
+            results.append(run_case(c))
+            if progress is not None:
+                progress(len(results), total)
+        return results
     # the longest first keeps the pool busy to the end
-    order = sorted(range(len(all_cases)), key=lambda k: -_cost(all_cases[k]))
+    order = sorted(range(total), key=lambda k: -_cost(all_cases[k]))
+    out: list[CellResult | None] = [None] * total
     with ProcessPoolExecutor(max_workers=workers) as pool:
-        done = list(pool.map(run_case, [all_cases[k] for k in order]))
-    out: list[CellResult | None] = [None] * len(all_cases)
-    for k, r in zip(order, done, strict=True):
-        out[k] = r
+        futures = {pool.submit(run_case, all_cases[k]): k for k in order}
+        for n_done, fut in enumerate(as_completed(futures), start=1):
+            out[futures[fut]] = fut.result()
+            if progress is not None:
+                progress(n_done, total)
     return [r for r in out if r is not None]
 
 
@@ -359,7 +374,9 @@ def run_cli(args: argparse.Namespace) -> int:
         print(f"hil-mock matrix: {e}", file=sys.stderr)
         return 2
     t0 = time.perf_counter()
-    results = run_matrix(todo, workers=args.workers)
+    bar = Progress(sys.stderr, "hil-mock matrix", len(todo), "cases")  # only on a terminal
+    results = run_matrix(todo, workers=args.workers, progress=lambda done, _total: bar.update(done))
+    bar.finish()
     print(format_matrix(results))
     print(f"({len(results)} runs, {time.perf_counter() - t0:.0f} s wall on {args.workers} workers)")
     if args.json is not None:

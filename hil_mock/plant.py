@@ -391,6 +391,32 @@ class Plant:
         qv1r = qv1 * self._inv_r
         cvm, cv1, cw1, cthm, cth1, csv = av * pv2, av * pv1, aw * pw1, aw * qw2, aw * qw1, av * qv1r
         cos, sin = math.cos, math.sin
+        if not coulomb and dist is None and record:
+            # frictionless, undisturbed (the shipped scenarios): the loop below without its branches
+            xa, ya, ca, sa = xs.append, ys.append, cs.append, ss.append
+            for _ in range(n):
+                vm = v * ev2 + cvm
+                v1 = v * ev1 + cv1
+                w1 = w * ew1 + cw1
+                thm = th + w * pw2 + cthm
+                th1 = th + w * pw1 + cth1
+                cm, sm = cos(thm), sin(thm)
+                c1, s1 = cos(th1), sin(th1)
+                vmk = k4 * vm
+                x += k6 * (v * c0 + v1 * c1) + vmk * cm
+                y += k6 * (v * s0 + v1 * s1) + vmk * sm
+                dv = v * pv1r + csv
+                dw = (th1 - th) * l_r
+                phi_l += dv - dw
+                phi_r += dv + dw
+                v, w, th = v1, w1, th1
+                c0, s0 = c1, s1
+                t += h
+                xa(x + head * c1)
+                ya(y + head * s1)
+                ca(c1)
+                sa(s1)
+            n = 0  # done: the general loop below has nothing left
         for _ in range(n):
             if dist is not None:
                 dl, dr = dist(t + hh)

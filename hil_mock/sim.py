@@ -58,6 +58,9 @@ __all__ = [
 
 ControllerKind = Literal["ftppc", "ft"]
 
+PROGRESS_EVERY_TICKS = 10
+"""How often :meth:`Simulator.run` reports its progress (the callback throttles its own output)."""
+
 VECTORISE_MIN_ROBOTS = 16
 """From this many robots on (and without ``sensors``), the physics and the funnel check run vectorised over
 the robots (:func:`hil_mock.plant.advance_plants`, numpy); below, numpy's per-call cost outweighs it. The
@@ -393,26 +396,56 @@ class Simulator:
         excess0 = (f.rho0_m - f.rho_inf_m) * math.exp(-f.k_rho_per_s * self.t_s)
         rho_inf, k_eta = f.rho_inf_m, f.k_eta
         ms = self._margin_since_row
+        rhos: list[float] = []  # ρ and k_η ρ at the physics steps, the same for every follower
+        los: list[float] = []
+        e = excess0
+        for _ in range(n):
+            e *= decay
+            rho = e + rho_inf
+            rhos.append(rho)
+            los.append(k_eta * rho)
         # eta_from_positions at every physics step, unrolled over the records (the simulator's hot path;
-        # tests/test_sim.py checks that both give the same margins)
+        # tests/test_sim.py checks that both give the same margins): the sum over the in-edges starts at
+        # 0.0 and adds them in order, then η = p - sum / N; one and two in-neighbours written out
         for i, terms in self._eta_terms:
             px, py = rec[i][0], rec[i][1]
-            edges = [(rec[j][0], rec[j][1], rec[r][2], rec[r][3], dx, dy) for j, r, dx, dy in terms]
-            inv_n = 1.0 / len(edges)
             kx, ky = f"{i}x", f"{i}y"
             mx, my = ms[kx], ms[ky]
-            e = excess0
-            for s in range(n):
-                e *= decay
-                rho = e + rho_inf
-                sx = sy = 0.0
-                for bx, by, bc, bs, dx, dy in edges:
-                    c, sn = bc[s], bs[s]
-                    sx += bx[s] - (c * dx - sn * dy)
-                    sy += by[s] - (sn * dx + c * dy)
-                ex = px[s] - sx * inv_n
-                ey = py[s] - sy * inv_n
-                lo = k_eta * rho
+            ex_ey: list[tuple[float, float]]
+            if len(terms) == 1:
+                ((j, r, dx, dy),) = terms
+                ra, rb = rec[j], rec[r]
+                ex_ey = [
+                    (
+                        qx - (0.0 + (bx - (c * dx - sn * dy))) * 1.0,
+                        qy - (0.0 + (by - (sn * dx + c * dy))) * 1.0,
+                    )
+                    for qx, qy, bx, by, c, sn in zip(px, py, ra[0], ra[1], rb[2], rb[3], strict=True)
+                ]
+            elif len(terms) == 2:
+                (j1, r1, dx1, dy1), (j2, r2, dx2, dy2) = terms
+                a1, b1, a2, b2 = rec[j1], rec[r1], rec[j2], rec[r2]
+                ex_ey = [
+                    (
+                        qx - ((0.0 + (ax1 - (c1 * dx1 - s1 * dy1))) + (ax2 - (c2 * dx2 - s2 * dy2))) * 0.5,
+                        qy - ((0.0 + (ay1 - (s1 * dx1 + c1 * dy1))) + (ay2 - (s2 * dx2 + c2 * dy2))) * 0.5,
+                    )
+                    for qx, qy, ax1, ay1, c1, s1, ax2, ay2, c2, s2 in zip(
+                        px, py, a1[0], a1[1], b1[2], b1[3], a2[0], a2[1], b2[2], b2[3], strict=True
+                    )
+                ]
+            else:
+                edges = [(rec[j][0], rec[j][1], rec[r][2], rec[r][3], dx, dy) for j, r, dx, dy in terms]
+                inv_n = 1.0 / len(edges)
+                ex_ey = []
+                for k in range(n):
+                    sx = sy = 0.0
+                    for bx, by, bc, bs, dx, dy in edges:
+                        c, sn = bc[k], bs[k]
+                        sx += bx[k] - (c * dx - sn * dy)
+                        sy += by[k] - (sn * dx + c * dy)
+                    ex_ey.append((px[k] - sx * inv_n, py[k] - sy * inv_n))
+            for (ex, ey), rho, lo in zip(ex_ey, rhos, los, strict=True):
                 m = 1.0 - ex / rho
                 if m < mx:
                     mx = m
@@ -463,13 +496,20 @@ class Simulator:
         self.k += 1
         self.t_s = self.k * self.dt_s
 
-    def run(self) -> SimResult:
+    def run(self, progress: Callable[[float, float], None] | None = None) -> SimResult:
+        """Run to the fleet's duration and build the report. ``progress(t_s, total_s)``: called every
+        :data:`PROGRESS_EVERY_TICKS` ticks and at the end with the simulated time so far and in all."""
         n_ticks = round(self.cfg.duration_s / self.dt_s)
+        total = n_ticks * self.dt_s
         wall0 = time.perf_counter()
-        for _ in range(n_ticks):
+        for k in range(n_ticks):
             self.tick()
             self.advance_physics()
+            if progress is not None and k % PROGRESS_EVERY_TICKS == 0:
+                progress(self.t_s, total)
         self.tick(record=True)  # the final state at t = duration (decided but not applied)
+        if progress is not None:
+            progress(self.t_s, total)
         wall = time.perf_counter() - wall0
         sim_s = n_ticks * self.dt_s
         self.trace.meta.update(
@@ -482,6 +522,10 @@ class Simulator:
         return result
 
 
-def run_sim(cfg: FleetConfig, options: SimOptions | None = None) -> SimResult:
-    """Run a scenario in the lockstep simulator and build its report."""
-    return Simulator(cfg, options).run()
+def run_sim(
+    cfg: FleetConfig,
+    options: SimOptions | None = None,
+    progress: Callable[[float, float], None] | None = None,
+) -> SimResult:
+    """Run a scenario in the lockstep simulator and build its report (``progress``: :meth:`Simulator.run`)."""
+    return Simulator(cfg, options).run(progress)

@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 from hil_mock import options as o
+from hil_mock.progress import Progress
 from onboard.core.config import FleetConfigError
 from onboard.fleetfile import load_scenario
 
@@ -98,15 +99,19 @@ def run(args: argparse.Namespace) -> int:
 
         if matplotlib_missing("hil-mock sim"):
             return 2
+    bar = Progress(sys.stderr, "hil-mock sim", 0.0, "s simulated", decimals=1)  # only on a terminal
     try:
         cfg = load_scenario(args.scenario)
-        result = run_sim(cfg, options_from_args(args))
+        result = run_sim(cfg, options_from_args(args), progress=bar.update)
     except FleetConfigError as e:
+        bar.finish()
         print(f"hil-mock sim: {e}", file=sys.stderr)
         return 2
     except ValueError as e:  # an option out of range (rates, loss, ...)
+        bar.finish()
         print(f"hil-mock sim: {e}", file=sys.stderr)
         return 2
+    bar.finish()
     report = result.report
     if not args.quiet:
         print(format_table(report))

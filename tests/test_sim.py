@@ -89,10 +89,20 @@ def test_true_eta_matches_the_controllers_eta_without_delay(frame: str) -> None:
         sim.advance_physics()
 
 
-def test_the_unrolled_funnel_fold_is_eta_from_positions_at_every_physics_step() -> None:
+# robot 3 reading three robots: the fold's general case besides the written-out one and two in-neighbours
+THREE_IN = replace(EXPERIMENT, shape=replace(EXPERIMENT.shape, edges=((*EXPERIMENT.shape.edges, (0, 3)))))
+
+
+@pytest.mark.parametrize("fleet", [EXPERIMENT, THREE_IN], ids=["experiment", "three-in-neighbours"])
+@pytest.mark.parametrize("vectorised", [False, True])
+def test_the_unrolled_funnel_fold_is_eta_from_positions_at_every_physics_step(
+    fleet: FleetConfig, vectorised: bool
+) -> None:
     """advance_physics folds the funnel margins of eta_from_positions over its physics steps by hand (the hot
     path); with one physics step per control period, the fold's margins equal those of true_eta() then."""
-    sim = Simulator(EXPERIMENT, SimOptions(duration_s=0.3, rate_hz=1000.0, physics_hz=1000.0))
+    sim = Simulator(fleet, SimOptions(duration_s=0.3, rate_hz=1000.0, physics_hz=1000.0))
+    sim.vectorised = vectorised
+    assert len(sim.formation.in_edges[3]) == (3 if fleet is THREE_IN else 2)
     assert sim.n_sub == 1
     f = EXPERIMENT.funnel
     for _ in range(250):
