@@ -10,7 +10,9 @@ not host-protocol messages; they never travel on the link to the daemon.
     Drive    0x31 MCU -> plant  i16 duty[4] (1/10000, sign = direction), u8 flags (bit 0: drivers enabled)
     I2cWrite 0x32 MCU -> plant  u8 device, u8 register, u8 value
     Sample   0x34 MCU -> plant  no payload: sample the sensors now, answer with Sensors (with this seq)
-    Route    0x35 plant -> MCU  u8 by_file: Sensors go into the file sensors.bin, read by semihosting
+    Route    0x35 plant -> MCU  u8 flags: bit 0 Sensors go into the file sensors.bin, bit 1 the host's bytes
+                                are appended to link.bin, both read by semihosting; MCU -> plant: the flags
+                                in effect (the answer to every Route)
     Boot     0x33 MCU -> plant  u32 firmware_id, u32 kt (µN·m/A), u32 resistance (mΩ), u16 gear x100,
                                 u16 encoder counts per wheel revolution, u16 duty_max, u8 motor_neg,
                                 u8 encoder_neg (bit k set: wheel k's motor / encoder is wired reversed)
@@ -159,17 +161,20 @@ class Sample:
 class Route:
     """Plant -> MCU: ``by_file`` set: the plant writes each Sensors frame into the file ``sensors.bin`` of
     QEMU's working directory and the firmware reads it by semihosting (QEMU's USART takes one byte per
-    main-loop iteration: 35 bytes of Sensors 200 times a second cost more of a core than the firmware)."""
+    main-loop iteration: 35 bytes of Sensors 200 times a second cost more of a core than the firmware);
+    ``link_by_file`` set: the plant appends the host's bytes to ``link.bin`` instead of USART1 (the
+    daemon's commands were half of QEMU's CPU, bench/bench_pil.py). MCU -> plant: the routes in effect."""
 
     TYPE = 0x35
     by_file: bool
+    link_by_file: bool = False
 
     def pack(self) -> bytes:
-        return bytes((int(self.by_file),))
+        return bytes((int(self.by_file) | int(self.link_by_file) << 1,))
 
     @classmethod
     def unpack(cls, p: bytes) -> Route:
-        return cls(bool(p[0] & 1))
+        return cls(bool(p[0] & 1), bool(p[0] & 2))
 
 
 BridgeMessage = Sensors | Drive | I2cWrite | Boot | Sample | Route

@@ -31,6 +31,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         "cent of a core) or USART2 like the rest of the bridge (QEMU then takes one byte per main-loop "
         "iteration: several times the CPU)",
     )
+    p.add_argument(
+        "--link-by",
+        choices=("file", "uart"),
+        default="file",
+        help="--firmware: how the daemon's bytes reach the firmware: appended to a file read by semihosting "
+        "(default) or on USART1 (one byte per QEMU main-loop iteration: about twice QEMU's CPU)",
+    )
 
 
 def firmware_path(spec: str) -> Path:
@@ -85,6 +92,7 @@ def run(args: argparse.Namespace, cfg: FleetConfig, opts: MockOptions) -> int:
             qemu=args.qemu,
             log=json_logger(args.id),
             sensors_by_file=args.sensors_by == "file",
+            link_by_file=args.link_by == "file",
         )
     except (OSError, ValueError, QemuError) as e:
         print(f"hil-mock stm32: {e}", file=sys.stderr)

@@ -25,14 +25,17 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import dataclasses
+import fcntl
 import math
 import os
 import selectors
 import shutil
 import signal
 import socket
+import struct
 import subprocess
 import tempfile
+import termios
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -121,6 +124,15 @@ def _proc_cpu_s(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
+def _unsent(sock: socket.socket) -> int:
+    """Bytes written to the socket that its peer (QEMU) has not read yet (SIOCOUTQ)."""
+    try:
+        raw = fcntl.ioctl(sock.fileno(), termios.TIOCOUTQ, b"\0\0\0\0")
+    except OSError:
+        return 0
+    return int(struct.unpack("i", raw)[0])
+
+
 @dataclasses.dataclass
 class QemuCounters:
     starts: int = 0
@@ -160,6 +172,7 @@ class QemuStm32(BoardShell):
         qemu: str = QEMU,
         log: Callable[[dict[str, Any]], None] | None = None,
         sensors_by_file: bool = True,
+        link_by_file: bool = True,
     ) -> None:
         if not opts.time_scale == 1.0:
             raise ValueError("the firmware runs on QEMU's clock: --time-scale must be 1")
@@ -169,8 +182,10 @@ class QemuStm32(BoardShell):
         if missing is not None:
             raise QemuError(missing)
         super().__init__(cfg, opts, log, fault_seed="qemu-faults")
-        self.firmware, self.qemu_bin = firmware, qemu
+        self.firmware, self.qemu_bin = firmware.resolve(), qemu  # QEMU runs in its own directory
         self.sensors_by_file = sensors_by_file
+        self.link_by_file = link_by_file
+        self._link_fd: int | None = None  # link.bin, the host's bytes for the firmware (the file route)
         self.hw_faults: set[str] = set()
         self.counters = QemuCounters()
         self._tmp = Path(tempfile.mkdtemp(prefix="hil-qemu-"))
@@ -255,6 +270,13 @@ class QemuStm32(BoardShell):
         self._boot_mono = mono
         self._link_out.clear()
         self._bridge_out.clear()
+        self._link_route = False  # the firmware said it reads link.bin (its Route answer)
+        self._link_via_file = False  # the host's bytes go to link.bin from now on (never back: their order)
+        if self._link_fd is not None:
+            os.close(self._link_fd)
+        self._link_fd = os.open(
+            self._tmp / "link.bin", os.O_WRONLY | os.O_CREAT | os.O_TRUNC | os.O_APPEND, 0o600
+        )
         self._bridge_dec = br.BridgeDecoder()
         self._bridge_seq = 0
         self._host_dec = Decoder()  # what the daemon sends (observed)
@@ -371,8 +393,10 @@ class QemuStm32(BoardShell):
                 if self.boot != msg:
                     self._check_boot(msg)
                 self.boot, self.motor = msg, msg.motor()
-                if self.sensors_by_file:
-                    self._bridge_send(br.Route(by_file=True))
+                if self.sensors_by_file or self.link_by_file:
+                    self._bridge_send(br.Route(by_file=self.sensors_by_file, link_by_file=self.link_by_file))
+            elif isinstance(msg, br.Route):  # the firmware's answer: the routes it has taken
+                self._link_route = msg.link_by_file
             elif isinstance(msg, br.I2cWrite):
                 self._on_i2c(msg)
         self.counters.bridge_errors += self._bridge_dec.errors - before
@@ -473,7 +497,18 @@ class QemuStm32(BoardShell):
                 self.counters.commands += 1
                 self.last_cmd, self.last_cmd_wall_s = m, self._wall(mono)
         self._link_out += received
-        self._flush(self._link, self._link_out)
+        self._flush_link()
+
+    def _flush_link(self) -> None:
+        """The host's bytes to the firmware: on USART1 until the firmware reads link.bin and every byte sent
+        on USART1 has been taken by QEMU (so none overtakes another), then appended to link.bin."""
+        if not self._link_via_file and self._link_route and self._link is not None:
+            self._link_via_file = _unsent(self._link) == 0
+        if not self._link_via_file:
+            self._flush(self._link, self._link_out)
+        elif self._link_out and self._link_fd is not None:
+            os.write(self._link_fd, self._link_out)
+            self._link_out.clear()
 
     # -- control --------------------------------------------------------------------------------------------
     def control(self, cmd: dict[str, Any]) -> dict[str, Any]:
@@ -521,6 +556,9 @@ class QemuStm32(BoardShell):
             "mpu_config_errors": self.mpu_config_errors,
             "switches": dataclasses.asdict(self.faults),
             "sim_s": self._steps * self._dt,
+            "link_by": "file"
+            if self._link_via_file
+            else "uart",  # how the host's bytes reach the firmware now
             "qemu_pid": self.qemu_pid,
             "qemu_cpu_percent": self.qemu_cpu_percent(),
             "board": dataclasses.asdict(self.counters),
@@ -538,7 +576,7 @@ class QemuStm32(BoardShell):
         self._wait(now, [now + timeout_s])
         mono = time.monotonic()
         self._catch_up(mono)
-        self._flush(self._link, self._link_out)
+        self._flush_link()
         self._flush(self._bridge, self._bridge_out)
         self.pty.pump(mono)
 
@@ -575,4 +613,6 @@ class QemuStm32(BoardShell):
     def close(self) -> None:
         super().close()
         os.close(self._sensors_fd)
+        if self._link_fd is not None:
+            os.close(self._link_fd)
         shutil.rmtree(self._tmp, ignore_errors=True)

@@ -111,3 +111,16 @@ def test_python_decoder_survives_noise() -> None:
     assert d.feed(b"\x01\x02\xff" * 40 + good[:5]) == []
     assert d.feed(good[5:] + good) == [br.Drive((100, -100, 0, 9800), True)] * 2  # the noise costs nothing
     assert d.errors >= 1
+
+
+def test_route_flags_round_trip() -> None:
+    """Bit 0: Sensors by file; bit 1: the host's bytes by link.bin (the firmware answers with the same)."""
+    for sensors in (False, True):
+        for link in (False, True):
+            m = br.Route(by_file=sensors, link_by_file=link)
+            assert m.pack() == bytes((int(sensors) | int(link) << 1,))
+            assert br.Route.unpack(m.pack()) == m
+            assert br.BridgeDecoder().feed(br.encode(m, 9)) == [m]
+    assert br.Route.unpack(b"\x01") == br.Route(
+        by_file=True, link_by_file=False
+    )  # a plant of before link.bin

@@ -189,7 +189,7 @@ _HOST = textwrap.dedent(
 )
 
 
-def _board(tmp_path: Path, elf: Path) -> tuple[subprocess.Popen[str], str, str]:
+def _board(tmp_path: Path, elf: Path, *args: str) -> tuple[subprocess.Popen[str], str, str]:
     ctl = str(tmp_path / "board.sock")
     p = subprocess.Popen(
         [
@@ -203,6 +203,7 @@ def _board(tmp_path: Path, elf: Path) -> tuple[subprocess.Popen[str], str, str]:
             "1",
             "--control",
             ctl,
+            *args,
         ],
         stdout=subprocess.PIPE,
         stderr=open(tmp_path / "board.log", "w"),  # noqa: SIM115 (closed with the process)
@@ -233,6 +234,7 @@ def test_mcu_watchdog_zeroes_duty_when_the_host_freezes_and_stays_disarmed(tmp_p
         st = _wait(ctl, lambda s: s["drivers_enabled"] and any(s["duty"]), 5.0)
         assert st["armed"] and st["drivers_enabled"] and any(st["duty"]), st
         assert any(t > 0 for t in st["wheel_torque_nm"]), st
+        assert st["link_by"] == "file", st  # the commands came by link.bin (the default route)
         host.send_signal(signal.SIGSTOP)  # the daemon frozen
         frozen_at = time.monotonic()
         st = _wait(ctl, lambda s: not s["drivers_enabled"], 5.0)
@@ -265,7 +267,8 @@ def _read_until(fd: int, dec: fp.Decoder, want: type[fp.Message], timeout_s: flo
 
 
 def test_schema_hash_mismatch_refuses_to_arm(tmp_path: Path, elf: Path) -> None:
-    board, dev, ctl = _board(tmp_path, elf)
+    """On the old route (the host's bytes on USART1), which this test keeps covered."""
+    board, dev, ctl = _board(tmp_path, elf, "--link-by", "uart")
     fd = os.open(dev, os.O_RDWR | os.O_NOCTTY)
     try:
         tty.setraw(fd)
@@ -288,6 +291,7 @@ def test_schema_hash_mismatch_refuses_to_arm(tmp_path: Path, elf: Path) -> None:
             time.sleep(0.01)
         st = send_control(ctl, {"status": True})
         assert not st["armed"] and not st["drivers_enabled"] and "version" in st["faults"], st
+        assert st["link_by"] == "uart", st
     finally:
         os.close(fd)
         board.send_signal(signal.SIGTERM)

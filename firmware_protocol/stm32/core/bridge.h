@@ -14,8 +14,11 @@
  *                               (bit 0: drivers enabled)
  *   0x32 I2cWrite MCU -> plant   3 B: u8 device address, u8 register, u8 value
  *   0x34 Sample   MCU -> plant   0 B: sample the sensors now and answer with Sensors (same seq)
- *   0x35 Route    plant -> MCU   1 B: u8 sensors_by_file (1: the plant writes each Sensors frame into the
- *                               file "sensors.bin" of QEMU's working directory, read by semihosting)
+ *   0x35 Route    plant -> MCU   1 B: u8 flags, bit 0: the plant writes each Sensors frame into the file
+ *                               "sensors.bin" of QEMU's working directory, read by semihosting; bit 1: it
+ *                               appends the host's bytes to the file "link.bin" instead of sending them on
+ *                               USART1 (read by semihosting from the main loop)
+ *                 MCU -> plant   1 B: the same flags, those in effect (the answer to every Route)
  *   0x33 Boot     MCU -> plant  20 B: u32 firmware_id, u32 kt (µN·m/A), u32 winding resistance (mΩ),
  *                               u16 gear ratio x100, u16 encoder counts per wheel revolution, u16 duty_max,
  *                               u8 motor_neg (bit k: MOTOR_SIGN[k] is -1), u8 encoder_neg (ENCODER_SIGN)

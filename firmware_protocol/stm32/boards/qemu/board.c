@@ -6,7 +6,9 @@
  * USART1, interrupt driven on receive (RXNE into a ring), transmitting from a ring (see usart_isr); the
  * plant bridge (bridge.h) is USART2, the same way. Encoder counters, the MPU6050's registers and the supply
  * voltage arrive in Sensors frames from hil_mock, each the answer to a Sample request sent at the sampling
- * instant; the PWM duties leave in Drive frames. Between interrupts the CPU sleeps (WFI).
+ * instant; the PWM duties leave in Drive frames. Once the plant routes so (Route), the Sensors frames and the
+ * host's bytes come from files by semihosting instead (QEMU's USART takes one byte per main-loop iteration of
+ * its own; see docs/firmware.md). Between interrupts the CPU sleeps (WFI).
  */
 #include <string.h>
 
@@ -43,6 +45,8 @@ static uint32_t sensors_us, drive_us, boot_us, request_us;
 static volatile uint8_t sample_pending;
 static uint16_t sample_seq;
 static int sensors_file = -1; /* semihosting handle of the plant's sensors.bin, once the plant routes so */
+static int link_file = -1;    /* semihosting handle of link.bin (the host's bytes), once the plant routes so */
+static uint32_t link_off;     /* bytes of link.bin taken so far */
 static br_decoder_t file_dec;
 static int16_t last_duty[4];
 static uint8_t last_enable = 0xFFu;
@@ -241,14 +245,33 @@ static void send_drive(const int16_t duty[4], int enable)
     drive_us = board_micros();
 }
 
-static void open_sensors_file(void)
+static int open_file(const char *name, size_t len)
 {
-    static const char name[] = "sensors.bin";
     uint32_t args[3];
     args[0] = (uint32_t)(uintptr_t)name;
     args[1] = 0; /* "r" */
-    args[2] = sizeof name - 1u;
-    sensors_file = semihost(0x01, args); /* SYS_OPEN */
+    args[2] = (uint32_t)len;
+    return semihost(0x01, args); /* SYS_OPEN */
+}
+
+static void open_sensors_file(void)
+{
+    static const char name[] = "sensors.bin";
+    sensors_file = open_file(name, sizeof name - 1u);
+}
+
+static void open_link_file(void)
+{
+    static const char name[] = "link.bin";
+    link_file = open_file(name, sizeof name - 1u);
+    link_off = 0;
+}
+
+/* The Route in effect, back to the plant: it moves the host's bytes to link.bin only once this says so. */
+static void send_route(void)
+{
+    uint8_t flags = (uint8_t)((sensors_file >= 0 ? 1u : 0u) | (link_file >= 0 ? 2u : 0u));
+    bridge_send(BR_ROUTE, &flags, BR_LEN_ROUTE);
 }
 
 static void take_sensors(const br_frame_t *f)
@@ -261,6 +284,32 @@ static void take_sensors(const br_frame_t *f)
     have_sensors = 1;
     if (f->seq == sample_seq) sample_pending = 0;
     sensors_us = board_micros();
+}
+
+/* The host's bytes the plant appended to link.bin since the last pass, into the receive ring as the USART1
+ * interrupt would put them (at most what the ring has room for: the rest is read at the next pass, so the
+ * file route never overruns). One SYS_FLEN per pass when nothing arrived. */
+static void poll_link_file(void)
+{
+    uint8_t buf[64];
+    uint32_t args[3], room, n;
+    int len = semihost(0x0C, &link_file); /* SYS_FLEN */
+    if (len < 0 || (uint32_t)len <= link_off) return;
+    room = (uint32_t)(link_rx.size - 1u - ring_used(&link_rx));
+    n = (uint32_t)len - link_off;
+    if (n > room) n = room;
+    if (n > sizeof buf) n = sizeof buf;
+    if (n == 0u) return;
+    args[0] = (uint32_t)link_file;
+    args[1] = link_off;
+    if (semihost(0x0A, args) != 0) return; /* SYS_SEEK */
+    args[1] = (uint32_t)(uintptr_t)buf;
+    args[2] = n;
+    n -= (uint32_t)semihost(0x06, args); /* SYS_READ: returns the bytes not read */
+    cpu_irq_disable(); /* the USART1 interrupt puts into the same ring */
+    (void)ring_put_all(&link_rx, buf, n);
+    cpu_irq_enable();
+    link_off += n;
 }
 
 /* One read of the whole frame the plant last wrote (fixed length; a torn read fails its CRC: next pass). */
@@ -290,11 +339,16 @@ void board_poll(void)
     while (ring_get(&br_rx, &b)) {
         if (!br_decoder_push(&br_dec, b, &f)) continue;
         if (f.type == BR_SENSORS) take_sensors(&f);
-        else if (f.type == BR_ROUTE && (f.payload[0] & 1u) && sensors_file < 0) {
-            open_sensors_file();
-            use_elapsed_clock();
+        else if (f.type == BR_ROUTE) {
+            if ((f.payload[0] & 1u) && sensors_file < 0) {
+                open_sensors_file();
+                use_elapsed_clock();
+            }
+            if ((f.payload[0] & 2u) && link_file < 0) open_link_file();
+            send_route();
         }
     }
+    if (link_file >= 0) poll_link_file();
     if (sample_pending && sensors_file >= 0) poll_sensors_file();
     if ((uint32_t)(board_micros() - boot_us) >= BRIDGE_BOOT_PERIOD_US) send_boot();
     /* the encoders feed the back-EMF estimate: sample at least every BRIDGE_SAMPLE_PERIOD_US */
