@@ -83,7 +83,7 @@ _STATE = {
 _TORQUES = {f"tau_{w}_nm": (_NUM, f"wheel torque {w}, N·m") for w in WHEELS}
 TICK_FIELDS: dict[str, tuple[list[str], str]] = {
     **_TIME,
-    "state": (_INT, "state machine state (onboard.core.statemachine.State)"),
+    "state": (_NUM, "state machine state, its number (onboard.core.statemachine.State)"),
     **{k: (t, f"{d} (the robot's estimate)") for k, (t, d) in _STATE.items()},
     "frame_yaw_rad": (_NUM, "formation frame heading θ_F, rad"),
     **_TORQUES,

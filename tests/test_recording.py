@@ -211,3 +211,19 @@ def test_a_recorder_killed_with_sigkill_leaves_a_readable_file(tmp_path: Path) -
     assert all(o["rho_m"] == 0.5 for o in ticks)
     assert r.schemas["/robot2/tick"] == "formation.Tick"
     assert len(r.messages["/robot2/health"]) == (len(ticks) + 9) // 10
+
+
+def test_the_fleet_files_recording_max_bytes_is_checked_and_reaches_the_recorder(tmp_path: Path) -> None:
+    import pytest
+
+    from onboard.core.config import FleetConfigError, fleet_to_data, parse_fleet
+    from onboard.fleetfile import load_scenario
+
+    data = fleet_to_data(load_scenario("paper-experiment"))
+    assert parse_fleet(data).recording.max_bytes == 100_000_000  # the default
+    data["recording"] = {"max_bytes": 5000}
+    assert parse_fleet(data).recording.max_bytes == 5000
+    data["recording"] = {"max_bytes": -1}
+    with pytest.raises(FleetConfigError) as info:
+        parse_fleet(data)
+    assert "recording.max_bytes" in str(info.value) and "\n" not in str(info.value).strip()
