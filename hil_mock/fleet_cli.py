@@ -127,7 +127,8 @@ def register(sub: Any) -> None:
         "--record",
         type=Path,
         metavar="DIR",
-        help="keep every daemon's per-tick recording and every plant's true state in DIR",
+        help="keep every daemon's per-tick recording and every plant's true state in DIR (MCAP: "
+        "hil-mock plot DIR, hil-mock export DIR --csv OUT)",
     )
     p.add_argument("--trace", type=Path, metavar="OUT", help="write the true-state fleet trace (JSON lines)")
     p.add_argument(
