@@ -416,6 +416,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             from onboard.ctl_watch import watch
 
             return watch(session, fleet, keys, args.interval, sys.stdout, tty=sys.stdout.isatty())
+        if args.command == "record":
+            return ctl_record.record(session, fleet, keys, args.out, args.duration)
         if args.command == "status":
             views = collect(session, fleet, keys, args.wait)
             now_wall, now_mono = time.time(), time.monotonic()
