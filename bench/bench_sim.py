@@ -1,92 +1,190 @@
-"""Benchmark of the lockstep simulator: simulated seconds per wall second, and where the time goes.
+"""Benchmark of the lockstep simulator: this checkout against a baseline commit, in the same run.
 
-    .venv/bin/python bench/bench_sim.py [--scenario NAME] [--duration S] [--rate HZ]
+    .venv/bin/python bench/bench_sim.py [--scenario NAME] [--duration S] [--repeat N] [--baseline REV]
+                                        [--robots N ...] [--no-baseline]
 
-Prints numbers; never part of the tests. The aim is >= 100 simulated s per wall s for the paper's 4 robots
-at 1 kHz physics.
+For every scenario (default: paper-experiment) and every generated fleet of ``--robots N`` robots
+(hil_mock/fleetgen.py on the paper experiment), it runs the simulator of this checkout and of the baseline
+(default 82c35c4, checked out with ``git worktree add`` into a temporary directory and removed at the end;
+the main worktree and its branch are not touched) in fresh processes, alternately, ``--repeat`` times each,
+and prints for each: the best wall time of the loop (``Simulator.run``'s own, without the report),
+the real-time factor (simulated s per wall s), the ratio baseline / current, and the largest absolute
+difference between the two JSON reports' numbers (same scenario, same seed; timing fields left out).
+
+Prints numbers; never part of the tests. The processes run one at a time, so the machine's load (shared
+CPUs) shifts both alike within a repeat; the best of the repeats is the least disturbed.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import math
 import os
+import subprocess
+import sys
+import tempfile
 import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
 
-from hil_mock.plant import Plant
+import yaml
+
+ROOT = Path(__file__).resolve().parent.parent
+TIMING_KEYS = {"wall_s", "speed_x"}
+DEFAULT_BASELINE = "82c35c4"
+
+# The worker: run one scenario with the code on its sys.path and print {sim_s, wall_s, report} as JSON.
+# Only API that the baseline has too (Simulator.run times its own loop).
+WORKER = r"""
+import json, sys, time
+try:
+    from onboard.fleetfile import load_scenario
+except ImportError:  # older checkouts
+    from onboard.core.config import load_scenario
 from hil_mock.sim import SimOptions, Simulator
-from onboard.core.config import PlantConfig
-from onboard.core.model import Pose, VehicleParams, WheelTorques
-from onboard.fleetfile import load_scenario
+scenario, duration = sys.argv[1], (float(sys.argv[2]) if sys.argv[2] != "-" else None)
+cfg = load_scenario(scenario)
+sim = Simulator(cfg, SimOptions(duration_s=duration))
+t0, c0 = time.perf_counter(), time.process_time()
+res = sim.run()
+total, cpu = time.perf_counter() - t0, time.process_time() - c0  # cpu: the loop and the report
+rep = {k: v for k, v in res.report.items()}
+print(json.dumps({"sim_s": res.sim_s, "wall_s": res.wall_s, "total_s": total, "cpu_s": cpu,
+                  "robots": len(sim.plants), "report": rep}, default=str))
+"""
 
 
-def bench_plant(n: int = 200_000, friction: bool = False) -> float:
-    """µs per physics sub-step of one plant (recording the head point, as the simulator does); frictionless,
-    or with the fleet file's default friction (rolling and turning)."""
-    pc = (
-        PlantConfig()
-        if friction
-        else PlantConfig(rolling_resistance=0.0, drag_n_per_mps=0.0, yaw_drag_nm_per_radps=0.0)
+def run_worker(code_root: Path, scenario: str, duration: float | None) -> dict[str, Any]:
+    env = dict(os.environ, PYTHONPATH=str(code_root), PYTHONHASHSEED="0")
+    out = subprocess.run(
+        [sys.executable, "-c", WORKER, scenario, "-" if duration is None else repr(duration)],
+        env=env,
+        cwd=tempfile.gettempdir(),  # not the checkout: its own package must win
+        capture_output=True,
+        text=True,
+        check=False,
     )
-    p = Plant(
-        VehicleParams(),
-        Pose(0.0, 0.0, 0.0),
-        0.1,
-        0.0,
-        rolling_resistance=pc.rolling_resistance,
-        drag_n_per_mps=pc.drag_n_per_mps,
-        yaw_drag_nm_per_radps=pc.yaw_drag_nm_per_radps,
-    )
-    p.set_torques(WheelTorques(0.06, 0.06, 0.07, 0.07))
-    t0 = time.perf_counter()
-    for _ in range(n // 10):
-        p.advance_n(10, 1e-3, record=True)
-    return (time.perf_counter() - t0) / n * 1e6
+    if out.returncode != 0:
+        raise RuntimeError(f"worker on {code_root} ({scenario}) failed:\n{out.stderr[-2000:]}")
+    data: dict[str, Any] = json.loads(out.stdout.strip().splitlines()[-1])
+    return data
 
 
-def bench_sim(scenario: str, duration: float | None, rate: float | None) -> None:
-    cfg = load_scenario(scenario)
-    sim = Simulator(cfg, SimOptions(duration_s=duration, rate_hz=rate))
-    n_ticks = round(sim.cfg.duration_s / sim.dt_s)
-    t_tick = t_phys = 0.0
-    cpu0 = time.process_time()
-    wall0 = time.perf_counter()
-    for _ in range(n_ticks):
-        a = time.perf_counter()
-        sim.tick()
-        b = time.perf_counter()
-        sim.advance_physics()
-        c = time.perf_counter()
-        t_tick += b - a
-        t_phys += c - b
-    wall = time.perf_counter() - wall0
-    cpu = time.process_time() - cpu0
-    sim_s = n_ticks * sim.dt_s
-    robots = len(sim.plants)
-    print(
-        f"{scenario}: {sim_s:.0f} simulated s in {wall:.2f} wall s = {sim_s / wall:.0f}x real time "
-        f"({sim_s / cpu:.0f}x per CPU second of this process; {robots} robots, "
-        f"control {sim.cfg.rates.control_hz:g} Hz, physics {1 / sim.h_s:g} Hz)"
-    )
-    print(
-        f"  per control tick: decisions + publish + record {t_tick / n_ticks * 1e6:.0f} µs, "
-        f"physics ({sim.n_sub} steps x {robots} plants + funnel check) {t_phys / n_ticks * 1e6:.0f} µs"
-    )
+def numbers(x: Any, path: str = "") -> Iterator[tuple[str, float]]:
+    """Every numeric leaf of a report (booleans and timing fields left out), by path."""
+    if isinstance(x, dict):
+        for k, v in x.items():
+            if k not in TIMING_KEYS:
+                yield from numbers(v, f"{path}.{k}")
+    elif isinstance(x, list):
+        for k, v in enumerate(x):
+            yield from numbers(v, f"{path}[{k}]")
+    elif isinstance(x, (int, float)) and not isinstance(x, bool):
+        yield path, float(x)
+
+
+def max_abs_difference(a: dict[str, Any], b: dict[str, Any]) -> tuple[float, str, int]:
+    """(the largest |a - b| over the numbers both reports have, where, how many numbers one lacks)."""
+    na, nb = dict(numbers(a)), dict(numbers(b))
+    worst, where = 0.0, "-"
+    for key in na.keys() & nb.keys():
+        x, y = na[key], nb[key]
+        if math.isnan(x) and math.isnan(y):
+            continue
+        d = abs(x - y)
+        if math.isnan(d) or d > worst:
+            worst, where = d, key
+    return worst, where, len(na.keys() ^ nb.keys())
+
+
+def grid_file(code_root: Path, n: int, out_dir: Path) -> Path:
+    """The generated fleet of n robots on that checkout's own paper-experiment.yaml (its schema)."""
+    sys.path.insert(0, str(ROOT))
+    from hil_mock.fleetgen import grid_fleet_data
+
+    base = yaml.safe_load((code_root / "onboard" / "scenarios" / "paper-experiment.yaml").read_text())
+    path = out_dir / f"grid-{n}-{code_root.name}.yaml"
+    path.write_text(yaml.safe_dump(grid_fleet_data(base, n), sort_keys=False), encoding="utf-8")
+    return path
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenario", action="append", help="default: both paper scenarios")
+    ap.add_argument("--scenario", action="append", help="default: paper-experiment (repeatable)")
     ap.add_argument("--duration", type=float, help="simulated seconds (default: the scenario's)")
-    ap.add_argument("--rate", type=float, help="control rate, Hz (default: the scenario's)")
+    ap.add_argument("--robots", type=int, action="append", default=[], help="a generated fleet (repeatable)")
+    ap.add_argument("--robots-duration", type=float, default=10.0, help="their simulated s (default 10)")
+    ap.add_argument("--repeat", type=int, default=3, help="runs of each (default 3; the best counts)")
+    ap.add_argument("--baseline", default=DEFAULT_BASELINE, help=f"commit (default {DEFAULT_BASELINE})")
+    ap.add_argument("--no-baseline", action="store_true", help="this checkout only")
     args = ap.parse_args()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
-    print(f"load average {load:.2f} on {os.cpu_count()} CPUs")
-    print(
-        f"plant: {bench_plant():.2f} µs per physics sub-step "
-        f"({bench_plant(friction=True):.2f} µs with the default friction)"
-    )
-    for name in args.scenario or ["paper-experiment", "paper-simulation"]:
-        bench_sim(name, args.duration, args.rate)
+    print(f"load average {load:.2f} on {os.cpu_count()} CPUs; best of {args.repeat} runs each")
+    with tempfile.TemporaryDirectory(prefix="bench-sim-") as tmp:
+        tmpdir = Path(tmp)
+        wt = tmpdir / f"wt-{args.baseline}"
+        roots = {"current": ROOT}
+        if not args.no_baseline:
+            subprocess.run(
+                ["git", "-C", str(ROOT), "worktree", "add", "--detach", "--quiet", str(wt), args.baseline],
+                check=True,
+            )
+            roots["baseline"] = wt
+        try:
+            jobs: list[tuple[str, dict[str, str], float | None]] = [
+                (s, {k: s for k in roots}, args.duration) for s in (args.scenario or ["paper-experiment"])
+            ]
+            for n in args.robots:
+                files = {k: str(grid_file(r, n, tmpdir)) for k, r in roots.items()}
+                jobs.append((f"grid-{n}", files, args.robots_duration))
+            for label, scen, duration in jobs:
+                bench_one(label, scen, duration, roots, args.repeat, args.baseline)
+        finally:
+            if not args.no_baseline:
+                subprocess.run(
+                    ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(wt)], check=False
+                )
+
+
+def bench_one(
+    label: str,
+    scen: dict[str, str],
+    duration: float | None,
+    roots: dict[str, Path],
+    repeat: int,
+    baseline: str,
+) -> None:
+    best: dict[str, dict[str, Any]] = {}
+    best_cpu: dict[str, float] = {}
+    t0 = time.perf_counter()
+    for _ in range(repeat):
+        for k, root in roots.items():
+            r = run_worker(root, scen[k], duration)
+            if k not in best or r["wall_s"] < best[k]["wall_s"]:
+                best[k] = r
+            best_cpu[k] = min(best_cpu.get(k, math.inf), r["cpu_s"])
+    cur = best["current"]
+    n = cur["robots"]
+    sim_s = cur["sim_s"]
+    print(f"{label} ({n} robots, {sim_s:g} simulated s; {time.perf_counter() - t0:.0f} s for the bench):")
+    for k, r in best.items():
+        name = "current" if k == "current" else f"baseline {baseline}"
+        per = r["wall_s"] / (r["robots"] * r["sim_s"]) * 1e3
+        print(
+            f"  {name:<17} loop {r['wall_s']:7.2f} s = {r['sim_s'] / r['wall_s']:6.1f}x real time "
+            f"({per:.2f} ms wall per robot per simulated s; with the report {r['total_s']:.2f} s wall, "
+            f"{best_cpu[k]:.2f} s CPU)"
+        )
+    if "baseline" in best:
+        b = best["baseline"]
+        ratio = b["wall_s"] / cur["wall_s"]
+        diff, where, missing = max_abs_difference(b["report"], cur["report"])
+        extra = f"; {missing} numbers in only one of them" if missing else ""
+        cpu_ratio = best_cpu["baseline"] / best_cpu["current"]
+        print(f"  ratio baseline / current: {ratio:.2f}x faster (wall of the loop), {cpu_ratio:.2f}x (CPU)")
+        print(f"  report figures: max abs difference {diff:.3g} (at {where}){extra}")
 
 
 if __name__ == "__main__":

@@ -284,7 +284,7 @@ class Plant:
         fl, rl, fr, rr = wheel_torques.fl_nm, wheel_torques.rl_nm, wheel_torques.fr_nm, wheel_torques.rr_nm
         if not math.isfinite(fl + rl + fr + rr):
             raise ValueError(f"wheel torques must be finite, got {wheel_torques}")
-        if max(abs(fl), abs(rl), abs(fr), abs(rr)) <= lim:
+        if -lim <= fl <= lim and -lim <= rl <= lim and -lim <= fr <= lim and -lim <= rr <= lim:  # finite
             self._applied = wheel_torques  # frozen: safe to hold as given
         else:
             fl = min(lim, max(-lim, fl))

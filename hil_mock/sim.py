@@ -229,6 +229,10 @@ class Simulator:
         self._plant_list = list(self.plants.values())
         self._plants_in_order = [self.plants[k] for k in self.order]  # the trace's column order
         self._margin_keys = [(i, f"{i}x", f"{i}y") for i in self.followers]
+        # tick's loop: follower, its in-neighbours, controller and plant
+        self._follower_loop = [
+            (i, self._in_nbs[i], self.follower_ctl[i], self.plants[i]) for i in self.followers
+        ]
         self._init_eta_groups()
 
     # -------------------------------------------------------------------------------- trace
@@ -332,18 +336,19 @@ class Simulator:
         self.published[lid] = lout.published
         net.send(t, lid, lout.published)
         fouts: dict[int, StepOutput] = {}
-        for i in self.followers:
+        latest, own_state, dt, published = net.latest, self.own_state, self.dt_s, self.published
+        for i, in_nbs, ctl, plant in self._follower_loop:
             nbs: dict[int, RobotState] = {}
             ages: dict[int, float] = {}
-            for j in self._in_nbs[i]:
-                got = net.latest(i, j)
+            for j in in_nbs:
+                got = latest(i, j)
                 assert got is not None  # primed at construction
                 nbs[j] = got.message
                 ages[j] = t - got.sent_s  # the controller extrapolates by it in mode robust
-            out = self.follower_ctl[i].step(t, self.dt_s, self.own_state(i), nbs, ages)
+            out = ctl.step(t, dt, own_state(i), nbs, ages)
             fouts[i] = out
-            self.plants[i].set_torques(out.torques)
-            self.published[i] = out.published
+            plant.set_torques(out.torques)
+            published[i] = out.published
             net.send(t, i, out.published)
         if record or (record is None and self.k % self.options.record_every == 0):
             self._record(lout, fouts)
