@@ -2,8 +2,11 @@
 daemon-like host: Hello, Config (watchdog 300 ms, Telemetry at 200 Hz), Arm, then torque commands at 100 Hz,
 the Telemetry read back. Variants run interleaved in the same run, the first being the baseline:
 
-- ``uart``: the host's bytes reach the firmware on USART1 (``--link-by uart``, the old route);
-- ``file``: appended to link.bin, read by the firmware by semihosting (the default).
+- ``uart``: the host's bytes reach the firmware on USART1 (``--link-by uart``, the old route), the firmware's
+  1 kHz SysTick (built with ``-DBRIDGE_TICK_EVERY_MS``);
+- ``file``: the host's bytes appended to link.bin, read by the firmware by semihosting; the 1 kHz SysTick;
+- ``fifo``: the same and the firmware's bytes leaving in one semihosting write per frame into FIFOs;
+- ``tickless``: the same and the firmware as built by default (SysTick programmed for the next event).
 
 For each: the percent of one core of the board shell and of QEMU (and of each of QEMU's threads) over
 ``--seconds`` after a warm-up, the Telemetry frames the host received per second, the MCU's watchdog trips,
@@ -24,7 +27,7 @@ import time
 from pathlib import Path
 
 from hil_mock.control_socket import send_control
-from hil_mock.firmware import build
+from hil_mock.firmware import SOURCE_DIR, build
 
 _HOST = textwrap.dedent(
     """
@@ -58,7 +61,33 @@ _HOST = textwrap.dedent(
     """
 )
 
-VARIANTS = {"uart": ["--link-by", "uart"], "file": ["--link-by", "file"]}
+VARIANTS = {
+    "uart": ("tick", ["--link-by", "uart", "--tx-by", "uart"]),
+    "file": ("tick", ["--tx-by", "uart"]),
+    "fifo": ("tick", []),
+    "tickless": ("default", []),
+}
+
+
+def _build_tick() -> Path:
+    """The qemu board with its 1 kHz SysTick kept, beside the default build."""
+    out = build("qemu").parent.parent / "bench-qemu-tick"
+    r = subprocess.run(
+        [
+            "make",
+            "-s",
+            "-C",
+            str(SOURCE_DIR),
+            "BOARD=qemu",
+            f"OUT={out}",
+            "EXTRA_CFLAGS=-DBRIDGE_TICK_EVERY_MS",
+        ],
+        capture_output=True,
+        text=True,
+    )
+    if r.returncode != 0:
+        sys.exit(f"make BOARD=qemu EXTRA_CFLAGS=-DBRIDGE_TICK_EVERY_MS: {r.stderr.strip()[-500:]}")
+    return out / "firmware.elf"
 
 
 def _ticks(path: str) -> int | None:
@@ -164,19 +193,21 @@ def main() -> None:
     ap.add_argument("--seconds", type=float, default=10.0)
     ap.add_argument("--warmup", type=float, default=3.0)
     ap.add_argument("--repeat", type=int, default=1)
-    ap.add_argument("--variants", default="uart,file", help="comma-separated, the first is the baseline")
+    ap.add_argument(
+        "--variants", default="uart,file,fifo,tickless", help="comma-separated, the first is the baseline"
+    )
     a = ap.parse_args()
     names = a.variants.split(",")
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         sys.exit(f"--variants: unknown {unknown}; known: {', '.join(VARIANTS)}")
-    elf = build("qemu")
+    elfs = {"default": build("qemu"), "tick": _build_tick()}
     with open("/proc/loadavg", encoding="ascii") as f:
         print(f"load average at start: {f.read().split()[:3]}; {os.cpu_count()} cores")
     results: dict[str, list[dict[str, float]]] = {n: [] for n in names}
     for _ in range(a.repeat):
         for n in names:  # interleaved: the host's load hits every variant alike
-            results[n].append(measure(elf, a.seconds, a.warmup, VARIANTS[n]))
+            results[n].append(measure(elfs[VARIANTS[n][0]], a.seconds, a.warmup, VARIANTS[n][1]))
     base = results[names[0]]
     for n in names:
         print(f"{n}:")

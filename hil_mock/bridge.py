@@ -12,7 +12,8 @@ not host-protocol messages; they never travel on the link to the daemon.
     Sample   0x34 MCU -> plant  no payload: sample the sensors now, answer with Sensors (with this seq)
     Route    0x35 plant -> MCU  u8 flags: bit 0 Sensors go into the file sensors.bin, bit 1 the host's bytes
                                 are appended to link.bin, both read by semihosting; MCU -> plant: the flags
-                                in effect (the answer to every Route)
+                                in effect (the answer to every Route); bit 2 the firmware's bytes leave
+                                by the FIFOs link_tx.fifo and bridge_tx.fifo
     Boot     0x33 MCU -> plant  u32 firmware_id, u32 kt (µN·m/A), u32 resistance (mΩ), u16 gear x100,
                                 u16 encoder counts per wheel revolution, u16 duty_max, u8 motor_neg,
                                 u8 encoder_neg (bit k set: wheel k's motor / encoder is wired reversed)
@@ -163,18 +164,21 @@ class Route:
     QEMU's working directory and the firmware reads it by semihosting (QEMU's USART takes one byte per
     main-loop iteration: 35 bytes of Sensors 200 times a second cost more of a core than the firmware);
     ``link_by_file`` set: the plant appends the host's bytes to ``link.bin`` instead of USART1 (the
-    daemon's commands were half of QEMU's CPU, bench/bench_pil.py). MCU -> plant: the routes in effect."""
+    daemon's commands were half of QEMU's CPU, bench/bench_pil.py); ``tx_by_fifo`` set: the firmware writes
+    each of its frames in one semihosting call into the FIFOs ``link_tx.fifo`` and ``bridge_tx.fifo``
+    instead of one USART write per byte. MCU -> plant: the routes in effect."""
 
     TYPE = 0x35
     by_file: bool
     link_by_file: bool = False
+    tx_by_fifo: bool = False
 
     def pack(self) -> bytes:
-        return bytes((int(self.by_file) | int(self.link_by_file) << 1,))
+        return bytes((int(self.by_file) | int(self.link_by_file) << 1 | int(self.tx_by_fifo) << 2,))
 
     @classmethod
     def unpack(cls, p: bytes) -> Route:
-        return cls(bool(p[0] & 1), bool(p[0] & 2))
+        return cls(bool(p[0] & 1), bool(p[0] & 2), bool(p[0] & 4))
 
 
 BridgeMessage = Sensors | Drive | I2cWrite | Boot | Sample | Route

@@ -38,6 +38,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
         help="--firmware: how the daemon's bytes reach the firmware: appended to a file read by semihosting "
         "(default) or on USART1 (one byte per QEMU main-loop iteration: about twice QEMU's CPU)",
     )
+    p.add_argument(
+        "--tx-by",
+        choices=("fifo", "uart"),
+        default="fifo",
+        help="--firmware: how the firmware's bytes (to the host and to the plant) leave: a frame per "
+        "semihosting write into a FIFO (default) or byte by byte on its USARTs",
+    )
 
 
 def firmware_path(spec: str) -> Path:
@@ -93,6 +100,7 @@ def run(args: argparse.Namespace, cfg: FleetConfig, opts: MockOptions) -> int:
             log=json_logger(args.id),
             sensors_by_file=args.sensors_by == "file",
             link_by_file=args.link_by == "file",
+            tx_by_fifo=args.tx_by == "fifo",
         )
     except (OSError, ValueError, QemuError) as e:
         print(f"hil-mock stm32: {e}", file=sys.stderr)

@@ -173,6 +173,7 @@ class QemuStm32(BoardShell):
         log: Callable[[dict[str, Any]], None] | None = None,
         sensors_by_file: bool = True,
         link_by_file: bool = True,
+        tx_by_fifo: bool = True,
     ) -> None:
         if not opts.time_scale == 1.0:
             raise ValueError("the firmware runs on QEMU's clock: --time-scale must be 1")
@@ -186,6 +187,10 @@ class QemuStm32(BoardShell):
         self.sensors_by_file = sensors_by_file
         self.link_by_file = link_by_file
         self._link_fd: int | None = None  # link.bin, the host's bytes for the firmware (the file route)
+        self.tx_by_fifo = tx_by_fifo
+        self._fifos: dict[
+            str, int
+        ] = {}  # "link" / "bridge": the read end of the firmware's FIFO for that side
         self.hw_faults: set[str] = set()
         self.counters = QemuCounters()
         self._tmp = Path(tempfile.mkdtemp(prefix="hil-qemu-"))
@@ -238,6 +243,15 @@ class QemuStm32(BoardShell):
             "-semihosting-config",
             "enable=on,target=native",
         ]
+        if self.tx_by_fifo:
+            for side in ("link", "bridge"):
+                fifo = self._tmp / f"{side}_tx.fifo"
+                with contextlib.suppress(FileNotFoundError):
+                    fifo.unlink()
+                os.mkfifo(fifo, 0o600)
+                # read and write: never an end of file while QEMU has not opened it or has closed it
+                self._fifos[side] = os.open(fifo, os.O_RDWR | os.O_NONBLOCK)
+                self._sel.register(self._fifos[side], selectors.EVENT_READ, f"{side}_fifo")
         log_path = self._tmp / "qemu.log"
         with open(log_path, "ab") as qlog:
             self._proc = subprocess.Popen(
@@ -271,6 +285,7 @@ class QemuStm32(BoardShell):
         self._link_out.clear()
         self._bridge_out.clear()
         self._link_route = False  # the firmware said it reads link.bin (its Route answer)
+        self._tx_route = False  # the firmware said it writes into the FIFOs
         self._link_via_file = False  # the host's bytes go to link.bin from now on (never back: their order)
         if self._link_fd is not None:
             os.close(self._link_fd)
@@ -298,6 +313,11 @@ class QemuStm32(BoardShell):
                     self._sel.unregister(c)
                 c.close()
         self._link = self._bridge = None
+        for fd in self._fifos.values():
+            with contextlib.suppress(KeyError, ValueError):
+                self._sel.unregister(fd)
+            os.close(fd)
+        self._fifos.clear()
         p = self._proc
         if p is None:
             return
@@ -393,10 +413,12 @@ class QemuStm32(BoardShell):
                 if self.boot != msg:
                     self._check_boot(msg)
                 self.boot, self.motor = msg, msg.motor()
-                if self.sensors_by_file or self.link_by_file:
-                    self._bridge_send(br.Route(by_file=self.sensors_by_file, link_by_file=self.link_by_file))
+                if self.sensors_by_file or self.link_by_file or self.tx_by_fifo:
+                    route = br.Route(self.sensors_by_file, self.link_by_file, self.tx_by_fifo)
+                    self._bridge_send(route)
             elif isinstance(msg, br.Route):  # the firmware's answer: the routes it has taken
                 self._link_route = msg.link_by_file
+                self._tx_route = msg.tx_by_fifo
             elif isinstance(msg, br.I2cWrite):
                 self._on_i2c(msg)
         self.counters.bridge_errors += self._bridge_dec.errors - before
@@ -419,6 +441,7 @@ class QemuStm32(BoardShell):
         )
         if self.sensors_by_file:  # the firmware reads it at its next wake-up (it asked for the route)
             os.pwrite(self._sensors_fd, br.encode(msg, seq), 0)
+            self._doorbell()
         else:
             self._bridge_out += br.encode(msg, seq)
             self._flush(self._bridge, self._bridge_out)
@@ -509,6 +532,13 @@ class QemuStm32(BoardShell):
         elif self._link_out and self._link_fd is not None:
             os.write(self._link_fd, self._link_out)
             self._link_out.clear()
+            self._doorbell()
+
+    def _doorbell(self) -> None:
+        """A file the firmware reads has news: one 0x00 on USART2 (an empty frame to the bridge's decoder)
+        wakes the firmware, which sleeps between its own events once tickless."""
+        self._bridge_out += b"\x00"
+        self._flush(self._bridge, self._bridge_out)
 
     # -- control --------------------------------------------------------------------------------------------
     def control(self, cmd: dict[str, Any]) -> dict[str, Any]:
@@ -556,9 +586,9 @@ class QemuStm32(BoardShell):
             "mpu_config_errors": self.mpu_config_errors,
             "switches": dataclasses.asdict(self.faults),
             "sim_s": self._steps * self._dt,
-            "link_by": "file"
-            if self._link_via_file
-            else "uart",  # how the host's bytes reach the firmware now
+            # the routes in use: the host's bytes to the firmware, the firmware's bytes out
+            "link_by": "file" if self._link_via_file else "uart",
+            "tx_by": "fifo" if self._tx_route else "uart",
             "qemu_pid": self.qemu_pid,
             "qemu_cpu_percent": self.qemu_cpu_percent(),
             "board": dataclasses.asdict(self.counters),
@@ -582,23 +612,41 @@ class QemuStm32(BoardShell):
 
     def _on_ready(self, tag: str) -> None:
         """QEMU's side of USART1 (the link) or USART2 (the plant bridge) has bytes, or has closed (QEMU ended:
-        it is started again)."""
-        mono = time.monotonic()
-        sock = self._link if tag == "link" else self._bridge
-        if sock is None:
+        it is started again); or the firmware's FIFO for that side has bytes (tags ``*_fifo``): what the USART
+        had sent before is taken first, so that no byte overtakes another."""
+        side = tag.removesuffix("_fifo")
+        if not self._recv_socket(side):
+            return
+        fd = self._fifos.get(side) if tag.endswith("_fifo") else None
+        if fd is None:
             return
         try:
-            data = sock.recv(65536)
+            data = os.read(fd, 65536)
         except BlockingIOError:
             return
-        except OSError:
-            data = b""
-        if not data:
-            self._log({"event": "qemu_exited", "code": None if self._proc is None else self._proc.poll()})
-            self._kill_qemu()
-            self._start_qemu(time.monotonic())
-            return
-        if tag == "link":
+        if data:
+            self._on_side(side, data, time.monotonic())
+
+    def _recv_socket(self, side: str) -> bool:
+        """What QEMU's USART of this side has sent; False if QEMU ended (it is started again)."""
+        sock = self._link if side == "link" else self._bridge
+        while sock is not None:
+            try:
+                data = sock.recv(65536)
+            except BlockingIOError:
+                return True
+            except OSError:
+                data = b""
+            if not data:
+                self._log({"event": "qemu_exited", "code": None if self._proc is None else self._proc.poll()})
+                self._kill_qemu()
+                self._start_qemu(time.monotonic())
+                return False
+            self._on_side(side, data, time.monotonic())
+        return True
+
+    def _on_side(self, side: str, data: bytes, mono: float) -> None:
+        if side == "link":
             self._on_link(data, mono)
         else:
             self._on_bridge(data, mono)

@@ -114,13 +114,12 @@ def test_python_decoder_survives_noise() -> None:
 
 
 def test_route_flags_round_trip() -> None:
-    """Bit 0: Sensors by file; bit 1: the host's bytes by link.bin (the firmware answers with the same)."""
-    for sensors in (False, True):
-        for link in (False, True):
-            m = br.Route(by_file=sensors, link_by_file=link)
-            assert m.pack() == bytes((int(sensors) | int(link) << 1,))
-            assert br.Route.unpack(m.pack()) == m
-            assert br.BridgeDecoder().feed(br.encode(m, 9)) == [m]
-    assert br.Route.unpack(b"\x01") == br.Route(
-        by_file=True, link_by_file=False
-    )  # a plant of before link.bin
+    """Bit 0: Sensors by file; bit 1: the host's bytes by link.bin; bit 2: the firmware's bytes by FIFOs (the
+    firmware answers with the same flags)."""
+    for flags in range(8):
+        m = br.Route(by_file=bool(flags & 1), link_by_file=bool(flags & 2), tx_by_fifo=bool(flags & 4))
+        assert m.pack() == bytes((flags,))
+        assert br.Route.unpack(m.pack()) == m
+        assert br.BridgeDecoder().feed(br.encode(m, 9)) == [m]
+    old = br.Route.unpack(bytes((1,)))  # a plant of before link.bin
+    assert old == br.Route(by_file=True) and not old.link_by_file and not old.tx_by_fifo

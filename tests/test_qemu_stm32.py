@@ -235,6 +235,7 @@ def test_mcu_watchdog_zeroes_duty_when_the_host_freezes_and_stays_disarmed(tmp_p
         assert st["armed"] and st["drivers_enabled"] and any(st["duty"]), st
         assert any(t > 0 for t in st["wheel_torque_nm"]), st
         assert st["link_by"] == "file", st  # the commands came by link.bin (the default route)
+        assert st["tx_by"] == "fifo", st  # and the firmware's frames by its FIFOs
         host.send_signal(signal.SIGSTOP)  # the daemon frozen
         frozen_at = time.monotonic()
         st = _wait(ctl, lambda s: not s["drivers_enabled"], 5.0)
@@ -267,8 +268,8 @@ def _read_until(fd: int, dec: fp.Decoder, want: type[fp.Message], timeout_s: flo
 
 
 def test_schema_hash_mismatch_refuses_to_arm(tmp_path: Path, elf: Path) -> None:
-    """On the old route (the host's bytes on USART1), which this test keeps covered."""
-    board, dev, ctl = _board(tmp_path, elf, "--link-by", "uart")
+    """On the old routes (every byte of the link on USART1), which this test keeps covered."""
+    board, dev, ctl = _board(tmp_path, elf, "--link-by", "uart", "--tx-by", "uart")
     fd = os.open(dev, os.O_RDWR | os.O_NOCTTY)
     try:
         tty.setraw(fd)
@@ -291,7 +292,7 @@ def test_schema_hash_mismatch_refuses_to_arm(tmp_path: Path, elf: Path) -> None:
             time.sleep(0.01)
         st = send_control(ctl, {"status": True})
         assert not st["armed"] and not st["drivers_enabled"] and "version" in st["faults"], st
-        assert st["link_by"] == "uart", st
+        assert st["link_by"] == "uart" and st["tx_by"] == "uart", st
     finally:
         os.close(fd)
         board.send_signal(signal.SIGTERM)

@@ -231,4 +231,28 @@ void app_poll(app_t *a, uint32_t now_us)
     if (board_sample_ready() || (uint32_t)(now_us - a->tlm_sample_us) > APP_SAMPLE_TIMEOUT_US) send_telemetry(a, now_us);
 }
 
+/* The earliest of t and candidate, both taken as at most 2^31 µs from now (a time already past counts as now). */
+static uint32_t earliest(uint32_t t, uint32_t candidate, uint32_t now_us)
+{
+    uint32_t dt = time_reached(now_us, t) ? 0u : t - now_us;
+    uint32_t dc = time_reached(now_us, candidate) ? 0u : candidate - now_us;
+    return now_us + (dc < dt ? dc : dt);
+}
+
+uint32_t app_next_event_us(const app_t *a, uint32_t now_us)
+{
+    uint32_t t = earliest(a->mcu.next_telemetry_us, a->mcu.next_stats_us, now_us);
+    if (a->mcu.armed)
+        t = earliest(t, a->mcu.have_cmd ? a->mcu.last_cmd_us + (uint32_t)a->mcu.watchdog_ms * 1000u + 1u : now_us, now_us);
+    if (!a->imu_ready) t = earliest(t, a->imu_next_setup_us, now_us);
+    if (!time_reached(now_us, a->boot_us + APP_IMU_STARTUP_MS * 1000u))
+        t = earliest(t, a->boot_us + APP_IMU_STARTUP_MS * 1000u, now_us);
+    if (a->tlm_pending) t = earliest(t, a->tlm_sample_us + APP_SAMPLE_TIMEOUT_US + 1u, now_us);
+    if (!a->undervolt && a->supply_mv < SUPPLY_UNDERVOLTAGE_MV && a->undervolt_ms < APP_UNDERVOLTAGE_MS)
+        t = earliest(t, now_us + (uint32_t)(APP_UNDERVOLTAGE_MS - a->undervolt_ms) * 1000u, now_us);
+    if (!a->encoder_bad && a->encoder_bad_ticks > 0u && a->encoder_bad_ticks <= APP_ENCODER_BAD_TICKS)
+        t = earliest(t, now_us + (uint32_t)(APP_ENCODER_BAD_TICKS + 1u - a->encoder_bad_ticks) * 1000u, now_us);
+    return t;
+}
+
 int app_healthy(const app_t *a, uint32_t now_us) { return (uint32_t)(now_us - a->last_tick_us) <= APP_HEALTHY_US; }

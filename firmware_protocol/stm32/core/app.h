@@ -69,6 +69,11 @@ void app_rx_byte(app_t *a, uint8_t b, uint32_t now_us);
 void app_tick(app_t *a, uint32_t now_us);
 /* From the main loop: sends a Telemetry frame whose sample has come in. */
 void app_poll(app_t *a, uint32_t now_us);
+/* The next instant at which the tick has something to do by time: Telemetry or McuStats due, the command
+ * watchdog's expiry, the IMU's set-up, a Telemetry sample's timeout, the end of an undervoltage or implausible
+ * encoder count (counted in ticks). A board that sleeps between events (qemu) wakes by then; one with a 1 kHz
+ * tick (f103rc) does not need it. */
+uint32_t app_next_event_us(const app_t *a, uint32_t now_us);
 /* 1 while the tick keeps running (feeds the IWDG). */
 int app_healthy(const app_t *a, uint32_t now_us);
 

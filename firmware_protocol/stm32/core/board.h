@@ -15,12 +15,14 @@
 int board_init(void); /* 0 on success; otherwise the clocks did not start: outputs stay off */
 /* Free-running microsecond clock (wraps every 2^32 µs). */
 uint32_t board_micros(void);
-/* 1 when a SysTick (1 ms) elapsed since the last call. */
+/* How many 1 ms ticks of the core to run now: f103rc 1 when a SysTick elapsed since the last call (a late loop
+ * runs one tick, not a burst), else 0; qemu, once it sleeps between events: the ms elapsed since the last. */
 int board_take_tick(void);
 /* The board's own chores from the main loop (qemu: the plant bridge). */
 void board_poll(void);
-/* Sleep until the next interrupt. */
-void board_idle(void);
+/* Sleep until the next interrupt; a board without a periodic tick (qemu) has one by wake_by_us (the core's
+ * next event, app_next_event_us) or its own next chore, whichever comes first. */
+void board_idle(uint32_t wake_by_us);
 
 /* Host link. getc: 1 and *b when a received byte is waiting. write: queue all n bytes or none (0). */
 int board_link_getc(uint8_t *b);

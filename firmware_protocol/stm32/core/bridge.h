@@ -17,7 +17,9 @@
  *   0x35 Route    plant -> MCU   1 B: u8 flags, bit 0: the plant writes each Sensors frame into the file
  *                               "sensors.bin" of QEMU's working directory, read by semihosting; bit 1: it
  *                               appends the host's bytes to the file "link.bin" instead of sending them on
- *                               USART1 (read by semihosting from the main loop)
+ *                               USART1 (read by semihosting from the main loop); bit 2: the firmware
+ *                               writes its bytes, each frame in one SYS_WRITE, into the FIFOs
+ *                               "link_tx.fifo" (to the host) and "bridge_tx.fifo" (to the plant)
  *                 MCU -> plant   1 B: the same flags, those in effect (the answer to every Route)
  *   0x33 Boot     MCU -> plant  20 B: u32 firmware_id, u32 kt (µN·m/A), u32 winding resistance (mΩ),
  *                               u16 gear ratio x100, u16 encoder counts per wheel revolution, u16 duty_max,

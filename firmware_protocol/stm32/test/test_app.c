@@ -25,7 +25,7 @@ int board_init(void) { return 0; }
 uint32_t board_micros(void) { return 0; }
 int board_take_tick(void) { return 0; }
 void board_poll(void) {}
-void board_idle(void) {}
+void board_idle(uint32_t wake_by_us) { (void)wake_by_us; }
 int board_link_getc(uint8_t *b) { (void)b; return 0; }
 int board_link_write(const uint8_t *d, size_t n)
 {

@@ -113,7 +113,11 @@ int board_take_tick(void)
     return 1;
 }
 
-void board_idle(void) { cpu_wfi(); }
+void board_idle(uint32_t wake_by_us)
+{
+    (void)wake_by_us; /* SysTick wakes the CPU every millisecond */
+    cpu_wfi();
+}
 void board_poll(void) {}
 
 /* -- USART1 + DMA (RM0008 §27.3.4 baud rate, §27.3.13 DMA, §13.3.7 channel table: ch4 TX, ch5 RX) ------- */

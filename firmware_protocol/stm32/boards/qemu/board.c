@@ -47,6 +47,7 @@ static uint16_t sample_seq;
 static int sensors_file = -1; /* semihosting handle of the plant's sensors.bin, once the plant routes so */
 static int link_file = -1;    /* semihosting handle of link.bin (the host's bytes), once the plant routes so */
 static uint32_t link_off;     /* bytes of link.bin taken so far */
+static int link_tx_fifo = -1, br_tx_fifo = -1; /* semihosting handles of the plant's FIFOs for our bytes */
 static br_decoder_t file_dec;
 static int16_t last_duty[4];
 static uint8_t last_enable = 0xFFu;
@@ -85,10 +86,21 @@ static int semihost(int op, void *arg)
 
 /* -- time: SysTick on the 24 MHz core clock (PM0056 §4.5) ---------------------------------------------- */
 
+/* Tickless, once the µs clock is SYS_ELAPSED (below): SysTick no longer beats every millisecond but is
+ * programmed before each sleep for the core's next event (app_next_event_us) or the board's own next chore,
+ * and board_take_tick hands the core one tick per millisecond elapsed on that clock since the last: the core
+ * counts the same ticks at the same rate, it runs them at the next wake-up (an interrupt from the plant or
+ * the host, or that programmed one). QEMU's vCPU then wakes a few hundred times a second instead of 1000. */
+static uint8_t tickless;
+static uint32_t next_tick_us;  /* the core's next 1 ms tick, on the µs clock */
+static uint32_t wake_at_us;    /* what SysTick is programmed for, while wake_armed */
+static volatile uint8_t wake_armed;
+
 void systick_handler(void)
 {
     ms_count++;
-    ticks_pending++;
+    if (tickless) wake_armed = 0;
+    else ticks_pending++;
 }
 
 static uint32_t systick_micros(void)
@@ -106,8 +118,8 @@ static uint32_t systick_micros(void)
  * millisecond gone), while the plant keeps real time: once the plant has asked for the file route (QEMU then
  * has semihosting), the clock is SYS_ELAPSED, QEMU's own clock since start-up (nanoseconds, SYS_TICKFREQ),
  * continued from the SysTick count without a jump. It stands in for the robot's TIM6, which QEMU lacks.
- * The CPU reads it at least every millisecond (SysTick wakes it); a longer gap means QEMU itself was not run
- * by the host, and the MCU's clock then stands still like a core halted by a debugger (beyond
+ * The CPU reads it at least every BRIDGE_SAMPLE_PERIOD_US (SysTick wakes it by then); a gap of more than
+ * BRIDGE_STALL_US means QEMU itself was not run by the host, and the MCU's clock then stands still like a core halted by a debugger (beyond
  * BRIDGE_STALL_US): the watchdog measures the firmware's time, not the emulator's starvation. */
 static uint32_t elapsed_div; /* SYS_ELAPSED ticks per µs; 0: count SysTicks */
 static uint32_t elapsed_offset_us, elapsed_last_us, stalled_us;
@@ -128,6 +140,13 @@ static void use_elapsed_clock(void)
     elapsed_div = (uint32_t)freq / 1000000u;
     elapsed_last_us = elapsed_us();
     elapsed_offset_us = now - elapsed_last_us;
+    next_tick_us = now + 1000u;
+    cpu_irq_disable();
+    ticks_pending = 0;
+#ifndef BRIDGE_TICK_EVERY_MS /* the 1 kHz SysTick kept (bench/bench_pil.py's baseline) */
+    tickless = 1;
+#endif
+    cpu_irq_enable();
 }
 
 static uint32_t elapsed_micros(void)
@@ -146,8 +165,18 @@ static uint32_t elapsed_micros(void)
 
 uint32_t board_micros(void) { return elapsed_div ? elapsed_micros() : systick_micros(); }
 
+static int reached(uint32_t now, uint32_t when) { return (uint32_t)(now - when) < 0x80000000u; }
+
 int board_take_tick(void)
 {
+    uint32_t n;
+    if (tickless) {
+        uint32_t now = board_micros();
+        if (!reached(now, next_tick_us)) return 0;
+        n = (now - next_tick_us) / 1000u + 1u;
+        next_tick_us += n * 1000u;
+        return n > BRIDGE_TICKS_MAX ? (int)BRIDGE_TICKS_MAX : (int)n;
+    }
     if (ticks_pending == 0u) return 0;
     cpu_irq_disable();
     ticks_pending = 0;
@@ -155,10 +184,41 @@ int board_take_tick(void)
     return 1;
 }
 
-void board_idle(void)
+/* Of two instants within 2^31 µs of now, the earlier (one already past counts as now). */
+static uint32_t sooner(uint32_t a, uint32_t b, uint32_t now)
 {
-    /* a sample awaited from the file is read again at the next interrupt (the 1 ms SysTick at the latest) */
-    if (link_rx.head == link_rx.tail && br_rx.head == br_rx.tail && ticks_pending == 0u) cpu_wfi();
+    uint32_t da = reached(now, a) ? 0u : a - now, db = reached(now, b) ? 0u : b - now;
+    return now + (da < db ? da : db);
+}
+
+static void wake_by(uint32_t wake_by_us)
+{
+    uint32_t now = board_micros(), t, d;
+    /* what the core needs runs in a tick, and ticks fall on its millisecond grid */
+    t = sooner(wake_by_us, drive_us + BRIDGE_DRIVE_PERIOD_US, now); /* board_set_outputs' refresh is a tick's */
+    if (!reached(t, next_tick_us)) t = next_tick_us;
+    t = sooner(t, request_us + BRIDGE_SAMPLE_PERIOD_US, now); /* board_poll's chores: no tick needed */
+    t = sooner(t, boot_us + BRIDGE_BOOT_PERIOD_US, now);
+    d = reached(now, t) ? 0u : t - now;
+    if (d < BRIDGE_MIN_SLEEP_US) d = BRIDGE_MIN_SLEEP_US;
+    if (d > BRIDGE_SAMPLE_PERIOD_US) d = BRIDGE_SAMPLE_PERIOD_US; /* never near BRIDGE_STALL_US */
+    t = now + d;
+    if (wake_armed && reached(t, wake_at_us) && t - wake_at_us < BRIDGE_MIN_SLEEP_US) return; /* as programmed */
+    SYSTICK->CSR = 0;
+    SYSTICK->RVR = d * (BOARD_SYSCLK_HZ / 1000000u) - 1u;
+    SYSTICK->CVR = 0;
+    wake_at_us = t;
+    wake_armed = 1;
+    SYSTICK->CSR = SYST_CSR_CLKSOURCE_CPU | SYST_CSR_TICKINT | SYST_CSR_ENABLE;
+}
+
+void board_idle(uint32_t wake_by_us)
+{
+    /* a sample awaited from the file is read at the next interrupt: the plant's doorbell (a 0x00 on USART2)
+     * once it wrote the file, or the 1 ms SysTick at the latest before the tickless clock */
+    if (link_rx.head != link_rx.tail || br_rx.head != br_rx.tail || ticks_pending != 0u) return;
+    if (tickless) wake_by(wake_by_us);
+    cpu_wfi();
 }
 
 /* -- USARTs (RM0008 §27.6; QEMU: TXE is always set, one received byte at a time) ------------------------ */
@@ -183,9 +243,20 @@ static void usart_drain(usart_t *u, ring_t *tx)
     while (ring_get(tx, &b)) u->DR = b; /* QEMU: TXE is always set (no SR read: it would cost a re-poll) */
 }
 
+/* Once routed so, a whole frame leaves in one SYS_WRITE to the plant's FIFO instead of one DR write (and one
+ * QEMU chardev write) per byte; the ring is empty then (usart_write drains it at once), so no byte overtakes
+ * another, and the plant reads what USART had sent before what the FIFO brings. */
 static int usart_write(usart_t *u, ring_t *tx, const uint8_t *data, size_t n)
 {
-    int ok = ring_put_all(tx, data, n);
+    int fifo = u == USART1 ? link_tx_fifo : br_tx_fifo, ok;
+    if (fifo >= 0) {
+        uint32_t args[3];
+        args[0] = (uint32_t)fifo;
+        args[1] = (uint32_t)(uintptr_t)data;
+        args[2] = (uint32_t)n;
+        return semihost(0x05, args) == 0; /* SYS_WRITE: returns the bytes not written */
+    }
+    ok = ring_put_all(tx, data, n);
     usart_drain(u, tx);
     return ok;
 }
@@ -245,11 +316,11 @@ static void send_drive(const int16_t duty[4], int enable)
     drive_us = board_micros();
 }
 
-static int open_file(const char *name, size_t len)
+static int open_file(const char *name, size_t len, uint32_t mode)
 {
     uint32_t args[3];
     args[0] = (uint32_t)(uintptr_t)name;
-    args[1] = 0; /* "r" */
+    args[1] = mode; /* 0 "r", 4 "w" */
     args[2] = (uint32_t)len;
     return semihost(0x01, args); /* SYS_OPEN */
 }
@@ -257,20 +328,28 @@ static int open_file(const char *name, size_t len)
 static void open_sensors_file(void)
 {
     static const char name[] = "sensors.bin";
-    sensors_file = open_file(name, sizeof name - 1u);
+    sensors_file = open_file(name, sizeof name - 1u, 0u);
 }
 
 static void open_link_file(void)
 {
     static const char name[] = "link.bin";
-    link_file = open_file(name, sizeof name - 1u);
+    link_file = open_file(name, sizeof name - 1u, 0u);
     link_off = 0;
+}
+
+static void open_tx_fifos(void)
+{
+    static const char link_name[] = "link_tx.fifo", br_name[] = "bridge_tx.fifo";
+    link_tx_fifo = open_file(link_name, sizeof link_name - 1u, 4u);
+    br_tx_fifo = open_file(br_name, sizeof br_name - 1u, 4u);
 }
 
 /* The Route in effect, back to the plant: it moves the host's bytes to link.bin only once this says so. */
 static void send_route(void)
 {
-    uint8_t flags = (uint8_t)((sensors_file >= 0 ? 1u : 0u) | (link_file >= 0 ? 2u : 0u));
+    uint8_t flags = (uint8_t)((sensors_file >= 0 ? 1u : 0u) | (link_file >= 0 ? 2u : 0u) |
+                              (link_tx_fifo >= 0 && br_tx_fifo >= 0 ? 4u : 0u));
     bridge_send(BR_ROUTE, &flags, BR_LEN_ROUTE);
 }
 
@@ -345,6 +424,7 @@ void board_poll(void)
                 use_elapsed_clock();
             }
             if ((f.payload[0] & 2u) && link_file < 0) open_link_file();
+            if ((f.payload[0] & 4u) && link_tx_fifo < 0 && br_tx_fifo < 0) open_tx_fifos();
             send_route();
         }
     }

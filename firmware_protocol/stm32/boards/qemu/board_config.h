@@ -21,5 +21,8 @@
 #define BRIDGE_BOOT_PERIOD_US 1000000u
 #define BRIDGE_STALL_US 20000u /* the clock does not count a host stall of QEMU beyond this (see board_micros) */
 #define BRIDGE_SAMPLE_PERIOD_US 5000u /* sensors at least at 200 Hz (the back-EMF estimate), more with Telemetry */
+#define BRIDGE_MIN_SLEEP_US 50u /* tickless: the shortest SysTick programmed (a deadline already due: soon) */
+#define BRIDGE_TICKS_MAX 25u /* tickless: at most this many ticks at one wake-up (gaps over BRIDGE_STALL_US do not
+                              * count on the clock anyway) */
 
 #endif /* FW_BOARD_CONFIG_QEMU_H */
