@@ -27,6 +27,7 @@ TESTS = (
     "encoder_rate",
     "rx_overrun",
     "telemetry_rate",
+    "tickless",
 )
 
 

@@ -344,13 +344,65 @@ static void t_telemetry_rate(void)
     printf("ok telemetry_rate\n");
 }
 
+/* A board that sleeps between events (qemu, tickless): it wakes at app_next_event_us (or sooner, at
+ * max_sleep_ms), on the core's millisecond grid, and runs one tick per millisecond elapsed, all with the
+ * wake-up's time. Returns the wake-ups until `until`. */
+static int sleep_between_events(uint32_t until, uint32_t max_sleep_ms)
+{
+    int wakes = 0;
+    while ((int32_t)(until - now) > 0) {
+        uint32_t t = app_next_event_us(&app, now), n;
+        if ((int32_t)(t - now) < 1000) t = now + 1000u;
+        if (t - now > max_sleep_ms * 1000u) t = now + max_sleep_ms * 1000u;
+        n = (t - now + 999u) / 1000u; /* the grid point at or after t */
+        now += n * 1000u;
+        while (n-- > 0) app_tick(&app, now);
+        wakes++;
+    }
+    return wakes;
+}
+
+static void t_tickless(void)
+{
+    uint32_t last_cmd, cut_at;
+    int wakes, n;
+    fp_msg_t m;
+    reset();
+    hello();
+    tick(150);
+    take(FP_TELEMETRY, NULL);
+    wakes = sleep_between_events(now + 1000000u, 20u);
+    n = take(FP_TELEMETRY, NULL);
+    CHECK("tickless", n >= 199 && n <= 201, "%d Telemetry frames in 1 s at 200 Hz", n);
+    CHECK("tickless", wakes <= 300, "%d wake-ups in 1 s", wakes);
+    simple(FP_ARM);
+    CHECK("tickless", take(FP_ACK, &m) && m.u.ack.status == FP_ACK_OK, "Arm refused");
+    torque(800, 1);
+    tick(1);
+    CHECK("tickless", any_duty() && out_enable, "no duty while armed and enabled");
+    last_cmd = now;
+    take(FP_FAULT_REPORT, NULL);
+    sleep_between_events(now + 500000u, 20u);
+    CHECK("tickless", !any_duty() && !out_enable && (app.mcu.faults & FP_FAULT_WATCHDOG), "the watchdog never tripped");
+    CHECK("tickless", take(FP_FAULT_REPORT, &m) == 1 && m.u.fault_report.fault == FP_FAULT_WATCHDOG, "no report");
+    CHECK("tickless", m.u.fault_report.mcu_time_us - last_cmd <= (uint32_t)(app.mcu.watchdog_ms + 1u) * 1000u,
+          "tripped %lu us after the last command (watchdog %u ms)",
+          (unsigned long)(m.u.fault_report.mcu_time_us - last_cmd), app.mcu.watchdog_ms);
+    supply_mv = 9000; /* counted in ticks: raised after 20 ms as with a 1 kHz tick */
+    cut_at = now;
+    while (!(app.mcu.faults & FP_FAULT_UNDERVOLTAGE) && now - cut_at < 100000u) sleep_between_events(now + 1u, 20u);
+    CHECK("tickless", now - cut_at >= APP_UNDERVOLTAGE_MS * 1000u && now - cut_at <= (APP_UNDERVOLTAGE_MS + 1u) * 1000u,
+          "undervoltage raised %lu us after the supply dropped", (unsigned long)(now - cut_at));
+    printf("ok tickless\n");
+}
+
 int main(int argc, char **argv)
 {
     struct { const char *name; void (*fn)(void); } tests[] = {
         {"encoder_wrap", t_encoder_wrap}, {"imu_setup", t_imu_setup}, {"imu_failure", t_imu_failure},
         {"watchdog", t_watchdog}, {"no_torque_before_arm", t_no_torque_before_arm},
         {"motor_model", t_motor_model}, {"undervoltage", t_undervoltage}, {"encoder_rate", t_encoder_rate},
-        {"rx_overrun", t_rx_overrun}, {"telemetry_rate", t_telemetry_rate},
+        {"rx_overrun", t_rx_overrun}, {"telemetry_rate", t_telemetry_rate}, {"tickless", t_tickless},
     };
     size_t k;
     for (k = 0; k < sizeof tests / sizeof tests[0]; k++)
