@@ -15,6 +15,11 @@
   reaches the wheels only through the firmware's duty and the motor model. No Drive for 50 ms, drivers
   disabled, or no Boot yet: zero torque.
 
+Routes (docs/firmware.md): once the firmware has booted, the plant's Route moves the Sensors frames
+(``sensors.bin``) and the host's bytes (``link.bin``) to files the firmware reads by semihosting, and the
+firmware's own bytes to FIFOs (``link_tx.fifo``, ``bridge_tx.fifo``), one semihosting write per frame: QEMU's
+USARTs cost a chardev operation per byte. ``--sensors-by``, ``--link-by``, ``--tx-by uart`` keep the USARTs.
+
 ``reset`` restarts QEMU (a power cycle of the MCU: clock, session and counters start over; the plant keeps
 moving with its wheels unpowered). The summary and status mirror the Python mock's, read from the firmware's
 own frames on the link (Telemetry status and faults, McuStats), plus QEMU's CPU time.

@@ -41,9 +41,10 @@ PIL_FLEET_CORES = 4
 four_boards = pytest.mark.skipif(
     (os.cpu_count() or 1) < PIL_FLEET_CORES and os.environ.get("PIL_FLEET") != "1",
     reason=(
-        f"four emulated boards beside the fleet need >= {PIL_FLEET_CORES} cores: on 2 cores (measured: the "
-        "fleet ~160-170 % of one core, QEMU ~21 % each) the boards' loops run up to 1 s late and their "
-        "watchdogs trip; PIL_FLEET=1 runs it anyway (docs/firmware.md)"
+        f"four emulated boards beside the fleet need >= {PIL_FLEET_CORES} cores: on 2 cores shared with "
+        "other jobs (measured: the fleet 175.7-177.7 % of one core, QEMU 13.5-13.9 % each) the boards' "
+        "loops run up to 751.5 ms late and the daemons stop on a lost link or stale neighbours; PIL_FLEET=1 "
+        "runs it anyway (docs/firmware.md)"
     ),
 )
 
