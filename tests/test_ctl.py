@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import datetime as dt
 import json
-import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -233,35 +233,8 @@ def test_unreachable_router_is_exit_1() -> None:
     assert time.monotonic() - t < 15
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[int]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "onboard.router", "--listen", f"tcp/127.0.0.1:{port}"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    assert proc.stdout is not None
-    assert "router up" in proc.stdout.readline()
-    threading.Thread(target=proc.stdout.read, daemon=True).start()
-    yield port
-    proc.send_signal(signal.SIGTERM)
-    proc.wait(timeout=10)
-
-
-def session(port: int) -> object:
-    c = zenoh.Config()
-    c.insert_json5("mode", '"client"')
-    c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(c)
-
-
-def test_start_and_stop_reach_a_robot(router: int) -> None:
-    s = session(router)
+def test_start_and_stop_reach_a_robot(router: int, zenoh_client: Callable[[int], Any]) -> None:
+    s = zenoh_client(router)
     got: list[tuple[str, bytes]] = []
     sub = s.declare_subscriber(
         f"{PREFIX}/cmd/*", lambda x: got.append((str(x.key_expr), x.payload.to_bytes()))
@@ -287,8 +260,8 @@ def test_start_and_stop_reach_a_robot(router: int) -> None:
         s.close()  # type: ignore[attr-defined]
 
 
-def test_status_lists_alive_robots_and_their_state(router: int) -> None:
-    s = session(router)
+def test_status_lists_alive_robots_and_their_state(router: int, zenoh_client: Callable[[int], Any]) -> None:
+    s = zenoh_client(router)
     tok = s.liveliness().declare_token(f"{PREFIX}/robot/2/alive")  # type: ignore[attr-defined]
     stop = threading.Event()
 
@@ -315,8 +288,10 @@ def test_status_lists_alive_robots_and_their_state(router: int) -> None:
 @pytest.mark.parametrize(
     "payload", [DEEP, BIG, b"\xff\xfe", b"[1]"], ids=["nested", "401 digits", "utf8", "list"]
 )
-def test_status_survives_one_robots_malformed_status(router: int, payload: bytes) -> None:
-    s = session(router)
+def test_status_survives_one_robots_malformed_status(
+    router: int, payload: bytes, zenoh_client: Callable[[int], Any]
+) -> None:
+    s = zenoh_client(router)
     toks = [s.liveliness().declare_token(f"{PREFIX}/robot/{k}/alive") for k in range(4)]  # type: ignore[attr-defined]
     stop = threading.Event()
 

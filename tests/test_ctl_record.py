@@ -5,12 +5,10 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
-import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -23,33 +21,6 @@ from onboard.recording import read_mcap
 
 zenoh = pytest.importorskip("zenoh")
 PREFIX = "formation/paper-experiment"
-
-
-@pytest.fixture(scope="module")
-def router() -> Iterator[int]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "onboard.router", "--listen", f"tcp/127.0.0.1:{port}"],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.STDOUT,
-        text=True,
-    )
-    assert proc.stdout is not None
-    assert "router up" in proc.stdout.readline()
-    threading.Thread(target=proc.stdout.read, daemon=True).start()
-    yield port
-    proc.send_signal(signal.SIGTERM)
-    proc.wait(timeout=10)
-
-
-def _session(port: int) -> Any:
-    c = zenoh.Config()
-    c.insert_json5("mode", '"client"')
-    c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{port}"]))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    return zenoh.open(c)
 
 
 def _recorder(port: int, out: Path, *extra: str) -> subprocess.Popen[str]:
@@ -73,8 +44,7 @@ def _recorder(port: int, out: Path, *extra: str) -> subprocess.Popen[str]:
     return p
 
 
-def _publish(port: int, n: int) -> None:
-    s = _session(port)
+def _publish(s: Any, n: int) -> None:
     try:
         time.sleep(0.3)
         for k in range(n):
@@ -93,11 +63,13 @@ def _publish(port: int, n: int) -> None:
         s.close()
 
 
-def test_record_writes_the_fleets_traffic_until_sigterm(router: int, tmp_path: Path) -> None:
+def test_record_writes_the_fleets_traffic_until_sigterm(
+    router: int, tmp_path: Path, zenoh_client: Callable[[int], Any]
+) -> None:
     out = tmp_path / "ground.mcap"
     p = _recorder(router, out)
     try:
-        _publish(router, 50)
+        _publish(zenoh_client(router), 50)
     finally:
         p.send_signal(signal.SIGTERM)
         stdout, stderr = p.communicate(timeout=20)

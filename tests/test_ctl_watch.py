@@ -5,12 +5,12 @@ from __future__ import annotations
 
 import json
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable
+from typing import Any
 
 import pytest
 
@@ -51,29 +51,10 @@ def test_health_table_escapes_and_ignores_junk() -> None:
     assert "\x1b" not in out and out.splitlines()[1].split() == ["0"] + ["-"] * 8
 
 
-@pytest.fixture(scope="module")
-def router() -> Iterator[int]:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        port = int(s.getsockname()[1])
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "onboard.router", "--listen", f"tcp/127.0.0.1:{port}"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
-    assert proc.stdout is not None
-    assert "router up" in proc.stdout.readline()
-    threading.Thread(target=proc.stdout.read, daemon=True).start()
-    yield port
-    proc.send_signal(signal.SIGTERM)
-    proc.wait(timeout=10)
-
-
-def test_watch_without_a_terminal_prints_a_table_per_interval_until_ctrl_c(router: int) -> None:
-    c = zenoh.Config()
-    c.insert_json5("mode", '"client"')
-    c.insert_json5("connect/endpoints", json.dumps([f"tcp/127.0.0.1:{router}"]))
-    c.insert_json5("scouting/multicast/enabled", "false")
-    s = zenoh.open(c)
+def test_watch_without_a_terminal_prints_a_table_per_interval_until_ctrl_c(
+    router: int, zenoh_client: Callable[[int], Any]
+) -> None:
+    s = zenoh_client(router)
     tok = s.liveliness().declare_token(f"{PREFIX}/robot/2/alive")
     stop = threading.Event()
 
