@@ -7,9 +7,10 @@ For every scenario (default: paper-experiment) and every generated fleet of ``--
 (hil_mock/fleetgen.py on the paper experiment), it runs the simulator of this checkout and of the baseline
 (default 82c35c4, checked out with ``git worktree add`` into a temporary directory and removed at the end;
 the main worktree and its branch are not touched) in fresh processes, alternately, ``--repeat`` times each,
-and prints for each: the best wall time of the loop (``Simulator.run``'s own, without the report),
-the real-time factor (simulated s per wall s), the ratio baseline / current, and the largest absolute
-difference between the two JSON reports' numbers (same scenario, same seed; timing fields left out).
+and prints for each: the best wall time of the loop (``Simulator.run``'s loop, without the report) and its
+real-time factor (simulated s per wall s), the least CPU time of the loop with its split between the control
+tick and the physics, the ratios baseline / current, and the largest absolute difference between the two
+JSON reports' numbers (same scenario, same seed; timing fields left out).
 
 Prints numbers; never part of the tests. The processes run one at a time, so the machine's load (shared
 CPUs) shifts both alike within a repeat; the best of the repeats is the least disturbed.
@@ -35,23 +36,39 @@ ROOT = Path(__file__).resolve().parent.parent
 TIMING_KEYS = {"wall_s", "speed_x"}
 DEFAULT_BASELINE = "82c35c4"
 
-# The worker: run one scenario with the code on its sys.path and print {sim_s, wall_s, report} as JSON.
-# Only API that the baseline has too (Simulator.run times its own loop).
+# The worker: run one scenario with the code on its sys.path and print the figures as JSON. Simulator.run's
+# loop written out (tick, advance_physics, the final tick), with the CPU time of both parts; only API that the
+# baseline has too.
 WORKER = r"""
 import json, sys, time
 try:
     from onboard.fleetfile import load_scenario
 except ImportError:  # older checkouts
     from onboard.core.config import load_scenario
+from hil_mock.report import build_report
 from hil_mock.sim import SimOptions, Simulator
 scenario, duration = sys.argv[1], (float(sys.argv[2]) if sys.argv[2] != "-" else None)
 cfg = load_scenario(scenario)
 sim = Simulator(cfg, SimOptions(duration_s=duration))
-t0, c0 = time.perf_counter(), time.process_time()
-res = sim.run()
-total, cpu = time.perf_counter() - t0, time.process_time() - c0  # cpu: the loop and the report
-rep = {k: v for k, v in res.report.items()}
-print(json.dumps({"sim_s": res.sim_s, "wall_s": res.wall_s, "total_s": total, "cpu_s": cpu,
+n_ticks = round(sim.cfg.duration_s / sim.dt_s)
+cpu = time.thread_time
+tick_s = phys_s = 0.0
+wall0 = time.perf_counter()
+for _ in range(n_ticks):
+    a = cpu()
+    sim.tick()
+    b = cpu()
+    sim.advance_physics()
+    tick_s += b - a
+    phys_s += cpu() - b
+sim.tick(record=True)
+wall = time.perf_counter() - wall0
+sim_s = n_ticks * sim.dt_s
+sim.trace.meta.update({"sim_s": sim_s, "wall_s": wall, "speed_x": sim_s / wall})
+t1 = time.perf_counter()
+rep = build_report(sim.cfg, sim.trace)
+print(json.dumps({"sim_s": sim_s, "wall_s": wall, "total_s": time.perf_counter() - t1 + wall,
+                  "cpu_s": tick_s + phys_s, "tick_cpu_s": tick_s, "physics_cpu_s": phys_s, "ticks": n_ticks,
                   "robots": len(sim.plants), "report": rep}, default=str))
 """
 
@@ -157,14 +174,15 @@ def bench_one(
     baseline: str,
 ) -> None:
     best: dict[str, dict[str, Any]] = {}
-    best_cpu: dict[str, float] = {}
+    best_cpu: dict[str, dict[str, Any]] = {}  # the run with the least CPU time of the loop
     t0 = time.perf_counter()
     for _ in range(repeat):
         for k, root in roots.items():
             r = run_worker(root, scen[k], duration)
             if k not in best or r["wall_s"] < best[k]["wall_s"]:
                 best[k] = r
-            best_cpu[k] = min(best_cpu.get(k, math.inf), r["cpu_s"])
+            if r["cpu_s"] < best_cpu.get(k, {"cpu_s": math.inf})["cpu_s"]:
+                best_cpu[k] = r
     cur = best["current"]
     n = cur["robots"]
     sim_s = cur["sim_s"]
@@ -174,15 +192,20 @@ def bench_one(
         per = r["wall_s"] / (r["robots"] * r["sim_s"]) * 1e3
         print(
             f"  {name:<17} loop {r['wall_s']:7.2f} s = {r['sim_s'] / r['wall_s']:6.1f}x real time "
-            f"({per:.2f} ms wall per robot per simulated s; with the report {r['total_s']:.2f} s wall, "
-            f"{best_cpu[k]:.2f} s CPU)"
+            f"({per:.2f} ms wall per robot per simulated s; with the report {r['total_s']:.2f} s)"
+        )
+        c = best_cpu[k]
+        print(
+            f"  {'':<17} loop CPU {c['cpu_s']:5.2f} s = {c['sim_s'] / c['cpu_s']:6.1f}x real time; "
+            f"per control tick {c['tick_cpu_s'] / c['ticks'] * 1e6:.0f} µs decisions + publish + record, "
+            f"{c['physics_cpu_s'] / c['ticks'] * 1e6:.0f} µs physics + funnel check"
         )
     if "baseline" in best:
         b = best["baseline"]
         ratio = b["wall_s"] / cur["wall_s"]
         diff, where, missing = max_abs_difference(b["report"], cur["report"])
         extra = f"; {missing} numbers in only one of them" if missing else ""
-        cpu_ratio = best_cpu["baseline"] / best_cpu["current"]
+        cpu_ratio = best_cpu["baseline"]["cpu_s"] / best_cpu["current"]["cpu_s"]
         print(f"  ratio baseline / current: {ratio:.2f}x faster (wall of the loop), {cpu_ratio:.2f}x (CPU)")
         print(f"  report figures: max abs difference {diff:.3g} (at {where}){extra}")
 

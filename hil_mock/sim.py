@@ -61,7 +61,7 @@ ControllerKind = Literal["ftppc", "ft"]
 PROGRESS_EVERY_TICKS = 10
 """How often :meth:`Simulator.run` reports its progress (the callback throttles its own output)."""
 
-VECTORISE_MIN_ROBOTS = 16
+VECTORISE_MIN_ROBOTS = 32
 """From this many robots on (and without ``sensors``), the physics and the funnel check run vectorised over
 the robots (:func:`hil_mock.plant.advance_plants`, numpy); below, numpy's per-call cost outweighs it. The
 results are the same either way (tests/test_sim.py)."""
