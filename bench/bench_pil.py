@@ -6,7 +6,11 @@ the Telemetry read back. Variants run interleaved in the same run, the first bei
   1 kHz SysTick (built with ``-DBRIDGE_TICK_EVERY_MS``);
 - ``file``: the host's bytes appended to link.bin, read by the firmware by semihosting; the 1 kHz SysTick;
 - ``fifo``: the same and the firmware's bytes leaving in one semihosting write per frame into FIFOs;
-- ``tickless``: the same and the firmware as built by default (SysTick programmed for the next event).
+- ``tickless``: the same and the firmware as built by default (SysTick programmed for the next event);
+- ``legacy-shell``: ``tickless`` with the board shell's loop as it was before its cuts
+  (``HIL_QEMU_SHELL=legacy``: a socket read before every FIFO read, the firmware's frames CRC-checked as
+  observed, a second UART pump per pass); ``shell``: ``tickless`` again (the shell as it is), to put after it:
+  ``--variants legacy-shell,shell``.
 
 For each: the percent of one core of the board shell and of QEMU (and of each of QEMU's threads) over
 ``--seconds`` after a warm-up, the Telemetry frames the host received per second, the MCU's watchdog trips,
@@ -25,6 +29,7 @@ import tempfile
 import textwrap
 import time
 from pathlib import Path
+from typing import Any
 
 from hil_mock.control_socket import send_control
 from hil_mock.firmware import SOURCE_DIR, build
@@ -61,11 +66,13 @@ _HOST = textwrap.dedent(
     """
 )
 
-VARIANTS = {
-    "uart": ("tick", ["--link-by", "uart", "--tx-by", "uart"]),
-    "file": ("tick", ["--tx-by", "uart"]),
-    "fifo": ("tick", []),
-    "tickless": ("default", []),
+VARIANTS: dict[str, tuple[str, list[str], dict[str, str]]] = {
+    "uart": ("tick", ["--link-by", "uart", "--tx-by", "uart"], {}),
+    "file": ("tick", ["--tx-by", "uart"], {}),
+    "fifo": ("tick", [], {}),
+    "tickless": ("default", [], {}),
+    "legacy-shell": ("default", [], {"HIL_QEMU_SHELL": "legacy"}),
+    "shell": ("default", [], {}),
 }
 
 
@@ -90,13 +97,17 @@ def _build_tick() -> Path:
     return out / "firmware.elf"
 
 
-def _ticks(path: str) -> int | None:
+Ticks = int | None
+
+
+def _ticks(path: str, which: tuple[int, ...] = (11, 12)) -> int | None:
+    """User + system clock ticks of a process or thread (``which``: (11,) user only, (12,) system only)."""
     try:
         with open(path, encoding="ascii") as f:
             fields = f.read().rsplit(")", 1)[1].split()
     except OSError:
         return None
-    return int(fields[11]) + int(fields[12])
+    return sum(int(fields[i]) for i in which)
 
 
 def _threads(pid: int) -> dict[str, int]:
@@ -115,6 +126,7 @@ def measure(
     flags: list[str],
     commands: bool = True,
     telemetry_hz: int = 200,
+    env: dict[str, str] | None = None,
 ) -> dict[str, float]:
     hz = os.sysconf("SC_CLK_TCK")
     elf = elf.resolve()
@@ -137,6 +149,7 @@ def measure(
             stdout=subprocess.PIPE,
             stderr=open(f"{tmp}/board.log", "w"),  # noqa: SIM115 (closed with the process)
             text=True,
+            env={**os.environ, "HIL_QEMU_SHELL": "", **(env or {})},
         )
         assert board.stdout is not None
         dev = board.stdout.readline().strip()
@@ -155,7 +168,7 @@ def measure(
             if not st["armed"]:
                 print(f"  (not armed after the warm-up: faults {st['faults']})")
 
-            def snap() -> tuple[float, int | None, int | None, dict[str, int], int]:
+            def snap() -> tuple[float, Ticks, Ticks, dict[str, int], int, dict[str, Any], Ticks]:
                 Path(flag).touch()
                 tlm = int(host.stdout.readline())  # type: ignore[union-attr]
                 return (
@@ -164,12 +177,13 @@ def measure(
                     _ticks(f"/proc/{qpid}/stat"),
                     _threads(qpid),
                     tlm,
+                    send_control(ctl, {"status": True}),
+                    _ticks(f"/proc/{board.pid}/stat", (12,)),
                 )
 
-            t0, b0, q0, th0, n0 = snap()
+            t0, b0, q0, th0, n0, st0, s0 = snap()
             time.sleep(seconds)
-            t1, b1, q1, th1, n1 = snap()
-            end = send_control(ctl, {"status": True})
+            t1, b1, q1, th1, n1, end, s1 = snap()
         finally:
             host.kill()
             host.wait()
@@ -178,11 +192,14 @@ def measure(
     wall = t1 - t0
     res = {
         "shell_pct": 100.0 * ((b1 or 0) - (b0 or 0)) / hz / wall,
+        "  of which system pct": 100.0 * ((s1 or 0) - (s0 or 0)) / hz / wall,
         "qemu_pct": 100.0 * ((q1 or 0) - (q0 or 0)) / hz / wall,
         "telemetry_hz": (n1 - n0) / wall,
         "watchdog_trips": float((end.get("mcu_stats") or {}).get("watchdog_trips", -1)),
     }
     res["armed_at_end"] = float(bool(end["armed"]))
+    for key in ("passes", "samples", "drives", "telemetry"):  # the board's loop wake-ups, bridge frames
+        res[f"board {key} per s"] = (end["board"].get(key, 0) - st0["board"].get(key, 0)) / wall
     for k, tid in enumerate(sorted(th1, key=int)):  # QEMU's main loop, its RCU thread, the vCPU
         res[f"  qemu thread {k} pct"] = 100.0 * (th1[tid] - th0.get(tid, 0)) / hz / wall
     return res
@@ -207,7 +224,8 @@ def main() -> None:
     results: dict[str, list[dict[str, float]]] = {n: [] for n in names}
     for _ in range(a.repeat):
         for n in names:  # interleaved: the host's load hits every variant alike
-            results[n].append(measure(elfs[VARIANTS[n][0]], a.seconds, a.warmup, VARIANTS[n][1]))
+            elf, flags, env = VARIANTS[n]
+            results[n].append(measure(elfs[elf], a.seconds, a.warmup, flags, env=env))
     base = results[names[0]]
     for n in names:
         print(f"{n}:")

@@ -305,6 +305,11 @@ class BoardShell:
     def _on_ready(self, tag: str) -> None:
         """A source the board registered in ``self._sel`` with this tag is ready."""
 
+    def _catch_up_plant(self, mono: float) -> None:
+        """The plant at each pass of the loop (:meth:`_catch_up`). Default: brought up to ``mono``; a board
+        that brings it up to each instant its MCU needs it may do less."""
+        self._advance(mono)
+
     # -- time -----------------------------------------------------------------------------------------------
     def _sim_s(self, mono: float) -> float:
         return (mono - self._mono0) * self.opts.time_scale
@@ -468,7 +473,7 @@ class BoardShell:
     def _catch_up(self, mono: float) -> None:
         """Bring the shell up to ``mono``: the plant, the scheduled commands due, a timed re-plug, then the
         UART (the daemon's bytes that have arrived go to :meth:`_on_host`)."""
-        self._advance(mono)
+        self._catch_up_plant(mono)
         while self._schedule and mono >= self._next_command_mono():
             _, cmd = self._schedule.pop(0)
             self._log({"event": "command", "command": cmd})

@@ -42,6 +42,7 @@ __all__ = [
     "Sample",
     "Sensors",
     "encode",
+    "encode_sensors",
     "mpu_registers",
 ]
 
@@ -199,6 +200,33 @@ def encode(msg: BridgeMessage, seq: int) -> bytes:
     """One frame with both delimiters."""
     payload = msg.pack()
     body = bytes((PROTOCOL_VERSION, msg.TYPE, len(payload), seq & 0xFF, (seq >> 8) & 0xFF)) + payload
+    return b"\x00" + cobs_encode(body + crc16(body).to_bytes(2, "little")) + b"\x00"
+
+
+_SENSORS_BODY = struct.Struct("<BBBH4H14sHB")  # header (seq little-endian) and Sensors payload
+
+
+def encode_sensors(
+    encoder_cnt: tuple[int, int, int, int], mpu: bytes, supply_mv: int, imu_ok: bool, seq: int
+) -> bytes:
+    """``encode(Sensors(encoder_cnt, mpu, supply_mv, imu_ok), seq)``, the same bytes in one struct pack: the
+    board answers every Sample with one (hundreds a second)."""
+    if len(mpu) != 14:
+        raise ValueError(f"mpu: expected 14 bytes, got {len(mpu)}")
+    c0, c1, c2, c3 = encoder_cnt
+    body = _SENSORS_BODY.pack(
+        PROTOCOL_VERSION,
+        Sensors.TYPE,
+        25,
+        seq & 0xFFFF,
+        c0 & 0xFFFF,
+        c1 & 0xFFFF,
+        c2 & 0xFFFF,
+        c3 & 0xFFFF,
+        mpu,
+        supply_mv,
+        int(imu_ok),
+    )
     return b"\x00" + cobs_encode(body + crc16(body).to_bytes(2, "little")) + b"\x00"
 
 

@@ -70,6 +70,9 @@ DRIVE_TIMEOUT_S = 0.05
 TORQUE_HOLD_STEPS = 4
 """The wheel torque (back-EMF included) is recomputed every this many physics steps (4 ms at 1 kHz; the
 back-EMF's mechanical time constant is ~0.2 s)."""
+LAZY_PLANT_S = 0.01
+"""The lean shell (SHELL_ENV) steps the plant up to the instants a Sample or a Drive needs it, and at a pass
+of the loop only when it lags by this much (for the trace and the status while the firmware asks nothing)."""
 SUPPLY_MV = 12000
 UNDERVOLTAGE_MV = 9000
 _ENCODER_GLITCH = 20000  # counts added per sample while the "encoder" fault is on: an implausible edge rate
@@ -85,6 +88,22 @@ _ACCEL_FS = {2: 0, 4: 1, 8: 2, 16: 3}
 _QEMU_FAULTS = ("imu", "undervoltage", "encoder")
 _CONTROL_KEYS = (*SWITCH_KEYS, "unplug", "plug", "reset")
 _CONTROL_KEYS_ALL = (*_CONTROL_KEYS, "fault", "clear_fault", "status", "stop")
+
+
+SHELL_ENV = "HIL_QEMU_SHELL"
+"""``HIL_QEMU_SHELL=legacy`` in the environment: the board shell's loop as before its cuts (an empty socket
+read before every FIFO read, the firmware's frames CRC-checked as they are observed, a second UART pump per
+pass), for bench/bench_pil.py's before/after in one run."""
+
+
+class _FirmwareObserver(Decoder):
+    """The firmware's own frames as the board observes them (status, faults, McuStats): they come from QEMU's
+    FIFO or socket, which lose and corrupt nothing (the tx fault switches act after), so their frame check is
+    not computed (a CRC-32C in Python per Telemetry frame). Framing, lengths and types are still checked."""
+
+    @staticmethod
+    def _check_ok(raw: bytes, n_check: int) -> bool:
+        return True
 
 
 class QemuError(RuntimeError):
@@ -149,6 +168,7 @@ class QemuCounters:
     drives: int = 0
     bridge_errors: int = 0
     drive_timeouts: int = 0
+    passes: int = 0  # the loop's wake-ups
     loop_gaps_over_50ms: int = 0  # this process was not run for that long (a loaded host)
     max_loop_gap_ms: float = 0.0
     physics_steps: int = 0
@@ -179,6 +199,7 @@ class QemuStm32(BoardShell):
         sensors_by_file: bool = True,
         link_by_file: bool = True,
         tx_by_fifo: bool = True,
+        lean: bool | None = None,
     ) -> None:
         if not opts.time_scale == 1.0:
             raise ValueError("the firmware runs on QEMU's clock: --time-scale must be 1")
@@ -188,6 +209,10 @@ class QemuStm32(BoardShell):
         if missing is not None:
             raise QemuError(missing)
         super().__init__(cfg, opts, log, fault_seed="qemu-faults")
+        # the shell's cuts (SHELL_ENV); None: on unless the environment asks for the legacy loop
+        self.lean = os.environ.get(SHELL_ENV) != "legacy" if lean is None else lean
+        self._fifo_only: set[str] = set()  # sides whose socket was drained once the FIFO route was confirmed
+        self._fifo_news = False  # a FIFO had bytes in this pass of the loop
         self.firmware, self.qemu_bin = firmware.resolve(), qemu  # QEMU runs in its own directory
         self.sensors_by_file = sensors_by_file
         self.link_by_file = link_by_file
@@ -300,7 +325,8 @@ class QemuStm32(BoardShell):
         self._bridge_dec = br.BridgeDecoder()
         self._bridge_seq = 0
         self._host_dec = Decoder()  # what the daemon sends (observed)
-        self._mcu_dec = Decoder()  # what the firmware sends (observed)
+        self._mcu_dec = _FirmwareObserver() if self.lean else Decoder()  # what the firmware sends (observed)
+        self._fifo_only.clear()
         seed = self.opts.seed * 1000 + self.robot_id + 7919 * self.counters.resets
         self.sensors = SensorSuite(self.cfg.sensors, self.vehicle, seed=seed)
         self.boot: br.Boot | None = None
@@ -395,6 +421,10 @@ class QemuStm32(BoardShell):
                 self.counters.first_torque_wall_s = self._wall(step_mono)
         return min(steps, TORQUE_HOLD_STEPS)
 
+    def _catch_up_plant(self, mono: float) -> None:
+        if not self.lean or mono - (self._mono0 + self._steps * self._dt) >= LAZY_PLANT_S:
+            self._advance(mono)
+
     def _supply_mv(self) -> int:
         return UNDERVOLTAGE_MV if "undervoltage" in self.hw_faults else SUPPLY_MV
 
@@ -408,7 +438,10 @@ class QemuStm32(BoardShell):
         before = self._bridge_dec.errors
         for seq, msg in self._bridge_dec.feed_with_seq(data):
             if isinstance(msg, br.Sample):
-                self._answer_sample(mono, seq)
+                if self.lean:
+                    self._answer_sample_lean(mono, seq)
+                else:
+                    self._answer_sample(mono, seq)
             elif isinstance(msg, br.Drive):
                 self._advance(mono)
                 self.drive = msg
@@ -449,6 +482,41 @@ class QemuStm32(BoardShell):
             self._doorbell()
         else:
             self._bridge_out += br.encode(msg, seq)
+            self._flush(self._bridge, self._bridge_out)
+        self.counters.samples += 1
+
+    def _answer_sample_lean(self, mono: float, seq: int) -> None:
+        """:meth:`_answer_sample` in fewer steps (the lean shell): the same Sensors frame."""
+        self._advance(mono)
+        s = self.sensors.sample(mono - self._boot_mono, self.plant.state)
+        faults = self.hw_faults
+        if faults and "encoder" in faults:
+            self._encoder_glitch += _ENCODER_GLITCH
+        g = self._encoder_glitch
+        c0, c1, c2, c3 = s.encoder_counts
+        b = self.boot
+        if b is not None and b.encoder_neg:
+            n = b.encoder_neg
+            c0, c1, c2, c3 = (
+                -(c0 + g) if n & 1 else c0 + g,
+                -(c1 + g) if n & 2 else c1 + g,
+                -(c2 + g) if n & 4 else c2 + g,
+                -(c3 + g) if n & 8 else c3 + g,
+            )
+        else:
+            c0, c1, c2, c3 = c0 + g, c1 + g, c2 + g, c3 + g
+        frame = br.encode_sensors(
+            (c0, c1, c2, c3),
+            br.mpu_registers(s.gyro_raw, s.accel_raw),
+            UNDERVOLTAGE_MV if faults and "undervoltage" in faults else SUPPLY_MV,
+            not (faults and "imu" in faults),
+            seq,
+        )
+        if self.sensors_by_file:
+            os.pwrite(self._sensors_fd, frame, 0)
+            self._doorbell()
+        else:
+            self._bridge_out += frame
             self._flush(self._bridge, self._bridge_out)
         self.counters.samples += 1
 
@@ -605,32 +673,61 @@ class QemuStm32(BoardShell):
         now = time.monotonic()
         gap_ms = (now - self._last_pass) * 1e3
         self._last_pass = now
+        self.counters.passes += 1
         if gap_ms > timeout_s * 1e3 + 50.0:  # the wait itself is at most timeout_s
             self.counters.loop_gaps_over_50ms += 1
         self.counters.max_loop_gap_ms = max(self.counters.max_loop_gap_ms, round(gap_ms, 1))
+        self._fifo_news = False
         self._wait(now, [now + timeout_s])
+        if self._fifo_news and self.lean:
+            self._sweep_fifos()
         mono = time.monotonic()
         self._catch_up(mono)
         self._flush_link()
         self._flush(self._bridge, self._bridge_out)
-        self.pty.pump(mono)
+        if not self.lean:
+            self.pty.pump(mono)  # _catch_up pumped at this same instant already
 
     def _on_ready(self, tag: str) -> None:
         """QEMU's side of USART1 (the link) or USART2 (the plant bridge) has bytes, or has closed (QEMU ended:
         it is started again); or the firmware's FIFO for that side has bytes (tags ``*_fifo``): what the USART
         had sent before is taken first, so that no byte overtakes another."""
         side = tag.removesuffix("_fifo")
-        if not self._recv_socket(side):
+        fifo = tag.endswith("_fifo")
+        if not (fifo and side in self._fifo_only) and not self._recv_socket(side):
             return
-        fd = self._fifos.get(side) if tag.endswith("_fifo") else None
+        fd = self._fifos.get(side) if fifo else None
         if fd is None:
             return
+        if self.lean and self._tx_route:
+            # The firmware writes into the FIFOs only now; what its USART sent before was in the socket when
+            # it wrote to the FIFO (QEMU's USART writes in the vCPU's thread, in program order) and has just
+            # been read: no socket read before this side's FIFO reads from now on (the socket stays watched,
+            # for QEMU's end).
+            self._fifo_only.add(side)
         try:
             data = os.read(fd, 65536)
         except BlockingIOError:
             return
         if data:
+            self._fifo_news = True
             self._on_side(side, data, time.monotonic())
+
+    def _sweep_fifos(self) -> None:
+        """After a FIFO's news, what the other FIFO has too, in the same pass: the firmware writes its
+        Telemetry (link) and its Drive (bridge) at the same wake-up, microseconds apart, and the second would
+        otherwise wake this process again. Only the sides read from their FIFO alone (``_fifo_only``: the
+        order of their bytes is the FIFO's)."""
+        for side in tuple(self._fifo_only):
+            fd = self._fifos.get(side)
+            if fd is None:
+                continue
+            try:
+                data = os.read(fd, 65536)
+            except BlockingIOError:
+                continue
+            if data:
+                self._on_side(side, data, time.monotonic())
 
     def _recv_socket(self, side: str) -> bool:
         """What QEMU's USART of this side has sent; False if QEMU ended (it is started again)."""

@@ -123,3 +123,23 @@ def test_route_flags_round_trip() -> None:
         assert br.BridgeDecoder().feed(br.encode(m, 9)) == [m]
     old = br.Route.unpack(bytes((1,)))  # a plant of before link.bin
     assert old == br.Route(by_file=True) and not old.link_by_file and not old.tx_by_fifo
+
+
+def test_encode_sensors_gives_the_bytes_of_encode() -> None:
+    """The board's one-pack Sensors frame is the generic encoder's, byte for byte (counts masked to 16 bits,
+    the seq's both bytes, the flags), and decodes to the same message."""
+    mpu = bytes(range(1, 15))
+    cases = (
+        ((0, 0, 0, 0), 0, True, 0),
+        ((-1, 70000, 0x100, -0x8000), 9000, False, 0x1234),
+        ((0xFFFF, 1, 2, 3), 12000, True, 0xFFFF),
+    )
+    for cnt, supply, ok, seq in cases:
+        fast = br.encode_sensors(cnt, mpu, supply, ok, seq)
+        assert fast == br.encode(br.Sensors(cnt, mpu, supply, ok), seq)
+        assert len(fast) == br.SENSORS_FRAME_LEN
+        [(got_seq, got)] = br.BridgeDecoder().feed_with_seq(fast)
+        assert got_seq == seq
+        assert got == br.Sensors(tuple(c & 0xFFFF for c in cnt), mpu, supply, ok)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="mpu"):
+        br.encode_sensors((0, 0, 0, 0), bytes(13), 0, True, 0)
