@@ -212,7 +212,7 @@ class QemuStm32(BoardShell):
         # the shell's cuts (SHELL_ENV); None: on unless the environment asks for the legacy loop
         self.lean = os.environ.get(SHELL_ENV) != "legacy" if lean is None else lean
         self._fifo_only: set[str] = set()  # sides whose socket was drained once the FIFO route was confirmed
-        self._fifo_news = False  # a FIFO had bytes in this pass of the loop
+        self._fifo_news: set[str] = set()  # the sides whose FIFO had bytes in this pass of the loop
         self.firmware, self.qemu_bin = firmware.resolve(), qemu  # QEMU runs in its own directory
         self.sensors_by_file = sensors_by_file
         self.link_by_file = link_by_file
@@ -635,6 +635,7 @@ class QemuStm32(BoardShell):
         return self.status()
 
     def status(self) -> dict[str, Any]:
+        self._advance(time.monotonic())  # the lean shell's plant may lag (LAZY_PLANT_S): torques as of now
         t, st = self.telemetry, self.stats
         status = t.status if t else 0
         return {
@@ -677,7 +678,7 @@ class QemuStm32(BoardShell):
         if gap_ms > timeout_s * 1e3 + 50.0:  # the wait itself is at most timeout_s
             self.counters.loop_gaps_over_50ms += 1
         self.counters.max_loop_gap_ms = max(self.counters.max_loop_gap_ms, round(gap_ms, 1))
-        self._fifo_news = False
+        self._fifo_news.clear()
         self._wait(now, [now + timeout_s])
         if self._fifo_news and self.lean:
             self._sweep_fifos()
@@ -710,7 +711,7 @@ class QemuStm32(BoardShell):
         except BlockingIOError:
             return
         if data:
-            self._fifo_news = True
+            self._fifo_news.add(side)
             self._on_side(side, data, time.monotonic())
 
     def _sweep_fifos(self) -> None:
@@ -718,7 +719,7 @@ class QemuStm32(BoardShell):
         Telemetry (link) and its Drive (bridge) at the same wake-up, microseconds apart, and the second would
         otherwise wake this process again. Only the sides read from their FIFO alone (``_fifo_only``: the
         order of their bytes is the FIFO's)."""
-        for side in tuple(self._fifo_only):
+        for side in tuple(self._fifo_only - self._fifo_news):  # the one read: epoll tells if it has more
             fd = self._fifos.get(side)
             if fd is None:
                 continue
