@@ -26,7 +26,7 @@ import pytest
 import firmware_protocol as fp
 from hil_mock.control_socket import send_control
 from hil_mock.firmware import build, toolchain_missing
-from hil_mock.qemu_stm32 import qemu_missing
+from hil_mock.qemu_stm32 import _FirmwareObserver, qemu_missing
 from onboard.fleetfile import load_scenario
 
 MISSING = toolchain_missing() or qemu_missing()
@@ -358,3 +358,28 @@ def test_qemu_restart_is_noticed_and_the_robot_rearms_only_on_command(tmp_path: 
     driven = [row for row in rows if again["at_unix_s"] + 0.5 < row[0] < end - 0.5]
     assert driven and all(row[7] == 1 for row in driven), "not armed again after the new start"
     assert any(tau != 0.0 for row in driven for tau in row[6]), "no torque after the new start"
+
+
+def test_the_firmware_observer_skips_only_the_frame_check() -> None:
+    """The shell observes the firmware's frames (from QEMU's FIFOs: nothing lost or corrupted) without their
+    CRC-32C: a frame whose check bytes are wrong still decodes; bad framing and a wrong length do not."""
+    tlm = fp.Telemetry(
+        mcu_time_us=7,
+        encoder_counts=(1, -2, 3, -4),
+        gyro_raw=(5, 6, 7),
+        accel_raw=(-8, 9, 10),
+        status=fp.STATUS_ARMED,
+        faults=0,
+        last_cmd_seq=11,
+    )
+    frame = fp.Encoder().encode(tlm)
+    raw = fp.cobs_decode(frame.strip(b"\x00"))
+    assert raw is not None
+    bad_check = b"\x00" + fp.cobs_encode(raw[:-4] + bytes(4)) + b"\x00"
+    strict, observer = fp.Decoder(), _FirmwareObserver()
+    assert strict.feed(frame) == observer.feed(frame) == [tlm]
+    assert strict.feed(bad_check) == [] and strict.counters.crc_errors == 1
+    assert observer.feed(bad_check) == [tlm]
+    wrong_len = b"\x00" + fp.cobs_encode(raw[:2] + bytes((raw[2] - 1,)) + raw[3:]) + b"\x00"
+    assert observer.feed(wrong_len) == [] and observer.counters.length_errors == 1
+    assert observer.feed(b"\x00\x05\x01\x00") == []
