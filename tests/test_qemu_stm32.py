@@ -42,9 +42,10 @@ four_boards = pytest.mark.skipif(
     (os.cpu_count() or 1) < PIL_FLEET_CORES and os.environ.get("PIL_FLEET") != "1",
     reason=(
         f"four emulated boards beside the fleet need >= {PIL_FLEET_CORES} cores: on 2 cores shared with "
-        "other jobs (measured: the fleet 175.7-177.7 % of one core, QEMU 13.5-13.9 % each) the boards' "
-        "loops run up to 751.5 ms late and the daemons stop on a lost link or stale neighbours; PIL_FLEET=1 "
-        "runs it anyway (docs/firmware.md)"
+        "other jobs (measured: the fleet 161.3-167.4 % of one core, per robot a daemon 11.41-15.75 %, a "
+        "board shell 13.08-13.99 %, a QEMU 12.4-12.9 %) the boards' loops run up to 930.6 ms late and the "
+        "daemons stop 0.487-0.668 s after the start on a neighbour older than 0.5 s; PIL_FLEET=1 runs it "
+        "anyway (docs/firmware.md)"
     ),
 )
 
