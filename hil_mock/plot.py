@@ -250,7 +250,8 @@ def plot_trace(cfg: FleetConfig, trace: Trace, out_dir: str | Path, note: str | 
         if clip:
             ax_side.set_ylim(-1.3 * peak_late, 1.3 * peak_late)
         ax_side.grid(alpha=0.3)
-        ax_side.legend(fontsize=7, ncol=4)
+        if ax_side.get_legend_handles_labels()[0]:  # a recording without these torques draws no line
+            ax_side.legend(fontsize=7, ncol=4)
     ax_r.set_xlabel("t (s)")
     fig.suptitle(f"{title}: wheel torques")
     fig.tight_layout()
