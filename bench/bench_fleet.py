@@ -7,11 +7,11 @@
 2. ``hil-mock fleet --scenario paper-experiment --duration S`` and, for the same seconds and with the same
    scheduling as the daemons (SCHED_FIFO 50 when the host permits it), a bare asyncio loop process at 100 Hz
    (absolute deadlines, no work): the baseline of lateness under exactly the fleet's conditions;
-3. per daemon, against its performance aims (docs/design.md §3.2): lateness p99 / the bare loop's p99
-   (aim ≤ 1.2x); neighbour age on arrival (Zenoh plus our hand-over to the loop) / raw Zenoh p50
-   (aim ≤ 1.5x); the age the controller used
-   (arrival plus the wait for the tick: the tick-phase design of docs/daemon.md) / raw Zenoh p50; CPU
-   (aim ≤ 10 % of a core) and RSS (aim ≤ 100 MB); the stall probe's view of the host.
+3. per daemon, against its performance aims (docs/design.md §3.2): lateness p99 (aim ≤ 200 µs) and its
+   ratio to the bare loop's; neighbour age on arrival (Zenoh plus our hand-over to the loop) / raw Zenoh
+   p50 (aim ≤ 1.3x); the age the controller used at p50 and p99 (aim ≤ 4 ms: the tick phases and the
+   arrival gate of docs/daemon.md); CPU (aim ≤ 8 % of a core per follower) and RSS (aim ≤ 60 MB); the
+   host's load.
 4. ``--baseline REV``: items 2-3 first with the code of commit REV (a temporary git worktree put ahead on
    PYTHONPATH), then with this checkout's, in the same run; the ratios per robot (before/after figures of
    docs/daemon.md, "The tick's timing" and "CPU").

@@ -36,10 +36,11 @@ TFD_TIMER_ABSTIME = 1
 PR_SET_TIMERSLACK = 29
 TIMER_SLACK_NS = 1000
 TICK_SPIN_S = 0.0002
-"""The daemon's spin before each tick's deadline. On this project's CI VM, under SCHED_FIFO, a timerfd
-wake-up reaches the Python task 150-300 µs after the deadline (the kernel's wake-up ~55 µs, the event loop's
-two iterations the rest); waking 200 µs early and spinning the remainder put the loop's lateness p99 under
-100 µs for no measurable extra CPU (``bench/bench_daemon.py``: the spin mostly finds the deadline passed)."""
+"""The daemon's spin before each tick's deadline. On this project's VM, under SCHED_FIFO, a timerfd wake-up
+reached the Python task 159-217 µs after the deadline at the median (a blocking read of the timerfd alone:
+~55 µs; the event loop's two iterations the rest). Waking 200 µs early and spinning the remainder put the
+median lateness at 2-3 µs; the p99 varied from run to run (41-373 µs) with the host's load, and the empty
+loop's CPU rose by about 0.2-0.3 % of a core (``bench/bench_daemon.py``, docs/daemon.md)."""
 
 
 class TimerUnavailable(OSError):
