@@ -12,7 +12,7 @@ import select
 import threading
 import time
 import tty
-from collections.abc import Callable, Coroutine
+from collections.abc import Callable, Coroutine, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -139,6 +139,18 @@ class ThreadMcu(threading.Thread):
             self._unplug()
 
 
+@pytest.fixture
+def mcu(tmp_path: Path) -> Iterator[ThreadMcu]:
+    """A simulated MCU thread at ``tmp_path/stm32``, not plugged yet; stopped after the test."""
+    m = ThreadMcu(tmp_path / "stm32")
+    m.start()
+    try:
+        yield m
+    finally:
+        m.stop = True
+        m.join(2)
+
+
 class HostRecorder:
     def __init__(self) -> None:
         self.messages: list[fp.Message] = []
@@ -175,10 +187,8 @@ async def _session_works(link: SerialLink, rec: HostRecorder) -> None:
     )
 
 
-def test_link_over_real_pty_detects_unplug_and_reconnects(tmp_path: Path) -> None:
-    dev = tmp_path / "stm32"
-    mcu = ThreadMcu(dev)
-    mcu.start()
+def test_link_over_real_pty_detects_unplug_and_reconnects(mcu: ThreadMcu) -> None:
+    dev = mcu.path
 
     async def body() -> None:
         rec = HostRecorder()
@@ -212,17 +222,11 @@ def test_link_over_real_pty_detects_unplug_and_reconnects(tmp_path: Path) -> Non
         await link.close()
         await asyncio.wait_for(task, 1.0)  # run() returns after close(), without raising
 
-    try:
-        run(body)
-    finally:
-        mcu.stop = True
-        mcu.join(2)
+    run(body)
 
 
-def test_link_counts_line_noise_and_keeps_decoding(tmp_path: Path) -> None:
-    dev = tmp_path / "stm32"
-    mcu = ThreadMcu(dev)
-    mcu.start()
+def test_link_counts_line_noise_and_keeps_decoding(mcu: ThreadMcu) -> None:
+    dev = mcu.path
     mcu.plug()
 
     async def body() -> None:
@@ -242,11 +246,7 @@ def test_link_counts_line_noise_and_keeps_decoding(tmp_path: Path) -> None:
         await link.close()
         await task
 
-    try:
-        run(body)
-    finally:
-        mcu.stop = True
-        mcu.join(2)
+    run(body)
 
 
 async def _memory_mcu(device: MemoryDevice, session: McuSession, stop: asyncio.Event) -> None:
@@ -343,10 +343,8 @@ def test_request_matches_ack_by_type_and_seq() -> None:
     run(body)
 
 
-def test_run_cancellation_closes_device(tmp_path: Path) -> None:
-    dev = tmp_path / "stm32"
-    mcu = ThreadMcu(dev)
-    mcu.start()
+def test_run_cancellation_closes_device(mcu: ThreadMcu) -> None:
+    dev = mcu.path
     mcu.plug()
 
     async def body() -> None:
@@ -358,11 +356,7 @@ def test_run_cancellation_closes_device(tmp_path: Path) -> None:
             await task
         assert not link.connected
 
-    try:
-        run(body)
-    finally:
-        mcu.stop = True
-        mcu.join(2)
+    run(body)
 
 
 def test_link_counters_include_every_decoder_counter() -> None:
@@ -377,12 +371,10 @@ def test_link_counters_include_every_decoder_counter() -> None:
     assert c["bytes_in"] == 4 + len(frame)  # the bad frame's 4 bytes and the good one
 
 
-def test_second_link_on_the_same_port_is_refused_naming_it(tmp_path: Path) -> None:
+def test_second_link_on_the_same_port_is_refused_naming_it(mcu: ThreadMcu) -> None:
     # pyserial's exclusive open: a second daemon on the same port retries with one clear error, and gets
     # the port as soon as the first lets it go
-    dev = tmp_path / "stm32"
-    mcu = ThreadMcu(dev)
-    mcu.start()
+    dev = mcu.path
     mcu.plug()
 
     async def body() -> None:
@@ -401,19 +393,13 @@ def test_second_link_on_the_same_port_is_refused_naming_it(tmp_path: Path) -> No
         await second.close()
         await t2
 
-    try:
-        run(body)
-    finally:
-        mcu.stop = True
-        mcu.join(2)
+    run(body)
 
 
-def test_link_configures_the_port_at_its_baud_8n1_without_flow_control(tmp_path: Path) -> None:
+def test_link_configures_the_port_at_its_baud_8n1_without_flow_control(mcu: ThreadMcu) -> None:
     import termios
 
-    dev = tmp_path / "stm32"
-    mcu = ThreadMcu(dev)
-    mcu.start()
+    dev = mcu.path
     mcu.plug()
 
     async def body() -> None:
@@ -433,20 +419,14 @@ def test_link_configures_the_port_at_its_baud_8n1_without_flow_control(tmp_path:
         await link.close()
         await task
 
-    try:
-        run(body)
-    finally:
-        mcu.stop = True
-        mcu.join(2)
+    run(body)
 
 
 def test_missing_low_latency_mode_is_logged_once_and_harmless(
-    tmp_path: Path, caplog: pytest.LogCaptureFixture
+    mcu: ThreadMcu, caplog: pytest.LogCaptureFixture
 ) -> None:
     # a pseudo-terminal has no ASYNC_LOW_LATENCY (TIOCGSERIAL fails): said once, however often it reopens
-    dev = tmp_path / "stm32"
-    mcu = ThreadMcu(dev)
-    mcu.start()
+    dev = mcu.path
     mcu.plug()
 
     async def body() -> None:
@@ -465,21 +445,15 @@ def test_missing_low_latency_mode_is_logged_once_and_harmless(
         await task
 
     caplog.set_level(logging.INFO, logger="onboard.link")
-    try:
-        run(body)
-    finally:
-        mcu.stop = True
-        mcu.join(2)
+    run(body)
     notes = [r.getMessage() for r in caplog.records if "no low-latency mode" in r.getMessage()]
     assert len(notes) == 1 and str(dev) in notes[0], notes
 
 
-def test_polled_link_delivers_only_at_poll_and_reconnects_polled(tmp_path: Path) -> None:
+def test_polled_link_delivers_only_at_poll_and_reconnects_polled(mcu: ThreadMcu) -> None:
     """polled=True (the daemon's board): nothing is decoded between polls; a 10 ms poller (the tick) runs the
     whole session; an unplug is noticed at a poll, and the reopened device is polled too."""
-    dev = tmp_path / "stm32"
-    mcu = ThreadMcu(dev)
-    mcu.start()
+    dev = mcu.path
     mcu.plug()
 
     async def body() -> None:
@@ -514,8 +488,4 @@ def test_polled_link_delivers_only_at_poll_and_reconnects_polled(tmp_path: Path)
         await link.close()
         await asyncio.wait_for(task, 1.0)
 
-    try:
-        run(body)
-    finally:
-        mcu.stop = True
-        mcu.join(2)
+    run(body)
