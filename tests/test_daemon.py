@@ -62,6 +62,9 @@ class FakeMcu:
     def counters(self) -> dict[str, Any]:
         return {"frames_out": len(self.sent)}
 
+    def poll(self) -> int:  # delivers on arrival: nothing waits for a poll
+        return 0
+
     def send(self, msg: Message) -> bool:
         if not self.connected:
             return False

@@ -35,6 +35,9 @@ class SyncLink:
     def counters(self) -> dict[str, Any]:
         return {"frames_out": len(self.sent)}
 
+    def poll(self) -> int:  # delivers on arrival: nothing waits for a poll
+        return 0
+
     async def run(self) -> None:  # pragma: no cover - not used synchronously
         return None
 

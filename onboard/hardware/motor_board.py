@@ -80,15 +80,12 @@ class McuLink(Protocol):
 
     def send(self, msg: Message) -> bool: ...
 
+    def poll(self) -> int:
+        """Deliver (to ``on_message``) what has arrived since the last poll; the number of messages. A link
+        that delivers on arrival by itself returns 0."""
+        ...
+
     async def close(self) -> None: ...
-
-
-def poll_link(link: McuLink) -> None:
-    """A polled link (``poll()``: see onboard.link.SerialLink) delivers what has arrived now; other links
-    deliver on arrival by themselves."""
-    poll = getattr(link, "poll", None)
-    if poll is not None:
-        poll()
 
 
 LinkFactory = Callable[[str, int, Callable[[Message], None], Callable[[bool, str], None]], McuLink]
@@ -308,7 +305,7 @@ class MotorBoard:
         """Decode and handle what the board sent since the last poll (the link is polled: nothing is read
         between calls). :meth:`read` polls; a caller that waits for a state change without reading frames
         (a handshake loop) calls this each round."""
-        poll_link(self.link)
+        self.link.poll()
 
     def write(self, now_mono: float, torques: WheelTorques, *, enable: bool) -> bool:
         """Send the torques (N·m, rounded to the wire's mN·m). False if not sent (link down, no handshake)."""
