@@ -384,6 +384,27 @@ def test_notify_receiver_and_process_stats(tmp_path: Path) -> None:
         c.close()
 
 
+def test_a_childs_own_children_are_counted_apart(tmp_path: Path) -> None:
+    """A mock's QEMU is the mock's child: its CPU is the fleet's (the host's other_cpu_percent leaves it
+    out), and not the mock's own figure."""
+    burn = "import time\nt = time.process_time()\nwhile time.process_time() - t < 0.4: pass\ntime.sleep(5)"
+    parent = f"import subprocess as s, sys, time; s.Popen([sys.executable, '-c', {burn!r}]); time.sleep(4)"
+    c = Child("parent", [sys.executable, "-c", parent], tmp_path / "p.log")
+    try:
+        c.mark()
+        deadline = time.monotonic() + 10.0
+        while time.monotonic() < deadline:
+            time.sleep(0.1)
+            c.sample()
+            if c.stats.descendants_cpu_s >= 0.4:
+                break
+        assert c.stats.descendants_cpu_s >= 0.4
+        assert c.stats.cpu_s < 0.4  # the parent itself only sleeps
+    finally:
+        stop_all([c], timeout_s=2.0)
+        c.close()
+
+
 def test_unclean_exits_are_described_with_the_log_tail(tmp_path: Path) -> None:
     assert describe_exit(-6) == "was killed by SIGABRT (-6)"
     assert describe_exit(1) == "exited with 1"

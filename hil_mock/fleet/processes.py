@@ -27,6 +27,7 @@ class ProcessStats:
     pid: int
     exit_code: int | None = None
     cpu_s: float = 0.0  # user + system over the measured window
+    descendants_cpu_s: float = 0.0  # the same for the processes it started (a mock's QEMU), over the window
     window_s: float = 0.0
     rss_mb: float = 0.0
     peak_rss_mb: float = 0.0
@@ -81,6 +82,37 @@ def _proc_cpu_s(pid: int) -> float | None:
         return (int(fields_[11]) + int(fields_[12])) / CLK_TCK
     except (OSError, IndexError, ValueError):
         return None
+
+
+def _descendants_cpu_s(pid: int) -> float:
+    """CPU seconds of every process below ``pid`` (a mock STM32's QEMU): the live ones' utime + stime and
+    what their reaped children used (cutime + cstime), plus what ``pid``'s own reaped children used."""
+    stats: dict[int, tuple[int, float, float]] = {}  # pid -> (ppid, own, reaped children)
+    for entry in os.scandir("/proc"):
+        if not entry.name.isdigit():
+            continue
+        try:
+            with open(f"/proc/{entry.name}/stat", encoding="ascii") as f:
+                fields_ = f.read().rsplit(")", 1)[1].split()
+        except (OSError, IndexError):
+            continue
+        try:
+            own = (int(fields_[11]) + int(fields_[12])) / CLK_TCK
+            reaped = (int(fields_[13]) + int(fields_[14])) / CLK_TCK
+            stats[int(entry.name)] = (int(fields_[1]), own, reaped)
+        except (ValueError, IndexError):
+            continue
+    children: dict[int, list[int]] = {}
+    for p, (ppid, _, _) in stats.items():
+        children.setdefault(ppid, []).append(p)
+    total = stats[pid][2] if pid in stats else 0.0
+    todo = list(children.get(pid, ()))
+    while todo:
+        p = todo.pop()
+        _, own, reaped = stats[p]
+        total += own + reaped
+        todo.extend(children.get(p, ()))
+    return total
 
 
 def host_busy_s() -> tuple[float, float] | None:
@@ -276,6 +308,7 @@ class Child:
         )
         self.stats = ProcessStats(name, self.popen.pid)
         self._cpu0: float | None = None
+        self._descendants_cpu0 = 0.0
         self._t0 = 0.0
 
     @property
@@ -288,6 +321,7 @@ class Child:
     def mark(self) -> None:
         """Start of the measured window (the run's start)."""
         self._cpu0 = _proc_cpu_s(self.pid)
+        self._descendants_cpu0 = _descendants_cpu_s(self.pid)
         self._t0 = time.monotonic()
 
     def sample(self) -> None:
@@ -295,6 +329,7 @@ class Child:
         cpu = _proc_cpu_s(self.pid)
         if cpu is not None and self._cpu0 is not None:
             self.stats.cpu_s = cpu - self._cpu0
+            self.stats.descendants_cpu_s = max(0.0, _descendants_cpu_s(self.pid) - self._descendants_cpu0)
             self.stats.window_s = time.monotonic() - self._t0
         mem = _proc_rss_mb(self.pid)
         if mem is not None:

@@ -466,7 +466,8 @@ class FleetRun:
         for c in self.children():
             if c.alive():
                 c.sample()
-        ours = sum(c.stats.cpu_s for c in self.children()) + time.process_time() - self._self_cpu0
+        ours = sum(c.stats.cpu_s + c.stats.descendants_cpu_s for c in self.children())
+        ours += time.process_time() - self._self_cpu0
         self._host = host_load(self._host_busy0, ours, self._run_mono[1] - self._run_mono[0])
         self._states()
         self._overruns_at_end = self._overrun_counters()
