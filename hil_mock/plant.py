@@ -478,6 +478,64 @@ class Plant:
         self.t_s = t
         return xs, ys, cs, ss
 
+    def advance_closed_form(
+        self, n: int, h: float
+    ) -> tuple[list[float], list[float], list[float], list[float]]:
+        """``advance_n(n, h, record=True)`` for a plant for which :meth:`closed_form` holds (the simulator's
+        scalar physics): advance_n's frictionless loop with e^(-βh) = e^(-γh) = 1, so ``v e^(-βh) + c`` is
+        ``v + c`` to the last bit, and nothing else changed (same operations, same order; tests/test_plant.py
+        checks the bits). Raises ValueError if closed_form(h) does not hold."""
+        if not self.closed_form(h):
+            raise ValueError("advance_closed_form: the plant has friction, drag or a disturbance")
+        _, pv1, qv1, _, pv2, _, pw1, qw1, pw2, qw2 = self._coef
+        x, y, th, v, w = self._x, self._y, self._th, self._v, self._w
+        c0, s0 = self._cos, self._sin
+        phi_l, phi_r = self._phi_l, self._phi_r
+        head = self.params.head_offset_m
+        t = self.t_s
+        av, aw = self._av, self._aw
+        k6 = h / 6.0
+        k4 = 4.0 * k6
+        pv1r, l_r = pv1 * self._inv_r, self._l_over_r
+        cvm, cv1, cw1, cthm, cth1, csv = (
+            av * pv2,
+            av * pv1,
+            aw * pw1,
+            aw * qw2,
+            aw * qw1,
+            av * (qv1 * self._inv_r),
+        )
+        cos, sin = math.cos, math.sin
+        xs: list[float] = []
+        ys: list[float] = []
+        cs: list[float] = []
+        ss: list[float] = []
+        xa, ya, ca, sa = xs.append, ys.append, cs.append, ss.append
+        for _ in range(n):
+            v1 = v + cv1
+            th1 = th + w * pw1 + cth1
+            thm = th + w * pw2 + cthm
+            c1, s1 = cos(th1), sin(th1)
+            vmk = k4 * (v + cvm)
+            x += k6 * (v * c0 + v1 * c1) + vmk * cos(thm)
+            y += k6 * (v * s0 + v1 * s1) + vmk * sin(thm)
+            dv = v * pv1r + csv
+            dw = (th1 - th) * l_r
+            phi_l += dv - dw
+            phi_r += dv + dw
+            v, w, th = v1, w + cw1, th1
+            c0, s0 = c1, s1
+            t += h
+            xa(x + head * c1)
+            ya(y + head * s1)
+            ca(c1)
+            sa(s1)
+        self._x, self._y, self._th, self._v, self._w = x, y, th, v, w
+        self._cos, self._sin = c0, s0
+        self._phi_l, self._phi_r = phi_l, phi_r
+        self.t_s = t
+        return xs, ys, cs, ss
+
     def closed_form(self, h: float) -> bool:
         """Whether :func:`advance_plants` may integrate this plant over sub-steps of h in one vectorised
         pass: no rolling resistance, no drag (e^(-βh) = e^(-γh) = 1 exactly), no disturbance."""

@@ -234,6 +234,9 @@ class Simulator:
             (i, self._in_nbs[i], self.follower_ctl[i], self.plants[i]) for i in self.followers
         ]
         self._init_eta_groups()
+        # advance_physics: per follower its margins' keys and true-η terms; per plant its scalar physics
+        self._fold = [(i, f"{i}x", f"{i}y", terms) for i, terms in self._eta_terms]
+        self._advancers = [(k, _scalar_physics(p, self.h_s)) for k, p in self.plants.items()]
 
     # -------------------------------------------------------------------------------- trace
 
@@ -392,7 +395,7 @@ class Simulator:
             self._advance_vectorised(n, h)
             return
         if self.sensing is None:
-            rec = {k: p.advance_n(n, h, record=True) for k, p in self.plants.items()}
+            rec = {k: advance(n, h) for k, advance in self._advancers}
         else:  # the same records, split at the telemetry instants where the estimators are fed
             rec = self.sensing.advance_n(self.plants, n, h, self.t_s)
         f = self.cfg.funnel
@@ -409,60 +412,75 @@ class Simulator:
             rho = e + rho_inf
             rhos.append(rho)
             los.append(k_eta * rho)
-        # eta_from_positions at every physics step, unrolled over the records (the simulator's hot path;
-        # tests/test_sim.py checks that both give the same margins): the sum over the in-edges starts at
-        # 0.0 and adds them in order, then η = p - sum / N; one and two in-neighbours written out
-        for i, terms in self._eta_terms:
+        # eta_from_positions at every physics step, unrolled over the records and folded into the margins in
+        # the same pass (the simulator's hot path; tests/test_sim.py checks that both give the same margins):
+        # the sum over the in-edges adds them in order, then η = p - sum / N; one and two in-neighbours
+        # written out (0.0 + a is a and a / 1 is a, a / 2 is a * 0.5, to the last bit)
+        for i, kx, ky, terms in self._fold:
             px, py = rec[i][0], rec[i][1]
-            kx, ky = f"{i}x", f"{i}y"
             mx, my = ms[kx], ms[ky]
-            ex_ey: list[tuple[float, float]]
             if len(terms) == 1:
                 ((j, r, dx, dy),) = terms
                 ra, rb = rec[j], rec[r]
-                ex_ey = [
-                    (
-                        qx - (0.0 + (bx - (c * dx - sn * dy))) * 1.0,
-                        qy - (0.0 + (by - (sn * dx + c * dy))) * 1.0,
-                    )
-                    for qx, qy, bx, by, c, sn in zip(px, py, ra[0], ra[1], rb[2], rb[3], strict=True)
-                ]
+                for qx, qy, bx, by, c, sn, rho, lo in zip(
+                    px, py, ra[0], ra[1], rb[2], rb[3], rhos, los, strict=True
+                ):
+                    ex = qx - (bx - (c * dx - sn * dy))
+                    ey = qy - (by - (sn * dx + c * dy))
+                    m = 1.0 - ex / rho
+                    if m < mx:
+                        mx = m
+                    m = 1.0 + ex / lo
+                    if m < mx:
+                        mx = m
+                    m = 1.0 - ey / rho
+                    if m < my:
+                        my = m
+                    m = 1.0 + ey / lo
+                    if m < my:
+                        my = m
             elif len(terms) == 2:
                 (j1, r1, dx1, dy1), (j2, r2, dx2, dy2) = terms
                 a1, b1, a2, b2 = rec[j1], rec[r1], rec[j2], rec[r2]
-                ex_ey = [
-                    (
-                        qx - ((0.0 + (ax1 - (c1 * dx1 - s1 * dy1))) + (ax2 - (c2 * dx2 - s2 * dy2))) * 0.5,
-                        qy - ((0.0 + (ay1 - (s1 * dx1 + c1 * dy1))) + (ay2 - (s2 * dx2 + c2 * dy2))) * 0.5,
-                    )
-                    for qx, qy, ax1, ay1, c1, s1, ax2, ay2, c2, s2 in zip(
-                        px, py, a1[0], a1[1], b1[2], b1[3], a2[0], a2[1], b2[2], b2[3], strict=True
-                    )
-                ]
+                for qx, qy, ax1, ay1, c1, s1, ax2, ay2, c2, s2, rho, lo in zip(
+                    px, py, a1[0], a1[1], b1[2], b1[3], a2[0], a2[1], b2[2], b2[3], rhos, los, strict=True
+                ):
+                    ex = qx - ((ax1 - (c1 * dx1 - s1 * dy1)) + (ax2 - (c2 * dx2 - s2 * dy2))) * 0.5
+                    ey = qy - ((ay1 - (s1 * dx1 + c1 * dy1)) + (ay2 - (s2 * dx2 + c2 * dy2))) * 0.5
+                    m = 1.0 - ex / rho
+                    if m < mx:
+                        mx = m
+                    m = 1.0 + ex / lo
+                    if m < mx:
+                        mx = m
+                    m = 1.0 - ey / rho
+                    if m < my:
+                        my = m
+                    m = 1.0 + ey / lo
+                    if m < my:
+                        my = m
             else:
                 edges = [(rec[j][0], rec[j][1], rec[r][2], rec[r][3], dx, dy) for j, r, dx, dy in terms]
                 inv_n = 1.0 / len(edges)
-                ex_ey = []
                 for k in range(n):
                     sx = sy = 0.0
                     for bx, by, bc, bs, dx, dy in edges:
                         c, sn = bc[k], bs[k]
                         sx += bx[k] - (c * dx - sn * dy)
                         sy += by[k] - (sn * dx + c * dy)
-                    ex_ey.append((px[k] - sx * inv_n, py[k] - sy * inv_n))
-            for (ex, ey), rho, lo in zip(ex_ey, rhos, los, strict=True):
-                m = 1.0 - ex / rho
-                if m < mx:
-                    mx = m
-                m = 1.0 + ex / lo
-                if m < mx:
-                    mx = m
-                m = 1.0 - ey / rho
-                if m < my:
-                    my = m
-                m = 1.0 + ey / lo
-                if m < my:
-                    my = m
+                    ex, ey, rho, lo = px[k] - sx * inv_n, py[k] - sy * inv_n, rhos[k], los[k]
+                    m = 1.0 - ex / rho
+                    if m < mx:
+                        mx = m
+                    m = 1.0 + ex / lo
+                    if m < mx:
+                        mx = m
+                    m = 1.0 - ey / rho
+                    if m < my:
+                        my = m
+                    m = 1.0 + ey / lo
+                    if m < my:
+                        my = m
             ms[kx], ms[ky] = mx, my
         self.k += 1
         self.t_s = self.k * self.dt_s
@@ -525,6 +543,14 @@ class Simulator:
         if self.sensing is not None:
             result.report["estimator"] = self.sensing.report()
         return result
+
+
+def _scalar_physics(plant: Plant, h_s: float) -> Callable[[int, float], tuple[list[float], ...]]:
+    """The plant's records over n physics steps of h_s: :meth:`Plant.advance_closed_form` where it applies
+    (frictionless and undisturbed: the shipped scenarios), else ``advance_n(n, h, record=True)``."""
+    if plant.closed_form(h_s):
+        return plant.advance_closed_form
+    return lambda n, h: plant.advance_n(n, h, record=True)
 
 
 def run_sim(

@@ -507,3 +507,22 @@ def test_advance_plants_is_advance_n_to_the_last_bit(n_sub: int) -> None:
 def test_advance_plants_rejects_a_step_above_the_physics_step() -> None:
     with pytest.raises(ValueError, match="exceeds the physics step"):
         advance_plants(_mixed_plants(1), 1, 2e-3)
+
+
+@pytest.mark.parametrize("n_sub", [1, 10])
+def test_advance_closed_form_is_advance_n_to_the_last_bit(n_sub: int) -> None:
+    a, b = _mixed_plants(5)[:6], _mixed_plants(5)[:6]
+    rng = random.Random(11)
+    for _ in range(200):
+        for p, q in zip(a, b, strict=True):
+            tq = WheelTorques(*(rng.uniform(-3.0, 3.0) for _ in range(4)))
+            p.set_torques(tq)
+            q.set_torques(tq)
+            assert q.advance_closed_form(n_sub, 1e-3) == p.advance_n(n_sub, 1e-3, record=True)
+            assert p.state == q.state  # every field, t_s and the wheel angles included
+
+
+def test_advance_closed_form_refuses_friction_and_disturbance() -> None:
+    for p in _mixed_plants(1)[6:]:
+        with pytest.raises(ValueError, match="friction, drag or a disturbance"):
+            p.advance_closed_form(1, 1e-3)
