@@ -28,6 +28,7 @@ TESTS = (
     "rx_overrun",
     "telemetry_rate",
     "tickless",
+    "held_counts",
 )
 
 

@@ -78,14 +78,15 @@ static void read_encoders(app_t *a, uint32_t now_us)
     uint32_t span_us;
     float speed[4];
     update_counts(a);
-    /* speed and edge rate over the window, divided by the time it really spans (ticks can be late) */
+    /* speed and edge rate over the window, divided by the time it really spans between the instants the
+     * counts were latched (ticks can be late; a board that receives its counts holds them between samples) */
     a->hist_i = (uint8_t)((a->hist_i + 1u) % (APP_SPEED_WINDOW_MS + 1u));
     memcpy(a->hist[a->hist_i], a->counts, sizeof a->counts);
-    a->hist_us[a->hist_i] = now_us;
+    a->hist_us[a->hist_i] = board_encoder_us(now_us);
     if (a->hist_n < APP_SPEED_WINDOW_MS + 1u) a->hist_n++;
     if (a->hist_n < APP_SPEED_WINDOW_MS + 1u) return;
     oldest = (uint8_t)((a->hist_i + 1u) % (APP_SPEED_WINDOW_MS + 1u));
-    span_us = now_us - a->hist_us[oldest];
+    span_us = a->hist_us[a->hist_i] - a->hist_us[oldest];
     if (span_us == 0u) return;
     memcpy(speed, a->wheel_radps, sizeof speed);
     for (k = 0; k < 4; k++) {

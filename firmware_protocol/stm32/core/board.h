@@ -38,6 +38,11 @@ int board_sample_ready(void);
 
 /* The 16-bit counter of encoder k (0 fl, 1 rl, 2 fr, 3 rr), as wired (the core applies ENCODER_SIGN). */
 uint16_t board_encoder_raw(int k);
+/* When the counts board_encoder_raw returns now were latched, on the µs clock: now_us where the counters are
+ * read live (f103rc's timers); the sampling instant where they arrive in frames (qemu: the Sample request of
+ * the plant's last answer, up to 5 ms before the ticks that read them). The wheel speeds are counts over
+ * these instants, so a held sample does not look like a slower or faster wheel. */
+uint32_t board_encoder_us(uint32_t now_us);
 
 /* MPU6050 on I2C: 0 on success, non-zero on a bus error, NACK or timeout (the bus is then recovered). */
 int board_imu_write(uint8_t reg, uint8_t value);

@@ -38,6 +38,9 @@ int board_link_overrun(void) { int r = overrun; overrun = 0; return r; }
 void board_sample_request(void) {}
 int board_sample_ready(void) { return 1; }
 uint16_t board_encoder_raw(int k) { return enc_raw[k]; }
+static int enc_held;          /* the counts arrive in samples (qemu): enc_latch_us is their instant */
+static uint32_t enc_latch_us;
+uint32_t board_encoder_us(uint32_t now_us) { return enc_held ? enc_latch_us : now_us; }
 int board_imu_write(uint8_t reg, uint8_t value) { if (imu_fail) return 1; imu_regs[reg & 127] = value; return 0; }
 int board_imu_read(uint8_t reg, uint8_t *buf, size_t n)
 {
@@ -76,6 +79,7 @@ static void reset(void)
     supply_mv = 12000;
     tx_len = 0;
     overrun = 0;
+    enc_held = 0;
     now = 1000;
     memset(&host_enc, 0, sizeof host_enc);
     fp_decoder_init(&host_dec);
@@ -318,6 +322,33 @@ static void t_encoder_rate(void)
     printf("ok encoder_rate\n");
 }
 
+/* Counts that arrive in samples every 3 ms (the qemu board's Sensors) and are held between them, from a
+ * wheel turning at 1 edge/ms: the speed over the latch instants is the true one at every tick; over the
+ * ticks' instants it would be 18 to 22 edges in 20 ms (±10 %). */
+static void t_held_counts(void)
+{
+    const float true_radps = 1000.0f * 6.2831853f / (float)ENCODER_COUNTS_PER_REV;
+    int i;
+    float worst = 0.0f;
+    reset();
+    enc_held = 1;
+    for (i = 0; i < 200; i++) {
+        if (i % 3 == 0) { /* the sample: the counter at this instant */
+            enc_latch_us = now + 1000u;
+            enc_raw[0] = (uint16_t)((enc_latch_us - 1000u) / 1000u);
+        }
+        tick(1);
+        if (i > 30) {
+            float err = app.wheel_radps[0] - true_radps;
+            if (err < 0.0f) err = -err;
+            if (err > worst) worst = err;
+        }
+    }
+    CHECK("held_counts", worst < 1e-3f * true_radps, "speed off by %f rad/s of %f", (double)worst,
+          (double)true_radps);
+    printf("ok held_counts\n");
+}
+
 static void t_rx_overrun(void)
 {
     fp_msg_t m;
@@ -403,6 +434,7 @@ int main(int argc, char **argv)
         {"watchdog", t_watchdog}, {"no_torque_before_arm", t_no_torque_before_arm},
         {"motor_model", t_motor_model}, {"undervoltage", t_undervoltage}, {"encoder_rate", t_encoder_rate},
         {"rx_overrun", t_rx_overrun}, {"telemetry_rate", t_telemetry_rate}, {"tickless", t_tickless},
+        {"held_counts", t_held_counts},
     };
     size_t k;
     for (k = 0; k < sizeof tests / sizeof tests[0]; k++)

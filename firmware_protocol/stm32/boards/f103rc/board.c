@@ -241,6 +241,7 @@ static void encoders_init(void)
 }
 
 uint16_t board_encoder_raw(int k) { return (uint16_t)enc_tim[k & 3]->CNT; }
+uint32_t board_encoder_us(uint32_t now_us) { return now_us; } /* the counters are read at the tick */
 void board_sample_request(void) {}
 int board_sample_ready(void) { return 1; } /* the counters and the I2C read are synchronous */
 

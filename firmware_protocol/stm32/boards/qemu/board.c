@@ -42,6 +42,7 @@ static uint8_t mpu[MPU6050_BURST_LEN];
 static uint32_t supply_mv;
 static uint8_t imu_ok, have_sensors;
 static uint32_t sensors_us, drive_us, boot_us, request_us;
+static uint32_t counts_us; /* the Sample request whose answer holds enc_cnt (board_encoder_us) */
 static volatile uint8_t sample_pending;
 static uint16_t sample_seq;
 static int sensors_file = -1; /* semihosting handle of the plant's sensors.bin, once the plant routes so */
@@ -361,8 +362,11 @@ static void take_sensors(const br_frame_t *f)
     supply_mv = br_get16(&f->payload[22]);
     imu_ok = f->payload[24] & 1u;
     have_sensors = 1;
-    if (f->seq == sample_seq) sample_pending = 0;
     sensors_us = board_micros();
+    /* the plant samples its state when it reads the request: the answer to the last one holds its instant,
+     * an older answer (a late one) at least the instant it arrived */
+    counts_us = f->seq == sample_seq ? request_us : sensors_us;
+    if (f->seq == sample_seq) sample_pending = 0;
 }
 
 /* The host's bytes the plant appended to link.bin since the last pass, into the receive ring as the USART1
@@ -448,6 +452,7 @@ int board_sample_ready(void) { return !sample_pending; }
 static int plant_alive(void) { return have_sensors && (uint32_t)(board_micros() - sensors_us) <= BRIDGE_TIMEOUT_US; }
 
 uint16_t board_encoder_raw(int k) { return enc_cnt[k & 3]; }
+uint32_t board_encoder_us(uint32_t now_us) { return have_sensors ? counts_us : now_us; }
 uint32_t board_supply_mv(void) { return plant_alive() ? supply_mv : 0u; }
 
 int board_imu_write(uint8_t reg, uint8_t value)
