@@ -7,6 +7,9 @@ the Telemetry read back. Variants run interleaved in the same run, the first bei
 - ``file``: the host's bytes appended to link.bin, read by the firmware by semihosting; the 1 kHz SysTick;
 - ``fifo``: the same and the firmware's bytes leaving in one semihosting write per frame into FIFOs;
 - ``tickless``: the same and the firmware as built by default (SysTick programmed for the next event);
+- ``sample-before-ticks``: ``tickless`` with the back-EMF's Sample checked before the ticks, as it was
+  (``-DBRIDGE_SAMPLE_BEFORE_TICKS``: a Telemetry instant then often got two Samples); ``samples``: the
+  default build, to put after it: ``--variants sample-before-ticks,samples``;
 - ``legacy-shell``: ``tickless`` with the board shell's loop as it was before its cuts
   (``HIL_QEMU_SHELL=legacy``: a socket read before every FIFO read, the firmware's frames CRC-checked as
   observed, a second UART pump per pass); ``shell``: ``tickless`` again (the shell as it is), to put after it:
@@ -73,12 +76,16 @@ VARIANTS: dict[str, tuple[str, list[str], dict[str, str]]] = {
     "tickless": ("default", [], {}),
     "legacy-shell": ("default", [], {"HIL_QEMU_SHELL": "legacy"}),
     "shell": ("default", [], {}),
+    "sample-before-ticks": ("sample-before-ticks", [], {}),
+    "samples": ("default", [], {}),
 }
 
+BUILDS = {"tick": "-DBRIDGE_TICK_EVERY_MS", "sample-before-ticks": "-DBRIDGE_SAMPLE_BEFORE_TICKS"}
 
-def _build_tick() -> Path:
-    """The qemu board with its 1 kHz SysTick kept, beside the default build."""
-    out = build("qemu").parent.parent / "bench-qemu-tick"
+
+def _build_variant(name: str) -> Path:
+    """The qemu board built with ``BUILDS[name]`` (e.g. its 1 kHz SysTick kept), beside the default build."""
+    out = build("qemu").parent.parent / f"bench-qemu-{name}"
     r = subprocess.run(
         [
             "make",
@@ -87,13 +94,13 @@ def _build_tick() -> Path:
             str(SOURCE_DIR),
             "BOARD=qemu",
             f"OUT={out}",
-            "EXTRA_CFLAGS=-DBRIDGE_TICK_EVERY_MS",
+            f"EXTRA_CFLAGS={BUILDS[name]}",
         ],
         capture_output=True,
         text=True,
     )
     if r.returncode != 0:
-        sys.exit(f"make BOARD=qemu EXTRA_CFLAGS=-DBRIDGE_TICK_EVERY_MS: {r.stderr.strip()[-500:]}")
+        sys.exit(f"make BOARD=qemu EXTRA_CFLAGS={BUILDS[name]}: {r.stderr.strip()[-500:]}")
     return out / "firmware.elf"
 
 
@@ -218,7 +225,8 @@ def main() -> None:
     unknown = [n for n in names if n not in VARIANTS]
     if unknown:
         sys.exit(f"--variants: unknown {unknown}; known: {', '.join(VARIANTS)}")
-    elfs = {"default": build("qemu"), "tick": _build_tick()}
+    needed = {VARIANTS[n][0] for n in names} - {"default"}
+    elfs = {"default": build("qemu"), **{b: _build_variant(b) for b in needed}}
     with open("/proc/loadavg", encoding="ascii") as f:
         print(f"load average at start: {f.read().split()[:3]}; {os.cpu_count()} cores")
     results: dict[str, list[dict[str, float]]] = {n: [] for n in names}

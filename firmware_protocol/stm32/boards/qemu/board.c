@@ -53,6 +53,8 @@ static br_decoder_t file_dec;
 static int16_t last_duty[4];
 static uint8_t last_enable = 0xFFu;
 
+static void sample_for_back_emf(void);
+
 static uint16_t ring_used(const ring_t *r) { return (uint16_t)((r->head + r->size - r->tail) % r->size); }
 
 static int ring_put_all(ring_t *r, const uint8_t *data, size_t n)
@@ -217,6 +219,9 @@ void board_idle(uint32_t wake_by_us)
 {
     /* a sample awaited from the file is read at the next interrupt: the plant's doorbell (a 0x00 on USART2)
      * once it wrote the file, or the 1 ms SysTick at the latest before the tickless clock */
+#ifndef BRIDGE_SAMPLE_BEFORE_TICKS
+    sample_for_back_emf();
+#endif
     if (link_rx.head != link_rx.tail || br_rx.head != br_rx.tail || ticks_pending != 0u) return;
     if (tickless) wake_by(wake_by_us);
     cpu_wfi();
@@ -435,7 +440,16 @@ void board_poll(void)
     if (link_file >= 0) poll_link_file();
     if (sample_pending && sensors_file >= 0) poll_sensors_file();
     if ((uint32_t)(board_micros() - boot_us) >= BRIDGE_BOOT_PERIOD_US) send_boot();
-    /* the encoders feed the back-EMF estimate: sample at least every BRIDGE_SAMPLE_PERIOD_US */
+#ifdef BRIDGE_SAMPLE_BEFORE_TICKS /* the old order, for bench/bench_pil.py's baseline */
+    sample_for_back_emf();
+#endif
+}
+
+/* The encoders feed the back-EMF estimate: a sample at least every BRIDGE_SAMPLE_PERIOD_US. Checked after the
+ * ticks (from board_idle), so that a Telemetry instant's own request, due at the same wake-up, counts: checked
+ * before them, one sample in three was a second request at the same instant. */
+static void sample_for_back_emf(void)
+{
     if ((uint32_t)(board_micros() - request_us) >= BRIDGE_SAMPLE_PERIOD_US) board_sample_request();
 }
 
