@@ -9,7 +9,7 @@ counted in :attr:`Decoder.counters`.
 from __future__ import annotations
 
 import binascii
-import dataclasses
+import struct
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -38,28 +38,53 @@ def crc16(data: bytes | bytearray | memoryview, crc: int = 0xFFFF) -> int:
     return binascii.crc_hqx(data, crc)
 
 
-def _crc32c_table() -> tuple[int, ...]:
-    table = []
+def _crc32c_tables() -> tuple[tuple[int, ...], ...]:
+    """The byte-wise table of CRC-32C (``[0]``) and the seven tables of slicing-by-8 (``[k]``: a byte's
+    contribution k bytes before the end of an 8-byte word)."""
+    t0 = []
     for n in range(256):
         c = n
         for _ in range(8):
             c = (c >> 1) ^ (0x82F63B78 if c & 1 else 0)
-        table.append(c)
-    return tuple(table)
+        t0.append(c)
+    tables = [tuple(t0)]
+    for _ in range(7):
+        prev = tables[-1]
+        tables.append(tuple((prev[n] >> 8) ^ t0[prev[n] & 0xFF] for n in range(256)))
+    return tuple(tables)
 
 
-_CRC32C_TABLE = _crc32c_table()
+_CRC32C_TABLES = _crc32c_tables()
+_CRC32C_TABLE = _CRC32C_TABLES[0]
+_WORDS = struct.Struct("<II")
 
 
 def crc32c(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
     """CRC-32C (Castagnoli): poly 0x1EDC6F41 reflected (0x82F63B78), init and final XOR 0xFFFFFFFF.
 
     ``crc`` is a previous result to continue from (as :func:`zlib.crc32`). Check value:
-    crc32c(b"123456789") == 0xE3069283."""
-    t = _CRC32C_TABLE
+    crc32c(b"123456789") == 0xE3069283. Eight bytes a step (slicing-by-8: eight table look-ups instead of
+    eight rounds of the byte loop), the rest byte by byte."""
+    t0, t1, t2, t3, t4, t5, t6, t7 = _CRC32C_TABLES
+    data = bytes(data)
     c = crc ^ 0xFFFF_FFFF
-    for b in bytes(data):
-        c = t[(c ^ b) & 0xFF] ^ (c >> 8)
+    m = len(data) & ~7
+    if m:
+        for lo, hi in _WORDS.iter_unpack(data[:m]):
+            lo ^= c
+            c = (
+                t7[lo & 0xFF]
+                ^ t6[(lo >> 8) & 0xFF]
+                ^ t5[(lo >> 16) & 0xFF]
+                ^ t4[lo >> 24]
+                ^ t3[hi & 0xFF]
+                ^ t2[(hi >> 8) & 0xFF]
+                ^ t1[(hi >> 16) & 0xFF]
+                ^ t0[hi >> 24]
+            )
+        data = data[m:]
+    for b in data:
+        c = t0[(c ^ b) & 0xFF] ^ (c >> 8)
     return c ^ 0xFFFF_FFFF
 
 
@@ -77,51 +102,53 @@ def check_len(type_id: int) -> int:
 
 
 def cobs_encode(data: bytes | bytearray) -> bytes:
-    """Consistent overhead byte stuffing; the result contains no 0x00."""
+    """Consistent overhead byte stuffing; the result contains no 0x00.
+
+    Each run between zeros is one block (code = its length + 1); a run of 254 bytes or more is cut into
+    blocks of 254 (code 0xFF, no zero after them), and a final full block has no extra code byte."""
     out = bytearray()
-    start = 0
-    n = len(data)
-    while True:
-        end = data.find(0, start, min(n, start + 254))
-        if end < 0:
-            end = min(n, start + 254)
-            block = data[start:end]
-            if len(block) == 254:
-                out.append(0xFF)
-                out += block
-                start = end
-                if start == n:
-                    # a full final block: standard COBS ends here without an extra code byte
-                    return bytes(out)
-                continue
-            out.append(len(block) + 1)
-            out += block
-            return bytes(out)
-        out.append(end - start + 1)
-        out += data[start:end]
-        start = end + 1
+    parts = bytes(data).split(b"\x00")
+    last = len(parts) - 1
+    for k, part in enumerate(parts):
+        n = len(part)
+        i = 0
+        while n - i >= 254:
+            out.append(0xFF)
+            out += part[i : i + 254]
+            i += 254
+        if k == last and i == n and n:
+            return bytes(out)  # a full final block: standard COBS ends here without an extra code byte
+        out.append(n - i + 1)
+        out += part[i:]
+    return bytes(out)
 
 
 def cobs_decode(data: bytes | bytearray) -> bytes | None:
-    """Inverse of :func:`cobs_encode`; None if ``data`` is not valid COBS (a 0x00, or truncated)."""
-    out = bytearray()
+    """Inverse of :func:`cobs_encode`; None if ``data`` is not valid COBS (a 0x00, or truncated).
+
+    In place: each code byte after the first becomes the 0x00 it stands for (or is removed after a 0xFF
+    code, which stands for none), and the first is dropped; only the code bytes are visited."""
+    if 0 in data:
+        return None
+    out = bytearray(data)
+    n = len(out)
     i = 0
-    n = len(data)
+    prev = 0
+    removed: list[int] = []
     while i < n:
-        code = data[i]
-        if code == 0:
+        code = out[i]
+        if i:
+            if prev == 0xFF:
+                removed.append(i)
+            else:
+                out[i] = 0
+        prev = code
+        i += code
+        if i > n:
             return None
-        end = i + code
-        if end > n:
-            return None
-        block = data[i + 1 : end]
-        if 0 in block:
-            return None
-        out += block
-        i = end
-        if code != 0xFF and i < n:
-            out.append(0)
-    return bytes(out)
+    for k in reversed(removed):
+        del out[k]
+    return bytes(out[1:])
 
 
 def encode_raw(type_id: int, payload: bytes, seq: int, version: int = PROTOCOL_VERSION) -> bytes:
@@ -184,7 +211,7 @@ class DecoderCounters:
     seq_lost: int = 0
 
     def as_dict(self) -> dict[str, int]:
-        return dataclasses.asdict(self)
+        return dict(self.__dict__)  # the fields (ints): dataclasses.asdict's result, without its deep copy
 
 
 class Decoder:
@@ -298,7 +325,7 @@ class Decoder:
             self._drop(len(chunk))
             return None
         seq = raw[3] | (raw[4] << 8)
-        msg = cls.unpack_payload(raw[HEADER_LEN : HEADER_LEN + length], seq)
+        msg = cls._BUILD(cls.STRUCT.unpack_from(raw, HEADER_LEN), seq)  # length checked above
         if self._last_seq is not None:
             gap = (seq - self._last_seq - 1) & 0xFFFF
             if gap < 0x8000:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import struct
 import zlib
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 from typing import Any, ClassVar
 
@@ -55,76 +56,62 @@ class Message:
     PAYLOAD_LEN: ClassVar[int]
     seq: int
 
+    _CHECKS: ClassVar[tuple[tuple[str, str, int, str, int, int], ...]]
+    _PACK: ClassVar[Callable[[Message], bytes]]
+    _BUILD: ClassVar[Callable[[tuple[Any, ...], int], Message]]
+
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
         fmt = "<" + "".join(f"{f.count}{f.code}" if f.count > 1 else f.code for f in cls.SCHEMA)
         cls.STRUCT = struct.Struct(fmt)
         cls.PAYLOAD_LEN = cls.STRUCT.size
+        cls._CHECKS = tuple((f.name, f.code, f.count, f.kind, *_RANGES[f.code]) for f in cls.SCHEMA)
+        cls._PACK, cls._BUILD = _compile(cls)
 
     def __post_init__(self) -> None:
-        _check_int("seq", self.seq, "H", type(self).__name__)
-        for f in self.SCHEMA:
-            value = getattr(self, f.name)
-            if f.count > 1:
-                if not isinstance(value, tuple) or len(value) != f.count:
-                    raise ProtocolValueError(
-                        f"{type(self).__name__}.{f.name}: expected {f.count} integers, got {value!r}"
-                    )
+        owner = type(self).__name__
+        d = self.__dict__
+        seq = d["seq"]
+        if type(seq) is not int or not 0 <= seq <= 0xFFFF:
+            _check_int("seq", seq, "H", owner)
+        for name, code, count, kind, lo, hi in self._CHECKS:
+            value = d[name]
+            if count > 1:
+                if not isinstance(value, tuple) or len(value) != count:
+                    raise ProtocolValueError(f"{owner}.{name}: expected {count} integers, got {value!r}")
                 for k, v in enumerate(value):
-                    _check_int(f"{f.name}[{k}]", v, f.code, type(self).__name__)
-            elif f.kind == "bool":
+                    if type(v) is not int or not lo <= v <= hi:  # else: the exact check and its message
+                        _check_int(f"{name}[{k}]", v, code, owner)
+            elif kind == "bool":
                 if not isinstance(value, bool):
-                    raise ProtocolValueError(
-                        f"{type(self).__name__}.{f.name}: expected a bool, got {value!r}"
-                    )
-            else:
-                _check_int(f.name, value, f.code, type(self).__name__)
+                    raise ProtocolValueError(f"{owner}.{name}: expected a bool, got {value!r}")
+            elif type(value) is not int or not lo <= value <= hi:
+                _check_int(name, value, code, owner)
 
     def pack_payload(self) -> bytes:
-        values: list[Any] = []
-        for f in self.SCHEMA:
-            value = getattr(self, f.name)
-            if f.count > 1:
-                values.extend(value)
-            elif f.kind == "bool":
-                values.append(1 if value else 0)
-            else:
-                values.append(value)
-        return self.STRUCT.pack(*values)
+        return self._PACK()
 
     @classmethod
     def unpack_payload(cls, payload: bytes | memoryview, seq: int) -> Message:
         """Build the message from exactly ``PAYLOAD_LEN`` bytes (the caller checks the length)."""
-        values = cls.STRUCT.unpack(payload)
-        kwargs: dict[str, Any] = {}
-        i = 0
-        for f in cls.SCHEMA:
-            if f.count > 1:
-                kwargs[f.name] = tuple(values[i : i + f.count])
-                i += f.count
-            elif f.kind == "bool":
-                kwargs[f.name] = bool(values[i] & 1)
-                i += 1
-            else:
-                kwargs[f.name] = values[i]
-                i += 1
-        kwargs["seq"] = seq
-        return cls._trusted(kwargs)
+        return cls._BUILD(cls.STRUCT.unpack(payload), seq)
 
     @classmethod
     def _trusted(cls, values: dict[str, Any]) -> Message:
         """Build without the range checks of ``__post_init__`` (values known to fit: decoded or copied)."""
         obj = object.__new__(cls)
-        for name, value in values.items():
-            object.__setattr__(obj, name, value)
+        obj.__dict__.update(values)  # what a frozen dataclass's own __init__ stores, without its checks
         return obj
 
     def with_seq(self, seq: int) -> Message:
         """A copy with another sequence number (checked)."""
-        _check_int("seq", seq, "H", type(self).__name__)
-        values = {f.name: getattr(self, f.name) for f in self.SCHEMA}
-        values["seq"] = seq
-        return type(self)._trusted(values)
+        if type(seq) is not int or not 0 <= seq <= 0xFFFF:
+            _check_int("seq", seq, "H", type(self).__name__)
+        obj = object.__new__(type(self))
+        d = obj.__dict__
+        d.update(self.__dict__)  # the fields and seq (a message holds nothing else)
+        d["seq"] = seq
+        return obj
 
     def to_json(self) -> dict[str, Any]:
         """``{"type": name, "seq": n, field: value, ...}``; tuples become lists."""
@@ -133,6 +120,42 @@ class Message:
             value = getattr(self, f.name)
             out[f.name] = list(value) if f.count > 1 else value
         return out
+
+
+def _compile(
+    cls: type[Message],
+) -> tuple[Callable[[Message], bytes], Callable[[tuple[Any, ...], int], Message]]:
+    """The class's payload packer and its builder from the unpacked values, written out for its schema (as
+    dataclasses writes ``__init__``): the loop over the schema is done once here, not for every frame."""
+    args: list[str] = []
+    store: list[str] = []
+    i = 0
+    for f in cls.SCHEMA:
+        if f.count > 1:
+            args.append(f"*d[{f.name!r}]")
+            store.append(f"{f.name!r}: v[{i}:{i + f.count}]")
+            i += f.count
+        elif f.kind == "bool":
+            args.append(f"1 if d[{f.name!r}] else 0")
+            store.append(f"{f.name!r}: bool(v[{i}] & 1)")
+            i += 1
+        else:
+            args.append(f"d[{f.name!r}]")
+            store.append(f"{f.name!r}: v[{i}]")
+            i += 1
+    store.append("'seq': seq")
+    src = (
+        "def pack(self):\n"
+        "    d = self.__dict__\n"
+        f"    return _pack({', '.join(args)})\n"
+        "def build(v, seq):\n"
+        "    obj = _new(cls)\n"
+        f"    obj.__dict__.update({{{', '.join(store)}}})\n"
+        "    return obj\n"
+    )
+    ns: dict[str, Any] = {"_pack": cls.STRUCT.pack, "_new": object.__new__, "cls": cls}
+    exec(src, ns)  # written from the class's own schema, as dataclasses writes __init__
+    return ns["pack"], ns["build"]
 
 
 def _check_int(name: str, value: Any, code: str, owner: str) -> None:

@@ -32,6 +32,88 @@ def test_crc_check_value() -> None:
     assert crc32c(b"6789", crc32c(b"12345")) == 0xE3069283
 
 
+def _crc32c_bytewise(data: bytes) -> int:
+    """The reference: the byte loop of the table-driven CRC-32C (what the codec had before slicing-by-8)."""
+    c = 0xFFFF_FFFF
+    for b in data:
+        c ^= b
+        for _ in range(8):
+            c = (c >> 1) ^ (0x82F63B78 if c & 1 else 0)
+    return c ^ 0xFFFF_FFFF
+
+
+def _cobs_decode_blockwise(data: bytes) -> bytes | None:
+    """The reference: COBS decoded block by block (what the codec had before the in-place decoder)."""
+    out = bytearray()
+    i, n = 0, len(data)
+    while i < n:
+        code = data[i]
+        if code == 0 or i + code > n or 0 in data[i + 1 : i + code]:
+            return None
+        out += data[i + 1 : i + code]
+        i += code
+        if code != 0xFF and i < n:
+            out.append(0)
+    return bytes(out)
+
+
+def _cobs_encode_windowed(data: bytes) -> bytes:
+    """The reference: COBS encoded by 254-byte search windows (what the codec had before split runs)."""
+    out = bytearray()
+    start, n = 0, len(data)
+    while True:
+        end = data.find(0, start, min(n, start + 254))
+        if end < 0:
+            end = min(n, start + 254)
+            block = data[start:end]
+            if len(block) == 254:
+                out += b"\xff" + block
+                start = end
+                if start == n:
+                    return bytes(out)
+                continue
+            return bytes(out + bytes((len(block) + 1,)) + block)
+        out += bytes((end - start + 1,)) + data[start:end]
+        start = end + 1
+
+
+@settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.one_of(
+        st.binary(max_size=800),
+        st.lists(st.sampled_from([0, 1, 0x11]), max_size=800).map(bytes),
+        st.tuples(st.sampled_from([253, 254, 255, 508]), st.sampled_from([b"", b"\x00", b"\x00\x05"])).map(
+            lambda t: b"\x07" * t[0] + t[1]
+        ),
+    )
+)
+def test_cobs_encode_equals_the_windowed_reference(data: bytes) -> None:
+    assert fp.cobs_encode(data) == _cobs_encode_windowed(data)
+    assert fp.cobs_decode(fp.cobs_encode(data)) == data
+
+
+@settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
+@given(st.binary(max_size=300), st.integers(0, 0xFFFF_FFFF))
+def test_crc32c_equals_the_bytewise_reference(data: bytes, start: int) -> None:
+    assert crc32c(data) == _crc32c_bytewise(data)
+    assert crc32c(data[5:], crc32c(data[:5])) == _crc32c_bytewise(data)
+    assert crc32c(bytearray(data), start) == crc32c(memoryview(data), start)
+
+
+@settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
+@given(
+    st.one_of(
+        st.binary(max_size=600),
+        st.lists(st.sampled_from([0, 1, 2, 3, 0xFE, 0xFF, 0x11]), max_size=600).map(bytes),
+        st.binary(max_size=600).map(lambda b: fp.cobs_encode(b)),
+        st.binary(min_size=250, max_size=600).map(lambda b: fp.cobs_encode(b.replace(b"\x00", b"\x01"))),
+    )
+)
+def test_cobs_decode_equals_the_blockwise_reference(data: bytes) -> None:
+    """Valid and invalid COBS alike (a 0x00, a truncated block, 0xFF codes): the same bytes or None."""
+    assert fp.cobs_decode(data) == _cobs_decode_blockwise(data)
+
+
 def test_cobs_round_trip_and_no_zero() -> None:
     rng = random.Random(1)
     for n in [*range(0, 600, 7), 253, 254, 255, 508]:
@@ -275,6 +357,28 @@ def test_misuse_raises_protocol_value_error() -> None:
         with pytest.raises(fp.ProtocolValueError):
             f()
     assert issubclass(fp.ProtocolValueError, ValueError)
+
+
+def test_the_generated_packers_and_builders_match_the_schema() -> None:
+    """Each type's pack and build are written out from its schema once: they must do what a loop over the
+    schema does (values in order, tuples whole, a bool as bit 0), and a copy must equal the message."""
+    for msg in EDGE:
+        values: list[object] = []
+        for f in msg.SCHEMA:
+            v = getattr(msg, f.name)
+            values += list(v) if f.count > 1 else [int(v) if f.kind == "bool" else v]
+        assert msg.pack_payload() == msg.STRUCT.pack(*values)
+        back = type(msg).unpack_payload(msg.pack_payload(), msg.seq)
+        assert back == msg and type(back) is type(msg)
+        again = msg.with_seq(7)
+        assert again.seq == 7 and again == type(msg)(**{**vars(msg), "seq": 7})
+    t = fp.Telemetry(1, (0, -1, 2, -3), (4, 5, 6), (7, 8, 9), 0x0102, 3, 4, seq=5)
+    raw = fp.Telemetry.unpack_payload(t.pack_payload(), 5)
+    assert isinstance(raw.encoder_counts, tuple) and raw == t  # type: ignore[attr-defined]
+    flag = fp.TorqueCommand.unpack_payload(b"\x00" * 8 + b"\x03", 0)
+    assert flag.enable is True  # type: ignore[attr-defined]  # reserved bits ignored: bit 0 only
+    with pytest.raises(fp.ProtocolValueError):
+        fp.Arm().with_seq(-1)
 
 
 def test_torque_scaling_and_config_in_spec() -> None:
