@@ -48,6 +48,14 @@ def as_ints(values: tuple[object, ...], lo: int, hi: int) -> tuple[int, ...] | s
     return tuple(out)
 
 
+def _ints_within(values: tuple[object, ...], lo: int, hi: int) -> bool:
+    """Every value a plain int within [lo, hi] (what a frame from the wire has)."""
+    for v in values:  # noqa: SIM110 (a plain loop: all() over a generator costs more per frame)
+        if type(v) is not int or v < lo or v > hi:
+            return False
+    return True
+
+
 def check_frame(f: RawSensorFrame) -> CheckedFrame | str:
     """The frame's fields range-checked (a frame from the wire always fits; one built by hand may not)."""
     mcu_time_us, encoder_counts, gyro_raw, accel_raw = (
@@ -56,6 +64,20 @@ def check_frame(f: RawSensorFrame) -> CheckedFrame | str:
         f.gyro_raw,
         f.accel_raw,
     )
+    if (  # the wire's frame: plain ints in tuples, all within range; taken as they are
+        type(mcu_time_us) is int
+        and 0 <= mcu_time_us < UINT32
+        and type(encoder_counts) is tuple
+        and type(gyro_raw) is tuple
+        and type(accel_raw) is tuple
+        and len(encoder_counts) == 4
+        and len(gyro_raw) == 3
+        and len(accel_raw) == 3
+        and _ints_within(encoder_counts, INT32_MIN, INT32_MAX)
+        and _ints_within(gyro_raw, INT16_MIN, INT16_MAX)
+        and _ints_within(accel_raw, INT16_MIN, INT16_MAX)
+    ):
+        return (mcu_time_us, encoder_counts, gyro_raw, accel_raw)
     if len(encoder_counts) != 4 or len(gyro_raw) != 3 or len(accel_raw) != 3:
         return "range"
     t = as_ints((mcu_time_us,), 0, UINT32 - 1)

@@ -93,6 +93,9 @@ class KalmanHeading:
         q_th = p.wheel_radius_m * rad_per_count / (2.0 * p.half_track_m)
         self._r_quant = q_th * q_th / 3.0
         self._k_dt = self._k_u = self._k_au = self._k_qB = 0.0  # accumulated since the last update
+        self._turn_gate = p.tuning.turn_gate_radps  # read on every frame: kept as plain attributes
+        self._slip_prior = p.tuning.slip_prior
+        self._update_s = p.tuning.kalman_update_s
 
     @property
     def slip(self) -> float:
@@ -126,15 +129,15 @@ class KalmanHeading:
         quantisation, a slow sawtooth of ±1 count (1.6 mrad of yaw here) that correlates with z and biased s;
         and a per-frame update takes that sawtooth for a yaw rate. Hence the gate and the decimated update.
         """
-        p = self.params
         self._k_dt += dt
-        if abs_w >= p.tuning.turn_gate_radps:
+        if abs_w >= self._turn_gate:
             self._k_u += u
             self._k_au += abs(u)
         if fallback:  # the increment came from the encoders: the gyro heading inherits their slip uncertainty
-            self._k_qB += (p.tuning.slip_prior * u) ** 2
-        if self._k_dt < p.tuning.kalman_update_s:
+            self._k_qB += (self._slip_prior * u) ** 2
+        if self._k_dt < self._update_s:
             return
+        p = self.params
         dt, u, au = self._k_dt, self._k_u, self._k_au
         P = self._P
         x = self._x

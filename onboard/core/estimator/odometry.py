@@ -32,10 +32,12 @@ from onboard.core.estimator.heading import heading_fusion
 from onboard.core.estimator.params import EstimatorParams
 from onboard.core.imu import INT16_MAX, INT16_MIN
 from onboard.core.model import Pose, RawSensorFrame, RobotState
+from onboard.core.values import fast_frozen
 
 __all__ = ["EstimateOut", "Estimator", "EstimatorCounters"]
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class EstimatorCounters:
     """Anomalies seen so far. rejected_*: frames not used, by cause. gaps: accepted frames that came later
@@ -61,6 +63,7 @@ class EstimatorCounters:
         return self.rejected_nonfinite + self.rejected_range + self.rejected_time + self.rejected_implausible
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class EstimateOut:
     """The estimate after one frame. x_m, y_m: head point p; yaw_rad, v_mps, omega_radps as in RobotState.
@@ -120,6 +123,13 @@ class Estimator:
         self._gap_us = 1.5e6 / p.telemetry_hz
         self._max_gap_us = p.tuning.max_gap_s * 1e6
         self._h = p.head_offset_m
+        tu = p.tuning  # read on every frame: kept as plain attributes
+        self._resync_after = tu.resync_after
+        self._max_gyro_gap_s = tu.max_gyro_gap_s
+        self._v_tau_s = tu.v_time_constant_s
+        self._use_accel = tu.use_accel
+        self._accel_bias_tau_s = tu.accel_bias_tau_s
+        self._telemetry_hz = p.telemetry_hz
         # State.
         self._x = initial_pose.x_m
         self._y = initial_pose.y_m
@@ -184,7 +194,6 @@ class Estimator:
         if isinstance(chk, str):
             return self._reject(chk)
         t, c, g, a = chk
-        p = self.params
         gz_raw = g[2]
         g_rate = gz_raw * self._g_scale - self._b0
         if self._t_last is None:  # first frame: the reference
@@ -192,17 +201,24 @@ class Estimator:
             self._frames += 1
             self._out = replace(self._out, omega_radps=g_rate, frames=self._frames)
             return self._out
-        dt_us = (t - self._t_last) % UINT32
+        t_last = self._t_last
+        dt_us = (t - t_last) % UINT32
         if dt_us == 0:  # a duplicate
             return self._reject("time")
-        dc = [((ci - cl + HALF32) % UINT32) - HALF32 for ci, cl in zip(c, self._c_last, strict=True)]
+        c0, c1, c2, c3 = c
+        l0, l1, l2, l3 = self._c_last
+        # the counts' increments, modulo 2^32 (a wrap of the int32 counter is a small step)
+        d0 = ((c0 - l0 + HALF32) % UINT32) - HALF32
+        d1 = ((c1 - l1 + HALF32) % UINT32) - HALF32
+        d2 = ((c2 - l2 + HALF32) % UINT32) - HALF32
+        d3 = ((c3 - l3 + HALF32) % UINT32) - HALF32
         backwards = dt_us >= HALF32 or dt_us > self._max_gap_us
-        if backwards or max(abs(d) for d in dc) > self._max_counts_per_s * dt_us * 1e-6 + 2.0:
+        if backwards or max(abs(d0), abs(d1), abs(d2), abs(d3)) > self._max_counts_per_s * dt_us * 1e-6 + 2.0:
             # A clock that went back (or jumped by more than max_gap_s) or counts that jumped. One bad frame
             # is rejected; resync_after of them in a row are an MCU reset (clock and counters restart; after
             # 35 min of uptime a restarted clock looks like a jump forward): re-anchor there, keep the pose.
             self._bad_run += 1
-            if self._bad_run >= p.tuning.resync_after:
+            if self._bad_run >= self._resync_after:
                 self._bad_run = 0
                 self._t_last, self._c_last, self._g_prev = t, c, g_rate
                 self._count("resyncs")
@@ -211,31 +227,32 @@ class Estimator:
         # Accepted: bookkeeping of wraps and gaps.
         cnt = self._cnt
         events = False
-        if t < self._t_last:
+        if t < t_last:
             cnt["time_wraps"] += 1
             events = True
-        if any(ci - cl != d for ci, cl, d in zip(c, self._c_last, dc, strict=True)):
+        if c0 - l0 != d0 or c1 - l1 != d1 or c2 - l2 != d2 or c3 - l3 != d3:
             cnt["encoder_wraps"] += 1
             events = True
         if dt_us > self._gap_us:
             cnt["gaps"] += 1
-            cnt["frames_lost"] += max(0, round(dt_us * 1e-6 * p.telemetry_hz) - 1)
+            cnt["frames_lost"] += max(0, round(dt_us * 1e-6 * self._telemetry_hz) - 1)
             events = True
         dt = dt_us * 1e-6
         self._t_us += dt_us
         self._t_last, self._c_last = t, c
-        d_s = (dc[0] + dc[1] + dc[2] + dc[3]) * self._dist_per_count
-        d_th_e = ((dc[2] + dc[3]) - (dc[0] + dc[1])) * self._yaw_per_count
+        d_s = (d0 + d1 + d2 + d3) * self._dist_per_count
+        d_th_e = ((d2 + d3) - (d0 + d1)) * self._yaw_per_count
         self._th_e += d_th_e
 
         # Gyro heading increment (trapezoid), or the encoders' (slip-corrected) over long gaps / saturation.
+        fusion = self._fusion
         saturated = gz_raw >= INT16_MAX or gz_raw <= INT16_MIN
-        fallback = saturated or dt > p.tuning.max_gyro_gap_s
+        fallback = saturated or dt > self._max_gyro_gap_s
         if fallback:
             cnt["gyro_saturated"] += saturated
             cnt["gyro_gap_fallbacks"] += 1
             events = True
-            d_th_g = d_th_e / (1.0 + self._fusion.slip)
+            d_th_g = d_th_e / (1.0 + fusion.slip)
             if saturated:
                 g_rate = d_th_g / dt
         else:
@@ -246,16 +263,14 @@ class Estimator:
             self._counters = EstimatorCounters(**cnt)
 
         th_prev = self._th
-        self._th, w, beta = self._fusion.fuse(
-            dt_us, dt, g_rate, d_th_g, d_th_e, self._th_g, self._th_e, fallback
-        )
+        self._th, w, beta = fusion.fuse(dt_us, dt, g_rate, d_th_g, d_th_e, self._th_g, self._th_e, fallback)
 
         # Speed: accelerometer-propagated, pulled to the encoders' frame speed.
         v_enc = d_s / dt
-        k = dt / (p.tuning.v_time_constant_s + dt)
-        if p.tuning.use_accel:
+        k = dt / (self._v_tau_s + dt)
+        if self._use_accel:
             self._v += (a[0] * self._a_scale - self._ab0 - self._ab) * dt
-            self._ab -= k / p.tuning.accel_bias_tau_s * (v_enc - self._v)
+            self._ab -= k / self._accel_bias_tau_s * (v_enc - self._v)
         self._v += k * (v_enc - self._v)
 
         th_mid = 0.5 * (th_prev + self._th)
