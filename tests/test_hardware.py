@@ -299,3 +299,16 @@ def test_the_default_wiring_changes_nothing() -> None:
     assert f.encoder_counts == (1, 2, 3, 4) and f.gyro_raw == (1, 2, 3) and f.accel_raw == (0, 0, 16384)
     r.board.write(r.t, WheelTorques(0.1, 0.2, 0.3, 0.4), enable=True)
     assert r.sent(TorqueCommand)[-1].torque_mnm == (100, 200, 300, 400)  # type: ignore[attr-defined]
+
+
+def test_raw_frame_is_the_telemetry_sensor_content_as_a_frozen_frame() -> None:
+    import dataclasses
+
+    from firmware_protocol import Telemetry
+    from onboard.hardware.motor_board import raw_frame
+
+    t = Telemetry(7, (1, -2, 3, -4), (5, 6, 7), (8, 9, 10), 0, 0, 0)
+    f = raw_frame(t)
+    assert type(f) is RawSensorFrame and f == RawSensorFrame(7, (1, -2, 3, -4), (5, 6, 7), (8, 9, 10))
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        f.mcu_time_us = 8  # type: ignore[misc]

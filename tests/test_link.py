@@ -369,6 +369,10 @@ def test_link_counters_include_every_decoder_counter() -> None:
     assert set(c) == {f.name for f in dataclasses.fields(LinkCounters)}
     assert c["frames_in"] == 1 and c["framing_errors"] == 1 and c["resyncs"] == 1
     assert c["bytes_in"] == 4 + len(frame)  # the bad frame's 4 bytes and the good one
+    assert c == dataclasses.asdict(link.counters) and list(c) == [
+        f.name for f in dataclasses.fields(LinkCounters)
+    ]
+    assert link._decoder.counters.as_dict() == dataclasses.asdict(link._decoder.counters)
 
 
 def test_second_link_on_the_same_port_is_refused_naming_it(mcu: ThreadMcu) -> None:

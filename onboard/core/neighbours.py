@@ -36,8 +36,10 @@ from collections import Counter
 from dataclasses import dataclass, field
 
 from onboard.core.model import RobotState
+from onboard.core.values import fast_frozen
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class NeighbourState:
     """One robot's published state as carried on the bus (the decoded form of onboard/wire.py's layout).
@@ -70,6 +72,7 @@ class _Entry:
     rejected: Counter[str] = field(default_factory=Counter)
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class NeighbourView:
     """What the control tick gets for one in-neighbour."""
@@ -160,36 +163,41 @@ class NeighbourCache:
 
     def view(self, robot_id: int, now_unix_s: float, now_mono_s: float) -> NeighbourView | None:
         e = self._entries[robot_id]
-        if e.last is None:
+        last = e.last
+        if last is None:
             return None
         return NeighbourView(
-            robot_id=robot_id,
-            state=e.last.state,
-            status=e.last.status,
-            seq=e.last.seq,
-            age_s=now_unix_s - e.last.sent_unix_s,
-            recv_age_s=now_mono_s - e.recv_mono_s,
+            robot_id,
+            last.state,
+            last.status,
+            last.seq,
+            now_unix_s - last.sent_unix_s,
+            now_mono_s - e.recv_mono_s,
         )
 
     def problem(self, robot_id: int, now_unix_s: float, now_mono_s: float) -> str | None:
         """Why ``robot_id`` is not fresh, or None when it is."""
         e = self._entries[robot_id]
-        who = f"{self._kinds[robot_id]} {robot_id}"
         if e.alive is False:
-            return f"{who} lost (liveliness token withdrawn)"
-        v = self.view(robot_id, now_unix_s, now_mono_s)
-        if v is None:
+            return f"{self._who(robot_id)} lost (liveliness token withdrawn)"
+        last = e.last
+        if last is None:
             rej = ", ".join(f"{k}: {n}" for k, n in sorted(e.rejected.items()))
             rej = f" ({rej} rejected)" if rej else ""
-            return f"{who}: no valid state received yet{rej}"
-        if v.age_s > self.timeout_s:
-            return f"{who} stale: age {v.age_s:.3f} s > {self.timeout_s:g} s"
-        if v.recv_age_s > self.timeout_s:
-            ago = v.recv_age_s
-            return f"{who} stale: last received {ago:.3f} s ago > {self.timeout_s:g} s"
-        if v.age_s < -self.timeout_s:
-            return f"{who}: clock skew, its state is {-v.age_s:.3f} s in the future"
+            return f"{self._who(robot_id)}: no valid state received yet{rej}"
+        age_s = now_unix_s - last.sent_unix_s  # the ages of view(), without building one
+        recv_age_s = now_mono_s - e.recv_mono_s
+        timeout = self.timeout_s
+        if age_s > timeout:
+            return f"{self._who(robot_id)} stale: age {age_s:.3f} s > {timeout:g} s"
+        if recv_age_s > timeout:
+            return f"{self._who(robot_id)} stale: last received {recv_age_s:.3f} s ago > {timeout:g} s"
+        if age_s < -timeout:
+            return f"{self._who(robot_id)}: clock skew, its state is {-age_s:.3f} s in the future"
         return None
+
+    def _who(self, robot_id: int) -> str:
+        return f"{self._kinds[robot_id]} {robot_id}"
 
     def problem_of(self, ids: tuple[int, ...], now_unix_s: float, now_mono_s: float) -> str | None:
         """The first problem among ``ids`` (all of them known to the cache), or None."""
@@ -211,8 +219,8 @@ class NeighbourCache:
         for i in self._entries if ids is None else ids:
             if self.problem(i, now_unix_s, now_mono_s) is None:
                 v = self.view(i, now_unix_s, now_mono_s)
-                assert v is not None
-                out[i] = v
+                if v is not None:  # always: a fresh neighbour has a value
+                    out[i] = v
         return out
 
     def counters(self) -> dict[int, dict[str, object]]:

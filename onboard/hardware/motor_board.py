@@ -169,7 +169,17 @@ def fault_names(bits: int) -> str:
 
 def raw_frame(t: Telemetry) -> RawSensorFrame:
     """The sensor content of a Telemetry frame, as the core takes it."""
-    return RawSensorFrame(t.mcu_time_us, t.encoder_counts, t.gyro_raw, t.accel_raw)
+    f = _new(RawSensorFrame)  # the frozen dataclass's fields stored at once (200 frames a second)
+    f.__dict__.update(
+        mcu_time_us=t.mcu_time_us,
+        encoder_counts=t.encoder_counts,
+        gyro_raw=t.gyro_raw,
+        accel_raw=t.accel_raw,
+    )
+    return f
+
+
+_new = object.__new__
 
 
 _IDENTITY = WiringConfig()
@@ -223,6 +233,7 @@ class MotorBoard:
         self.device = device
         self.limits = limits
         self.wiring = wiring
+        self._wired = wiring != _IDENTITY  # compared once, not for every frame
         self._clock = clock
         self._on_event = on_event
         self.link = (link_factory or serial_link)(device, baud, self._on_message, self._on_connection)
@@ -311,7 +322,7 @@ class MotorBoard:
         """Send the torques (N·m, rounded to the wire's mN·m). False if not sent (link down, no handshake)."""
         if not self.link.connected or self.hello is None:
             return False
-        w = wired_torques(torques, self.wiring)
+        w = wired_torques(torques, self.wiring) if self._wired else torques
         tq = (w.fl_nm, w.rl_nm, w.fr_nm, w.rr_nm)
         return self.link.send(TorqueCommand.from_nm(tq, enable=enable))
 
@@ -428,4 +439,5 @@ class MotorBoard:
         if len(self._frames) >= READ_QUEUE:
             self._frames.popleft()
             self.frames_dropped += 1
-        self._frames.append(wired_frame(raw_frame(t), self.wiring))
+        f = raw_frame(t)
+        self._frames.append(wired_frame(f, self.wiring) if self._wired else f)

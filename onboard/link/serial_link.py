@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import dataclasses
 import logging
 import time
 from collections.abc import Callable
@@ -70,7 +69,7 @@ class LinkCounters:
     callback_errors: int = 0
 
     def as_dict(self) -> dict[str, int]:
-        return dataclasses.asdict(self)
+        return dict(self.__dict__)  # the fields (ints): dataclasses.asdict's result, without its deep copy
 
 
 _FROM_DECODER = {"frames": "frames_in"}
@@ -122,10 +121,10 @@ class SerialLink:
 
     @property
     def counters(self) -> LinkCounters:
-        c = dataclasses.replace(self._c)
+        c = self._c.as_dict()
         for name, value in self._decoder.counters.as_dict().items():
-            setattr(c, _FROM_DECODER.get(name, name), value)
-        return c
+            c[_FROM_DECODER.get(name, name)] = value
+        return LinkCounters(**c)
 
     async def wait_connected(self, timeout: float | None = None) -> bool:
         """True once connected (at once if already), False after ``timeout`` seconds."""
