@@ -37,15 +37,13 @@ pytestmark = [
 EXPERIMENT = load_scenario("paper-experiment")
 SIDE_M = 0.9
 QUIET_OTHER_CPU_PERCENT = 25.0
-PIL_FLEET_CORES = 4
+PIL_FLEET_CORES = 2
 four_boards = pytest.mark.skipif(
     (os.cpu_count() or 1) < PIL_FLEET_CORES and os.environ.get("PIL_FLEET") != "1",
     reason=(
-        f"four emulated boards beside the fleet need >= {PIL_FLEET_CORES} cores: on 2 cores shared with "
-        "other jobs (measured: the fleet 161.3-167.4 % of one core, per robot a daemon 11.41-15.75 %, a "
-        "board shell 13.08-13.99 %, a QEMU 12.4-12.9 %) the boards' loops run up to 930.6 ms late and the "
-        "daemons stop 0.487-0.668 s after the start on a neighbour older than 0.5 s; PIL_FLEET=1 runs it "
-        "anyway (docs/firmware.md)"
+        f"four emulated boards beside the fleet need >= {PIL_FLEET_CORES} cores (measured on 2 cores: the "
+        "fleet 138-150 % of one core, per robot a daemon 10-15 %, a board shell 11-12 %, a QEMU 10-12 %); "
+        "PIL_FLEET=1 runs it anyway (docs/firmware.md)"
     ),
 )
 
