@@ -125,7 +125,8 @@ def _depths(formation: Formation) -> dict[int, int]:
 
 
 def _finite_torques(t: WheelTorques) -> bool:
-    return all(math.isfinite(x) for x in (t.fl_nm, t.rl_nm, t.fr_nm, t.rr_nm))
+    fin = math.isfinite
+    return fin(t.fl_nm) and fin(t.rl_nm) and fin(t.fr_nm) and fin(t.rr_nm)
 
 
 class _TaskGroup:
@@ -556,7 +557,7 @@ class Daemon:
             torques = WheelTorques.zero()
         self._command(torques, now_mono, now)
         self._publish(own, out, nbs, now)
-        self._record(now, t_s, own, out, torques, now_mono, lateness, dt)
+        self._record(now, t_s, own, out, torques, now_mono, lateness, dt, views)
         if sm.state is State.RUNNING:
             self._ages.extend(v.age_s for v in views.values())
         self._last_out = out
@@ -652,6 +653,7 @@ class Daemon:
         now_mono: float,
         lateness: float,
         dt: float,
+        views: dict[int, NeighbourView],
     ) -> None:
         rec = self.recorder
         if rec is None:
@@ -673,8 +675,8 @@ class Daemon:
             vals += [*out.eta, *out.s, *out.xi, *out.delta_hat, *out.u, out.rho_m, *ks]
         else:
             vals += [None] * 13
-        for j in self.in_neighbours:
-            v = self.cache.view(j, now, now_mono)
+        for j in self.in_neighbours:  # the tick's fresh views; a stale neighbour's age from the cache
+            v = views.get(j) or self.cache.view(j, now, now_mono)
             vals.append(None if v is None else v.age_s)
         ls, bus = self.loop.stats, self.bus
         vals += [lateness * 1e6, dt, ls.overruns, ls.skipped, bus.received, bus.states_dropped]

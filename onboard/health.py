@@ -22,6 +22,8 @@ from collections.abc import Mapping
 
 HEALTH_EVERY_S = 0.1
 """Period of the health message (10 Hz)."""
+_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+"""json.dumps with these arguments builds a new encoder for every call: one, built once."""
 
 
 def _r(x: float | None, digits: int) -> float | None:
@@ -59,4 +61,4 @@ def health_payload(
         "overruns": overruns,
         "ages_ms": {str(j): None if a is None else _r(a * 1e3, 2) for j, a in ages_s.items()},
     }
-    return json.dumps(body, separators=(",", ":"), allow_nan=False).encode()
+    return _ENCODE(body).encode()

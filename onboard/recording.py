@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import math
+import operator
 import queue
 import re
 import struct
@@ -55,6 +56,7 @@ METADATA_NAME = "formation"
 """The MCAP metadata record holding the recording's ``meta`` (as JSON, key ``meta``)."""
 SCHEMA_ENCODING = "jsonschema"
 _MAGIC = b"\x89MCAP0\r\n"
+_NUMBER_TYPES = frozenset((float, int))
 _ENCODE = json.JSONEncoder(check_circular=False, separators=(",", ":")).encode
 """The messages' JSON: compact (smaller before and after compression), no cycle check (flat objects)."""
 MESSAGE_ENCODING = "json"
@@ -467,6 +469,15 @@ class McapRecorder(_Threaded):
         self._rho = self.names.index(f"{rid}.rho_m") if f"{rid}.rho_m" in self.names else None
         ks = [f"{rid}.k_s_{a}" for a in AXES]
         self._ks = [self.names.index(n) for n in ks] if all(n in self.names for n in ks) else None
+        # The tick message of a row whose fields are all finite numbers (nearly every row) as one %-format:
+        # the JSON the encoder writes (its key spellings, float.__repr__ / int.__repr__ for the values).
+        tick_plan = self._plan[0][1] if self._plan else []
+        keys = [f for f, _ in tick_plan]
+        bound_keys = {"eta_max_m", "eta_min_m"} | {f"S_{m}_{a}" for m in ("max", "min") for a in AXES}
+        self._tick_fast: tuple[Callable[[Sequence[Any]], Any], str] | None = None
+        if len(keys) >= 2 and not bound_keys & set(keys):
+            form = ",".join(json.dumps(k).replace("%", "%%") + ":%r" for k in keys)
+            self._tick_fast = (operator.itemgetter(*(i for _, i in tick_plan)), "{" + form + "}")
         self._thread.start()
 
     def _bounds(self, values: tuple[float | None, ...]) -> dict[str, float | None]:
@@ -492,17 +503,30 @@ class McapRecorder(_Threaded):
         tick_ch, tick_plan = self._plan[0]
         slow = self._plan[1:]
         li, di = self._late, self._dt
+        fast = self._tick_fast
         for values in rows:
             u = values[unix]
             t_ns = int(u * 1e9) if u is not None and isfinite(u) else 0
-            obj: dict[str, float | None] = {}
-            for f, i in tick_plan:
-                v = values[i]
-                if v is not None and (isfinite(v) or not isinstance(v, float)):
-                    obj[f] = v
-            if self._rho is not None:
-                obj.update(self._bounds(values))
-            sink.write(tick_ch, t_ns, dumps(obj).encode())
+            text = None
+            if fast is not None:
+                vals = fast[0](values)
+                try:  # plain finite numbers only (a NaN or an infinity makes the sum non-finite)
+                    if _NUMBER_TYPES.issuperset(map(type, vals)) and isfinite(sum(vals)):
+                        text = fast[1] % vals
+                except OverflowError:  # a sum beyond the float range: the general way
+                    text = None
+            if text is None:
+                obj: dict[str, float | None] = {}
+                for f, i in tick_plan:
+                    v = values[i]
+                    if v is not None and (isfinite(v) or not isinstance(v, float)):
+                        obj[f] = v
+                if self._rho is not None:
+                    obj.update(self._bounds(values))
+                text = dumps(obj)
+            elif self._rho is not None and (bounds := self._bounds(values)):
+                text = text[:-1] + "," + dumps(bounds)[1:]  # what the encoder writes for the merged dict
+            sink.write(tick_ch, t_ns, text.encode())
             if li is not None and (lv := values[li]) is not None and lv > self._late_max:
                 self._late_max = lv
             if di is not None and (dv := values[di]) is not None and dv > self._dt_max:

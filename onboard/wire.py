@@ -93,14 +93,17 @@ def decode(data: bytes | bytearray | memoryview, expected_id: int | None = None)
     """Decode and validate one state message; ``expected_id`` is the id in the key it arrived on."""
     if len(data) != SIZE:
         raise WireError("length", f"{len(data)} bytes, expected {SIZE}")
-    magic, version, status, rid, _flags, boot_id, seq, sent_ns, *f = _LAYOUT.unpack(data)
+    magic, version, status, rid, _flags, boot_id, seq, sent_ns, x, y, yaw, v, w, fyaw, fw, ax, ay, falpha = (
+        _LAYOUT.unpack(data)
+    )
     if magic != MAGIC:
         raise WireError("magic", f"{bytes(magic)!r}, expected {MAGIC!r}")
     if version != VERSION:
         raise WireError("version", f"version {version}, expected {VERSION}")
-    if not all(math.isfinite(x) for x in f):
+    fin = math.isfinite  # each of the ten floats, written out (a generator costs more per message)
+    finite = fin(x) and fin(y) and fin(yaw) and fin(v) and fin(w) and fin(fyaw) and fin(fw)
+    if not (finite and fin(ax) and fin(ay) and fin(falpha)):
         raise WireError("non_finite", "a field is NaN or infinite")
-    x, y, yaw, v, w, fyaw, fw, ax, ay, falpha = f
     if abs(v) > MAX_SPEED_MPS:
         raise WireError("implausible", f"|v| = {abs(v):g} m/s > {MAX_SPEED_MPS:g}")
     if abs(w) > MAX_RATE_RADPS or abs(fw) > MAX_RATE_RADPS:
@@ -118,10 +121,5 @@ def decode(data: bytes | bytearray | memoryview, expected_id: int | None = None)
     if expected_id is not None and rid != expected_id:
         raise WireError("id_mismatch", f"robot id {rid} on the key of robot {expected_id}")
     return NeighbourState(
-        robot_id=rid,
-        seq=seq,
-        sent_unix_ns=sent_ns,
-        state=RobotState(x, y, yaw, v, w, fyaw, fw, ax, ay, falpha),
-        status=status,
-        boot_id=boot_id,
+        rid, seq, sent_ns, RobotState(x, y, yaw, v, w, fyaw, fw, ax, ay, falpha), status, boot_id
     )

@@ -227,3 +227,51 @@ def test_the_fleet_files_recording_max_bytes_is_checked_and_reaches_the_recorder
     with pytest.raises(FleetConfigError) as info:
         parse_fleet(data)
     assert "recording.max_bytes" in str(info.value) and "\n" not in str(info.value).strip()
+
+
+def _tick_payloads(path: Path) -> list[bytes]:
+    from mcap.records import Channel, Message
+    from mcap.stream_reader import StreamReader
+
+    out, tick = [], set()
+    with open(path, "rb") as fh:
+        for r in StreamReader(fh).records:
+            if isinstance(r, Channel) and r.topic.endswith("/tick"):
+                tick.add(r.id)
+            elif isinstance(r, Message) and r.channel_id in tick:
+                out.append(bytes(r.data))
+    return out
+
+
+def test_the_tick_message_of_a_finite_row_is_the_bytes_the_encoder_writes(tmp_path: Path) -> None:
+    """A row of finite numbers is written by one %-format: the same bytes as the dict through the JSON
+    encoder, for rows with and without a None, a NaN, an infinity, ints, -0.0, extremes and NaN bounds."""
+    names = columns(2, "follower", (0, 1))
+    base = [0.1 + 0.37 * k for k in range(len(names))]
+    variants: list[list[object]] = [list(base)]
+    for k in range(3, len(names), 4):
+        for bad in (None, math.nan, math.inf, -math.inf, 7, -0.0, 1e300, 5e-324, 2**70):
+            row: list[object] = list(base)
+            row[k] = bad
+            variants.append(row)
+    big = list(base)
+    big[3] = big[4] = 1.7e308  # finite, but the sum overflows: the general way
+    variants.append(big)
+    got: dict[str, list[bytes]] = {}
+    runs = (("fast", 1.2), ("general", 1.2), ("nan-bounds", math.nan), ("nan-bounds-general", math.nan))
+    for name, k_eta in runs:
+        p = tmp_path / f"{name}.mcap"
+        rec = McapRecorder(p, names, {"robot_id": 2, "k_eta": k_eta})
+        if name.endswith("general"):
+            rec._tick_fast = None  # the dict and the encoder for every row
+        else:
+            assert rec._tick_fast is not None
+        for row in variants:
+            rec.record(row)  # type: ignore[arg-type]
+        rec.close()
+        got[name] = _tick_payloads(p)
+    assert len(got["fast"]) == len(variants) and got["fast"] == got["general"]
+    assert (
+        b"NaN" in got["nan-bounds"][0]
+    )  # as before: the bounds of a NaN k_eta are written as the encoder does
+    json.loads(got["fast"][0])

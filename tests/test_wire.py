@@ -1,3 +1,4 @@
+import dataclasses
 import math
 import struct
 
@@ -88,7 +89,7 @@ def test_rejects_bad_version_magic_length() -> None:
     assert _reason(b"") == "length"
 
 
-@pytest.mark.parametrize("field", ["x_m", "v_mps", "frame_yaw_rad", "frame_alpha_radps2"])
+@pytest.mark.parametrize("field", [f.name for f in dataclasses.fields(RobotState)])  # every float
 @pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
 def test_rejects_non_finite(field: str, bad: float) -> None:
     assert _reason(wire.encode(_msg(**{field: bad}))) == "non_finite"
