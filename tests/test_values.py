@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import pickle
 from dataclasses import dataclass
+from typing import Generic, TypeVar
 
 import pytest
 
@@ -57,6 +59,31 @@ def test_still_frozen_and_replace_asdict_pickle_work() -> None:
     assert dataclasses.replace(v, b=4.0) == _Value(1.0, 4.0)
     assert dataclasses.asdict(v) == {"a": 1.0, "b": 2.0, "c": (0.0, 1.0)}
     assert pickle.loads(pickle.dumps(v)) == v
+    assert copy.copy(v) == v and copy.deepcopy(v) == v and type(copy.deepcopy(v)) is _Value
+
+
+M = TypeVar("M")
+
+
+@fast_frozen
+@dataclass(frozen=True)
+class _Held(Generic[M]):
+    message: M
+    seq: int = 0
+
+
+def test_a_generic_value_and_what_it_refuses_as_a_base() -> None:
+    h = _Held[str]("a", 3)
+    assert (h.message, h.seq, type(h)) == ("a", 3, _Held)
+    assert pickle.loads(pickle.dumps(h)) == h and dataclasses.replace(h, seq=4).seq == 4
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        h.seq = 5  # type: ignore[misc]
+    with pytest.raises(TypeError, match="has its own __setattr__"):
+
+        @fast_frozen
+        @dataclass(frozen=True)
+        class _Derived(_Plain):
+            d: float = 0.0
 
 
 def test_the_core_values_use_it_and_keep_their_fields() -> None:
