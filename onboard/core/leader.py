@@ -50,6 +50,7 @@ from dataclasses import dataclass
 from onboard.core.allocation import saturate
 from onboard.core.config import LeaderConfig
 from onboard.core.model import VehicleParams
+from onboard.core.values import fast_frozen
 
 EXPERIMENT_RATE_RADPS2 = 0.00129 * math.pi
 """The slope of eq. (45), rad/s²."""
@@ -57,6 +58,7 @@ SIMULATION_K_OMEGA_RADPS2 = 6.98e-5
 """k_ω of eq. (43), rad/s²."""
 
 
+@fast_frozen
 @dataclass(frozen=True)
 class LeaderReference:
     """The leader's reference at one instant: v_L (m/s), ω_L (rad/s) and their time derivatives."""
@@ -92,7 +94,7 @@ def leader_reference(cfg: LeaderConfig, t_s: float) -> LeaderReference:
     t = max(t_s, 0.0)
     if cfg.profile != "piecewise":
         omega, domega = (_experiment_omega if cfg.profile == "paper-experiment" else _simulation_omega)(t)
-        return LeaderReference(v_mps=cfg.v_mps, omega_radps=omega, dv_mps2=0.0, domega_radps2=domega)
+        return LeaderReference(cfg.v_mps, omega, 0.0, domega)  # v, ω, v̇, ω̇ (positional: the faster call)
     if not cfg.segments:
         raise ValueError("leader.segments: profile 'piecewise' needs at least one segment")
     seg = cfg.segments[0]

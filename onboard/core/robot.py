@@ -156,15 +156,16 @@ class FollowerController:
         if self.state is None:
             self.start(t_s, own, neighbours)
         assert self.state is not None
-        own = self.framed(own, neighbours)
+        # the own formation frame (published below; η, η̇, g and J read the own pose and speeds, not the frame)
+        th_f, w_f = formation_frame(self.formation, self.i, own, neighbours)
         err = formation_error(
             self.formation, self.i, own, neighbours, self.frame, feedforward=self.feedforward
         )
         self.state, out = self.law.step(self.params, self.state, t_s, dt_s, err)
         alpha_f = formation_frame_alpha(self.formation, self.i, 0.0, neighbours)
         pub = RobotState(
-            own.x_m, own.y_m, own.yaw_rad, own.v_mps, own.omega_radps, own.frame_yaw_rad,
-            own.frame_omega_radps, out.ax_cmd, out.ay_cmd, alpha_f,
+            own.x_m, own.y_m, own.yaw_rad, own.v_mps, own.omega_radps, th_f, w_f, out.ax_cmd, out.ay_cmd,
+            alpha_f,
         )  # fmt: skip
         margin = NAN
         rho = out.rho
