@@ -502,7 +502,10 @@ class Daemon:
                 return p
         t_s = self.sm.t_s(now)
         late = st is State.RUNNING and t_s is not None and t_s > self.cfg.failsafe.start_grace_s
-        for j, v in self.cache.fresh_views(now, now_mono, outs).items():
+        for j in outs:  # every one fresh here (no problem above): its view, as fresh_views would give it
+            v = self.cache.view(j, now, now_mono)
+            if v is None:
+                continue
             if v.status in (State.STOPPING, State.STOPPED) or (late and v.status != State.RUNNING):
                 return f"out-neighbour {j} is {State(v.status).name}"
             if v.status not in (State.READY, State.RUNNING):
