@@ -37,13 +37,14 @@ pytestmark = [
 EXPERIMENT = load_scenario("paper-experiment")
 SIDE_M = 0.9
 QUIET_OTHER_CPU_PERCENT = 25.0
-PIL_FLEET_CORES = 2
+PIL_FLEET_CORES = 4
 four_boards = pytest.mark.skipif(
     (os.cpu_count() or 1) < PIL_FLEET_CORES and os.environ.get("PIL_FLEET") != "1",
     reason=(
-        f"four emulated boards beside the fleet need >= {PIL_FLEET_CORES} cores (measured on 2 cores: the "
-        "fleet 138-150 % of one core, per robot a daemon 10-15 %, a board shell 11-12 %, a QEMU 10-12 %); "
-        "PIL_FLEET=1 runs it anyway (docs/firmware.md)"
+        f"four emulated boards beside the fleet need >= {PIL_FLEET_CORES} cores: on this project's 2-vCPU VM "
+        "the fleet took 135-173 % of one core; of 16 runs the funnel held in 6 and none was free of the "
+        "daemons' own overruns (up to 81 per robot; host stalls up to 35 ms); PIL_FLEET=1 runs it anyway "
+        "(docs/firmware.md)"
     ),
 )
 
