@@ -14,7 +14,8 @@
    host's load.
 4. ``--baseline REV``: items 2-3 first with the code of commit REV (a temporary git worktree put ahead on
    PYTHONPATH), then with this checkout's, in the same run; the ratios per robot (before/after figures of
-   docs/daemon.md, "The tick's timing" and "CPU").
+   docs/daemon.md, "The tick's timing" and "CPU"). ``--baseline-fleet-args A``: the baseline's fleet with
+   other arguments (without ``--baseline``: this checkout's, e.g. the router's scheduling).
 """
 
 from __future__ import annotations
@@ -195,6 +196,12 @@ def main() -> None:
         help="also run the fleet at this commit (a temporary git worktree), before this checkout's, same run",
     )
     ap.add_argument(
+        "--baseline-fleet-args",
+        metavar="ARGS",
+        help="the baseline's fleet run with these arguments instead of --fleet-args (without --baseline: "
+        "this checkout twice, e.g. '--router-scheduling nice' against '--router-scheduling fifo')",
+    )
+    ap.add_argument(
         "--fleet-args",
         default="",
         metavar="ARGS",
@@ -212,18 +219,23 @@ def main() -> None:
     rt = realtime_permitted()
     print(f"daemons scheduled {'SCHED_FIFO ' + str(DAEMON_RT_PRIORITY) if rt else 'SCHED_OTHER'}")
     runs: list[tuple[str, dict[str, Any], list[float]]] = []
+    base_extra = extra if args.baseline_fleet_args is None else args.baseline_fleet_args.split()
+    if args.baseline_fleet_args is not None and not args.baseline:
+        report, bare = run_fleet(args.duration, None, base_extra)
+        runs.append((f"baseline: fleet args {args.baseline_fleet_args!r}", report, bare))
     if args.baseline:
         repo = Path(__file__).resolve().parent.parent
         wt = Path(tempfile.mkdtemp(prefix="bench-fleet-baseline-"))
         subprocess.run(["git", "-C", str(repo), "worktree", "add", "-q", "--detach", str(wt), args.baseline],
                        check=True)  # fmt: skip
         try:
-            report, bare = run_fleet(args.duration, wt, extra)
+            report, bare = run_fleet(args.duration, wt, base_extra)
             runs.append((f"baseline {args.baseline}", report, bare))
         finally:
             subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(wt)], check=False)
     report, bare = run_fleet(args.duration, None, extra)
-    runs.append(("this checkout", report, bare))
+    label = f"this checkout: fleet args {args.fleet_args!r}" if args.fleet_args else "this checkout"
+    runs.append((label, report, bare))
     for label, report, bare in runs:
         print_run(label, report, bare, raw_p50)
     if len(runs) == 2:

@@ -239,6 +239,13 @@ def register(sub: Any) -> None:
         "(auto: when the host permits it; default auto)",
     )
     p.add_argument(
+        "--router-scheduling",
+        choices=("nice", "fifo"),
+        default="fifo",
+        help="with the daemons in real time, the router at SCHED_FIFO 49, below the daemons (default: it "
+        "stands in for the edge server, another machine), or at nice -10 as the mock boards",
+    )
+    p.add_argument(
         "--mcu",
         choices=("python", "qemu"),
         default="python",
@@ -323,6 +330,7 @@ def run(args: argparse.Namespace) -> int:
         progress=None if args.quiet else progress,
         stop_event=stop,
         realtime=args.realtime,
+        router_scheduling=args.router_scheduling,
         mock_args=mock_args,
         foxglove_port=args.foxglove,
     )

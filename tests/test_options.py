@@ -70,3 +70,13 @@ def test_fleet_numeric_options_are_bounded(args: tuple[str, str], capsys: pytest
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1
     assert err.startswith(f"hil-mock fleet: error: argument {args[0]}: expected a number with 0 < value <= ")
+
+
+def test_the_router_runs_below_the_daemons_unless_told(capsys: pytest.CaptureFixture[str]) -> None:
+    parse = build_parser().parse_args
+    assert parse(["fleet", "--scenario", "paper-experiment"]).router_scheduling == "fifo"
+    assert parse(["fleet", "--scenario", "x", "--router-scheduling", "nice"]).router_scheduling == "nice"
+    with pytest.raises(SystemExit) as info:
+        parse(["fleet", "--scenario", "x", "--router-scheduling", "rr"])
+    assert info.value.code == 2
+    assert "--router-scheduling: invalid choice: 'rr'" in capsys.readouterr().err

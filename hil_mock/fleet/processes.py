@@ -291,7 +291,7 @@ class Child:
         """``stand_in``: the process plays another machine (mock STM32, router): nice -10 with
         ``realtime``, else nice 10. ``realtime``: a daemon started as under systemd/onboard-realtime.conf
         (SCHED_FIFO 50); with ``probe``, the stall probe (SCHED_FIFO 51); with ``stand_in`` and ``emulator``,
-        an emulated MCU (SCHED_FIFO 49)."""
+        an emulated MCU or the router under ``--router-scheduling fifo`` (SCHED_FIFO 49)."""
         self.name = name
         self.argv = list(argv)
         self.log_path = log_path

@@ -166,6 +166,7 @@ class FleetRun:
             self.run_dir / f"router{suffix}.log",
             stand_in=True,
             realtime=self.realtime,
+            emulator=self.opts.router_scheduling == "fifo",
         )
         deadline = time.monotonic() + 15.0
         while time.monotonic() < deadline:
@@ -597,9 +598,11 @@ class FleetRun:
     def _stand_in_scheduling(self) -> str:
         if not self.realtime:
             return f"nice {STAND_IN_NICE:+d}"
+        fifo = f"fifo-{EMULATOR_RT_PRIORITY}"
+        router = fifo if self.opts.router_scheduling == "fifo" else f"nice {STAND_IN_RT_NICE:+d}"
         if any(self._emulated(rid) for rid in self.ids):
-            return f"fifo-{EMULATOR_RT_PRIORITY} (emulated boards), nice {STAND_IN_RT_NICE:+d} (router)"
-        return f"nice {STAND_IN_RT_NICE:+d}"
+            return f"{fifo} (emulated boards), {router} (router)"
+        return f"nice {STAND_IN_RT_NICE:+d} (mock boards), {router} (router)"
 
     def _overrun_counters(self) -> dict[int, int]:
         """The daemons' cumulative overrun counters in their latest status (≤ 0.5 s old)."""
