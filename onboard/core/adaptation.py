@@ -107,7 +107,11 @@ def adapt_robust(
         x = x / math.sqrt(1.0 + 2.0 * P.kappa2 * x * x * dt_s)
     if P.leakage_per_s > 0.0:
         x *= math.exp(-P.leakage_per_s * dt_s)
-    return min(max(x, 0.0), P.delta_hat_max)
+    # min(max(x, 0), δ̂_max) written out (twice per follower and tick), NaN passing as through them
+    if x < 0.0:
+        x = 0.0
+    cap = P.delta_hat_max
+    return cap if cap < x else x
 
 
 def adapt(

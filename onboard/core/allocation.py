@@ -22,7 +22,9 @@ def saturate(tau_l_nm: float, tau_r_nm: float, wheel_limit_nm: float) -> tuple[f
     if not (math.isfinite(tau_l_nm) and math.isfinite(tau_r_nm)):
         return 0.0, 0.0, True
     side_limit = 2.0 * wheel_limit_nm
-    peak = max(abs(tau_l_nm), abs(tau_r_nm))
+    peak, other = abs(tau_l_nm), abs(tau_r_nm)
+    if other > peak:  # max(|τ_L|, |τ_R|) written out
+        peak = other
     if peak <= side_limit:
         return tau_l_nm, tau_r_nm, False
     k = side_limit / peak

@@ -230,7 +230,7 @@ def formation_frame_alpha(
     if i == formation.leader_id:
         return own_alpha
     edges = formation.in_edges[i]
-    return sum(neighbours[e.j].frame_alpha_radps2 for e in edges) / len(edges)
+    return sum([neighbours[e.j].frame_alpha_radps2 for e in edges]) / len(edges)  # a list: the faster sum
 
 
 @fast_frozen

@@ -172,7 +172,12 @@ class FollowerController:
         if rho > 0:
             lo = self.params.k_eta * rho
             ex, ey = out.eta_x, out.eta_y
-            margin = min(min(1.0 - ex / rho, 1.0 + ex / lo), min(1.0 - ey / rho, 1.0 + ey / lo))
+            # min(min(mx_hi, mx_lo), min(my_hi, my_lo)) written out (min(a, b) is b if b < a else a)
+            a, b = 1.0 - ex / rho, 1.0 + ex / lo
+            mx = b if b < a else a
+            a, b = 1.0 - ey / rho, 1.0 + ey / lo
+            my = b if b < a else a
+            margin = my if my < mx else mx
         return StepOutput(  # positional, in the field order (the faster call; this runs every tick)
             out.wheels,
             pub,
