@@ -423,15 +423,14 @@ class Simulator:
             rho = e + rho_inf
             rhos.append(rho)
             los.append(k_eta * rho)
-        # eta_from_positions at every physics step, unrolled over the records and folded into the margins in
-        # the same pass (the simulator's hot path; tests/test_sim.py checks that both give the same margins):
-        # the sum over the in-edges adds them in order, then η = p - sum / N, in complex numbers: p_j - R(θ) d
-        # is p_j - e^(iθ) (dx + i dy), whose components are those of eta_from_positions (a complex product's
-        # real part is c dx - s dy, its imaginary part c dy + s dx); one and two in-neighbours written out
+        # eta_from_positions at every physics step, unrolled over the records, then folded into the margins
+        # (the simulator's hot path; tests/test_sim.py checks that both give the same margins): the sum over
+        # the in-edges adds them in order, then η = p - sum / N, in complex numbers: p_j - R(θ) d is
+        # p_j - e^(iθ) (dx + i dy), whose components are those of eta_from_positions (a complex product's real
+        # part is c dx - s dy, its imaginary part c dy + s dx); one and two in-neighbours written out
         # (0 + a is a, a / 1 is a and a / 2 is a * 0.5, to the last bit)
         for i, kx, ky, terms in self._fold:
             heads = rec[i][0]
-            mx, my = ms[kx], ms[ky]
             if len(terms) == 1:
                 ((j, r, d),) = terms
                 etas = [q - (b - z * d) for q, b, z in zip(heads, rec[j][0], rec[r][1], strict=True)]
@@ -452,6 +451,7 @@ class Simulator:
                     for bs, zs, d in edges:
                         acc += bs[k] - zs[k] * d
                     etas.append(heads[k] - acc * inv_n)
+            mx, my = ms[kx], ms[ky]
             for eta, rho, lo in zip(etas, rhos, los, strict=True):
                 ex, ey = eta.real, eta.imag
                 m = 1.0 - ex / rho
