@@ -229,6 +229,11 @@ class Simulator:
         self._plant_list = list(self.plants.values())
         self._plants_in_order = [self.plants[k] for k in self.order]  # the trace's column order
         self._margin_keys = [(i, f"{i}x", f"{i}y") for i in self.followers]
+        # an ideal network (no delay, jitter, loss or outage) delivers every state in the tick it was sent:
+        # all ages are 0, which the controllers' extrapolation (mode robust) leaves as they are; the tick
+        # then passes no ages (the same decisions, without the extrapolation's calls)
+        nc = cfg.network
+        self._ages_vary = bool(nc.delay_s or nc.jitter_s or nc.loss or nc.outages)
         # tick's loop: follower, its in-neighbours, controller and plant
         self._follower_loop = [
             (i, self._in_nbs[i], self.follower_ctl[i], self.plants[i], self._own_state_of(i))
@@ -350,14 +355,16 @@ class Simulator:
         net.send(t, lid, lout.published)
         fouts: dict[int, StepOutput] = {}
         latest, dt, published = net.latest, self.dt_s, self.published
+        timed = self._ages_vary
         for i, in_nbs, ctl, plant, own_state in self._follower_loop:
             nbs: dict[int, RobotState] = {}
-            ages: dict[int, float] = {}
+            ages: dict[int, float] | None = {} if timed else None
             for j in in_nbs:
                 got = latest(i, j)
                 assert got is not None  # primed at construction
                 nbs[j] = got.message
-                ages[j] = t - got.sent_s  # the controller extrapolates by it in mode robust
+                if ages is not None:
+                    ages[j] = t - got.sent_s  # the controller extrapolates by it in mode robust
             out = ctl.step(t, dt, own_state(), nbs, ages)
             fouts[i] = out
             plant.set_torques(out.torques)

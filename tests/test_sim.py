@@ -288,3 +288,18 @@ def _scenario_data(name: str) -> dict[str, Any]:
         (importlib.resources.files("onboard") / "scenarios" / f"{name}.yaml").read_text()
     )
     return data
+
+
+def test_an_ideal_network_passes_no_ages_and_decides_the_same() -> None:
+    """With no delay, jitter, loss or outage every age is 0 and the tick passes none; passing them (as an
+    impaired network does) gives the same trace to the last bit."""
+    traces = []
+    for ages_vary in (False, True):
+        sim = Simulator(EXPERIMENT, SimOptions(duration_s=3.0))
+        assert not sim._ages_vary
+        sim._ages_vary = ages_vary
+        traces.append(sim.run().trace)
+    a, b = traces
+    for name in a.names:
+        assert _same(a[name].tolist(), b[name].tolist()), name
+    assert Simulator(EXPERIMENT, SimOptions(duration_s=0.1, delay_s=0.01))._ages_vary
