@@ -56,7 +56,6 @@ ones is how model mismatch is tested.
 
 from __future__ import annotations
 
-import cmath
 import math
 import random
 from collections.abc import Sequence
@@ -479,23 +478,18 @@ class Plant:
         self.t_s = t
         return xs, ys, cs, ss
 
-    def advance_closed_form(self, n: int, h: float) -> tuple[list[complex], list[complex]]:
+    def advance_closed_form(
+        self, n: int, h: float
+    ) -> tuple[list[float], list[float], list[float], list[float]]:
         """``advance_n(n, h, record=True)`` for a plant for which :meth:`closed_form` holds (the simulator's
-        scalar physics), its records as complex numbers: the head point x + i y and e^(iθ) = cos θ + i sin θ
-        after every sub-step, componentwise the floats of advance_n's four lists.
-
-        advance_n's frictionless loop with e^(-βh) = e^(-γh) = 1 (so ``v e^(-βh) + c`` is ``v + c`` to the
-        last bit) on complex numbers: the centroid c = x + i y and e^(iθ), with ``cmath.exp(1j θ)`` giving
-        cos θ + i sin θ of the C library's cos and sin, as :mod:`math`'s; a complex times a real and a sum of
-        complex numbers are those operations on each component, so c, the head points and every other state
-        are advance_n's to the last bit (tests/test_plant.py checks it), in half the operations (x and y in
-        one, one call for cos and sin). Raises ValueError if closed_form(h) does not hold."""
+        scalar physics): advance_n's frictionless loop with e^(-βh) = e^(-γh) = 1, so ``v e^(-βh) + c`` is
+        ``v + c`` to the last bit, and nothing else changed (same operations, same order; tests/test_plant.py
+        checks the bits). Raises ValueError if closed_form(h) does not hold."""
         if not self.closed_form(h):
             raise ValueError("advance_closed_form: the plant has friction, drag or a disturbance")
         _, pv1, qv1, _, pv2, _, pw1, qw1, pw2, qw2 = self._coef
-        th, v, w = self._th, self._v, self._w
-        c = complex(self._x, self._y)
-        z0 = complex(self._cos, self._sin)
+        x, y, th, v, w = self._x, self._y, self._th, self._v, self._w
+        c0, s0 = self._cos, self._sin
         phi_l, phi_r = self._phi_l, self._phi_r
         head = self.params.head_offset_m
         t = self.t_s
@@ -511,29 +505,36 @@ class Plant:
             aw * qw1,
             av * (qv1 * self._inv_r),
         )
-        cexp = cmath.exp
-        heads: list[complex] = []
-        turns: list[complex] = []
-        ha, ta = heads.append, turns.append
+        cos, sin = math.cos, math.sin
+        xs: list[float] = []
+        ys: list[float] = []
+        cs: list[float] = []
+        ss: list[float] = []
+        xa, ya, ca, sa = xs.append, ys.append, cs.append, ss.append
         for _ in range(n):
             v1 = v + cv1
             th1 = th + w * pw1 + cth1
-            z1 = cexp(1j * th1)
-            c += k6 * (v * z0 + v1 * z1) + k4 * (v + cvm) * cexp(1j * (th + w * pw2 + cthm))
+            thm = th + w * pw2 + cthm
+            c1, s1 = cos(th1), sin(th1)
+            vmk = k4 * (v + cvm)
+            x += k6 * (v * c0 + v1 * c1) + vmk * cos(thm)
+            y += k6 * (v * s0 + v1 * s1) + vmk * sin(thm)
             dv = v * pv1r + csv
             dw = (th1 - th) * l_r
             phi_l += dv - dw
             phi_r += dv + dw
             v, w, th = v1, w + cw1, th1
-            z0 = z1
+            c0, s0 = c1, s1
             t += h
-            ha(c + head * z1)
-            ta(z1)
-        self._x, self._y, self._th, self._v, self._w = c.real, c.imag, th, v, w
-        self._cos, self._sin = z0.real, z0.imag
+            xa(x + head * c1)
+            ya(y + head * s1)
+            ca(c1)
+            sa(s1)
+        self._x, self._y, self._th, self._v, self._w = x, y, th, v, w
+        self._cos, self._sin = c0, s0
         self._phi_l, self._phi_r = phi_l, phi_r
         self.t_s = t
-        return heads, turns
+        return xs, ys, cs, ss
 
     def closed_form(self, h: float) -> bool:
         """Whether :func:`advance_plants` may integrate this plant over sub-steps of h in one vectorised

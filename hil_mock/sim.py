@@ -241,10 +241,7 @@ class Simulator:
         ]
         self._init_eta_groups()
         # advance_physics: per follower its margins' keys and true-η terms; per plant its scalar physics
-        self._fold = [
-            (i, f"{i}x", f"{i}y", tuple((j, r, complex(dx, dy)) for j, r, dx, dy in terms))
-            for i, terms in self._eta_terms
-        ]
+        self._fold = [(i, f"{i}x", f"{i}y", terms) for i, terms in self._eta_terms]
         self._advancers = [(k, _scalar_physics(p, self.h_s)) for k, p in self.plants.items()]
 
     # -------------------------------------------------------------------------------- trace
@@ -409,13 +406,10 @@ class Simulator:
         if self.vectorised:
             self._advance_vectorised(n, h)
             return
-        # per plant: its head points x + i y and e^(iθ) after every physics step (Plant.advance_closed_form)
         if self.sensing is None:
             rec = {k: advance(n, h) for k, advance in self._advancers}
         else:  # the same records, split at the telemetry instants where the estimators are fed
-            rec = {
-                k: _complex_records(r) for k, r in self.sensing.advance_n(self.plants, n, h, self.t_s).items()
-            }
+            rec = self.sensing.advance_n(self.plants, n, h, self.t_s)
         f = self.cfg.funnel
         # ρ(t + h) - ρ∞ = (ρ(t) - ρ∞) e^(-k h): one exp per control period
         decay = math.exp(-f.k_rho_per_s * h)
@@ -430,49 +424,75 @@ class Simulator:
             rho = e + rho_inf
             rhos.append(rho)
             los.append(k_eta * rho)
-        # eta_from_positions at every physics step, unrolled over the records, then folded into the margins
-        # (the simulator's hot path; tests/test_sim.py checks that both give the same margins): the sum over
-        # the in-edges adds them in order, then η = p - sum / N, in complex numbers: p_j - R(θ) d is
-        # p_j - e^(iθ) (dx + i dy), whose components are those of eta_from_positions (a complex product's real
-        # part is c dx - s dy, its imaginary part c dy + s dx); one and two in-neighbours written out
-        # (0 + a is a, a / 1 is a and a / 2 is a * 0.5, to the last bit)
+        # eta_from_positions at every physics step, unrolled over the records and folded into the margins in
+        # the same pass (the simulator's hot path; tests/test_sim.py checks that both give the same margins):
+        # the sum over the in-edges adds them in order, then η = p - sum / N; one and two in-neighbours
+        # written out (0.0 + a is a and a / 1 is a, a / 2 is a * 0.5, to the last bit)
         for i, kx, ky, terms in self._fold:
-            heads = rec[i][0]
-            if len(terms) == 1:
-                ((j, r, d),) = terms
-                etas = [q - (b - z * d) for q, b, z in zip(heads, rec[j][0], rec[r][1], strict=True)]
-            elif len(terms) == 2:
-                (j1, r1, d1), (j2, r2, d2) = terms
-                etas = [
-                    q - ((b1 - z1 * d1) + (b2 - z2 * d2)) * 0.5
-                    for q, b1, z1, b2, z2 in zip(
-                        heads, rec[j1][0], rec[r1][1], rec[j2][0], rec[r2][1], strict=True
-                    )
-                ]
-            else:
-                edges = [(rec[j][0], rec[r][1], d) for j, r, d in terms]
-                inv_n = 1.0 / len(edges)
-                etas = []
-                for k in range(n):
-                    acc = 0j
-                    for bs, zs, d in edges:
-                        acc += bs[k] - zs[k] * d
-                    etas.append(heads[k] - acc * inv_n)
+            px, py = rec[i][0], rec[i][1]
             mx, my = ms[kx], ms[ky]
-            for eta, rho, lo in zip(etas, rhos, los, strict=True):
-                ex, ey = eta.real, eta.imag
-                m = 1.0 - ex / rho
-                if m < mx:
-                    mx = m
-                m = 1.0 + ex / lo
-                if m < mx:
-                    mx = m
-                m = 1.0 - ey / rho
-                if m < my:
-                    my = m
-                m = 1.0 + ey / lo
-                if m < my:
-                    my = m
+            if len(terms) == 1:
+                ((j, r, dx, dy),) = terms
+                ra, rb = rec[j], rec[r]
+                for qx, qy, bx, by, c, sn, rho, lo in zip(
+                    px, py, ra[0], ra[1], rb[2], rb[3], rhos, los, strict=True
+                ):
+                    ex = qx - (bx - (c * dx - sn * dy))
+                    ey = qy - (by - (sn * dx + c * dy))
+                    m = 1.0 - ex / rho
+                    if m < mx:
+                        mx = m
+                    m = 1.0 + ex / lo
+                    if m < mx:
+                        mx = m
+                    m = 1.0 - ey / rho
+                    if m < my:
+                        my = m
+                    m = 1.0 + ey / lo
+                    if m < my:
+                        my = m
+            elif len(terms) == 2:
+                (j1, r1, dx1, dy1), (j2, r2, dx2, dy2) = terms
+                a1, b1, a2, b2 = rec[j1], rec[r1], rec[j2], rec[r2]
+                for qx, qy, ax1, ay1, c1, s1, ax2, ay2, c2, s2, rho, lo in zip(
+                    px, py, a1[0], a1[1], b1[2], b1[3], a2[0], a2[1], b2[2], b2[3], rhos, los, strict=True
+                ):
+                    ex = qx - ((ax1 - (c1 * dx1 - s1 * dy1)) + (ax2 - (c2 * dx2 - s2 * dy2))) * 0.5
+                    ey = qy - ((ay1 - (s1 * dx1 + c1 * dy1)) + (ay2 - (s2 * dx2 + c2 * dy2))) * 0.5
+                    m = 1.0 - ex / rho
+                    if m < mx:
+                        mx = m
+                    m = 1.0 + ex / lo
+                    if m < mx:
+                        mx = m
+                    m = 1.0 - ey / rho
+                    if m < my:
+                        my = m
+                    m = 1.0 + ey / lo
+                    if m < my:
+                        my = m
+            else:
+                edges = [(rec[j][0], rec[j][1], rec[r][2], rec[r][3], dx, dy) for j, r, dx, dy in terms]
+                inv_n = 1.0 / len(edges)
+                for k in range(n):
+                    sx = sy = 0.0
+                    for bx, by, bc, bs, dx, dy in edges:
+                        c, sn = bc[k], bs[k]
+                        sx += bx[k] - (c * dx - sn * dy)
+                        sy += by[k] - (sn * dx + c * dy)
+                    ex, ey, rho, lo = px[k] - sx * inv_n, py[k] - sy * inv_n, rhos[k], los[k]
+                    m = 1.0 - ex / rho
+                    if m < mx:
+                        mx = m
+                    m = 1.0 + ex / lo
+                    if m < mx:
+                        mx = m
+                    m = 1.0 - ey / rho
+                    if m < my:
+                        my = m
+                    m = 1.0 + ey / lo
+                    if m < my:
+                        my = m
             ms[kx], ms[ky] = mx, my
         self.k += 1
         self.t_s = self.k * self.dt_s
@@ -537,19 +557,12 @@ class Simulator:
         return result
 
 
-def _scalar_physics(plant: Plant, h_s: float) -> Callable[[int, float], tuple[list[complex], list[complex]]]:
-    """The plant's records over n physics steps of h_s as complex numbers (head points, e^(iθ)):
-    :meth:`Plant.advance_closed_form` where it applies (frictionless and undisturbed: the shipped scenarios),
-    else ``advance_n(n, h, record=True)``'s."""
+def _scalar_physics(plant: Plant, h_s: float) -> Callable[[int, float], tuple[list[float], ...]]:
+    """The plant's records over n physics steps of h_s: :meth:`Plant.advance_closed_form` where it applies
+    (frictionless and undisturbed: the shipped scenarios), else ``advance_n(n, h, record=True)``."""
     if plant.closed_form(h_s):
         return plant.advance_closed_form
-    return lambda n, h: _complex_records(plant.advance_n(n, h, record=True))
-
-
-def _complex_records(rec: tuple[list[float], ...]) -> tuple[list[complex], list[complex]]:
-    """advance_n's records (x, y, cos θ, sin θ lists) as those of :meth:`Plant.advance_closed_form`."""
-    xs, ys, cs, ss = rec
-    return list(map(complex, xs, ys)), list(map(complex, cs, ss))
+    return lambda n, h: plant.advance_n(n, h, record=True)
 
 
 def run_sim(

@@ -518,10 +518,7 @@ def test_advance_closed_form_is_advance_n_to_the_last_bit(n_sub: int) -> None:
             tq = WheelTorques(*(rng.uniform(-3.0, 3.0) for _ in range(4)))
             p.set_torques(tq)
             q.set_torques(tq)
-            heads, turns = q.advance_closed_form(n_sub, 1e-3)
-            xs, ys, cs, ss = p.advance_n(n_sub, 1e-3, record=True)
-            assert [(z.real, z.imag) for z in heads] == list(zip(xs, ys, strict=True))
-            assert [(z.real, z.imag) for z in turns] == list(zip(cs, ss, strict=True))
+            assert q.advance_closed_form(n_sub, 1e-3) == p.advance_n(n_sub, 1e-3, record=True)
             assert p.state == q.state  # every field, t_s and the wheel angles included
 
 
