@@ -71,41 +71,62 @@ static void update_counts(app_t *a)
     }
 }
 
+#define HIST_LEN (APP_SPEED_WINDOW_MS + 1u)
+
+/* |delta| counts over span_us faster than the encoder can count, without overflow */
+static int implausible(int32_t delta, uint32_t span_us)
+{
+    uint32_t mag = (uint32_t)(delta < 0 ? -delta : delta);
+    return (uint64_t)mag * 1000000u > (uint64_t)ENCODER_MAX_COUNTS_PER_S * span_us;
+}
+
+static int32_t counts_since(const app_t *a, uint8_t old, int k)
+{
+    return (int32_t)((uint32_t)a->counts[k] - (uint32_t)a->hist[old][k]);
+}
+
 static void read_encoders(app_t *a, uint32_t now_us)
 {
     int k, bad = 0;
-    uint8_t oldest;
+    uint8_t old;
     uint32_t span_us;
     float speed[4];
     update_counts(a);
-    /* speed and edge rate over the window, divided by the time it really spans between the instants the
+    /* edge rate and speed over their windows, divided by the time each really spans between the instants the
      * counts were latched (ticks can be late; a board that receives its counts holds them between samples) */
-    a->hist_i = (uint8_t)((a->hist_i + 1u) % (APP_SPEED_WINDOW_MS + 1u));
+    a->hist_i = (uint8_t)((a->hist_i + 1u) % HIST_LEN);
     memcpy(a->hist[a->hist_i], a->counts, sizeof a->counts);
     a->hist_us[a->hist_i] = board_encoder_us(now_us);
-    if (a->hist_n < APP_SPEED_WINDOW_MS + 1u) a->hist_n++;
-    if (a->hist_n < APP_SPEED_WINDOW_MS + 1u) return;
-    oldest = (uint8_t)((a->hist_i + 1u) % (APP_SPEED_WINDOW_MS + 1u));
-    span_us = a->hist_us[a->hist_i] - a->hist_us[oldest];
+    if (a->hist_n < HIST_LEN) a->hist_n++;
+    if (a->hist_n <= APP_RATE_WINDOW_MS) return;
+    old = (uint8_t)((a->hist_i + HIST_LEN - APP_RATE_WINDOW_MS) % HIST_LEN);
+    span_us = a->hist_us[a->hist_i] - a->hist_us[old];
     if (span_us == 0u) return;
-    memcpy(speed, a->wheel_radps, sizeof speed);
-    for (k = 0; k < 4; k++) {
-        int32_t delta = (int32_t)((uint32_t)a->counts[k] - (uint32_t)a->hist[oldest][k]);
-        uint32_t mag = (uint32_t)(delta < 0 ? -delta : delta);
-        /* mag / span > max counts per second, without overflow */
-        if ((uint64_t)mag * 1000000u > (uint64_t)ENCODER_MAX_COUNTS_PER_S * span_us) bad = 1;
-        else
-            speed[k] = (float)delta * (TWO_PI_F * 1e6f / ((float)ENCODER_COUNTS_PER_REV * (float)span_us));
-    }
-    /* One jump (a glitch, or a stalled clock as in an emulator starved of CPU) stays in the window for one
-     * window's length; a broken or noisy encoder keeps it up. The speeds keep their last plausible values. */
+    for (k = 0; k < 4; k++) bad |= implausible(counts_since(a, old, k), span_us);
+    /* One jump (a glitch, or a stalled clock as in an emulator starved of CPU) stays in the rate's window for
+     * that window's length; a broken or noisy encoder keeps it up. The speeds keep their last plausible values
+     * until the jump has left their own, longer window too. */
     if (bad) {
         if (a->encoder_bad_ticks < 0xFFFFu) a->encoder_bad_ticks++;
+        a->speed_hold = (uint8_t)APP_SPEED_WINDOW_MS;
     } else {
         a->encoder_bad_ticks = 0;
-        memcpy(a->wheel_radps, speed, sizeof speed);
     }
     a->encoder_bad = a->encoder_bad_ticks > APP_ENCODER_BAD_TICKS;
+    if (a->speed_hold > 0u) {
+        if (!bad) a->speed_hold--;
+        return;
+    }
+    if (a->hist_n < HIST_LEN) return;
+    old = (uint8_t)((a->hist_i + 1u) % HIST_LEN);
+    span_us = a->hist_us[a->hist_i] - a->hist_us[old];
+    if (span_us == 0u) return;
+    for (k = 0; k < 4; k++) {
+        int32_t delta = counts_since(a, old, k);
+        if (implausible(delta, span_us)) return; /* keep the last plausible speeds */
+        speed[k] = (float)delta * (TWO_PI_F * 1e6f / ((float)ENCODER_COUNTS_PER_REV * (float)span_us));
+    }
+    memcpy(a->wheel_radps, speed, sizeof speed);
 }
 
 static int imu_setup(void)

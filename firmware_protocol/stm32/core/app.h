@@ -15,12 +15,15 @@
 #include "fp_protocol.h"
 #include "motor.h"
 
-#define APP_SPEED_WINDOW_MS 20u   /* wheel speed (back-EMF) and the edge-rate check over this window */
+#define APP_SPEED_WINDOW_MS 50u   /* wheel speed (back-EMF) over this window: one count of a 1440-count encoder
+                                   * in it is 0.087 rad/s (0.218 over 20 ms: 17 mN·m of back-EMF torque at
+                                   * the wheel with the nominal motors, beside commanded torques of ~10 mN·m) */
+#define APP_RATE_WINDOW_MS 20u    /* the edge-rate check over this window (the newest part of the speed's) */
 #define APP_IMU_STARTUP_MS 100u   /* MPU6050 start-up time before its registers are written (datasheet: 30-100 ms) */
 #define APP_IMU_RETRY_MS 100u     /* a failed set-up is retried this often */
 #define APP_IMU_FAIL_LIMIT 3u     /* consecutive failed sample reads that raise the IMU fault */
 #define APP_UNDERVOLTAGE_MS 20u   /* supply below the threshold this long raises UNDERVOLTAGE */
-#define APP_ENCODER_BAD_TICKS (2u * APP_SPEED_WINDOW_MS) /* implausible over two whole windows: ENCODER */
+#define APP_ENCODER_BAD_TICKS (2u * APP_RATE_WINDOW_MS) /* implausible over two whole windows: ENCODER */
 #define APP_HEALTHY_US 5000u      /* the watchdog is fed only if the tick ran this recently */
 #define APP_SAMPLE_TIMEOUT_US 2000u /* a sample not in by then: Telemetry goes with the last values */
 
@@ -35,6 +38,7 @@ typedef struct {
     int32_t hist[APP_SPEED_WINDOW_MS + 1u][4];    /* counts at the last ticks (ring) */
     uint32_t hist_us[APP_SPEED_WINDOW_MS + 1u];    /* when (a late tick must not look like a fast wheel) */
     uint8_t hist_i, hist_n;
+    uint8_t speed_hold;     /* ticks the speeds keep their values: an implausible rate is still in the window */
     float wheel_radps[4];
     /* IMU */
     uint8_t imu_ready;      /* set-up done */

@@ -312,6 +312,12 @@ static void t_encoder_rate(void)
     enc_raw[0] = 5000; /* one jump of 5000 edges in one ms: a glitch, forgiven */
     tick(100);
     CHECK("encoder_rate", !(app.mcu.faults & FP_FAULT_ENCODER), "ENCODER fault from a single jump");
+    /* a jump implausible over the rate's 20 ms but not over the speed's 50 ms feeds no speed either */
+    enc_raw[0] = (uint16_t)(enc_raw[0] + 600u);
+    tick(30);
+    CHECK("encoder_rate", app.wheel_radps[0] < 1.0f, "a jump fed the back-EMF: %f", (double)app.wheel_radps[0]);
+    tick(100);
+    CHECK("encoder_rate", !(app.mcu.faults & FP_FAULT_ENCODER), "ENCODER fault from a second single jump");
     for (i = 0; i < 60; i++) { /* 1000 edges every ms, on and on: 1 million per second */
         enc_raw[0] = (uint16_t)(enc_raw[0] + 1000);
         tick(1);
@@ -324,7 +330,7 @@ static void t_encoder_rate(void)
 
 /* Counts that arrive in samples every 3 ms (the qemu board's Sensors) and are held between them, from a
  * wheel turning at 1 edge/ms: the speed over the latch instants is the true one at every tick; over the
- * ticks' instants it would be 18 to 22 edges in 20 ms (±10 %). */
+ * ticks' instants it would be off by up to 2 edges either way (±10 % over 20 ms, ±4 % over 50). */
 static void t_held_counts(void)
 {
     const float true_radps = 1000.0f * 6.2831853f / (float)ENCODER_COUNTS_PER_REV;
@@ -338,7 +344,7 @@ static void t_held_counts(void)
             enc_raw[0] = (uint16_t)((enc_latch_us - 1000u) / 1000u);
         }
         tick(1);
-        if (i > 30) {
+        if (i > (int)APP_SPEED_WINDOW_MS + 10) {
             float err = app.wheel_radps[0] - true_radps;
             if (err < 0.0f) err = -err;
             if (err > worst) worst = err;
