@@ -121,7 +121,7 @@ static uint32_t systick_micros(void)
  * millisecond gone), while the plant keeps real time: once the plant has asked for the file route (QEMU then
  * has semihosting), the clock is SYS_ELAPSED, QEMU's own clock since start-up (nanoseconds, SYS_TICKFREQ),
  * continued from the SysTick count without a jump. It stands in for the robot's TIM6, which QEMU lacks.
- * The CPU reads it at least every BRIDGE_SAMPLE_PERIOD_US (SysTick wakes it by then); a gap of more than
+ * The CPU reads it at least every BRIDGE_MAX_SLEEP_US (SysTick wakes it by then); a gap of more than
  * BRIDGE_STALL_US means QEMU itself was not run by the host, and the MCU's clock then stands still like a core halted by a debugger (beyond
  * BRIDGE_STALL_US): the watchdog measures the firmware's time, not the emulator's starvation. */
 static uint32_t elapsed_div; /* SYS_ELAPSED ticks per µs; 0: count SysTicks */
@@ -204,7 +204,7 @@ static void wake_by(uint32_t wake_by_us)
     t = sooner(t, boot_us + BRIDGE_BOOT_PERIOD_US, now);
     d = reached(now, t) ? 0u : t - now;
     if (d < BRIDGE_MIN_SLEEP_US) d = BRIDGE_MIN_SLEEP_US;
-    if (d > BRIDGE_SAMPLE_PERIOD_US) d = BRIDGE_SAMPLE_PERIOD_US; /* never near BRIDGE_STALL_US */
+    if (d > BRIDGE_MAX_SLEEP_US) d = BRIDGE_MAX_SLEEP_US; /* never near BRIDGE_STALL_US */
     t = now + d;
     if (wake_armed && reached(t, wake_at_us) && t - wake_at_us < BRIDGE_MIN_SLEEP_US) return; /* as programmed */
     SYSTICK->CSR = 0;

@@ -20,7 +20,14 @@
 #define BRIDGE_DRIVE_PERIOD_US 10000u /* Drive is sent on every change and at least this often */
 #define BRIDGE_BOOT_PERIOD_US 1000000u
 #define BRIDGE_STALL_US 20000u /* the clock does not count a host stall of QEMU beyond this (see board_micros) */
-#define BRIDGE_SAMPLE_PERIOD_US 5000u /* sensors at least at 200 Hz (the back-EMF estimate), more with Telemetry */
+/* A Sample at every Telemetry instant, and at least every BRIDGE_SAMPLE_PERIOD_US for the back-EMF estimate
+ * (the wheel speed over the latch instants, board_encoder_us): with Telemetry at 200 Hz the Telemetry's samples
+ * are all there is; at 100 Hz (the four-board PIL test) 100 Samples a second instead of 200. */
+#ifndef BRIDGE_SAMPLE_PERIOD_US
+#define BRIDGE_SAMPLE_PERIOD_US 10000u
+#endif
+#define BRIDGE_MAX_SLEEP_US 5000u /* tickless: the clock is read at least this often (a gap over BRIDGE_STALL_US
+                                   * is a host stall) */
 #define BRIDGE_MIN_SLEEP_US 50u /* tickless: the shortest SysTick programmed (a deadline already due: soon) */
 #define BRIDGE_TICKS_MAX 25u /* tickless: at most this many ticks at one wake-up (gaps over BRIDGE_STALL_US do not
                               * count on the clock anyway) */
