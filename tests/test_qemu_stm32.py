@@ -42,13 +42,6 @@ four_boards = pytest.mark.skipif(
     (os.cpu_count() or 1) < PIL_FLEET_CORES and os.environ.get("PIL_FLEET") != "1",
     reason=f"four emulated boards beside the fleet need >= {PIL_FLEET_CORES} cores (docs/firmware.md)",
 )
-PIL_TELEMETRY_HZ = 100
-"""The four-board fleet's Telemetry rate: the control rate, half the paper-experiment file's 200 Hz. Each
-Telemetry frame is a Sample of the emulated board's plant (QEMU, the board shell's sensor models, the bridge
-frames) and a frame for the daemon to decode; at 200 Hz the four boards and their daemons needed 165-172 %
-of this project's two cores, where the kernel holds every real-time process off (docs/firmware.md, "The four
-boards on two cores"); at 100 Hz 129-149 %. The firmware, the daemon and the estimator run the same code at
-either rate; the paper's controller, gains, funnel and timeouts are the file's."""
 
 
 @pytest.fixture(scope="module")
@@ -86,15 +79,7 @@ def _fleet(
 
 @four_boards
 def test_paper_experiment_on_firmware(tmp_path: Path, elf: Path) -> None:
-    import yaml
-
-    from onboard.core.config import fleet_to_data
-
-    data = fleet_to_data(EXPERIMENT)
-    data["rates"]["telemetry_hz"] = PIL_TELEMETRY_HZ
-    fleet = tmp_path / "pil-four.yaml"
-    fleet.write_text(yaml.safe_dump(data, sort_keys=False))
-    rc, r, err = _fleet(tmp_path, timeout_s=400, scenario=str(fleet))
+    rc, r, err = _fleet(tmp_path, timeout_s=400)
     assert r, err[-3000:]
     table = {
         rid: (rb["cpu_percent"], rb.get("qemu_cpu_percent"), rb["overruns"], rb["overruns_unexplained"])
