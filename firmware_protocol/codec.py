@@ -232,8 +232,6 @@ class Decoder:
         self._buf = bytearray()
         self._overflow = False  # current chunk exceeded MAX_ENCODED: discard up to the next delimiter
         self._last_seq: int | None = None
-        cls = type(self)  # a subclass with a frame check of its own: its hooks are called
-        self._own_check = cls._check_len is Decoder._check_len and cls._check_ok is Decoder._check_ok
 
     def reset(self) -> None:
         """Forget a partial frame and the seq history (e.g. after reopening the device), keep counters."""
@@ -300,24 +298,12 @@ class Decoder:
             self._drop(len(chunk))
             return None
         n = len(raw)
-        if self._own_check:  # this class's frame check, written out: CRC-32C, CRC-16 for Hello
-            n_check = HELLO_CRC_LEN if raw[1] == Hello.TYPE else CRC_LEN
-            if n < HEADER_LEN + n_check:
-                c.length_errors += 1
-                self._drop(len(chunk))
-                return None
-            check = int.from_bytes(raw[n - n_check :], "little")
-            ok = (
-                crc16(raw[: n - n_check]) if n_check == HELLO_CRC_LEN else crc32c(raw[: n - n_check])
-            ) == check
-        else:
-            n_check = self._check_len(raw)
-            if n < HEADER_LEN + n_check:
-                c.length_errors += 1
-                self._drop(len(chunk))
-                return None
-            ok = self._check_ok(raw, n_check)
-        if not ok:
+        n_check = self._check_len(raw)
+        if n < HEADER_LEN + n_check:
+            c.length_errors += 1
+            self._drop(len(chunk))
+            return None
+        if not self._check_ok(raw, n_check):
             c.crc_errors += 1
             self._drop(len(chunk))
             return None

@@ -74,14 +74,22 @@ def log_tail(path: Path, lines: int = 8, max_chars: int = 2000) -> str:
 # ------------------------------------------------------------------------------------------------ processes
 
 
-def _proc_cpu_s(pid: int) -> float | None:
-    """utime + stime of a live process (children not included), from /proc."""
+def _proc_stat(pid: int | str) -> tuple[int, float, float] | None:
+    """(ppid, utime + stime, cutime + cstime: what its reaped children used) of a live process, from
+    /proc/PID/stat (seconds), or None."""
     try:
         with open(f"/proc/{pid}/stat", encoding="ascii") as f:
             fields_ = f.read().rsplit(")", 1)[1].split()
-        return (int(fields_[11]) + int(fields_[12])) / CLK_TCK
+        own = (int(fields_[11]) + int(fields_[12])) / CLK_TCK
+        return int(fields_[1]), own, (int(fields_[13]) + int(fields_[14])) / CLK_TCK
     except (OSError, IndexError, ValueError):
         return None
+
+
+def _proc_cpu_s(pid: int) -> float | None:
+    """utime + stime of a live process (children not included), from /proc."""
+    st = _proc_stat(pid)
+    return None if st is None else st[1]
 
 
 def _descendants_cpu_s(pid: int) -> float:
@@ -89,19 +97,8 @@ def _descendants_cpu_s(pid: int) -> float:
     what their reaped children used (cutime + cstime), plus what ``pid``'s own reaped children used."""
     stats: dict[int, tuple[int, float, float]] = {}  # pid -> (ppid, own, reaped children)
     for entry in os.scandir("/proc"):
-        if not entry.name.isdigit():
-            continue
-        try:
-            with open(f"/proc/{entry.name}/stat", encoding="ascii") as f:
-                fields_ = f.read().rsplit(")", 1)[1].split()
-        except (OSError, IndexError):
-            continue
-        try:
-            own = (int(fields_[11]) + int(fields_[12])) / CLK_TCK
-            reaped = (int(fields_[13]) + int(fields_[14])) / CLK_TCK
-            stats[int(entry.name)] = (int(fields_[1]), own, reaped)
-        except (ValueError, IndexError):
-            continue
+        if entry.name.isdigit() and (st := _proc_stat(entry.name)) is not None:
+            stats[int(entry.name)] = st
     children: dict[int, list[int]] = {}
     for p, (ppid, _, _) in stats.items():
         children.setdefault(ppid, []).append(p)
