@@ -485,6 +485,8 @@ class Plant:
         scalar physics): advance_n's frictionless loop with e^(-βh) = e^(-γh) = 1, so ``v e^(-βh) + c`` is
         ``v + c`` to the last bit, and nothing else changed (same operations, same order; tests/test_plant.py
         checks the bits). Raises ValueError if closed_form(h) does not hold."""
+        if h > self.max_step_s * (1.0 + 1e-9):
+            raise ValueError(f"sub-step {h} s exceeds the physics step {self.max_step_s} s")
         if not self.closed_form(h):
             raise ValueError("advance_closed_form: the plant has friction, drag or a disturbance")
         _, pv1, qv1, _, pv2, _, pw1, qw1, pw2, qw2 = self._coef

@@ -526,3 +526,6 @@ def test_advance_closed_form_refuses_friction_and_disturbance() -> None:
     for p in _mixed_plants(1)[6:]:
         with pytest.raises(ValueError, match="friction, drag or a disturbance"):
             p.advance_closed_form(1, 1e-3)
+    frictionless = _mixed_plants(1)[0]
+    with pytest.raises(ValueError, match="exceeds the physics step"):
+        frictionless.advance_closed_form(1, 2.0 * frictionless.max_step_s)  # as advance_n refuses it
