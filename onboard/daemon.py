@@ -49,7 +49,7 @@ from onboard.bus.commands import parse_command, printable
 from onboard.bus.config import describe_zenoh_error, session_config
 from onboard.bus.keys import HEARTBEAT_HZ, Keys
 from onboard.bus.session import Bus
-from onboard.core.config import FleetConfig, fleet_to_data
+from onboard.core.config import DEFAULT_NEIGHBOUR_WAIT_S, FleetConfig, RatesConfig, fleet_to_data
 from onboard.core.estimator import CalibrationError, Calibrator, Estimator, EstimatorParams
 from onboard.core.formation import Formation
 from onboard.core.model import RawSensorFrame, RobotState, WheelTorques
@@ -71,14 +71,16 @@ STATUS_PERIOD_S = 0.5
 STATS_PERIOD_S = 10.0
 OVERRUN_LOGS_PER_S = 10
 """At most this many ``overrun`` log lines a second; the rest are counted (``overruns_not_logged``)."""
-PHASE_STEP_S = 0.002
-"""Tick phase per graph hop: robot at depth d ticks at wall-clock phase d·PHASE_STEP_S of the control period,
-so that its in-neighbours' states of this period (published ~1 ms after their tick, delivered in ~0.5 ms) are
-already there: neighbour ages of ~2 ms instead of anywhere in one period."""
-NEIGHBOUR_WAIT_S = 0.004
-"""How long past its release a follower's tick waits for the last in-neighbour's state of the period
-(:class:`onboard.loop.ArrivalGate`): a state that misses the phase is used on arrival instead of a period
-later; a neighbour that sent nothing costs the tick at most this much."""
+PHASE_STEP_S = RatesConfig.phase_step_s
+"""The default tick phase per graph hop (fleet file ``rates.phase_step_s``): robot at depth d ticks at
+wall-clock phase d·phase_step_s of the control period, so that its in-neighbours' states of this period
+(published ~1 ms after their tick, delivered in ~0.5 ms) are already there: neighbour ages of ~2 ms instead
+of anywhere in one period."""
+NEIGHBOUR_WAIT_S = DEFAULT_NEIGHBOUR_WAIT_S
+"""The default of ``rates.neighbour_wait_s`` (at most 0.4 of the period): how long past its release a
+follower's tick waits for the last in-neighbour's state of the period (:class:`onboard.loop.ArrivalGate`): a
+state that misses the phase is used on arrival instead of a period later; a neighbour that sent nothing
+costs the tick at most this much. 0: no gate (the tick runs at its phase with what has arrived)."""
 
 
 # ------------------------------------------------------------------------------------------- hooks
@@ -221,7 +223,8 @@ class Daemon:
             on_event=self._on_board_event,
             wiring=cfg.robot(self.rid).wiring,
         )
-        self.gate = ArrivalGate(self.in_neighbours, NEIGHBOUR_WAIT_S) if self.in_neighbours else None
+        wait_s = cfg.rates.neighbour_wait()
+        self.gate = ArrivalGate(self.in_neighbours, wait_s) if self.in_neighbours and wait_s > 0 else None
         self.sleeper = best_sleeper(mono, TICK_SPIN_S)
         zcfg = zenoh_config
         if zcfg is None:
@@ -513,9 +516,9 @@ class Daemon:
         return None
 
     def _phase_delay(self) -> float:
-        """Delay of the first tick so that ticks fall at wall-clock phase depth·PHASE_STEP_S of the period."""
+        """Delay of the first tick so that ticks fall at wall-clock phase depth·phase_step_s of the period."""
         period = self.loop.period_s
-        return ((self.depth * PHASE_STEP_S) % period - self._wall()) % period
+        return ((self.depth * self.cfg.rates.phase_step_s) % period - self._wall()) % period
 
     def _fleet_time(self, now: float, now_mono: float) -> float | None:
         """The fleet's t: from the start command's wall time up to RUNNING, then on the monotonic clock

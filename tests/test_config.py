@@ -34,6 +34,7 @@ from onboard.core.config import (
     FleetConfigError,
     Outage,
     ProfileSegment,
+    RatesConfig,
     RobotConfig,
     ShapeConfig,
     WiringConfig,
@@ -269,6 +270,13 @@ CASES: list[tuple[str, Callable[[Data], None], str]] = [
     ("loss neg", _set(["network", "loss"], -0.1), "network.loss: expected a value with 0 <= value < 1"),
     ("rate", _set(["rates", "control_hz"], 0), "rates.control_hz: expected a value > 0"),
     ("physics < control", _set(["rates", "physics_hz"], 50), "rates.physics_hz: expected >= control_hz"),
+    ("phase neg", _set(["rates", "phase_step_s"], -0.001), "rates.phase_step_s: expected a value >= 0"),
+    ("wait neg", _set(["rates", "neighbour_wait_s"], -1e-3), "rates.neighbour_wait_s: expected a value >= 0"),
+    (
+        "wait a period",
+        _set(["rates", "neighbour_wait_s"], 0.01),
+        "rates.neighbour_wait_s: expected less than one control period (10 ms), got 0.01",
+    ),
     (
         "watchdog",
         _set(["serial", "watchdog_ms"], 10),
@@ -459,6 +467,16 @@ def test_every_problem_of_a_file_is_reported_at_once() -> None:
     assert str(e.value).startswith("f.yaml: name: required (and 4 more: shape.slots: required; ")
     assert e.value.field_path == "name" and e.value.problem == "name: required"
     assert "\n" not in str(e.value)  # one line, as every command prints it
+
+
+def test_the_arrival_gates_default_window_fits_the_control_period() -> None:
+    """Unset, rates.neighbour_wait_s is 4 ms, but at most 0.4 of the period (a 1 kHz fleet still loads)."""
+    assert RatesConfig().neighbour_wait() == 0.004
+    assert RatesConfig(control_hz=1000.0).neighbour_wait() == pytest.approx(0.0004)
+    assert RatesConfig(control_hz=1000.0, neighbour_wait_s=0.0).neighbour_wait() == 0.0
+    data = _base()
+    data["rates"] = {"control_hz": 1000, "telemetry_hz": 500, "physics_hz": 2000}
+    assert parse_fleet(data, "f").rates.neighbour_wait() == pytest.approx(0.0004)
 
 
 def test_error_is_a_value_error() -> None:

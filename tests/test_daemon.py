@@ -612,6 +612,20 @@ def test_ticks_are_phased_along_the_graph() -> None:
     assert 0 <= d._phase_delay() < 0.01
 
 
+def test_the_tick_timing_comes_from_the_fleet_file() -> None:
+    """rates.phase_step_s sets the phase per hop; rates.neighbour_wait_s the gate's window, 0: no gate."""
+    cfg = fleet("tcp/127.0.0.1:9", "dt")
+    d, _, _ = make(cfg, 3)
+    assert d.gate is not None and d.gate.max_wait_s == 0.004  # the defaults
+    rates = dataclasses.replace(cfg.rates, phase_step_s=0.003, neighbour_wait_s=0.0)
+    d, _, _ = make(dataclasses.replace(cfg, rates=rates), 3, wall=lambda: 1000.0037)
+    assert d.gate is None
+    assert d._phase_delay() == pytest.approx((2 * 0.003 - 0.0037) % 0.01, abs=1e-6)
+    d, _, _ = make(dataclasses.replace(cfg, rates=dataclasses.replace(rates, neighbour_wait_s=0.002)), 1)
+    assert d.gate is not None and d.gate.max_wait_s == 0.002
+    assert make(cfg, 0)[0].gate is None  # the leader has no in-neighbours to wait for
+
+
 def test_overruns_are_logged_with_wall_clock_times_at_most_ten_a_second(capsys: Any) -> None:
     from onboard.loop import Overrun
 

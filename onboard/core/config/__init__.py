@@ -6,6 +6,7 @@ Pure: reading the file and its YAML is the shell's (:mod:`onboard.fleetfile`: ``
 """
 
 from onboard.core.config.schema import (
+    DEFAULT_NEIGHBOUR_WAIT_S,
     WHEELS,
     ControllerConfig,
     FailsafeConfig,
@@ -33,6 +34,7 @@ from onboard.core.config.schema import (
 from onboard.core.config.validation import SERIAL_BAUD_MAX, SERIAL_BAUD_MIN, FleetConfigError, parse_fleet
 
 __all__ = [
+    "DEFAULT_NEIGHBOUR_WAIT_S",
     "SERIAL_BAUD_MAX",
     "SERIAL_BAUD_MIN",
     "WHEELS",

@@ -209,11 +209,30 @@ class LeaderConfig:
     shaping_budget: float = 0.5
 
 
+DEFAULT_NEIGHBOUR_WAIT_S = 0.004
+"""The arrival gate's window when ``rates.neighbour_wait_s`` is not given (at most 0.4 of the control
+period)."""
+
+
 @dataclass(frozen=True)
 class RatesConfig:
+    """Rates, and the daemon's tick timing (docs/daemon.md, "The tick's timing"): ``phase_step_s``, the
+    wall-clock phase per graph hop (a robot at depth d ticks at d · phase_step_s of the control period);
+    ``neighbour_wait_s``, how long past its phase a follower's tick waits for the last in-neighbour's state
+    of the period (the arrival gate; 0: no gate; None: :meth:`neighbour_wait` picks it)."""
+
     control_hz: float = 100.0
     telemetry_hz: float = 200.0
     physics_hz: float = 1000.0
+    phase_step_s: float = 0.002
+    neighbour_wait_s: float | None = None
+
+    def neighbour_wait(self) -> float:
+        """The gate's window (s): ``neighbour_wait_s``, or if unset :data:`DEFAULT_NEIGHBOUR_WAIT_S` but at
+        most 0.4 of the control period (a window must end well before the next tick is due)."""
+        if self.neighbour_wait_s is not None:
+            return self.neighbour_wait_s
+        return min(DEFAULT_NEIGHBOUR_WAIT_S, 0.4 / self.control_hz)
 
 
 @dataclass(frozen=True)

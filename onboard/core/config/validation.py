@@ -164,7 +164,13 @@ _CHECKS: dict[type, dict[str, _Check]] = {
         "k_omega_per_s": _POSITIVE,
         "shaping_budget": _Check(lambda x: 0 < x <= 1, "a value with 0 < value <= 1"),
     },
-    RatesConfig: {"control_hz": _POSITIVE, "telemetry_hz": _POSITIVE, "physics_hz": _POSITIVE},
+    RatesConfig: {
+        "control_hz": _POSITIVE,
+        "telemetry_hz": _POSITIVE,
+        "physics_hz": _POSITIVE,
+        "phase_step_s": _NON_NEGATIVE,
+        "neighbour_wait_s": _NON_NEGATIVE,
+    },
     SerialConfig: {
         "device": _NON_EMPTY,
         "baud": _Check(
@@ -498,6 +504,11 @@ def _check_rates(cfg: FleetConfig) -> None:
     if r.physics_hz < r.telemetry_hz:
         _fail("rates.physics_hz", f"expected >= telemetry_hz ({r.telemetry_hz}), got {r.physics_hz}")
     period_ms = 1000.0 / r.control_hz
+    if r.neighbour_wait_s is not None and r.neighbour_wait_s * 1000.0 >= period_ms:
+        _fail(
+            "rates.neighbour_wait_s",
+            f"expected less than one control period ({period_ms:g} ms), got {r.neighbour_wait_s}",
+        )
     if cfg.serial.watchdog_ms <= period_ms:
         _fail(
             "serial.watchdog_ms",
