@@ -12,7 +12,7 @@
 5. neighbour state through a real router on 127.0.0.1 (client -> router -> client), 100 Hz for S seconds:
    one-way delay from the sender's wall time (same host, same clock) p50/p99/max and losses.
 
-    .venv/bin/python bench/bench_daemon.py --tick-cpu [--robot K ...] [--ticks N] [--repeat R]
+    .venv/bin/python bench/bench_daemon.py --tick-cpu [--robot K ...] [--ticks N] [--repeat R] [--pace-ms MS]
                                            [--baseline REV] [--no-baseline]
 
 6. ``--tick-cpu`` (only this): the CPU of one control tick of a RUNNING daemon, without the fleet, this
@@ -28,7 +28,9 @@
    pieces, each on its own CPU timer in a second pass (the timers cost a little: "the rest" absorbs it),
    with the ratios current / baseline; and whether both wrote the same torque frames (their bytes hashed)
    and ended with the same estimate. Private names of the daemon are used (``_tick``, ``bus._states``):
-   a baseline must have them.
+   a baseline must have them. ``--pace-ms MS``: every worker also runs with a sleep of MS before each tick
+   (the fleet's rhythm: a tick, then the rest of the period idle while other processes run), and the ratio
+   paced / back to back is printed: what a tick costs when its code and data are no longer in the caches.
 """
 
 from __future__ import annotations
@@ -252,6 +254,8 @@ async def main():
     res = {"robot": RID, "role": d.role, "ticks": TICKS}
     c0, p0 = tt(), pt()
     for _ in range(TICKS):  # the whole tick, unwrapped
+        if PACE:
+            time.sleep(PACE)  # the rest of the period, as in the fleet (a sleep costs no thread time)
         step(*next(inputs))
     res["tick_us"] = (tt() - c0) / TICKS * 1e6
     res["process_us"] = (pt() - p0) / TICKS * 1e6  # the recorder's writer thread included
@@ -273,6 +277,8 @@ async def main():
         wrap(eval(obj, {"d": d}), name, key)
     c0 = tt()
     for _ in range(TICKS):  # the same with each piece on its own CPU timer
+        if PACE:
+            time.sleep(PACE)
         step(*next(inputs))
     wrapped = tt() - c0
     res["pieces_us"] = {k: acc.get(k, 0.0) / TICKS * 1e6 for _, _, k in PIECES}
@@ -288,14 +294,15 @@ async def main():
 
 
 PIECES = json.loads(sys.argv[3])
+PACE = float(sys.argv[4]) if len(sys.argv) > 4 else 0.0
 print(json.dumps(asyncio.run(main())))
 """
 
 
-def run_tick_worker(code_root: Path, robot: int, ticks: int) -> dict[str, Any]:
+def run_tick_worker(code_root: Path, robot: int, ticks: int, pace_s: float = 0.0) -> dict[str, Any]:
     env = dict(os.environ, PYTHONPATH=str(code_root), PYTHONHASHSEED="0")
     out = subprocess.run(
-        [sys.executable, "-c", TICK_WORKER, str(robot), str(ticks), json.dumps(PIECES)],
+        [sys.executable, "-c", TICK_WORKER, str(robot), str(ticks), json.dumps(PIECES), repr(pace_s)],
         env=env,
         cwd=tempfile.gettempdir(),  # not the checkout: the code root's own package must win
         capture_output=True,
@@ -308,13 +315,15 @@ def run_tick_worker(code_root: Path, robot: int, ticks: int) -> dict[str, Any]:
     return data
 
 
-def tick_cpu(robots: list[int], ticks: int, repeat: int, baseline: str | None) -> None:
-    """Section 6: the tick's CPU, current against baseline, per robot and per piece."""
+def tick_cpu(robots: list[int], ticks: int, repeat: int, baseline: str | None, pace_s: float = 0.0) -> None:
+    """Section 6: the tick's CPU, current against baseline, per robot and per piece; with ``pace_s``, each
+    also with that sleep before every tick (the fleet's rhythm), and the ratio paced / back to back."""
     load = os.getloadavg()[0]
     print(
         f"tick CPU without the fleet: {ticks} ticks x {repeat} repeats per robot, baseline {baseline}, "
         f"load average {load:.2f} at the start ({os.cpu_count()} CPUs)"
     )
+    paces = [0.0, pace_s] if pace_s > 0 else [0.0]
     with tempfile.TemporaryDirectory() as tmp:
         wt = Path(tmp) / "baseline"
         roots = {"current": ROOT}
@@ -324,25 +333,33 @@ def tick_cpu(robots: list[int], ticks: int, repeat: int, baseline: str | None) -
             roots = {"baseline": wt, "current": ROOT}
         try:
             for robot in robots:
-                best: dict[str, dict[str, Any]] = {}
+                bests: list[dict[str, dict[str, Any]]] = [{} for _ in paces]
                 for _ in range(repeat):
-                    for name, root in roots.items():
-                        r = run_tick_worker(root, robot, ticks)
-                        b = best.setdefault(name, r)
-                        for k in ("tick_us", "process_us"):
-                            b[k] = min(b[k], r[k])
-                        for k, v in r["pieces_us"].items():
-                            b["pieces_us"][k] = min(b["pieces_us"][k], v)
-                print_tick_cpu(robot, best)
+                    for best, pace in zip(bests, paces, strict=True):
+                        for name, root in roots.items():
+                            r = run_tick_worker(root, robot, ticks, pace)
+                            b = best.setdefault(name, r)
+                            for k in ("tick_us", "process_us"):
+                                b[k] = min(b[k], r[k])
+                            for k, v in r["pieces_us"].items():
+                                b["pieces_us"][k] = min(b["pieces_us"][k], v)
+                for best, pace in zip(bests, paces, strict=True):
+                    print_tick_cpu(robot, best, pace)
+                if len(bests) > 1:
+                    for name in roots:
+                        a, b = bests[0][name], bests[1][name]
+                        thread, proc = b["tick_us"] / a["tick_us"], b["process_us"] / a["process_us"]
+                        print(f"  {name}: paced / back to back, thread x{thread:.2f}, process x{proc:.2f}")
         finally:
             if baseline is not None:
                 subprocess.run([*git, "remove", "--force", str(wt)], check=False)
     print(f"load average {os.getloadavg()[0]:.2f} at the end")
 
 
-def print_tick_cpu(robot: int, best: dict[str, dict[str, Any]]) -> None:
+def print_tick_cpu(robot: int, best: dict[str, dict[str, Any]], pace_s: float = 0.0) -> None:
     cur, base = best["current"], best.get("baseline")
-    print(f"robot {robot} ({cur['role']}), µs of CPU per tick (least of the repeats):")
+    how = f"a {pace_s * 1e3:g} ms sleep before each tick" if pace_s > 0 else "back to back"
+    print(f"robot {robot} ({cur['role']}), ticks {how}, µs of CPU per tick (least of the repeats):")
     rows = [
         ("whole tick, loop thread", "tick_us"),
         ("whole tick, process (+ recorder's writer)", "process_us"),
@@ -374,9 +391,16 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="section 6: runs of each code (default 3)")
     ap.add_argument("--baseline", default=DEFAULT_BASELINE, help=f"section 6: commit ({DEFAULT_BASELINE})")
     ap.add_argument("--no-baseline", action="store_true", help="section 6: this checkout only")
+    ap.add_argument(
+        "--pace-ms",
+        type=float,
+        default=0.0,
+        help="section 6: also measure with this sleep before every tick (e.g. 9: the fleet's rhythm)",
+    )
     args = ap.parse_args()
     if args.tick_cpu:
-        tick_cpu(args.robot or [2], args.ticks, args.repeat, None if args.no_baseline else args.baseline)
+        baseline = None if args.no_baseline else args.baseline
+        tick_cpu(args.robot or [2], args.ticks, args.repeat, baseline, args.pace_ms * 1e-3)
         return
     cfg = load_scenario("paper-experiment")
     f = Formation.from_config(cfg)
