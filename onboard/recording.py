@@ -30,6 +30,7 @@ from __future__ import annotations
 import json
 import math
 import operator
+import os
 import queue
 import re
 import struct
@@ -354,6 +355,28 @@ class Recorder(Protocol):
 _STOP = object()
 
 
+def below_creator() -> int | None:
+    """Put the calling thread one real-time priority below the one it inherited (SCHED_FIFO or SCHED_RR,
+    priority > 1); returns the new priority, or None where nothing changed (not real-time, or not permitted).
+
+    The recorder's writer runs this first. SCHED_FIFO does not share a CPU between equal priorities: at the
+    control loop's own priority, a batch (up to about a millisecond of work every ``BATCH`` ticks) kept the
+    CPU from the other daemons' ticks on a shared host until it was done. One below, any control loop that
+    wakes takes the CPU from it at once, and it still runs before everything that is not real-time
+    (docs/daemon.md, "Scheduling")."""
+    try:
+        policy = os.sched_getscheduler(0)
+        if policy not in (os.SCHED_FIFO, os.SCHED_RR):
+            return None
+        prio = os.sched_getparam(0).sched_priority
+        if prio <= 1:
+            return None
+        os.sched_setscheduler(0, policy, os.sched_param(prio - 1))
+    except (OSError, AttributeError):  # not Linux, or not permitted: the inherited priority stays
+        return None
+    return prio - 1
+
+
 class _Threaded:
     """Rows queued from the control tick, batched; a thread writes them (:meth:`_write_batch`)."""
 
@@ -376,6 +399,7 @@ class _Threaded:
                 self._batch = []
 
     def _writer(self) -> None:
+        below_creator()
         while True:
             item = self._q.get()
             if item is _STOP:

@@ -5,13 +5,17 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
+
+import pytest
 
 from hil_mock.report import Trace
 from onboard.recording import (
     SCHEMAS,
     McapRecorder,
+    below_creator,
     columns,
     merge,
     open_recorder,
@@ -64,6 +68,39 @@ def _rows(path: Path, rid: int, role: str, ts: list[float | None], **kw: object)
         rec.record(row)
     rec.close()
     return names
+
+
+def test_the_writer_runs_one_real_time_priority_below_the_thread_that_opened_the_recording(
+    tmp_path: Path,
+) -> None:
+    """Opened from a SCHED_FIFO 20 thread (the control loop), the writer thread runs at FIFO 19; the opener
+    keeps 20. Not real-time: nothing changes."""
+    assert os.sched_getscheduler(0) != os.SCHED_FIFO and below_creator() is None
+    seen: dict[str, object] = {}
+
+    def control_loop() -> None:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
+        except PermissionError:
+            seen["skip"] = True
+            return
+        rec = open_recorder(tmp_path / "r.jsonl", columns(0, "leader", ()), {"robot_id": 0})
+        writer = rec._thread  # type: ignore[attr-defined]
+        deadline = time.monotonic() + 5.0
+        while os.sched_getparam(writer.native_id).sched_priority != 19 and time.monotonic() < deadline:
+            time.sleep(0.01)
+        seen["writer"] = (os.sched_getscheduler(writer.native_id), os.sched_getparam(writer.native_id))
+        seen["opener"] = os.sched_getparam(0).sched_priority
+        rec.close()
+
+    t = threading.Thread(target=control_loop)
+    t.start()
+    t.join()
+    if seen.get("skip"):
+        pytest.skip("SCHED_FIFO not permitted here")
+    policy, param = seen["writer"]  # type: ignore[misc]
+    assert policy == os.SCHED_FIFO and param.sched_priority == 19
+    assert seen["opener"] == 20
 
 
 def test_jsonl_recorder_writes_json_lines_readable_by_the_trace_reader(tmp_path: Path) -> None:
