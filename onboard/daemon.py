@@ -561,8 +561,13 @@ class Daemon:
         torques = sm.gate(out.torques if out is not None else WheelTorques.zero())
         if not _finite_torques(torques):
             torques = WheelTorques.zero()
-        self._command(torques, now_mono, now)
-        self._publish(own, out, nbs, now)
+        # the own state first, then the torque command (ros2_control's order: the controllers' outputs are
+        # published in update(), before write()): the out-neighbours get it ~0.1 ms sooner; _publish never
+        # raises (a failed encode or put is counted), and the command is sent whatever happens there
+        try:
+            self._publish(own, out, nbs, now)
+        finally:
+            self._command(torques, now_mono, now)
         self._record(now, t_s, own, out, torques, now_mono, lateness, dt, views)
         if sm.state is State.RUNNING:
             self._ages.extend(v.age_s for v in views.values())
