@@ -242,7 +242,7 @@ def register(sub: Any) -> None:
         "--router-scheduling",
         choices=("nice", "fifo"),
         default="fifo",
-        help="with the daemons in real time, the router at SCHED_FIFO 49, below the daemons (default: it "
+        help="with the daemons in real time, the router at SCHED_FIFO 48, below the daemons (default: it "
         "stands in for the edge server, another machine), or at nice -10 as the mock boards",
     )
     p.add_argument(

@@ -120,7 +120,7 @@ def qemu_missing(binary: str = QEMU) -> str | None:
 QEMU_NICE = -10
 """The emulated MCU stands for hardware of its own: QEMU and the plant bridge run at this nice value where the
 host permits it, so that the machine's other work does not stall the firmware. In a fleet whose daemons run
-real-time, the runner starts the mock at SCHED_FIFO 49 instead and QEMU inherits it (hil_mock/fleet/
+real-time, the runner starts the mock at SCHED_FIFO 48 instead and QEMU inherits it (hil_mock/fleet/
 processes.py, ``EMULATOR_RT_PRIORITY``: at nice -10, one busy process beside the two-board fleet tripped the
 firmware's watchdog). Four boards that way would not fit two cores: four QEMUs at FIFO, ~20 % of a core
 each, starved the router and the daemons' Zenoh threads (measured: neighbours stale for 0.5 s right after the

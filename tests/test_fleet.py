@@ -20,6 +20,7 @@ from typing import Any
 import pytest
 
 from hil_mock.fleet import (
+    EMULATOR_RT_PRIORITY,
     Child,
     FleetError,
     NotifyReceiver,
@@ -97,7 +98,7 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
     # other work on the machine, or a host that takes the CPU away in short slices (the probes held off more
     # than 1 % of the time, where quiet runs measure 0.05-0.2 %), only a stray few are allowed.
     if r["host"]["daemon_scheduling"].startswith("fifo"):  # the router stands in for the edge server
-        assert r["host"]["stand_in_scheduling"].endswith("fifo-49 (router)"), r["host"]
+        assert r["host"]["stand_in_scheduling"].endswith(f"fifo-{EMULATOR_RT_PRIORITY} (router)"), r["host"]
     probe = r["host"]["stall_probe"]
     assert probe["ran"] and probe["wakeups"] > 1000 * EXPERIMENT.duration_s * 0.5, probe
     other = r["host"]["other_cpu_percent"]

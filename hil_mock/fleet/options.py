@@ -59,7 +59,7 @@ class FleetOptions:
     restart: bool = False
     clock_step: tuple[tuple[int, float, float], ...] = ()  # (robot id, t after the start, step in s)
     realtime: Literal["auto", "on", "off"] = "auto"
-    # the router with the daemons in real time: SCHED_FIFO 49 as the emulated boards, or nice -10 (a CFS
+    # the router with the daemons in real time: SCHED_FIFO 48 as the emulated boards, or nice -10 (a CFS
     # process, as it was) (docs/hil.md, "Scheduling of the processes")
     router_scheduling: Literal["nice", "fifo"] = "fifo"
     progress: Callable[[str], None] | None = None

@@ -220,19 +220,22 @@ At nice -10 the stand-ins take the CPU from any ordinary process and still leave
 and to the daemons."""
 
 
-EMULATOR_RT_PRIORITY = DAEMON_RT_PRIORITY - 1
+EMULATOR_RT_PRIORITY = DAEMON_RT_PRIORITY - 2
 """SCHED_FIFO priority of an emulated MCU (``hil-mock stm32 --firmware``: the mock, its QEMU and the plant
-bridge) when the daemons run real-time. The emulation is the heaviest stand-in (QEMU ~31 % of a core per
-board) and the most sensitive: the firmware's command watchdog (100 ms) sees every delay of the chain pty,
-mock, socket, QEMU. Measured with one busy loop at nice 0 beside the two-board PIL fleet: at nice -10 the
-leader's firmware watchdog tripped 1.8 s after the start; at FIFO 49 both PIL tests passed (daemons 14-18 %,
-QEMUs 31-38 % of a core each). Two boards leave the kernel's workers room; the Python mocks stay at
-``STAND_IN_RT_NICE``."""
+bridge) and of the router (``--router-scheduling fifo``) when the daemons run real-time: 48, below the daemons
+(50) and below their recorder's writer (49, ``onboard.recording.below_creator``), which holds the interpreter
+lock the daemon's loop needs: at 49 with the writer, the four-board test's daemons had 7-13 overruns each of
+their own, ticks of 6.5-22.7 ms' work (the writer holding the lock waited for a QEMU to give up a CPU). The
+emulation is the heaviest stand-in (QEMU ~31 % of a core per board) and the most sensitive: the firmware's
+command watchdog (100 ms) sees every delay of the chain pty, mock, socket, QEMU. Measured with one busy loop
+at nice 0 beside the two-board PIL fleet: at nice -10 the leader's firmware watchdog tripped 1.8 s after the
+start; at FIFO 49 both PIL tests passed (daemons 14-18 %, QEMUs 31-38 % of a core each). Two boards leave the
+kernel's workers room; the Python mocks stay at ``STAND_IN_RT_NICE``."""
 
 
 def _emulator_realtime_child() -> None:
-    """preexec for an emulated MCU when the daemons run real-time: die with the runner, SCHED_FIFO 49,
-    inherited by QEMU."""
+    """preexec for an emulated MCU when the daemons run real-time: die with the runner, SCHED_FIFO
+    ``EMULATOR_RT_PRIORITY``, inherited by QEMU."""
     _die_with_parent()
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(EMULATOR_RT_PRIORITY))
 
@@ -288,7 +291,7 @@ class Child:
         """``stand_in``: the process plays another machine (mock STM32, router): nice -10 with
         ``realtime``, else nice 10. ``realtime``: a daemon started as under systemd/onboard-realtime.conf
         (SCHED_FIFO 50); with ``probe``, the stall probe (SCHED_FIFO 51); with ``stand_in`` and ``emulator``,
-        an emulated MCU or the router under ``--router-scheduling fifo`` (SCHED_FIFO 49)."""
+        an emulated MCU or the router under ``--router-scheduling fifo`` (SCHED_FIFO 48)."""
         self.name = name
         self.argv = list(argv)
         self.log_path = log_path
