@@ -263,6 +263,7 @@ class Daemon:
         self.halts_sent = 0
         self.halts_received = 0
         self.commands_unreadable = 0
+        self.states_unpublishable = 0  # own states that did not encode (out of the wire format's range)
         # control and publication
         self._seq = 0
         self._last_out: StepOutput | None = None
@@ -563,7 +564,8 @@ class Daemon:
             torques = WheelTorques.zero()
         # the own state first, then the torque command (ros2_control's order: the controllers' outputs are
         # published in update(), before write()): the out-neighbours get it ~0.1 ms sooner; _publish never
-        # raises (a failed encode or put is counted), and the command is sent whatever happens there
+        # raises (a failed encode or put is counted: states_unpublishable, bus.publish_errors), and the
+        # command is sent whatever happens there
         try:
             self._publish(own, out, nbs, now)
         finally:
@@ -650,7 +652,10 @@ class Daemon:
         msg = NeighbourState(self.rid, self._seq, int(now * 1e9), pub, int(self.sm.state), self.boot_id)
         try:
             payload = wire.encode(msg)
-        except Exception:  # a non-finite estimate is not published (receivers would reject it anyway)
+        except Exception:
+            # out of the wire format's range: not published, counted (a NaN does encode, and its receivers
+            # reject it: their states_rejected)
+            self.states_unpublishable += 1
             return
         self.bus.publish_state(payload, heartbeat=self._seq % self._beat_every == 0)
 
@@ -738,6 +743,7 @@ class Daemon:
             "halts_sent": self.halts_sent,
             "halts_received": self.halts_received,
             "commands_unreadable": self.commands_unreadable,
+            "states_unpublishable": self.states_unpublishable,
         }
 
     def status(self) -> dict[str, Any]:

@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import dataclasses
 import json
+import math
 import random
 import socket
 import time
@@ -598,6 +599,27 @@ def test_a_stop_with_an_unreadable_body_still_stops_a_start_does_not_start(body:
     assert d.sm.start_at_unix_s is None
     d._on_command("estop", body)
     assert d.sm.state is State.STOPPED and "unreadable body" in (d.sm.stop_cause or "")
+
+
+def test_an_own_state_that_does_not_encode_is_counted_not_published(monkeypatch: pytest.MonkeyPatch) -> None:
+    """An own state the wire format cannot carry (struct.error from the encoder) is not published but counted
+    (states_unpublishable, in the summary too). A non-finite one does encode: its receivers reject it."""
+    import struct
+
+    from onboard.core.formation import initial_states
+
+    cfg = fleet("tcp/127.0.0.1:9", "du")
+    d, _, _ = make(cfg, 0)
+    own = initial_states(cfg)[0]
+    assert wire.encode(wire.NeighbourState(0, 1, 0, dataclasses.replace(own, x_m=math.nan), 4))
+
+    def refuse(msg: object) -> bytes:
+        raise struct.error("out of range")
+
+    monkeypatch.setattr(wire, "encode", refuse)
+    d._publish(own, None, {}, 1000.0)
+    assert d.states_unpublishable == 1 and d.summary()["states_unpublishable"] == 1
+    assert d.bus.published == 0
 
 
 def test_ticks_are_phased_along_the_graph() -> None:
