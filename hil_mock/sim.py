@@ -427,7 +427,10 @@ class Simulator:
         # eta_from_positions at every physics step, unrolled over the records and folded into the margins in
         # the same pass (the simulator's hot path; tests/test_sim.py checks that both give the same margins):
         # the sum over the in-edges adds them in order, then η = p - sum / N; one and two in-neighbours
-        # written out (0.0 + a is a and a / 1 is a, a / 2 is a * 0.5, to the last bit)
+        # written out (0.0 + a is a and a / 1 is a, a / 2 is a * 0.5, to the last bit). The margins' fold is
+        # written into each of the three loops on purpose: η first into lists and one shared fold after cost
+        # 71-77 against 63-64 µs of physics a tick for the paper experiment (thread time, 3 runs each, same
+        # margins)
         for i, kx, ky, terms in self._fold:
             px, py = rec[i][0], rec[i][1]
             mx, my = ms[kx], ms[ky]
