@@ -49,7 +49,7 @@ from onboard.bus.commands import parse_command, printable
 from onboard.bus.config import describe_zenoh_error, session_config
 from onboard.bus.keys import HEARTBEAT_HZ, Keys
 from onboard.bus.session import Bus
-from onboard.core.config import DEFAULT_NEIGHBOUR_WAIT_S, FleetConfig, RatesConfig, fleet_to_data
+from onboard.core.config import FleetConfig, fleet_to_data
 from onboard.core.estimator import CalibrationError, Calibrator, Estimator, EstimatorParams
 from onboard.core.formation import Formation
 from onboard.core.model import RawSensorFrame, RobotState, WheelTorques
@@ -71,16 +71,6 @@ STATUS_PERIOD_S = 0.5
 STATS_PERIOD_S = 10.0
 OVERRUN_LOGS_PER_S = 10
 """At most this many ``overrun`` log lines a second; the rest are counted (``overruns_not_logged``)."""
-PHASE_STEP_S = RatesConfig.phase_step_s
-"""The default tick phase per graph hop (fleet file ``rates.phase_step_s``): robot at depth d ticks at
-wall-clock phase d·phase_step_s of the control period, so that its in-neighbours' states of this period
-(published ~1 ms after their tick, delivered in ~0.5 ms) are already there: neighbour ages of ~2 ms instead
-of anywhere in one period."""
-NEIGHBOUR_WAIT_S = DEFAULT_NEIGHBOUR_WAIT_S
-"""The default of ``rates.neighbour_wait_s`` (at most 0.4 of the period): how long past its release a
-follower's tick waits for the last in-neighbour's state of the period (:class:`onboard.loop.ArrivalGate`): a
-state that misses the phase is used on arrival instead of a period later; a neighbour that sent nothing
-costs the tick at most this much. 0: no gate (the tick runs at its phase with what has arrived)."""
 
 
 # ------------------------------------------------------------------------------------------- hooks

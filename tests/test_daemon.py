@@ -624,13 +624,14 @@ def test_an_own_state_that_does_not_encode_is_counted_not_published(monkeypatch:
 
 def test_ticks_are_phased_along_the_graph() -> None:
     from onboard.core.formation import Formation
-    from onboard.daemon import PHASE_STEP_S, _depths
+    from onboard.daemon import _depths
 
     cfg = fleet("tcp/127.0.0.1:9", "dp")
     assert _depths(Formation.from_config(cfg)) == {0: 0, 1: 1, 2: 1, 3: 2}
     d, _, _ = make(cfg, 3, wall=lambda: 1000.0037)
-    # robot 3 (depth 2) ticks at wall phase 2 · PHASE_STEP_S of the 10 ms period
-    assert d._phase_delay() == pytest.approx((2 * PHASE_STEP_S - 0.0037) % 0.01, abs=1e-6)
+    # robot 3 (depth 2) ticks at wall phase 2 · rates.phase_step_s (2 ms by default) of the 10 ms period
+    assert cfg.rates.phase_step_s == 0.002
+    assert d._phase_delay() == pytest.approx((2 * 0.002 - 0.0037) % 0.01, abs=1e-6)
     assert 0 <= d._phase_delay() < 0.01
 
 

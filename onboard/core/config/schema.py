@@ -216,10 +216,15 @@ period)."""
 
 @dataclass(frozen=True)
 class RatesConfig:
-    """Rates, and the daemon's tick timing (docs/daemon.md, "The tick's timing"): ``phase_step_s``, the
-    wall-clock phase per graph hop (a robot at depth d ticks at d · phase_step_s of the control period);
-    ``neighbour_wait_s``, how long past its phase a follower's tick waits for the last in-neighbour's state
-    of the period (the arrival gate; 0: no gate; None: :meth:`neighbour_wait` picks it)."""
+    """Rates, and the daemon's tick timing (docs/daemon.md, "The tick's timing").
+
+    ``phase_step_s``: the wall-clock phase per graph hop. A robot at depth d ticks at d · phase_step_s of the
+    control period, so that its in-neighbours' states of this period (published ~1 ms after their tick,
+    delivered in ~0.5 ms) are already there: neighbour ages of ~2 ms instead of anywhere in one period.
+    ``neighbour_wait_s``: how long past its phase a follower's tick waits for the last in-neighbour's state
+    of the period (:class:`onboard.loop.ArrivalGate`): a state that misses the phase is used on arrival
+    instead of a period later; a neighbour that sent nothing costs the tick at most this much. 0: no gate (the
+    tick runs at its phase with what has arrived); None: :meth:`neighbour_wait` picks it."""
 
     control_hz: float = 100.0
     telemetry_hz: float = 200.0
