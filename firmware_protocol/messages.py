@@ -362,13 +362,8 @@ class TorqueCommand(Message):
         cls, torques_nm: tuple[float, float, float, float], enable: bool, seq: int = 0
     ) -> TorqueCommand:
         """From torques in N·m, rounded to the nearest mN·m. Out of range raises (saturate before)."""
-        t: tuple[int, ...]
         try:
-            if type(torques_nm) is tuple and len(torques_nm) == 4:  # the usual: written out, no generator
-                a, b, c, d = torques_nm
-                t = (round(a * 1000.0), round(b * 1000.0), round(c * 1000.0), round(d * 1000.0))
-            else:
-                t = tuple(round(x * 1000.0) for x in torques_nm)
+            t = tuple([round(x * 1000.0) for x in torques_nm])  # a list: faster than a generator
         except (TypeError, ValueError, OverflowError) as e:  # NaN, inf, not a number
             raise ProtocolValueError(
                 f"TorqueCommand.torque_mnm: cannot convert {torques_nm!r}: {e}"
