@@ -32,6 +32,7 @@ from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any, get_type_hints
 
+from hil_mock import native
 from hil_mock import options as o
 from hil_mock.progress import Progress
 from hil_mock.sim import SimOptions, Simulator
@@ -319,6 +320,11 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--json", type=Path, metavar="OUT", help="write every cell's result here")
     p.add_argument(
+        "--native",
+        action="store_true",
+        help="run the cells on the simulator compiled with mypyc (hil-mock sim --native; same results)",
+    )
+    p.add_argument(
         "--check",
         action="store_true",
         help="exit 1 unless every robust row passes (funnel, front, edge ≤ 1%%)",
@@ -355,6 +361,9 @@ def _seed(text: str) -> int:
 
 
 def run_cli(args: argparse.Namespace) -> int:
+    rc = native.entry("hil-mock matrix", args.native, args.argv)
+    if rc is not None:
+        return rc
     try:
         overrides = tuple(_override(kv) for kv in args.set)
         todo = cases(

@@ -516,7 +516,9 @@ class Simulator:
         ms = self._margin_since_row
         fmin = np.fmin
         for ids, rows, edges, inv_n in self._eta_groups:
-            sx = sy = 0.0
+            # arrays after the first edge (declared so: the compiled build checks a float's type)
+            sx: np.ndarray | float = 0.0
+            sy: np.ndarray | float = 0.0
             for j, r, dx, dy in edges:
                 c, sn = cs[r], ss[r]
                 sx = sx + (hx[j] - (c * dx - sn * dy))

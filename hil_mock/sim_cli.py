@@ -9,6 +9,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from hil_mock import native
 from hil_mock import options as o
 from hil_mock.progress import Progress
 from onboard.core.config import FleetConfigError
@@ -69,6 +70,12 @@ def register(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--plot", type=Path, metavar="DIR", help="write PNG plots into DIR (needs matplotlib)")
     p.add_argument("--check", action="store_true", help="exit 1 if one of the report's claims is false")
     p.add_argument("--quiet", action="store_true", help="no table on stdout")
+    p.add_argument(
+        "--native",
+        action="store_true",
+        help="run the simulator compiled with mypyc (built once per source version; needs mypy and a C "
+        "compiler; the same results, faster)",
+    )
     p.set_defaults(func=run)
 
 
@@ -91,6 +98,9 @@ def options_from_args(args: argparse.Namespace) -> SimOptions:
 
 
 def run(args: argparse.Namespace) -> int:
+    rc = native.entry("hil-mock sim", args.native, args.argv)
+    if rc is not None:
+        return rc
     from hil_mock.report import format_table
     from hil_mock.sim import run_sim
 
