@@ -1,7 +1,7 @@
 """Benchmark of the lockstep simulator: this checkout against a baseline commit, in the same run.
 
     .venv/bin/python bench/bench_sim.py [--scenario NAME] [--duration S] [--repeat N] [--baseline REV]
-                                        [--robots N ...] [--no-baseline]
+                                        [--robots N ...] [--no-baseline] [--native]
 
 For every scenario (default: paper-experiment) and every generated fleet of ``--robots N`` robots
 (hil_mock/fleetgen.py on the paper experiment), it runs the simulator of this checkout and of the baseline
@@ -10,7 +10,9 @@ the main worktree and its branch are not touched) in fresh processes, alternatel
 and prints for each: the best wall time of the loop (``Simulator.run``'s loop, without the report) and its
 real-time factor (simulated s per wall s), the least CPU time of the loop with its split between the control
 tick and the physics, the ratios baseline / current, and the largest absolute difference between the two
-JSON reports' numbers (same scenario, same seed; timing fields left out).
+JSON reports' numbers (same scenario, same seed; timing fields left out). ``--native`` adds this checkout
+compiled with mypyc (``hil-mock sim --native``'s build, hil_mock/native.py; built first if it is not in the
+cache) as a third contender, with its ratios against the pure-Python current code and the baseline.
 
 Prints numbers; never part of the tests. The processes run one at a time, so the machine's load (shared
 CPUs) shifts both alike within a repeat; the best of the repeats is the least disturbed.
@@ -136,6 +138,9 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3, help="runs of each (default 3; the best counts)")
     ap.add_argument("--baseline", default=DEFAULT_BASELINE, help=f"commit (default {DEFAULT_BASELINE})")
     ap.add_argument("--no-baseline", action="store_true", help="this checkout only")
+    ap.add_argument(
+        "--native", action="store_true", help="also this checkout compiled (hil-mock sim --native)"
+    )
     args = ap.parse_args()
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"load average {load:.2f} on {os.cpu_count()} CPUs; best of {args.repeat} runs each")
@@ -149,12 +154,19 @@ def main() -> None:
                 check=True,
             )
             roots["baseline"] = wt
+        if args.native:
+            sys.path.insert(0, str(ROOT))
+            from hil_mock.native import ensure_built
+
+            roots["native"] = ensure_built(
+                ROOT, announce=lambda d: print(f"building the compiled simulator: {d}")
+            )
         try:
             jobs: list[tuple[str, dict[str, str], float | None]] = [
                 (s, {k: s for k in roots}, args.duration) for s in (args.scenario or ["paper-experiment"])
             ]
             for n in args.robots:
-                files = {k: str(grid_file(r, n, tmpdir)) for k, r in roots.items()}
+                files = {k: str(grid_file(ROOT if k == "native" else r, n, tmpdir)) for k, r in roots.items()}
                 jobs.append((f"grid-{n}", files, args.robots_duration))
             for label, scen, duration in jobs:
                 bench_one(label, scen, duration, roots, args.repeat, args.baseline)
@@ -188,7 +200,7 @@ def bench_one(
     sim_s = cur["sim_s"]
     print(f"{label} ({n} robots, {sim_s:g} simulated s; {time.perf_counter() - t0:.0f} s for the bench):")
     for k, r in best.items():
-        name = "current" if k == "current" else f"baseline {baseline}"
+        name = f"baseline {baseline}" if k == "baseline" else k
         per = r["wall_s"] / (r["robots"] * r["sim_s"]) * 1e3
         print(
             f"  {name:<17} loop {r['wall_s']:7.2f} s = {r['sim_s'] / r['wall_s']:6.1f}x real time "
@@ -200,13 +212,14 @@ def bench_one(
             f"per control tick {c['tick_cpu_s'] / c['ticks'] * 1e6:.0f} µs decisions + publish + record, "
             f"{c['physics_cpu_s'] / c['ticks'] * 1e6:.0f} µs physics + funnel check"
         )
-    if "baseline" in best:
-        b = best["baseline"]
-        ratio = b["wall_s"] / cur["wall_s"]
-        diff, where, missing = max_abs_difference(b["report"], cur["report"])
+    for slow, fast in (("baseline", "current"), ("baseline", "native"), ("current", "native")):
+        if slow not in best or fast not in best:
+            continue
+        ratio = best[slow]["wall_s"] / best[fast]["wall_s"]
+        diff, where, missing = max_abs_difference(best[slow]["report"], best[fast]["report"])
         extra = f"; {missing} numbers in only one of them" if missing else ""
-        cpu_ratio = best_cpu["baseline"]["cpu_s"] / best_cpu["current"]["cpu_s"]
-        print(f"  ratio baseline / current: {ratio:.2f}x faster (wall of the loop), {cpu_ratio:.2f}x (CPU)")
+        cpu_ratio = best_cpu[slow]["cpu_s"] / best_cpu[fast]["cpu_s"]
+        print(f"  ratio {slow} / {fast}: {ratio:.2f}x faster (wall of the loop), {cpu_ratio:.2f}x (CPU)")
         print(f"  report figures: max abs difference {diff:.3g} (at {where}){extra}")
 
 
