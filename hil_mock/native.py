@@ -13,10 +13,10 @@ The build is a private copy: the packages ``onboard``, ``firmware_protocol`` and
 the modules of :data:`NATIVE_MODULES` compiled in the copy, and the copy kept under
 ``$HIL_NATIVE_CACHE`` (default ``$XDG_CACHE_HOME/formation-onboard/native``, i.e. ``~/.cache/...``) in a
 directory named by a hash of every file of the three packages (sources and data), the Python version and
-mypy's version. So a build is never stale: an edited source, another interpreter or another mypy is another directory, built
-on first use. The checkout itself is never touched (no ``.so`` next to the ``.py`` that could shadow an
-edit). A run with ``--native`` re-executes ``hil-mock`` with the copy first on ``sys.path`` and checks
-that the compiled modules are the ones loaded.
+mypy's version. So a build is never stale: an edited source, another interpreter or another mypy is another
+directory, built on first use. The checkout itself is never touched (no ``.so`` next to the ``.py`` that
+could shadow an edit). A run with ``--native`` re-executes ``hil-mock`` with the copy first on ``sys.path``
+and checks that the compiled modules are the ones loaded.
 
 Needs mypy (the ``dev`` extra) and a C compiler with the interpreter's headers (``python3-dev`` on Debian);
 without them :class:`NativeBuildError` says which is missing. The pure-Python simulator stays the default:
