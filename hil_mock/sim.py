@@ -517,8 +517,8 @@ class Simulator:
         fmin = np.fmin
         for ids, rows, edges, inv_n in self._eta_groups:
             # arrays after the first edge (declared so: the compiled build checks a float's type)
-            sx: np.ndarray | float = 0.0
-            sy: np.ndarray | float = 0.0
+            sx: np.ndarray[Any, np.dtype[np.float64]] | float = 0.0
+            sy: np.ndarray[Any, np.dtype[np.float64]] | float = 0.0
             for j, r, dx, dy in edges:
                 c, sn = cs[r], ss[r]
                 sx = sx + (hx[j] - (c * dx - sn * dy))
