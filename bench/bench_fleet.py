@@ -8,9 +8,12 @@
    scheduling as the daemons (SCHED_FIFO 50 when the host permits it), a bare asyncio loop process at 100 Hz
    (absolute deadlines, no work): the baseline of lateness under exactly the fleet's conditions;
 3. per daemon, against its performance aims (docs/design.md §3.2): lateness p99 (aim ≤ 200 µs) and its
-   ratio to the bare loop's; neighbour age on arrival (Zenoh plus our hand-over to the loop) / raw Zenoh
-   p50 (aim ≤ 1.3x); the age the controller used at p50 and p99 (aim ≤ 4 ms: the tick phases and the
-   arrival gate of docs/daemon.md); CPU (aim ≤ 8 % of a core per follower) and RSS (aim ≤ 60 MB); the
+   ratio to the bare loop's; neighbour age on arrival / raw Zenoh p50 (aim ≤ 1.3x), and its parts: the
+   senders' own put delay (from the tick's start, the state's stamp, to the put: the estimate and the control
+   step come first; the mean of the in-neighbours' p50s) and the rest (Zenoh and our callback: the arrival
+   p50 less that, / raw, which compares like with like: the raw publisher stamps just before its put); the
+   age the controller used at p50 and p99 (aim ≤ 4 ms: the tick phases and the arrival gate of
+   docs/daemon.md); CPU (aim ≤ 8 % of a core per follower) and RSS (aim ≤ 60 MB); the
    host's load.
 4. ``--baseline REV``: items 2-3 first with the code of commit REV (a temporary git worktree put ahead on
    PYTHONPATH), then with this checkout's, in the same run; the ratios per robot (before/after figures of
@@ -37,7 +40,9 @@ from hil_mock.fleet import DAEMON_RT_PRIORITY, free_port, realtime_permitted
 from onboard import wire
 from onboard.bus.config import router_config, session_config
 from onboard.core.config import ZenohConfig
+from onboard.core.formation import Formation
 from onboard.core.stats import percentile
+from onboard.fleetfile import load_scenario
 
 PUBLISHER = textwrap.dedent(
     """
@@ -45,6 +50,7 @@ PUBLISHER = textwrap.dedent(
     from onboard import wire
     from onboard.bus.config import session_config
     from onboard.core.config import ZenohConfig
+from onboard.core.formation import Formation
     from onboard.fleetfile import load_scenario
     from onboard.core.formation import Formation, initial_states
     from onboard.core.neighbours import NeighbourState
@@ -82,6 +88,15 @@ BARE_LOOP = textwrap.dedent(
     print(json.dumps(asyncio.run(main())))
     """
 )
+
+
+def _in_neighbours() -> dict[int, tuple[int, ...]]:
+    f = Formation.from_config(load_scenario("paper-experiment"))
+    return {i: tuple(f.in_neighbours(i)) for i in f.topo_order}
+
+
+IN_NEIGHBOURS = _in_neighbours()
+"""The paper experiment's in-neighbours of each robot (whose put delays make part of its arrival age)."""
 
 
 def pct(xs: list[float], q: float) -> float:
@@ -162,11 +177,16 @@ def print_run(label: str, report: dict[str, Any], bare: list[float], raw_p50: fl
     )
     print(
         f"{'robot':>5} {'late p99 µs':>11} {'/bare':>6} {'arrival p50 ms':>14} {'/raw':>5} "
-        f"{'used p50 ms':>11} {'used p99 ms':>11} {'overruns':>8} {'cpu %':>6} {'rss MB':>6}"
+        f"{'senders put':>11} {'rest /raw':>9} {'used p50 ms':>11} {'used p99 ms':>11} {'overruns':>8} "
+        f"{'cpu %':>6} {'rss MB':>6}"
     )
-    for rid, r in sorted(report["robots"].items(), key=lambda kv: int(kv[0])):
+    robots = report["robots"]
+    for rid, r in sorted(robots.items(), key=lambda kv: int(kv[0])):
         arr, used, used99 = (r.get(k) for k in ("neighbour_arrival_age_p50_ms", "neighbour_age_p50_ms",
                                                  "neighbour_age_p99_ms"))  # fmt: skip
+        puts = [robots.get(str(j), {}).get("state_put_delay_p50_ms") for j in IN_NEIGHBOURS.get(int(rid), ())]
+        put = sum(puts) / len(puts) if puts and None not in puts else None
+        rest = None if arr is None or put is None else arr - put
 
         def ratio(ms: float | None) -> str:
             return "-" if ms is None else f"{ms * 1e3 / raw_p50:.2f}x"
@@ -176,7 +196,7 @@ def print_run(label: str, report: dict[str, Any], bare: list[float], raw_p50: fl
 
         print(
             f"{rid:>5} {r['lateness_p99_us']:>11.0f} {r['lateness_p99_us'] / max(bare_p99, 1.0):>5.2f}x "
-            f"{ms(arr):>14} {ratio(arr):>5} {ms(used):>11} {ms(used99):>11} "
+            f"{ms(arr):>14} {ratio(arr):>5} {ms(put):>11} {ratio(rest):>9} {ms(used):>11} {ms(used99):>11} "
             f"{r['overruns']:>8} {r['cpu_percent']:>6.1f} {r['rss_mb']:>6.1f}"
         )
     print(

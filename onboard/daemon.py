@@ -264,8 +264,11 @@ class Daemon:
         self._shutdown = asyncio.Event()
         self.exit_code = 0
         self._ages = LogHistogram()  # in-neighbour ages the controller used, while RUNNING (s)
-        # in-neighbour ages at arrival on the loop (Zenoh's one-way delay plus our hand-over), while RUNNING
+        # in-neighbour ages at arrival (the sender's work before its put, Zenoh, our callback), while RUNNING
         self._arrival_ages = LogHistogram()
+        # from the tick's start (the stamp in the own state) to its put, while RUNNING: the part of an
+        # out-neighbour's arrival age that is this robot's own work (the estimate and the control step first)
+        self._put_delays = LogHistogram()
         self._run_anchor: tuple[float, float] | None = None  # (t_s, monotonic) at the RUNNING transition
         self._health_late_s, self._health_next = 0.0, 0.0  # the live view's 10 Hz health (onboard/health.py)
 
@@ -648,6 +651,8 @@ class Daemon:
             self.states_unpublishable += 1
             return
         self.bus.publish_state(payload, heartbeat=self._seq % self._beat_every == 0)
+        if out is not None:  # a RUNNING tick's state
+            self._put_delays.add(self._wall() - now)
 
     def _record(
         self,
@@ -703,13 +708,19 @@ class Daemon:
 
     def neighbour_age_stats(self) -> dict[str, float | None]:
         """p50/p99/max (ms) of the in-neighbours' ages over the RUNNING ticks (the age the controller used),
-        and p50/p99 of their ages on arrival (what Zenoh and our hand-over to the loop cost); None without."""
+        p50/p99 of their ages on arrival (the sender's work before its put, Zenoh, our callback), and p50/p99
+        of the own state's put delay (from the tick's start to the put: the sender's part, as this robot's
+        out-neighbours see it); None without."""
 
         def ms(x: float | None) -> float | None:
             return None if x is None else round(x * 1e3, 3)
 
         out: dict[str, float | None] = {}
-        for name, h in (("neighbour_age", self._ages), ("neighbour_arrival_age", self._arrival_ages)):
+        for name, h in (
+            ("neighbour_age", self._ages),
+            ("neighbour_arrival_age", self._arrival_ages),
+            ("state_put_delay", self._put_delays),
+        ):
             out[f"{name}_p50_ms"] = ms(h.quantile(0.5))
             out[f"{name}_p99_ms"] = ms(h.quantile(0.99))
             if name == "neighbour_age":

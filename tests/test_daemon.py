@@ -331,6 +331,9 @@ def test_follower_waits_for_fresh_neighbour_and_stops_when_it_goes_stale(router_
     assert mcus[0].enabled_in <= {State.RUNNING}
     ages = d.neighbour_age_stats()
     assert ages["neighbour_age_p50_ms"] is not None and 0 <= ages["neighbour_age_p50_ms"] < 100
+    # the own state's put delay (tick start to put) was measured on the RUNNING ticks, and is a tick's work
+    put50, put99 = ages["state_put_delay_p50_ms"], ages["state_put_delay_p99_ms"]
+    assert put50 is not None and put99 is not None and 0 < put50 <= put99 < 10
     summary = d.summary()
     assert summary["states_rejected"] == 2 and summary["ticks"] > 0
     cmds = mcus[0].commands()

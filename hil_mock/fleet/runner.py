@@ -842,7 +842,12 @@ class FleetRun:
         out["overruns_lifetime"] = stopped[-1].get("overruns") if stopped else None
         if stopped and isinstance(stopped[-1].get("overruns"), int):  # the final count, from the journal
             out["overruns"] = stopped[-1]["overruns"]
-        for k in ("neighbour_arrival_age_p50_ms", "neighbour_arrival_age_p99_ms"):  # only the daemon knows
+        for k in (  # only the daemon knows
+            "neighbour_arrival_age_p50_ms",
+            "neighbour_arrival_age_p99_ms",
+            "state_put_delay_p50_ms",
+            "state_put_delay_p99_ms",
+        ):
             out[k] = stopped[-1].get(k) if stopped else None
         st = self._last_status.get(rid)
         if st is not None:
