@@ -50,7 +50,6 @@ PUBLISHER = textwrap.dedent(
     from onboard import wire
     from onboard.bus.config import session_config
     from onboard.core.config import ZenohConfig
-from onboard.core.formation import Formation
     from onboard.fleetfile import load_scenario
     from onboard.core.formation import Formation, initial_states
     from onboard.core.neighbours import NeighbourState
