@@ -74,7 +74,11 @@ NATIVE_MODULES = (
     "hil_mock/sim.py",
 )
 """The simulator's loop and what it runs each tick, compiled (the profile of a pure-Python run: the robots'
-decisions and the physics). The rest (configuration, sensors, CLI) stays Python in the copy."""
+decisions and the physics). The rest stays Python in the copy: the configuration and the CLI, and three
+modules that pass values against their annotations on purpose, which the compiled code would refuse
+(mypyc checks declared types at run time): the estimator's calibration and ``onboard/core/imu.py`` (float
+means where the scale declares raw int words) and the frame checks of ``estimator/frames.py`` (their tests
+pass wrong types to see the messages)."""
 
 NATIVE_ENV = "HIL_NATIVE_BUILD"
 """Set in the re-executed process: the build directory it must run from (checked by :func:`check_loaded`)."""
