@@ -470,7 +470,7 @@ def main() -> None:
         ("asyncio timers (the loop before timerfd)", AsyncioSleeper),
         ("timerfd", TimerFdSleeper),
         (
-            f"timerfd + {TICK_SPIN_S * 1e6:.0f} µs spin (the daemon's)",
+            f"timerfd + {TICK_SPIN_S * 1e6:.0f} µs spin (rates.tick_spin_s)",
             lambda: TimerFdSleeper(spin_s=TICK_SPIN_S),
         ),
     ]

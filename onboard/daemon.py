@@ -61,7 +61,7 @@ from onboard.hardware import BoardEvent, BoardLimits, LinkFactory, MotorBoard, f
 from onboard.health import HEALTH_EVERY_S, health_payload
 from onboard.loop import ArrivalGate, FixedRateLoop, LoopSnapshot, Overrun
 from onboard.recording import HEALTH_EVERY, Recorder, columns, open_recorder
-from onboard.timer import TICK_SPIN_S, best_sleeper
+from onboard.timer import best_sleeper
 
 STOP_CONFIRM_S = 0.3
 _LINK_RECORDED = ("frames_in", "crc_errors", "resyncs", "reconnects", "tx_dropped")
@@ -215,7 +215,7 @@ class Daemon:
         )
         wait_s = cfg.rates.neighbour_wait()
         self.gate = ArrivalGate(self.in_neighbours, wait_s) if self.in_neighbours and wait_s > 0 else None
-        self.sleeper = best_sleeper(mono, TICK_SPIN_S)
+        self.sleeper = best_sleeper(mono, cfg.rates.tick_spin_s)
         zcfg = zenoh_config
         if zcfg is None:
             zcfg = session_config(cfg.zenoh, file=opts.zenoh_config_file)

@@ -36,11 +36,13 @@ TFD_TIMER_ABSTIME = 1
 PR_SET_TIMERSLACK = 29
 TIMER_SLACK_NS = 1000
 TICK_SPIN_S = 0.0002
-"""The daemon's spin before each tick's deadline. On this project's VM, under SCHED_FIFO, a timerfd wake-up
-reached the Python task 159-217 µs after the deadline at the median (a blocking read of the timerfd alone:
-~55 µs; the event loop's two iterations the rest). Waking 200 µs early and spinning the remainder put the
-median lateness at 2-3 µs; the p99 varied from run to run (41-373 µs) with the host's load, and the empty
-loop's CPU rose by about 0.2-0.3 % of a core (``bench/bench_daemon.py``, docs/daemon.md)."""
+"""The spin ``bench/bench_daemon.py`` compares (the daemon's is the fleet file's ``rates.tick_spin_s``,
+default 0). When it was chosen, on this project's VM under SCHED_FIFO, a timerfd wake-up reached the Python
+task 159-217 µs after the deadline at the median (a blocking read of the timerfd alone: ~55 µs; the event
+loop's two iterations the rest), and waking 200 µs early and spinning the remainder put the median lateness
+at 2-3 µs. Once the recorder's writer ran below the loop and the fleet's stand-ins below both, the timerfd
+alone gave a lateness p99 of 12-84 µs in the fleet, and the spin cost about a point of a core per robot
+(docs/daemon.md, "The tick's timing")."""
 
 
 class TimerUnavailable(OSError):

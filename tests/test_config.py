@@ -272,6 +272,12 @@ CASES: list[tuple[str, Callable[[Data], None], str]] = [
     ("physics < control", _set(["rates", "physics_hz"], 50), "rates.physics_hz: expected >= control_hz"),
     ("phase neg", _set(["rates", "phase_step_s"], -0.001), "rates.phase_step_s: expected a value >= 0"),
     ("wait neg", _set(["rates", "neighbour_wait_s"], -1e-3), "rates.neighbour_wait_s: expected a value >= 0"),
+    ("spin neg", _set(["rates", "tick_spin_s"], -1e-4), "rates.tick_spin_s: expected a value >= 0"),
+    (
+        "spin long",
+        _set(["rates", "tick_spin_s"], 0.005),
+        "rates.tick_spin_s: expected less than half a control period and 10 ms (5 ms), got 0.005",
+    ),
     (
         "wait a period",
         _set(["rates", "neighbour_wait_s"], 0.01),

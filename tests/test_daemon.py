@@ -652,6 +652,20 @@ def test_the_tick_timing_comes_from_the_fleet_file() -> None:
     assert make(cfg, 0)[0].gate is None  # the leader has no in-neighbours to wait for
 
 
+def test_the_tick_spin_comes_from_the_fleet_file() -> None:
+    """rates.tick_spin_s: 0 by default (the timerfd alone), else the timerfd sleeper spins that long."""
+    from onboard.timer import TimerFdSleeper
+
+    cfg = fleet("tcp/127.0.0.1:9", "ds")
+    assert cfg.rates.tick_spin_s == 0.0
+    d, _, _ = make(cfg, 1)
+    if not isinstance(d.sleeper, TimerFdSleeper):
+        pytest.skip("no timerfd on this platform")
+    assert d.sleeper._spin_s == 0.0
+    d, _, _ = make(dataclasses.replace(cfg, rates=dataclasses.replace(cfg.rates, tick_spin_s=0.0002)), 1)
+    assert isinstance(d.sleeper, TimerFdSleeper) and d.sleeper._spin_s == 0.0002
+
+
 def test_overruns_are_logged_with_wall_clock_times_at_most_ten_a_second(capsys: Any) -> None:
     from onboard.loop import Overrun
 

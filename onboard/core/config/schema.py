@@ -224,13 +224,19 @@ class RatesConfig:
     ``neighbour_wait_s``: how long past its phase a follower's tick waits for the last in-neighbour's state
     of the period (:class:`onboard.loop.ArrivalGate`): a state that misses the phase is used on arrival
     instead of a period later; a neighbour that sent nothing costs the tick at most this much. 0: no gate (the
-    tick runs at its phase with what has arrived); None: :meth:`neighbour_wait` picks it."""
+    tick runs at its phase with what has arrived); None: :meth:`neighbour_wait` picks it.
+    ``tick_spin_s``: how long before each deadline the timerfd wakes the loop, which then spins on the clock
+    up to it (:class:`onboard.timer.TimerFdSleeper`): hides a wake-up latency up to that long, at up to that
+    much CPU a tick. 0 (the default): no spin; the fleet's lateness p99 was 12-84 µs without it on this
+    project's VM, and the spin cost about a point of a core per robot (docs/daemon.md, "The tick's
+    timing")."""
 
     control_hz: float = 100.0
     telemetry_hz: float = 200.0
     physics_hz: float = 1000.0
     phase_step_s: float = 0.002
     neighbour_wait_s: float | None = None
+    tick_spin_s: float = 0.0
 
     def neighbour_wait(self) -> float:
         """The gate's window (s): ``neighbour_wait_s``, or if unset :data:`DEFAULT_NEIGHBOUR_WAIT_S` but at
