@@ -41,7 +41,7 @@ default 0). When it was chosen, on this project's VM under SCHED_FIFO, a timerfd
 task 159-217 µs after the deadline at the median (a blocking read of the timerfd alone: ~55 µs; the event
 loop's two iterations the rest), and waking 200 µs early and spinning the remainder put the median lateness
 at 2-3 µs. Once the recorder's writer ran below the loop and the fleet's stand-ins below both, the timerfd
-alone gave a lateness p99 of 12-84 µs in the fleet, and the spin cost about a point of a core per robot
+alone gave a lateness p99 of 12-160 µs in the fleet, and the spin cost about a point of a core per robot
 (docs/daemon.md, "The tick's timing")."""
 
 

@@ -61,10 +61,11 @@ def test_the_build_key_follows_every_copied_file_and_nothing_else(tmp_path: Path
     edited = native.build_key(a)
     assert edited != key
     (a / "hil_mock" / "extra.py").write_text("X = 1\n")
-    assert native.build_key(a) not in (key, edited)
+    added = native.build_key(a)
+    assert added not in (key, edited)
     sim = a / "hil_mock" / "sim.py"
     sim.write_bytes(sim.read_bytes() + b"\n")
-    assert len({native.build_key(a), key, edited}) == 3
+    assert native.build_key(a) not in (key, edited, added)
 
 
 def test_the_cache_is_under_xdg_or_the_override(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

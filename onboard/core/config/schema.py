@@ -227,7 +227,7 @@ class RatesConfig:
     tick runs at its phase with what has arrived); None: :meth:`neighbour_wait` picks it.
     ``tick_spin_s``: how long before each deadline the timerfd wakes the loop, which then spins on the clock
     up to it (:class:`onboard.timer.TimerFdSleeper`): hides a wake-up latency up to that long, at up to that
-    much CPU a tick. 0 (the default): no spin; the fleet's lateness p99 was 12-84 µs without it on this
+    much CPU a tick. 0 (the default): no spin; the fleet's lateness p99 was 12-160 µs without it on this
     project's VM, and the spin cost about a point of a core per robot (docs/daemon.md, "The tick's
     timing")."""
 
