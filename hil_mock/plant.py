@@ -60,6 +60,7 @@ import math
 import random
 from collections.abc import Sequence
 from dataclasses import dataclass
+from math import cos, sin  # module names, not locals: the compiled build (hil_mock/native.py) calls C's cos
 from typing import Any
 
 import numpy as np
@@ -390,7 +391,6 @@ class Plant:
         pv1r, l_r = pv1 * self._inv_r, self._l_over_r
         qv1r = qv1 * self._inv_r
         cvm, cv1, cw1, cthm, cth1, csv = av * pv2, av * pv1, aw * pw1, aw * qw2, aw * qw1, av * qv1r
-        cos, sin = math.cos, math.sin
         if not coulomb and dist is None and record:
             # frictionless, undisturbed (the shipped scenarios): the loop below without its branches
             xa, ya, ca, sa = xs.append, ys.append, cs.append, ss.append
@@ -507,7 +507,6 @@ class Plant:
             aw * qw1,
             av * (qv1 * self._inv_r),
         )
-        cos, sin = math.cos, math.sin
         xs: list[float] = []
         ys: list[float] = []
         cs: list[float] = []

@@ -419,6 +419,7 @@ class Simulator:
         rhos: list[float] = []  # ρ and k_η ρ at the physics steps, the same for every follower
         los: list[float] = []
         e = excess0
+        rho: float  # declared, as the zips' elements below (their comment)
         for _ in range(n):
             e *= decay
             rho = e + rho_inf
@@ -431,6 +432,23 @@ class Simulator:
         # written into each of the three loops on purpose: η first into lists and one shared fold after cost
         # 71-77 against 63-64 µs of physics a tick for the paper experiment (thread time, 3 runs each, same
         # margins)
+        # the zips' elements declared float: a zip of more than six lists is untyped, and the compiled build
+        # (hil_mock/native.py) would do this arithmetic on boxed objects
+        qx: float
+        qy: float
+        bx: float
+        by: float
+        c: float
+        sn: float
+        ax1: float
+        ay1: float
+        c1: float
+        s1: float
+        ax2: float
+        ay2: float
+        c2: float
+        s2: float
+        lo: float
         for i, kx, ky, terms in self._fold:
             px, py = rec[i][0], rec[i][1]
             mx, my = ms[kx], ms[ky]
@@ -479,10 +497,10 @@ class Simulator:
                 inv_n = 1.0 / len(edges)
                 for k in range(n):
                     sx = sy = 0.0
-                    for bx, by, bc, bs, dx, dy in edges:
+                    for bxs, bys, bc, bs, dx, dy in edges:
                         c, sn = bc[k], bs[k]
-                        sx += bx[k] - (c * dx - sn * dy)
-                        sy += by[k] - (sn * dx + c * dy)
+                        sx += bxs[k] - (c * dx - sn * dy)
+                        sy += bys[k] - (sn * dx + c * dy)
                     ex, ey, rho, lo = px[k] - sx * inv_n, py[k] - sy * inv_n, rhos[k], los[k]
                     m = 1.0 - ex / rho
                     if m < mx:

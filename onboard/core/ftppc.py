@@ -274,11 +274,15 @@ def _ppc_axis(
     P: FtppcParams, eta: float, deta: float, g: float, dhat: float, k_s: float, rho: float, rho_dot: float
 ) -> AxisResult:
     k_eta = P.k_eta
+    # every power's result declared float (float ** float is untyped, and the compiled simulator,
+    # hil_mock/native.py, would do the arithmetic after it on boxed objects); the bases are >= 0
     ae = abs(eta)
-    psi = 1.0 / (P.alpha * ae**P.e_c + P.beta)
+    ae_c: float = ae**P.e_c
+    psi = 1.0 / (P.alpha * ae_c + P.beta)
     pd = psi * deta
     apd = abs(pd)
-    s = eta + math.copysign(apd**P.e_qp, pd)
+    apd_qp: float = apd**P.e_qp
+    s = eta + math.copysign(apd_qp, pd)
     xi = s / (rho * k_s)
     clipped = False
     lo = -k_eta + P.xi_margin
@@ -287,19 +291,23 @@ def _ppc_axis(
         clipped = True
         xi = hi if xi >= hi else lo if xi <= lo else 0.0
     adeta = abs(deta)
-    r = adeta**P.e_r  # |η̇|^(q/p-1)
+    r: float = adeta**P.e_r  # |η̇|^(q/p-1)
     if adeta > P.mu_threshold:
         mu = 1.0
         w = 1.0 / r  # μ / |η̇|^(q/p-1)
     else:
         mu = r / P.sigma
         w = 1.0 / P.sigma
-    inv_lead = 1.0 / (P.e_qp * psi**P.e_r)  # [(q/p) ψ^(q/p-1)]^(-1); |ψη̇|^(q/p-1) = ψ^(q/p-1) |η̇|^(q/p-1)
+    psi_r: float = psi**P.e_r
+    inv_lead = 1.0 / (P.e_qp * psi_r)  # [(q/p) ψ^(q/p-1)]^(-1); |ψη̇|^(q/p-1) = ψ^(q/p-1) |η̇|^(q/p-1)
     b = (1.0 - xi) * (xi + k_eta)
     kxk2 = P.k_xi * k_eta * k_eta
-    u2 = inv_lead * (math.copysign(adeta**P.e_1mr, deta) - w * k_s * xi * (rho_dot - kxk2 * rho / b))
-    u3 = -P.alpha * P.e_c * math.copysign(ae**P.e_cm1, eta) * pd * pd
-    zeta = P.e_qp * apd**P.e_r * psi * k_eta * k_eta * xi * (k_eta + xi * xi) / (b * b * b * k_s * rho)
+    adeta_1mr: float = adeta**P.e_1mr
+    u2 = inv_lead * (math.copysign(adeta_1mr, deta) - w * k_s * xi * (rho_dot - kxk2 * rho / b))
+    ae_cm1: float = ae**P.e_cm1
+    u3 = -P.alpha * P.e_c * math.copysign(ae_cm1, eta) * pd * pd
+    apd_r: float = apd**P.e_r
+    zeta = P.e_qp * apd_r * psi * k_eta * k_eta * xi * (k_eta + xi * xi) / (b * b * b * k_s * rho)
     u = -(g + dhat * sat(P, zeta)) - (u2 + u3) / psi
     return u, s, xi, zeta, mu, clipped
 
