@@ -1,13 +1,13 @@
 """The simulator compiled with mypyc: the same source, built into C extension modules, for faster sweeps.
 
-    hil-mock sim --native --scenario paper-experiment     # builds once (about 50 s on 2 cores), then runs
+    hil-mock sim --native --scenario paper-experiment     # builds once (50-70 s on 2 cores), then runs
 
 mypyc (part of mypy) compiles type-annotated Python modules into C extensions with the same behaviour: the
 lockstep loop (``hil_mock.sim``), the plants, the sensors, the simulated network and the trace, and the
 core they run (the formation maths, the FT-PPC and its comparison law, the leader, the shaper, allocation,
 the values, the estimator's odometry and heading).
-On this project's 2-vCPU VM that took the paper experiment's loop from 1.23 to 0.72 s of CPU with a
-bit-identical report (``bench/bench_sim.py --native``; docs/simulator.md, "Compiled").
+On this project's 2-vCPU VM that took the paper experiment's loop from 1.34 to 0.56 s of CPU (82c35c4's:
+2.02 s) with a bit-identical report (``bench/bench_sim.py --native``; docs/simulator.md, "Compiled").
 
 The build is a private copy: the packages ``onboard``, ``firmware_protocol`` and ``hil_mock`` are copied,
 the modules of :data:`NATIVE_MODULES` compiled in the copy, and the copy kept under

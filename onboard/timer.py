@@ -41,8 +41,9 @@ default 0). When it was chosen, on this project's VM under SCHED_FIFO, a timerfd
 task 159-217 µs after the deadline at the median (a blocking read of the timerfd alone: ~55 µs; the event
 loop's two iterations the rest), and waking 200 µs early and spinning the remainder put the median lateness
 at 2-3 µs. Once the recorder's writer ran below the loop and the fleet's stand-ins below both, the timerfd
-alone gave a lateness p99 of 12-160 µs in the fleet, and the spin cost about a point of a core per robot
-(docs/daemon.md, "The tick's timing")."""
+alone gave a lateness p99 of 12-160 µs in the fleet on a quiet host (208-383 µs on a slower one, where the
+spin kept it at 26-122 µs), and the spin cost 1.0-2.5 points of a core per follower (docs/daemon.md, "The
+tick's timing")."""
 
 
 class TimerUnavailable(OSError):

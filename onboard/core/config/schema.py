@@ -227,9 +227,9 @@ class RatesConfig:
     tick runs at its phase with what has arrived); None: :meth:`neighbour_wait` picks it.
     ``tick_spin_s``: how long before each deadline the timerfd wakes the loop, which then spins on the clock
     up to it (:class:`onboard.timer.TimerFdSleeper`): hides a wake-up latency up to that long, at up to that
-    much CPU a tick. 0 (the default): no spin; the fleet's lateness p99 was 12-160 µs without it on this
-    project's VM, and the spin cost about a point of a core per robot (docs/daemon.md, "The tick's
-    timing")."""
+    much CPU a tick. 0 (the default): no spin; on this project's VM the fleet's lateness p99 without it was
+    12-160 µs on a quiet host and 208-383 µs on a slower one (26-122 µs with 0.0002 there), and the spin
+    cost 1.0-2.5 points of a core per follower (docs/daemon.md, "The tick's timing")."""
 
     control_hz: float = 100.0
     telemetry_hz: float = 200.0
