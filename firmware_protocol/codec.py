@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import binascii
 import struct
+import warnings
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import ClassVar
 
@@ -59,12 +61,10 @@ _CRC32C_TABLE = _CRC32C_TABLES[0]
 _WORDS = struct.Struct("<II")
 
 
-def crc32c(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
-    """CRC-32C (Castagnoli): poly 0x1EDC6F41 reflected (0x82F63B78), init and final XOR 0xFFFFFFFF.
-
-    ``crc`` is a previous result to continue from (as :func:`zlib.crc32`). Check value:
-    crc32c(b"123456789") == 0xE3069283. Eight bytes a step (slicing-by-8: eight table look-ups instead of
-    eight rounds of the byte loop), the rest byte by byte."""
+def crc32c_python(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
+    """:func:`crc32c` in the standard library only: eight bytes a step (slicing-by-8: eight table look-ups
+    instead of eight rounds of the byte loop), the rest byte by byte. The codec's CRC-32C where the C
+    implementation is not installed."""
     t0, t1, t2, t3, t4, t5, t6, t7 = _CRC32C_TABLES
     data = bytes(data)
     c = crc ^ 0xFFFF_FFFF
@@ -86,6 +86,38 @@ def crc32c(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
     for b in data:
         c = t0[(c ^ b) & 0xFF] ^ (c >> 8)
     return c ^ 0xFFFF_FFFF
+
+
+
+def _c_crc32c() -> Callable[[int, bytes | bytearray | memoryview], int] | None:
+    """google-crc32c's C extension's ``extend(crc, data)`` (SSE4.2 or ARMv8's CRC32 instructions where the
+    CPU has them), or None when it is not installed. Its package falls back to a pure-Python CRC with a
+    RuntimeWarning when its extension does not load; that one is slower than :func:`crc32c_python`, so only
+    the extension itself is taken, and the warning is not shown."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        try:
+            from google_crc32c.cext import extend
+        except ImportError:
+            return None
+    return extend  # type: ignore[no-any-return]
+
+
+_C_EXTEND = _c_crc32c()
+CRC32C_IMPLEMENTATION = "google-crc32c" if _C_EXTEND is not None else "python"
+"""Which CRC-32C :func:`crc32c` runs: ``google-crc32c`` (C) or ``python`` (:func:`crc32c_python`)."""
+
+
+def crc32c(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
+    """CRC-32C (Castagnoli): poly 0x1EDC6F41 reflected (0x82F63B78), init and final XOR 0xFFFFFFFF.
+
+    ``crc`` is a previous result to continue from (as :func:`zlib.crc32`). Check value:
+    crc32c(b"123456789") == 0xE3069283. Computed by google-crc32c's C extension when it is installed (a
+    runtime dependency of the robot's software: three frames a tick, 0.15 against 5-7 µs each in Python),
+    otherwise by :func:`crc32c_python`; both give the same value (tests/test_firmware_protocol.py)."""
+    if _C_EXTEND is not None:
+        return _C_EXTEND(crc, data)
+    return crc32c_python(data, crc)
 
 
 def frame_check(body: bytes) -> bytes:

@@ -15,7 +15,8 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 import firmware_protocol as fp
-from firmware_protocol.codec import check_len, crc32c
+from firmware_protocol import codec
+from firmware_protocol.codec import check_len, crc32c, crc32c_python
 from firmware_protocol.golden import VECTOR_DIR, build_vectors, edge_messages
 
 EDGE = edge_messages()
@@ -95,9 +96,32 @@ def test_cobs_encode_equals_the_windowed_reference(data: bytes) -> None:
 @settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
 @given(st.binary(max_size=300), st.integers(0, 0xFFFF_FFFF))
 def test_crc32c_equals_the_bytewise_reference(data: bytes, start: int) -> None:
-    assert crc32c(data) == _crc32c_bytewise(data)
-    assert crc32c(data[5:], crc32c(data[:5])) == _crc32c_bytewise(data)
-    assert crc32c(bytearray(data), start) == crc32c(memoryview(data), start)
+    for crc in (crc32c, crc32c_python):  # the one the codec runs (C, installed here) and the fallback
+        assert crc(data) == _crc32c_bytewise(data)
+        assert crc(data[5:], crc(data[:5])) == _crc32c_bytewise(data)
+        assert crc(bytearray(data), start) == crc(memoryview(data), start) == crc32c_python(data, start)
+
+
+def test_crc32c_runs_the_c_extension_where_the_runtime_dependencies_are_installed() -> None:
+    """google-crc32c is a runtime dependency: an environment installed from pyproject.toml (CI's, the
+    robots') computes the frame check in C, not in the Python fallback that is 30x slower a frame."""
+    assert codec.CRC32C_IMPLEMENTATION == "google-crc32c"
+
+
+def test_the_codec_falls_back_to_its_own_crc32c_without_the_c_extension() -> None:
+    """Without google-crc32c (its extension blocked from importing) the package still imports, with the
+    standard library only, computes the same checks, and says which CRC it runs (no warning printed)."""
+    code = (
+        "import sys; sys.modules['google_crc32c.cext'] = None;"
+        "import warnings; warnings.simplefilter('error');"
+        "import firmware_protocol as fp; from firmware_protocol import codec;"
+        "m = fp.TorqueCommand(torque_mnm=(1, -2, 3, -4), enable=True);"
+        "assert fp.Decoder().feed(fp.encode(m)) == [m];"
+        "print(codec.CRC32C_IMPLEMENTATION, hex(codec.crc32c(b'123456789')))"
+    )
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["python", "0xe3069283"]
 
 
 @settings(max_examples=400, suppress_health_check=[HealthCheck.too_slow])
