@@ -88,7 +88,6 @@ def crc32c_python(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
     return c ^ 0xFFFF_FFFF
 
 
-
 def _c_crc32c() -> Callable[[int, bytes | bytearray | memoryview], int] | None:
     """google-crc32c's C extension's ``extend(crc, data)`` (SSE4.2 or ARMv8's CRC32 instructions where the
     CPU has them), or None when it is not installed. Its package falls back to a pure-Python CRC with a

@@ -245,6 +245,8 @@ class Daemon:
             on_overrun=self._on_overrun,
             sleeper=self.sleeper,
             gate=self.gate,
+            prepare=self._prepare,
+            prepare_lead_s=cfg.rates.prepare_lead(),
         )
         self._overrun_logged: deque[float] = deque(maxlen=OVERRUN_LOGS_PER_S)
         self.overruns_not_logged = 0
@@ -527,12 +529,18 @@ class Daemon:
             return t_a + (now_mono - mono_a)
         return self.sm.t_s(now)
 
-    def _tick(self, now_mono: float, dt: float, lateness: float) -> None:
-        now = self._wall()
-        sm = self.sm
+    def _prepare(self, now_mono: float) -> None:
+        """``rates.prepare_lead_s`` before the tick: the states and the telemetry received so far, decoded and
+        folded in (each state judged at its arrival time, each frame in order, as the tick would), so that
+        the tick, which takes in only what arrives after this, publishes sooner after its start."""
         self.bus.deliver_states()
         for f in self.board.read(now_mono):
             self._on_frame(f)
+
+    def _tick(self, now_mono: float, dt: float, lateness: float) -> None:
+        now = self._wall()
+        sm = self.sm
+        self._prepare(now_mono)
         self._health(now, now_mono)
         if sm.state in (State.LINK, State.CALIBRATE, State.READY):
             self.board.configure(now_mono)

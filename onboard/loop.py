@@ -16,6 +16,11 @@ deadlines stay; what the controller uses is a state that arrived just before, no
 period (docs/daemon.md, "The tick's timing"). Lateness is then measured from the moment the tick was due:
 the release, the arrival that completed the inputs, or the end of the window.
 
+``prepare`` (optional) is called ``prepare_lead_s`` before each deadline that has not passed yet: the work
+that needs only what has arrived so far (the daemon decodes the telemetry and the states received) is done
+then, with the caches it warms, so that the tick itself, which picks up what arrives in between, gets to
+its output sooner after its deadline. The tick's lateness and ``dt_s`` are measured as without it.
+
 The clock and the sleep are parameters, so the tests drive the loop with a fake clock.
 """
 
@@ -218,12 +223,16 @@ class FixedRateLoop:
         on_overrun: Callable[[Overrun], None] | None = None,
         sleeper: Sleeper | None = None,
         gate: TickGate | None = None,
+        prepare: Callable[[float], None] | None = None,
+        prepare_lead_s: float = 0.0,
     ) -> None:
         """``phase``: called once at the start, returns the delay (s, in [0, period)) of the first deadline,
         e.g. to put this loop's ticks at a chosen phase of the wall clock; None: at once. ``on_overrun``: told
         of each overrun as it happens (when, how late, how long the work took). ``sleeper``: how the loop
         waits (default: asyncio's timers through ``sleep``). ``gate``: see the module's docstring; its
-        ``max_wait_s`` must be shorter than the period."""
+        ``max_wait_s`` must be shorter than the period. ``prepare``: called ``prepare_lead_s`` before each
+        deadline with the clock's time (see the module's docstring); ``prepare_lead_s`` must be in
+        [0, period), 0 or no ``prepare``: none."""
         if not rate_hz > 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
         self.period_s = 1.0 / rate_hz
@@ -240,6 +249,10 @@ class FixedRateLoop:
                 f"the gate's max_wait_s ({gate.max_wait_s}) must be < the period ({self.period_s})"
             )
         self._gate = gate
+        if not 0.0 <= prepare_lead_s < self.period_s:
+            raise ValueError(f"prepare_lead_s must be in [0, {self.period_s}), got {prepare_lead_s}")
+        self._prepare = prepare if prepare_lead_s > 0 else None
+        self._prepare_lead_s = prepare_lead_s
         self._stopping = False
 
     def stop(self) -> None:
@@ -252,7 +265,7 @@ class FixedRateLoop:
         k = 0  # index of the next deadline
         prev_start: float | None = None
         next_stats = t0 + self._stats_every_s
-        sleeper, gate = self._sleeper, self._gate
+        sleeper, gate, prepare, lead = self._sleeper, self._gate, self._prepare, self._prepare_lead_s
         if gate is not None:
             loop = asyncio.get_running_loop()
 
@@ -262,6 +275,13 @@ class FixedRateLoop:
             gate.bind(wake)
         while not self._stopping and (max_ticks is None or self.stats.ticks < max_ticks):
             deadline = t0 + k * period
+            if prepare is not None:
+                await sleeper.sleep_until(deadline - lead, wakeable=True)  # no spin: the deadline's is later
+                if self._stopping:
+                    break
+                now = self._clock()
+                if now < deadline:  # none when the deadline has passed (the first, after an overrun)
+                    prepare(now)
             await sleeper.sleep_until(deadline)
             if self._stopping:
                 break

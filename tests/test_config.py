@@ -273,6 +273,12 @@ CASES: list[tuple[str, Callable[[Data], None], str]] = [
     ("phase neg", _set(["rates", "phase_step_s"], -0.001), "rates.phase_step_s: expected a value >= 0"),
     ("wait neg", _set(["rates", "neighbour_wait_s"], -1e-3), "rates.neighbour_wait_s: expected a value >= 0"),
     ("spin neg", _set(["rates", "tick_spin_s"], -1e-4), "rates.tick_spin_s: expected a value >= 0"),
+    ("lead neg", _set(["rates", "prepare_lead_s"], -1e-4), "rates.prepare_lead_s: expected a value >= 0"),
+    (
+        "lead long",
+        _set(["rates", "prepare_lead_s"], 0.006),
+        "rates.prepare_lead_s: expected less than half a control period and 10 ms (5 ms), got 0.006",
+    ),
     (
         "spin long",
         _set(["rates", "tick_spin_s"], 0.005),
@@ -483,6 +489,16 @@ def test_the_arrival_gates_default_window_fits_the_control_period() -> None:
     data = _base()
     data["rates"] = {"control_hz": 1000, "telemetry_hz": 500, "physics_hz": 2000}
     assert parse_fleet(data, "f").rates.neighbour_wait() == pytest.approx(0.0004)
+
+
+def test_the_prepare_passs_default_lead_fits_the_control_period() -> None:
+    """Unset, rates.prepare_lead_s is 0.5 ms, but at most a twentieth of the period (a 1 kHz fleet loads)."""
+    assert RatesConfig().prepare_lead() == 0.0005
+    assert RatesConfig(control_hz=1000.0).prepare_lead() == pytest.approx(0.00005)
+    assert RatesConfig(prepare_lead_s=0.0).prepare_lead() == 0.0
+    data = _base()
+    data["rates"] = {"control_hz": 1000, "telemetry_hz": 500, "physics_hz": 2000}
+    assert parse_fleet(data, "f").rates.prepare_lead() == pytest.approx(0.00005)
 
 
 def test_error_is_a_value_error() -> None:

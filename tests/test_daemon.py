@@ -666,6 +666,18 @@ def test_the_tick_spin_comes_from_the_fleet_file() -> None:
     assert isinstance(d.sleeper, TimerFdSleeper) and d.sleeper._spin_s == 0.0002
 
 
+def test_the_prepare_pass_comes_from_the_fleet_file() -> None:
+    """rates.prepare_lead_s: 0.5 ms by default, the daemon's loop calls its prepare pass (the states and the
+    telemetry received so far) that long before each deadline; 0: no prepare pass."""
+    cfg = fleet("tcp/127.0.0.1:9", "dp")
+    assert cfg.rates.prepare_lead() == 0.0005
+    for rid in (0, 1):  # the leader too: its state is the first its out-neighbours wait for
+        d, _, _ = make(cfg, rid)
+        assert d.loop._prepare == d._prepare and d.loop._prepare_lead_s == 0.0005
+    d, _, _ = make(dataclasses.replace(cfg, rates=dataclasses.replace(cfg.rates, prepare_lead_s=0.0)), 1)
+    assert d.loop._prepare is None
+
+
 def test_overruns_are_logged_with_wall_clock_times_at_most_ten_a_second(capsys: Any) -> None:
     from onboard.loop import Overrun
 

@@ -119,7 +119,9 @@ def test_the_codec_falls_back_to_its_own_crc32c_without_the_c_extension() -> Non
         "assert fp.Decoder().feed(fp.encode(m)) == [m];"
         "print(codec.CRC32C_IMPLEMENTATION, hex(codec.crc32c(b'123456789')))"
     )
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent)
+    r = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent
+    )
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["python", "0xe3069283"]
 

@@ -270,3 +270,98 @@ def test_arrival_gate_wakes_only_when_armed_and_complete() -> None:
     g.arrived(1, 6.2)  # already complete: nothing more
     assert woken == [1]
     assert ArrivalGate((), 0.0).ready_at() == float("-inf")  # a robot without in-neighbours never waits
+
+
+# ----------------------------------------------------------------------------- the prepare pass
+
+
+class StepSleeper:
+    """A sleeper on the fake clock: jumps to each deadline (a fixed wake-up lag after it), and notes each
+    sleep as (deadline - 1000 s in ms, wakeable)."""
+
+    def __init__(self, clk: FakeClock) -> None:
+        self.clk = clk
+        self.sleeps: list[tuple[float, bool]] = []
+
+    async def sleep_until(self, deadline_s: float, *, wakeable: bool = False) -> None:
+        self.sleeps.append((round((deadline_s - 1000.0) * 1e3, 6), wakeable))
+        if deadline_s > self.clk.t:
+            self.clk.t = deadline_s + self.clk.lag_s
+
+    def wake(self) -> None:
+        pass
+
+    def close(self) -> None:
+        pass
+
+
+def prepared_run(
+    lead_s: float, prepare_work_s: float, n: int, lag_s: float = 0.0
+) -> tuple[list[tuple[str, float]], list[float], StepSleeper]:
+    clk = FakeClock(lag_s)
+    sl = StepSleeper(clk)
+    calls: list[tuple[str, float]] = []
+    lates: list[float] = []
+
+    def prepare(now: float) -> None:
+        calls.append(("prepare", round((now - 1000.0) * 1e3, 6)))
+        clk.t += prepare_work_s
+
+    def tick(now: float, dt: float, late: float) -> None:
+        calls.append(("tick", round((now - 1000.0) * 1e3, 6)))
+        lates.append(round(late * 1e6, 3))
+        clk.t += 0.001
+
+    lp = FixedRateLoop(100.0, tick, clock=clk, sleeper=sl, prepare=prepare, prepare_lead_s=lead_s)
+    run(lp, n)
+    return calls, lates, sl
+
+
+def test_prepare_runs_its_lead_before_each_deadline_and_the_tick_stays_on_its_deadline() -> None:
+    calls, lates, sl = prepared_run(0.0005, 0.0002, 3)
+    # the first deadline is the loop's start: no time to prepare before it
+    assert calls == [("tick", 0.0), ("prepare", 9.5), ("tick", 10.0), ("prepare", 19.5), ("tick", 20.0)]
+    assert lates == [0.0, 0.0, 0.0]
+    # the sleep to the prepare pass is a wakeable one (no spin: only the deadline's sleep spins)
+    assert sl.sleeps[2:4] == [(9.5, True), (10.0, False)]
+
+
+def test_a_prepare_pass_longer_than_its_lead_makes_the_tick_late_by_the_excess() -> None:
+    calls, lates, _ = prepared_run(0.0005, 0.0008, 3)
+    assert calls == [("tick", 0.0), ("prepare", 9.5), ("tick", 10.3), ("prepare", 19.5), ("tick", 20.3)]
+    assert lates == [0.0, 300.0, 300.0]  # counted from the deadline, as any late start
+
+
+def test_no_prepare_pass_once_its_deadline_has_passed() -> None:
+    # a 1 ms wake-up lag: the prepare pass wakes 0.5 ms after the deadline and leaves the work to the tick
+    calls, lates, _ = prepared_run(0.0005, 0.0002, 3, lag_s=0.001)
+    assert calls == [("tick", 0.0), ("tick", 10.5), ("tick", 20.5)]
+    assert lates == [0.0, 500.0, 500.0]
+
+
+def test_no_prepare_pass_without_a_lead_and_a_lead_must_be_shorter_than_the_period() -> None:
+    calls, _, sl = prepared_run(0.0, 0.0002, 2)
+    assert calls == [("tick", 0.0), ("tick", 10.0)]
+    assert sl.sleeps == [(0.0, False), (10.0, False)]
+    for bad in (0.01, -0.0001):
+        with pytest.raises(ValueError, match="prepare_lead_s"):
+            FixedRateLoop(100.0, lambda now, dt, late: None, prepare=lambda now: None, prepare_lead_s=bad)
+
+
+def test_a_follower_prepares_before_the_release_and_ticks_when_its_gate_completes() -> None:
+    clk = FakeClock()
+    sl = GateSleeper(clk, [*on_time(0), (1000.0105, 1), (1000.012, 2)])
+    gate = ArrivalGate((1, 2), 0.004)
+    sl.gate = gate
+    calls: list[tuple[str, float]] = []
+    lp = FixedRateLoop(
+        100.0,
+        lambda now, dt, late: calls.append(("tick", round((now - 1000.0) * 1e3, 6))),
+        clock=clk,
+        sleeper=sl,
+        gate=gate,
+        prepare=lambda now: calls.append(("prepare", round((now - 1000.0) * 1e3, 6))),
+        prepare_lead_s=0.0005,
+    )
+    run(lp, 2)
+    assert calls == [("tick", 0.0), ("prepare", 9.5), ("tick", 12.0)]

@@ -214,6 +214,11 @@ DEFAULT_NEIGHBOUR_WAIT_S = 0.004
 period)."""
 
 
+DEFAULT_PREPARE_LEAD_S = 0.0005
+"""The prepare pass's lead when ``rates.prepare_lead_s`` is not given (at most a twentieth of the control
+period): longer than the pass takes on a cold cache (0.1-0.25 ms measured in the fleet) plus a wake-up."""
+
+
 @dataclass(frozen=True)
 class RatesConfig:
     """Rates, and the daemon's tick timing (docs/daemon.md, "The tick's timing").
@@ -229,7 +234,13 @@ class RatesConfig:
     up to it (:class:`onboard.timer.TimerFdSleeper`): hides a wake-up latency up to that long, at up to that
     much CPU a tick. 0 (the default): no spin; on this project's VM the fleet's lateness p99 without it was
     12-160 µs on a quiet host and 208-383 µs on a slower one (26-122 µs with 0.0002 there), and the spin
-    cost 1.0-2.5 points of a core per follower (docs/daemon.md, "The tick's timing")."""
+    cost 1.0-2.5 points of a core per follower (docs/daemon.md, "The tick's timing").
+    ``prepare_lead_s``: how long before each deadline the daemon decodes the telemetry and the neighbours'
+    states received so far and updates the estimate with them (:class:`onboard.loop.FixedRateLoop`'s
+    ``prepare``); the tick then folds in only what arrived since, and publishes the own state sooner after its
+    start (the stamp is still the tick's start): the senders' put delay 0.39-0.48 -> 0.22-0.24 ms and the
+    arrival age 1.36-1.61x -> 0.91-1.07x raw Zenoh in the fleet, at the same CPU. 0: no such pass; None:
+    :meth:`prepare_lead` picks it (docs/daemon.md, "The tick's timing")."""
 
     control_hz: float = 100.0
     telemetry_hz: float = 200.0
@@ -237,6 +248,14 @@ class RatesConfig:
     phase_step_s: float = 0.002
     neighbour_wait_s: float | None = None
     tick_spin_s: float = 0.0
+    prepare_lead_s: float | None = None
+
+    def prepare_lead(self) -> float:
+        """The prepare pass's lead (s): ``prepare_lead_s``, or if unset :data:`DEFAULT_PREPARE_LEAD_S` but at
+        most a twentieth of the control period (the lead of a 100 Hz fleet)."""
+        if self.prepare_lead_s is not None:
+            return self.prepare_lead_s
+        return min(DEFAULT_PREPARE_LEAD_S, 0.05 / self.control_hz)
 
     def neighbour_wait(self) -> float:
         """The gate's window (s): ``neighbour_wait_s``, or if unset :data:`DEFAULT_NEIGHBOUR_WAIT_S` but at

@@ -171,6 +171,7 @@ _CHECKS: dict[type, dict[str, _Check]] = {
         "phase_step_s": _NON_NEGATIVE,
         "neighbour_wait_s": _NON_NEGATIVE,
         "tick_spin_s": _NON_NEGATIVE,
+        "prepare_lead_s": _NON_NEGATIVE,
     },
     SerialConfig: {
         "device": _NON_EMPTY,
@@ -510,12 +511,14 @@ def _check_rates(cfg: FleetConfig) -> None:
             "rates.neighbour_wait_s",
             f"expected less than one control period ({period_ms:g} ms), got {r.neighbour_wait_s}",
         )
-    if r.tick_spin_s >= min(0.01, 0.5 / r.control_hz):
-        _fail(
-            "rates.tick_spin_s",
-            f"expected less than half a control period and 10 ms ({min(10.0, period_ms / 2):g} ms), "
-            f"got {r.tick_spin_s}",
-        )
+    for name in ("tick_spin_s", "prepare_lead_s"):
+        value = getattr(r, name)
+        if value is not None and value >= min(0.01, 0.5 / r.control_hz):
+            _fail(
+                f"rates.{name}",
+                f"expected less than half a control period and 10 ms ({min(10.0, period_ms / 2):g} ms), "
+                f"got {value}",
+            )
     if cfg.serial.watchdog_ms <= period_ms:
         _fail(
             "serial.watchdog_ms",
