@@ -7,7 +7,8 @@ put the tick lateness p99 at 1.0-2.1 ms whatever the load (docs/daemon.md, "The 
 :class:`TimerFdSleeper` arms a Linux ``timerfd`` on CLOCK_MONOTONIC (the clock of :func:`time.monotonic`)
 at the absolute deadline (TFD_TIMER_ABSTIME: no drift from the time it takes to arm it) and lets the event
 loop read its descriptor: the wake-up comes from the kernel's high-resolution timer. One ``timerfd_settime``
-and one ``read`` per sleep; no spinning, so no CPU is spent waiting. The calling thread's timer slack (50 µs
+and one ``read`` per sleep; no spinning, so no CPU is spent waiting. A plain sleep shorter than
+:data:`BLOCK_BELOW_S` blocks the thread instead. The calling thread's timer slack (50 µs
 by default for SCHED_OTHER) is set to 1 µs where permitted (``prctl(PR_SET_TIMERSLACK)``).
 
 :class:`AsyncioSleeper` is the portable fallback (and what the tests of the loop's logic use with a fake
@@ -35,6 +36,13 @@ TFD_CLOEXEC = 0o2000000
 TFD_TIMER_ABSTIME = 1
 PR_SET_TIMERSLACK = 29
 TIMER_SLACK_NS = 1000
+BLOCK_BELOW_S = 0.001
+"""A plain (not wakeable) sleep shorter than this blocks the loop's thread in ``clock_nanosleep`` (Python's
+:func:`time.sleep`, the interpreter lock released) instead of a timerfd round trip through the event loop:
+the sleep from the prepare pass to its deadline (``rates.prepare_lead_s``, 0.5 ms) wakes without the event
+loop's two iterations (159-217 µs of a timerfd wake-up's median latency on this project's VM, a blocking
+wait ~55 µs; see :data:`TICK_SPIN_S`), and costs a syscall instead of a second wake-up of the loop. The event
+loop's other callbacks wait at most this long; a wakeable sleep (the neighbour gate's) never blocks."""
 TICK_SPIN_S = 0.0002
 """The spin ``bench/bench_daemon.py`` compares (the daemon's is the fleet file's ``rates.tick_spin_s``,
 default 0). When it was chosen, on this project's VM under SCHED_FIFO, a timerfd wake-up reached the Python
@@ -166,7 +174,11 @@ class TimerFdSleeper:
         spin = 0.0 if wakeable else self._spin_s
         clock = self._clock
         wake_at = deadline_s - spin
-        if wake_at > clock():
+        if not wakeable and wake_at - clock() < BLOCK_BELOW_S:
+            rest = wake_at - clock()
+            if rest > 0:
+                time.sleep(rest)  # clock_nanosleep on CLOCK_MONOTONIC: never wakes before ``rest`` passed
+        elif wake_at > clock():
             loop = self._attach()
             fut = self._pending.begin(loop, wakeable)
             self._deadline = wake_at

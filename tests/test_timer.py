@@ -32,6 +32,37 @@ def test_timerfd_sleeps_until_the_absolute_deadline_never_before() -> None:
 
 
 @linux
+def test_a_short_plain_sleep_blocks_the_thread_instead_of_arming_the_timer() -> None:
+    """Below BLOCK_BELOW_S a plain sleep is a clock_nanosleep in the loop's thread (never early, no event-loop
+    iteration); a wakeable one still goes through the timerfd, so that a wake can end it."""
+    from onboard.timer import BLOCK_BELOW_S
+
+    sl = TimerFdSleeper()
+    armed: list[float] = []
+    arm = sl._arm
+    sl._arm = lambda d: (armed.append(d), arm(d))[1]  # type: ignore[method-assign]
+
+    async def main() -> list[float]:
+        late = []
+        for step in (0.0003, BLOCK_BELOW_S / 2):
+            deadline = time.monotonic() + step
+            await sl.sleep_until(deadline)
+            late.append(time.monotonic() - deadline)
+        assert armed == []  # neither armed the timerfd
+        deadline = time.monotonic() + 0.0003
+        await sl.sleep_until(deadline, wakeable=True)
+        late.append(time.monotonic() - deadline)
+        assert armed == [deadline]
+        return late
+
+    try:
+        late = asyncio.run(main())
+    finally:
+        sl.close()
+    assert min(late) >= 0.0
+
+
+@linux
 def test_timerfd_past_deadline_returns_at_once_and_wake_ends_only_wakeable_sleeps() -> None:
     sl = TimerFdSleeper()
 
