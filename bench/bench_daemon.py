@@ -54,7 +54,7 @@ import zenoh
 
 from onboard import wire
 from onboard.bus.config import router_config, session_config
-from onboard.core.config import ZenohConfig
+from onboard.core.config import DEFAULT_PREPARE_LEAD_S, ZenohConfig
 from onboard.core.formation import Formation, initial_states
 from onboard.core.neighbours import NeighbourState
 from onboard.core.robot import FollowerController, LeaderController
@@ -474,9 +474,19 @@ def main() -> None:
             lambda: TimerFdSleeper(spin_s=TICK_SPIN_S),
         ),
     ]
+    sleepers.append(
+        (
+            f"timerfd to {DEFAULT_PREPARE_LEAD_S * 1e3:g} ms before, an empty prepare pass, then a blocking "
+            "sleep (rates.prepare_lead_s)",
+            TimerFdSleeper,
+        )
+    )
     for name, make in sleepers:
         sl = make()
-        lp = FixedRateLoop(100.0, lambda now, dt, late: fstep(), sleeper=sl)  # with a real follower step
+        lead = DEFAULT_PREPARE_LEAD_S if "prepare" in name else 0.0
+        lp = FixedRateLoop(  # with a real follower step
+            100.0, lambda now, dt, late: fstep(), sleeper=sl, prepare=lambda now: None, prepare_lead_s=lead
+        )
         c0, w0 = cpu_s(), time.monotonic()
         asyncio.run(lp.run(max_ticks=ticks))
         cpu = (cpu_s() - c0) / (time.monotonic() - w0) * 100

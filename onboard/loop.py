@@ -50,11 +50,17 @@ class LoopSnapshot:
     dt_max_ms: float  # since the start
     gate_waits: int = 0  # ticks whose inputs were not all there at the release (waited for them)
     gate_timeouts: int = 0  # of those, ticks released at the end of the window without them
+    prepares: int = 0  # prepare passes run
+    prepares_skipped: int = 0  # none: its deadline had passed when the pass woke (its tick did the work)
+    prepares_late: int = 0  # passes that ended after their deadline (the tick started late by the excess)
 
     def as_dict(self) -> dict[str, float | int]:
         return {
             "gate_waits": self.gate_waits,
             "gate_timeouts": self.gate_timeouts,
+            "prepares": self.prepares,
+            "prepares_skipped": self.prepares_skipped,
+            "prepares_late": self.prepares_late,
             "ticks": self.ticks,
             "overruns": self.overruns,
             "skipped": self.skipped,
@@ -81,6 +87,9 @@ class LoopStats:
         self.dt_max_s = 0.0
         self.gate_waits = 0
         self.gate_timeouts = 0
+        self.prepares = 0
+        self.prepares_skipped = 0
+        self.prepares_late = 0
         self._lateness: deque[float] = deque(maxlen=window)
         self._starts: deque[float] = deque(maxlen=window)
 
@@ -106,6 +115,9 @@ class LoopStats:
             dt_max_ms=self.dt_max_s * 1e3,
             gate_waits=self.gate_waits,
             gate_timeouts=self.gate_timeouts,
+            prepares=self.prepares,
+            prepares_skipped=self.prepares_skipped,
+            prepares_late=self.prepares_late,
         )
 
 
@@ -282,6 +294,11 @@ class FixedRateLoop:
                 now = self._clock()
                 if now < deadline:  # none when the deadline has passed (the first, after an overrun)
                     prepare(now)
+                    self.stats.prepares += 1
+                    if self._clock() > deadline:
+                        self.stats.prepares_late += 1
+                elif k:
+                    self.stats.prepares_skipped += 1
             await sleeper.sleep_until(deadline)
             if self._stopping:
                 break

@@ -297,7 +297,7 @@ class StepSleeper:
 
 def prepared_run(
     lead_s: float, prepare_work_s: float, n: int, lag_s: float = 0.0
-) -> tuple[list[tuple[str, float]], list[float], StepSleeper]:
+) -> tuple[list[tuple[str, float]], list[float], StepSleeper, FixedRateLoop]:
     clk = FakeClock(lag_s)
     sl = StepSleeper(clk)
     calls: list[tuple[str, float]] = []
@@ -314,33 +314,40 @@ def prepared_run(
 
     lp = FixedRateLoop(100.0, tick, clock=clk, sleeper=sl, prepare=prepare, prepare_lead_s=lead_s)
     run(lp, n)
-    return calls, lates, sl
+    return calls, lates, sl, lp
 
 
 def test_prepare_runs_its_lead_before_each_deadline_and_the_tick_stays_on_its_deadline() -> None:
-    calls, lates, sl = prepared_run(0.0005, 0.0002, 3)
+    calls, lates, sl, lp = prepared_run(0.0005, 0.0002, 3)
     # the first deadline is the loop's start: no time to prepare before it
     assert calls == [("tick", 0.0), ("prepare", 9.5), ("tick", 10.0), ("prepare", 19.5), ("tick", 20.0)]
     assert lates == [0.0, 0.0, 0.0]
     # the sleep to the prepare pass is a wakeable one (no spin: only the deadline's sleep spins)
     assert sl.sleeps[2:4] == [(9.5, True), (10.0, False)]
+    s = lp.stats.snapshot()
+    assert (s.prepares, s.prepares_skipped, s.prepares_late) == (2, 0, 0)
+    assert s.as_dict()["prepares"] == 2
 
 
 def test_a_prepare_pass_longer_than_its_lead_makes_the_tick_late_by_the_excess() -> None:
-    calls, lates, _ = prepared_run(0.0005, 0.0008, 3)
+    calls, lates, _, lp = prepared_run(0.0005, 0.0008, 3)
     assert calls == [("tick", 0.0), ("prepare", 9.5), ("tick", 10.3), ("prepare", 19.5), ("tick", 20.3)]
     assert lates == [0.0, 300.0, 300.0]  # counted from the deadline, as any late start
+    s = lp.stats.snapshot()
+    assert (s.prepares, s.prepares_skipped, s.prepares_late) == (2, 0, 2)
 
 
 def test_no_prepare_pass_once_its_deadline_has_passed() -> None:
     # a 1 ms wake-up lag: the prepare pass wakes 0.5 ms after the deadline and leaves the work to the tick
-    calls, lates, _ = prepared_run(0.0005, 0.0002, 3, lag_s=0.001)
+    calls, lates, _, lp = prepared_run(0.0005, 0.0002, 3, lag_s=0.001)
     assert calls == [("tick", 0.0), ("tick", 10.5), ("tick", 20.5)]
     assert lates == [0.0, 500.0, 500.0]
+    s = lp.stats.snapshot()
+    assert (s.prepares, s.prepares_skipped, s.prepares_late) == (0, 2, 0)  # the first deadline is not counted
 
 
 def test_no_prepare_pass_without_a_lead_and_a_lead_must_be_shorter_than_the_period() -> None:
-    calls, _, sl = prepared_run(0.0, 0.0002, 2)
+    calls, _, sl, _ = prepared_run(0.0, 0.0002, 2)
     assert calls == [("tick", 0.0), ("tick", 10.0)]
     assert sl.sleeps == [(0.0, False), (10.0, False)]
     for bad in (0.01, -0.0001):

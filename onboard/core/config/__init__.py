@@ -7,6 +7,7 @@ Pure: reading the file and its YAML is the shell's (:mod:`onboard.fleetfile`: ``
 
 from onboard.core.config.schema import (
     DEFAULT_NEIGHBOUR_WAIT_S,
+    DEFAULT_PREPARE_LEAD_S,
     WHEELS,
     ControllerConfig,
     FailsafeConfig,
@@ -35,6 +36,7 @@ from onboard.core.config.validation import SERIAL_BAUD_MAX, SERIAL_BAUD_MIN, Fle
 
 __all__ = [
     "DEFAULT_NEIGHBOUR_WAIT_S",
+    "DEFAULT_PREPARE_LEAD_S",
     "SERIAL_BAUD_MAX",
     "SERIAL_BAUD_MIN",
     "WHEELS",
