@@ -108,6 +108,13 @@ def test_crc32c_runs_the_c_extension_where_the_runtime_dependencies_are_installe
     assert codec.CRC32C_IMPLEMENTATION == "google-crc32c"
 
 
+def _python(code: str) -> subprocess.CompletedProcess[str]:
+    """``code`` in a fresh interpreter (what it imports is its own), from the tests' directory."""
+    return subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent
+    )
+
+
 def test_the_codec_falls_back_to_its_own_crc32c_without_the_c_extension() -> None:
     """Without google-crc32c (its extension blocked from importing) the package still imports, with the
     standard library only, computes the same checks, and says which CRC it runs (no warning printed)."""
@@ -119,9 +126,7 @@ def test_the_codec_falls_back_to_its_own_crc32c_without_the_c_extension() -> Non
         "assert fp.Decoder().feed(fp.encode(m)) == [m];"
         "print(codec.CRC32C_IMPLEMENTATION, hex(codec.crc32c(b'123456789')))"
     )
-    r = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent
-    )
+    r = _python(code)
     assert r.returncode == 0, r.stderr
     assert r.stdout.split() == ["python", "0xe3069283"]
 
@@ -450,9 +455,7 @@ def test_package_imports_no_io_modules() -> None:
         "bad=[m for m in ('asyncio','serial','onboard','hil_mock') if m in sys.modules];"
         "print(bad); sys.exit(1 if bad else 0)"
     )
-    r = subprocess.run(
-        [sys.executable, "-c", code], capture_output=True, text=True, cwd=Path(__file__).parent
-    )
+    r = _python(code)
     assert r.returncode == 0, r.stdout + r.stderr
 
 
