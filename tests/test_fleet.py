@@ -142,6 +142,12 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
             assert robot[key] is not None, (rid, key)
         assert robot["crc_errors"] == 0 and robot["resyncs"] == 0, rid
         assert robot["sd_ready"] and robot["sd_watchdog_misses"] == 0, rid
+        # one prepare pass before every tick of the run, run or skipped (its deadline passed: the host's),
+        # give or take the last period; late ones are counted among those run
+        n_ticks = robot["loop_ticks"]
+        assert n_ticks >= 0.99 * ticks, (rid, n_ticks)
+        ran, late, skipped = robot["prepares"], robot["prepares_late"], robot["prepares_skipped"]
+        assert abs(ran + skipped - n_ticks) <= 1 and late <= ran, (rid, ran, late, skipped, n_ticks)
         if rid != str(EXPERIMENT.leader_id):
             assert robot["neighbour_age_p99_ms"] < 1000 * EXPERIMENT.failsafe.neighbour_timeout_s, rid
         # every robot ran to the end (a follower may see the leader's stop at the end before its own)

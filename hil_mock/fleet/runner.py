@@ -847,8 +847,14 @@ class FleetRun:
             "neighbour_arrival_age_p99_ms",
             "state_put_delay_p50_ms",
             "state_put_delay_p99_ms",
+            "gate_waits",
+            "gate_timeouts",
+            "prepares",
+            "prepares_late",
+            "prepares_skipped",
         ):
             out[k] = stopped[-1].get(k) if stopped else None
+        out["loop_ticks"] = stopped[-1].get("ticks") if stopped else None  # from RUNNING on, as the above
         st = self._last_status.get(rid)
         if st is not None:
             loop = st.get("loop") or {}
