@@ -466,24 +466,23 @@ def main() -> None:
         f"p99 {pct(bare, 0.99):.0f} µs, max {max(bare):.0f} µs; CPU {bare_cpu:.2f} % of a core "
         f"(scheduling: {sched_name()})"
     )
-    sleepers: list[tuple[str, Callable[[], Sleeper]]] = [
-        ("asyncio timers (the loop before timerfd)", AsyncioSleeper),
-        ("timerfd", TimerFdSleeper),
+    sleepers: list[tuple[str, Callable[[], Sleeper], float]] = [  # (name, sleeper, prepare pass's lead)
+        ("asyncio timers (the loop before timerfd)", AsyncioSleeper, 0.0),
+        ("timerfd", TimerFdSleeper, 0.0),
         (
             f"timerfd + {TICK_SPIN_S * 1e6:.0f} µs spin (rates.tick_spin_s)",
             lambda: TimerFdSleeper(spin_s=TICK_SPIN_S),
+            0.0,
         ),
-    ]
-    sleepers.append(
         (
             f"timerfd to {DEFAULT_PREPARE_LEAD_S * 1e3:g} ms before, an empty prepare pass, then a blocking "
             "sleep (rates.prepare_lead_s)",
             TimerFdSleeper,
-        )
-    )
-    for name, make in sleepers:
+            DEFAULT_PREPARE_LEAD_S,
+        ),
+    ]
+    for name, make, lead in sleepers:
         sl = make()
-        lead = DEFAULT_PREPARE_LEAD_S if "prepare" in name else 0.0
         lp = FixedRateLoop(  # with a real follower step
             100.0, lambda now, dt, late: fstep(), sleeper=sl, prepare=lambda now: None, prepare_lead_s=lead
         )

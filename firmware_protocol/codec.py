@@ -112,8 +112,9 @@ def crc32c(data: bytes | bytearray | memoryview, crc: int = 0) -> int:
 
     ``crc`` is a previous result to continue from (as :func:`zlib.crc32`). Check value:
     crc32c(b"123456789") == 0xE3069283. Computed by google-crc32c's C extension when it is installed (a
-    runtime dependency of the robot's software: three frames a tick, 0.15 against 5-7 µs each in Python),
-    otherwise by :func:`crc32c_python`; both give the same value (tests/test_firmware_protocol.py)."""
+    runtime dependency of the robot's software: three frames a tick; 0.15 µs a frame against 2.8-10.4 µs
+    for 9-64 bytes in Python, timeit), otherwise by :func:`crc32c_python`; both give the same value
+    (tests/test_firmware_protocol.py)."""
     if _C_EXTEND is not None:
         return _C_EXTEND(crc, data)
     return crc32c_python(data, crc)

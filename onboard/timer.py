@@ -174,11 +174,11 @@ class TimerFdSleeper:
         spin = 0.0 if wakeable else self._spin_s
         clock = self._clock
         wake_at = deadline_s - spin
-        if not wakeable and wake_at - clock() < BLOCK_BELOW_S:
-            rest = wake_at - clock()
+        rest = wake_at - clock()
+        if not wakeable and rest < BLOCK_BELOW_S:
             if rest > 0:
                 time.sleep(rest)  # clock_nanosleep on CLOCK_MONOTONIC: never wakes before ``rest`` passed
-        elif wake_at > clock():
+        elif rest > 0:
             loop = self._attach()
             fut = self._pending.begin(loop, wakeable)
             self._deadline = wake_at

@@ -104,7 +104,7 @@ def test_crc32c_equals_the_bytewise_reference(data: bytes, start: int) -> None:
 
 def test_crc32c_runs_the_c_extension_where_the_runtime_dependencies_are_installed() -> None:
     """google-crc32c is a runtime dependency: an environment installed from pyproject.toml (CI's, the
-    robots') computes the frame check in C, not in the Python fallback that is 30x slower a frame."""
+    robots') computes the frame check in C, not in the Python fallback that is 20-70x slower a frame."""
     assert codec.CRC32C_IMPLEMENTATION == "google-crc32c"
 
 

@@ -216,7 +216,9 @@ period)."""
 
 DEFAULT_PREPARE_LEAD_S = 0.0005
 """The prepare pass's lead when ``rates.prepare_lead_s`` is not given (at most a twentieth of the control
-period): longer than the pass takes on a cold cache (0.1-0.25 ms measured in the fleet) plus a wake-up."""
+period): the pass's work on a cold cache (telemetry, estimator, neighbour states: 218 µs of CPU a tick in
+``bench/bench_daemon.py --tick-cpu --pace-ms 9``) plus the wake-up's latency; in a 30 s fleet 20-51 of about
+3050 passes per robot ended after their deadline (``loop.prepares_late``)."""
 
 
 @dataclass(frozen=True)
