@@ -7,7 +7,8 @@ figures.
 SIGTERM or SIGINT ends the run early and cleanly (every daemon gets SIGTERM as from systemd, then the mocks
 and the router); the report then covers the run so far. Exit codes: 0 the run completed and every process
 exited cleanly; 1 a process did not exit cleanly, or with ``--check`` the funnel or the leader's place was
-lost; 2 a usage or fleet-file error; 3 the fleet could not be brought up; 128+N after signal N.
+lost, a loop overran or a robot stopped before the end; 2 a usage or fleet-file error; 3 the fleet could not
+be brought up; 128+N after signal N.
 """
 
 from __future__ import annotations
@@ -229,7 +230,8 @@ def register(sub: Any) -> None:
     p.add_argument(
         "--check",
         action="store_true",
-        help="exit 1 unless the funnel held, the leader stayed in front and no loop overran",
+        help="exit 1 unless the funnel held, the leader stayed in front, no loop overran and no robot "
+        "stopped before the end",
     )
     p.add_argument(
         "--realtime",
@@ -352,6 +354,10 @@ def run(args: argparse.Namespace) -> int:
     if not args.quiet:
         print(format_table(report))
         print(_robots_table(report))
+    early = report.get("stopped_early")
+    if early is not None:  # the claims above then cover a fleet at zero torque: say so, even with --quiet
+        at = "" if early["at_s"] is None else f" left RUNNING at t = {early['at_s']:.2f} s"
+        print(f"hil-mock fleet: stopped early: robot {early['robot']}{at}: {early['cause']}", file=sys.stderr)
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
@@ -371,7 +377,10 @@ def run(args: argparse.Namespace) -> int:
     if result.exit_code:
         return result.exit_code
     if args.check and not (
-        report["funnel_held"] and report["leader_in_front"] and not report["overruns_total"]
+        report["funnel_held"]
+        and report["leader_in_front"]
+        and not report["overruns_total"]
+        and report.get("stopped_early") is None
     ):
         return 1
     return 0

@@ -157,6 +157,10 @@ def _unsent(sock: socket.socket) -> int:
     return int(struct.unpack("i", raw)[0])
 
 
+LOOP_GAPS_KEPT = 32
+"""How many of the mock's late loop passes (:class:`QemuCounters` ``loop_gaps``) its status keeps."""
+
+
 @dataclasses.dataclass
 class QemuCounters:
     starts: int = 0
@@ -171,6 +175,9 @@ class QemuCounters:
     passes: int = 0  # the loop's wake-ups
     loop_gaps_over_50ms: int = 0  # this process was not run for that long (a loaded host)
     max_loop_gap_ms: float = 0.0
+    # the first LOOP_GAPS_KEPT of those gaps: [wall clock at the gap's end (s), its length (ms)], to set
+    # against the daemons' journals and the run's start (a gap before the start costs nothing)
+    loop_gaps: list[list[float]] = dataclasses.field(default_factory=list)
     physics_steps: int = 0
     bytes_dropped_tx: int = 0
     bytes_corrupted_tx: int = 0
@@ -677,6 +684,8 @@ class QemuStm32(BoardShell):
         self.counters.passes += 1
         if gap_ms > timeout_s * 1e3 + 50.0:  # the wait itself is at most timeout_s
             self.counters.loop_gaps_over_50ms += 1
+            if len(self.counters.loop_gaps) < LOOP_GAPS_KEPT:
+                self.counters.loop_gaps.append([round(time.time(), 3), round(gap_ms, 1)])
         self.counters.max_loop_gap_ms = max(self.counters.max_loop_gap_ms, round(gap_ms, 1))
         self._fifo_news.clear()
         self._wait(now, [now + timeout_s])

@@ -76,6 +76,7 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
     assert rc == 0, (err[-3000:], r.get("processes"))
     assert r["sim_s"] == pytest.approx(EXPERIMENT.duration_s, abs=0.2)
     causes = {rid: (rb["stop_cause"], rb["stopped_at_unix_s"]) for rid, rb in r["robots"].items()}
+    assert r["stopped_early"] is None, (r["stopped_early"], causes)  # all ran until the runner's stop
     # the paper's claims, on the plants' true states
     assert r["funnel_held"], (causes, r["axes"])
     for key, axis in r["axes"].items():
@@ -199,6 +200,7 @@ def test_sigterm_mid_run_stops_every_process_cleanly_with_zero_torque_last(tmp_p
     assert t_done - t_term < 15.0
     r = json.loads(out.read_text())
     assert r["stopped_by"] == "SIGTERM"
+    assert r["stopped_early"] is None, r["stopped_early"]  # they stopped when the run was, not before
     _assert_clean(r)
     for rid, robot in r["robots"].items():
         assert robot["exit_code"] == 0, rid
@@ -221,6 +223,12 @@ def test_a_killed_neighbour_stops_its_followers_within_the_timeout(tmp_path: Pat
     timeout_s = EXPERIMENT.failsafe.neighbour_timeout_s
     followers = [i for i in (1, 2, 3) if leader in EXPERIMENT.in_neighbours(i)]
     assert followers == [1, 2]
+    early = r["stopped_early"]  # the first robot to see it go, named in the report with its cause
+    assert early is not None and early["robot"] in (1, 2, 3), early
+    assert 0.0 <= early["at_s"] - kill["t_s"] <= timeout_s, (early, kill)
+    assert f"stopped early: robot {early['robot']} left RUNNING at t = {early['at_s']:.2f} s" in err, err[
+        -2000:
+    ]
     for i in (1, 2, 3):  # its followers see it go; robot 3 by their halts, or by their states' status
         robot = r["robots"][str(i)]
         assert robot["stopped_at_unix_s"] is not None, i

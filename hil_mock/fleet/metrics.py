@@ -79,3 +79,39 @@ def recording_stats(
         "neighbour_age_p50_ms": _percentile(age_ms, 0.5),
         "neighbour_age_p99_ms": _percentile(age_ms, 0.99),
     }
+
+
+EARLY_STOP_S = 0.1
+"""A robot that left RUNNING more than this before the run's end stopped early (the runner's own stop
+command comes after the end; a signal's, after the runner saw the signal)."""
+
+
+def stopped_early(
+    robots: dict[str, dict[str, Any]], start_at_unix_s: float, duration_s: float
+) -> dict[str, Any] | None:
+    """The first robot of the report's ``robots`` to leave RUNNING before the run's end (``duration_s`` after
+    ``start_at_unix_s``), or that never reached it: ``{"robot", "at_s"`` (from the start; None: never
+    running) ``, "cause"}``; None when every robot ran to the end. A fleet that stopped early is at zero
+    torque from then on, so the run's claims say little about the controller (on a frictionless plant the
+    robots coast apart)."""
+    first: tuple[float, int, Any] | None = None
+    for rid, rb in robots.items():
+        if rb.get("running_at_unix_s") is None:
+            return {"robot": int(rid), "at_s": None, "cause": _why_not_running(rb, start_at_unix_s)}
+        at = rb.get("stopped_at_unix_s")
+        if at is None or at >= start_at_unix_s + duration_s - EARLY_STOP_S:
+            continue
+        if first is None or at < first[0]:
+            first = (at, int(rid), rb.get("stop_cause"))
+    if first is None:
+        return None
+    return {"robot": first[1], "at_s": round(first[0] - start_at_unix_s, 3), "cause": first[2]}
+
+
+def _why_not_running(rb: dict[str, Any], start_at_unix_s: float) -> str:
+    """The first transition of a robot that never ran, from the start on (e.g. ``READY -> READY: start
+    missed: ...``), or ``never RUNNING``."""
+    for e in rb.get("transitions") or []:
+        if (e.get("at_unix_s") or 0.0) >= start_at_unix_s:
+            return f"never RUNNING: {e.get('src')} -> {e.get('dst')}: {e.get('cause')}"
+    return "never RUNNING"

@@ -19,7 +19,7 @@ from typing import Any
 
 from hil_mock.control_socket import send_control
 from hil_mock.fleet.bus import FleetBus
-from hil_mock.fleet.metrics import read_journal, recording_stats
+from hil_mock.fleet.metrics import read_journal, recording_stats, stopped_early
 from hil_mock.fleet.notify import NotifyReceiver
 from hil_mock.fleet.options import (
     READY_TIMEOUT_S,
@@ -100,6 +100,7 @@ class FleetRun:
         self.start_at: float | None = None
         self.events: list[dict[str, Any]] = []
         self.stopped_by: str | None = None
+        self._run_end_unix = math.inf  # the run's end: its duration after the start, or when it was stopped
         self._last_status: dict[int, dict[str, Any]] = {}
         self._overruns_at_end: dict[int, int] = {}
         self._run_mono = (0.0, 0.0)  # monotonic start and end of the run
@@ -455,6 +456,7 @@ class FleetRun:
             if now >= t_stop + 0.3 or self._stop_requested():
                 if self._stop_requested():
                     self.stopped_by = self.stopped_by or "signal"
+                self._run_end_unix = min(now, t_stop)  # where a robot's stop would have been early
                 break
             for action in due(pending, t):
                 self._act(action, t)
@@ -702,6 +704,7 @@ class FleetRun:
         rep["stopped_by"] = self.stopped_by or "end of run"
         rep["events"] = self.events
         rep["robots"] = {str(rid): self._robot_metrics(rid, truths[rid]) for rid in self.ids}
+        rep["stopped_early"] = stopped_early(rep["robots"], self.start_at, self._run_end_unix - self.start_at)
         rep["processes"] = {c.name: c.stats.as_dict() for c in self.children()}
         total = sum(c.stats.cpu_percent for c in self.children() if c not in self.probes)
         rep["cpu_percent_total"] = round(total, 1)
@@ -809,6 +812,8 @@ class FleetRun:
             "telemetry_frames": data.get("board", {}).get("telemetry"),
             "mcu": data.get("mcu", "python"),
             "qemu_cpu_percent": data.get("qemu_cpu_percent"),
+            # an emulated board's late loop passes, [wall clock s, ms] (hil_mock/qemu_stm32.py)
+            "loop_gaps": data.get("board", {}).get("loop_gaps"),
         }
 
     def _robot_metrics(self, rid: int, truth: list[list[Any]]) -> dict[str, Any]:
