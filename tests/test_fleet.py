@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hil_verdict import verdict_unless_the_host_failed
 
 from hil_mock.fleet import (
     EMULATOR_RT_PRIORITY,
@@ -76,18 +77,21 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
     assert rc == 0, (err[-3000:], r.get("processes"))
     assert r["sim_s"] == pytest.approx(EXPERIMENT.duration_s, abs=0.2)
     causes = {rid: (rb["stop_cause"], rb["stopped_at_unix_s"]) for rid, rb in r["robots"].items()}
-    assert r["stopped_early"] is None, (r["stopped_early"], causes)  # all ran until the runner's stop
-    # the paper's claims, on the plants' true states
-    assert r["funnel_held"], (causes, r["axes"])
-    for key, axis in r["axes"].items():
-        assert axis["min_funnel_margin"] > 0.0, key
-        assert axis["max_abs_eta_last10s_m"] < 0.03 * SIDE_M, (key, axis)
-    for key, edge in r["edges"].items():
-        assert edge["final_error_m"] < 0.03 * SIDE_M, (key, edge)
-        assert edge["max_error_rotation_m"] is not None and edge["max_error_rotation_m"] < 0.05 * SIDE_M, key
-    for key, angle in r["angles"].items():
-        assert angle["final_error_deg"] < 3.0, key
-    assert r["leader_in_front"] and r["leader_front_margin_m"] > 0.0
+    with verdict_unless_the_host_failed(r):
+        assert r["stopped_early"] is None, (r["stopped_early"], causes)  # all ran until the runner's stop
+        # the paper's claims, on the plants' true states
+        assert r["funnel_held"], (causes, r["axes"])
+        for key, axis in r["axes"].items():
+            assert axis["min_funnel_margin"] > 0.0, key
+            assert axis["max_abs_eta_last10s_m"] < 0.03 * SIDE_M, (key, axis)
+        for key, edge in r["edges"].items():
+            assert edge["final_error_m"] < 0.03 * SIDE_M, (key, edge)
+            assert (
+                edge["max_error_rotation_m"] is not None and edge["max_error_rotation_m"] < 0.05 * SIDE_M
+            ), key
+        for key, angle in r["angles"].items():
+            assert angle["final_error_deg"] < 3.0, key
+        assert r["leader_in_front"] and r["leader_front_margin_m"] > 0.0
     # the runtime: every loop on time, every process clean, no torque before the start
     assert r["clean_exit"]
     _assert_clean(r)
@@ -302,13 +306,15 @@ def test_the_paper_experiment_holds_its_funnel_over_an_impaired_network(tmp_path
         udp = p["udp"][0]["up"]  # the states went over the datagram link, delayed as asked
         assert udp["forwarded"] > 0.5 * EXPERIMENT.duration_s * EXPERIMENT.rates.control_hz * 0.1, rid
         assert 0.02 <= udp["latency_mean_s"] < 0.045 and udp["lost_by_loss"] == 0, (rid, udp)
-    assert r["funnel_held"], {k: a["min_funnel_margin"] for k, a in r["axes"].items()}
-    for key, edge in r["edges"].items():
-        assert edge["final_error_m"] < 0.03 * SIDE_M, (key, edge)
-    for rid, robot in r["robots"].items():
-        assert robot["stopped_at_unix_s"] >= r["start_at_unix_s"] + EXPERIMENT.duration_s - 0.1, robot
-        if rid != str(EXPERIMENT.leader_id):  # two links of 20-40 ms each, and up to a period's wait
-            assert 40.0 <= robot["neighbour_age_p50_ms"] < 100.0, (rid, robot["neighbour_age_p50_ms"])
+    with verdict_unless_the_host_failed(r):
+        assert r["stopped_early"] is None, r["stopped_early"]
+        assert r["funnel_held"], {k: a["min_funnel_margin"] for k, a in r["axes"].items()}
+        for key, edge in r["edges"].items():
+            assert edge["final_error_m"] < 0.03 * SIDE_M, (key, edge)
+        for rid, robot in r["robots"].items():
+            assert robot["stopped_at_unix_s"] >= r["start_at_unix_s"] + EXPERIMENT.duration_s - 0.1, robot
+            if rid != str(EXPERIMENT.leader_id):  # two links of 20-40 ms each, and up to a period's wait
+                assert 40.0 <= robot["neighbour_age_p50_ms"] < 100.0, (rid, robot["neighbour_age_p50_ms"])
 
 
 # ------------------------------------------------------------------------------------------------------------

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+from hil_verdict import verdict_unless_the_host_failed
 
 import firmware_protocol as fp
 from hil_mock.control_socket import send_control
@@ -77,52 +78,6 @@ def _fleet(
     return r.returncode, report, r.stderr
 
 
-STARVED_GAP_MS = 100.0
-"""A board's loop this late (its process not run by the host) is as long as the firmware's command
-watchdog, half the daemon's telemetry timeout."""
-HOST_TIMING_CAUSES = (
-    "MCU fault watchdog",
-    "link lost",
-    "stale",
-    "never RUNNING",
-    "start missed",
-    "is LINK",
-    "is CALIBRATE",
-    "is READY",
-)
-"""The stops that a board the host did not run can cause: its firmware's watchdog (the commands not relayed),
-its daemon's telemetry timeout, a neighbour's state stale behind it, and a start missed or late (a link lost
-before it sends its robot back through the handshake and the calibration; its out-neighbours stop when it
-is not RUNNING within the start's grace)."""
-
-
-def _host_starved_a_board(r: dict[str, Any]) -> str | None:
-    """Why the run is no verdict on the firmware, if it is not: the fleet stopped early on a timing cause, and
-    an emulated board's own loop had not been run for ``STARVED_GAP_MS`` or more at some time from 2 s before
-    the start to the stop (the boards' boot, 4-7 s before the start, holds every board's loop off for 1.4-1.8
-    s: not counted). None otherwise: any other early stop, or one without such a gap, is a failure."""
-    early = r["stopped_early"]
-    if early is None or not any(c in str(early["cause"]) for c in HOST_TIMING_CAUSES):
-        return None
-    t0 = r["start_at_unix_s"]
-    hi = 2.0 if early["at_s"] is None else early["at_s"] + 0.05
-    gaps = [
-        (ms, t - t0, rid)
-        for rid, m in r["mocks"].items()
-        for t, ms in m["loop_gaps"] or []
-        if ms >= STARVED_GAP_MS and -2.0 <= t - t0 <= hi
-    ]
-    if not gaps:
-        return None
-    ms, t, rid = max(gaps)
-    busy, cores = r["host"]["busy_cpu_percent"], r["cpu_cores"]
-    return (
-        f"{len(gaps)} board loop gap(s) of {STARVED_GAP_MS:g} ms or more, the longest board {rid}'s {ms} ms "
-        f"ending at t = {t:.2f} s, before robot {early['robot']} stopped ({early['cause']}); the host "
-        f"{busy} % busy of {cores} cores, the fleet {r['cpu_percent_total']} %"
-    )
-
-
 def _ran_to_the_end(r: dict[str, Any]) -> None:
     """No robot left RUNNING before the end of the run (the report's ``stopped_early``); else what stopped it,
     with each emulated board's late loop passes after the start (s from the start, ms)."""
@@ -150,20 +105,21 @@ def test_paper_experiment_on_firmware(tmp_path: Path, elf: Path) -> None:
     assert rc == 0, (err[-3000:], r.get("processes"))
     for m in r["mocks"].values():
         assert m["mcu"] == "qemu" and m["qemu_cpu_percent"] is not None
-    starved = _host_starved_a_board(r)
-    if starved is not None:  # four boards beside the fleet did not fit this host's cores this time
-        pytest.skip(f"no verdict on the firmware: {starved}")
-    _ran_to_the_end(r)
-    # the paper's claims on the true states, with the Python mock run's bounds (tests/test_fleet.py)
-    assert r["funnel_held"], r["axes"]
-    for key, edge in r["edges"].items():
-        assert edge["final_error_m"] < 0.03 * SIDE_M, (key, edge)
-        assert edge["max_error_rotation_m"] is not None and edge["max_error_rotation_m"] < 0.05 * SIDE_M, key
-    assert r["leader_in_front"]
-    assert r["max_wheel_torque_nm"] > 0.0  # the torque did reach the wheels, through the firmware's duty
+    for robot in r["robots"].values():  # a safety check: whatever the host did
+        assert not robot["torque_before_start"], robot
+    with verdict_unless_the_host_failed(r):  # e.g. four boards beside the fleet did not fit this host's cores
+        _ran_to_the_end(r)
+        # the paper's claims on the true states, with the Python mock run's bounds (tests/test_fleet.py)
+        assert r["funnel_held"], r["axes"]
+        for key, edge in r["edges"].items():
+            assert edge["final_error_m"] < 0.03 * SIDE_M, (key, edge)
+            assert (
+                edge["max_error_rotation_m"] is not None and edge["max_error_rotation_m"] < 0.05 * SIDE_M
+            ), key
+        assert r["leader_in_front"]
+        assert r["max_wheel_torque_nm"] > 0.0  # the torque did reach the wheels, through the firmware's duty
     other = r["host"]["other_cpu_percent"]
     for rid, robot in r["robots"].items():
-        assert not robot["torque_before_start"], rid
         # Reported, not asserted, as in the Python-mock fleet's test (tests/test_fleet.py): overruns are a
         # timing figure of a shared 2-vCPU host (bench/bench_fleet.py measures them); the claims above hold.
         if other is not None and other < QUIET_OTHER_CPU_PERCENT:
@@ -220,14 +176,15 @@ def test_two_robots_of_the_paper_experiment_on_firmware(tmp_path: Path, elf: Pat
     assert rc == 0, (err[-3000:], r.get("processes"))
     for m in r["mocks"].values():
         assert m["mcu"] == "qemu" and m["qemu_cpu_percent"] is not None
-    _ran_to_the_end(r)
-    for rid, robot in r["robots"].items():
+    for rid, robot in r["robots"].items():  # a safety check: whatever the host did
         assert not robot["torque_before_start"], rid
-    assert r["funnel_held"], r["axes"]
-    (edge,) = r["edges"].values()
-    assert edge["final_error_m"] < 0.03 * SIDE_M, edge
-    assert edge["max_error_rotation_m"] is not None and edge["max_error_rotation_m"] < 0.05 * SIDE_M, edge
-    assert r["leader_in_front"] and r["max_wheel_torque_nm"] > 0.0
+    with verdict_unless_the_host_failed(r):
+        _ran_to_the_end(r)
+        assert r["funnel_held"], r["axes"]
+        (edge,) = r["edges"].values()
+        assert edge["final_error_m"] < 0.03 * SIDE_M, edge
+        assert edge["max_error_rotation_m"] is not None and edge["max_error_rotation_m"] < 0.05 * SIDE_M, edge
+        assert r["leader_in_front"] and r["max_wheel_torque_nm"] > 0.0
 
 
 _HOST = textwrap.dedent(

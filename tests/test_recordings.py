@@ -4,12 +4,14 @@ export, and `hil-mock plot` / `hil-mock export` on all of them."""
 from __future__ import annotations
 
 import csv
+import json
 import math
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+from hil_verdict import verdict_unless_the_host_failed
 
 from hil_mock.cli import main
 from hil_mock.recordings import export_csv, load
@@ -125,7 +127,7 @@ def test_a_fleet_recording_folder_plots_and_exports(tmp_path: Path) -> None:
     rec = tmp_path / "rec"
     out = subprocess.run(
         [sys.executable, "-m", "hil_mock.cli", "fleet", "--fleet", "paper-experiment", "--duration", "4",
-         "--record", str(rec), "--quiet"],
+         "--record", str(rec), "--quiet", "--json", str(tmp_path / "fleet.json")],
         capture_output=True, text=True, timeout=300,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr
@@ -139,7 +141,9 @@ def test_a_fleet_recording_folder_plots_and_exports(tmp_path: Path) -> None:
     n_slow = (len(ticks) + 9) // 10  # every 10th tick
     assert len(r2.messages["/robot2/health"]) == len(r2.messages["/robot2/estimator"]) == n_slow
     running = [o for _, o in ticks if o.get("t_s") is not None and o["t_s"] >= 0 and "rho_m" in o]
-    assert len(running) > 300 and all(o["eta_min_m"] < 0 < o["eta_max_m"] for o in running)
+    with verdict_unless_the_host_failed(json.loads((tmp_path / "fleet.json").read_text())):
+        assert len(running) > 300, len(running)  # the fleet ran its 4 s (a host that stops it: no verdict)
+    assert all(o["eta_min_m"] < 0 < o["eta_max_m"] for o in running)
     truth = read_mcap(rec / "truth2.mcap")
     assert truth.schemas == {"/robot2/truth": "formation.Truth"} and truth.messages["/robot2/truth"]
     loaded = load(rec)

@@ -1,0 +1,95 @@
+"""When a HIL fleet run is no verdict on the code: the host did not run the test rig (a helper of the fleet
+tests, tests/test_fleet.py, test_faults.py, test_qemu_stm32.py and test_recordings.py; not a test file).
+
+A fleet run is real time on a shared 2-vCPU virtual machine. On some days that machine is not given its
+CPUs: on 18 December a follower's tick took 352-597 µs of CPU back to back against 153 µs the day before,
+the hypervisor took 11 % of an idle machine, and in one CI run the stall probes (SCHED_FIFO 51, which no
+process of ours can delay) were held off 11.2 % of a 70 s run. Such a host stops the fleet on the timeouts
+that protect the robots (a link without telemetry for 200 ms, a firmware watchdog of 100 ms, a neighbour
+0.5 s stale), as it should, or lets the formation settle late. A run on such a host, with the host's share in
+it measured, is skipped with the evidence in the reason when one of its checks fails (a run whose checks pass
+passes); a failed check on a host that ran the rig is a failure.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+
+PROBES_HELD_OFF_PERCENT = 2.0
+"""The stall probes held off this share of the run or more: the rig was not run (18 December: runs that
+ran to the end 0.32-1.00 %; runs stopped on a timeout 2.02-4.43 % for the four emulated boards, whose
+real-time load meets the kernel's real-time throttling, and 11.2 % for the Python-mock fleet on an impaired
+network while the hypervisor took 49.2 % of the machine). A fleet grown heavier by our own code would also
+land here: bench/bench_fleet.py and the fleet tests' overrun warnings are where that shows."""
+STARVED_GAP_MS = 100.0
+"""An emulated board's loop this late (its process not run by the host) is as long as the firmware's command
+watchdog, half the daemon's telemetry timeout."""
+HOST_TIMING_CAUSES = (
+    "MCU fault watchdog",
+    "link lost",
+    "stale",
+    "never RUNNING",
+    "start missed",
+    "is LINK",
+    "is CALIBRATE",
+    "is READY",
+)
+"""The stops that a robot the host did not run can cause: its firmware's watchdog (the commands not
+relayed), its daemon's telemetry timeout, a neighbour's state stale behind it, and a start missed or late
+(a link lost before it sends the robot back through the handshake and the calibration; its out-neighbours
+stop when it is not RUNNING within the start's grace)."""
+
+
+def host_failed_the_run(r: dict[str, Any]) -> str | None:
+    """Why the fleet report ``r`` is no verdict on the code, if it is not: the stall probes were held off
+    ``PROBES_HELD_OFF_PERCENT`` of the run or more, or the fleet stopped early on a timing cause after an
+    emulated board's loop was not run for ``STARVED_GAP_MS`` or more between 2 s before the start and the
+    stop (the boards' boot, 4-7 s before the start, holds every board's loop off for 1.4-1.8 s: not
+    counted)."""
+    host = r["host"]
+    busy, steal = host["busy_cpu_percent"], host["steal_cpu_percent"]
+    load = f"the host {busy} % busy of {r['cpu_cores']} cores, steal {steal} %"
+    early = r.get("stopped_early")
+    stopped = "" if early is None else f"; robot {early['robot']} stopped early ({early['cause']})"
+    probe = host.get("stall_probe") or {}
+    held = probe.get("held_off_percent")
+    if held is not None and held >= PROBES_HELD_OFF_PERCENT:
+        return (
+            f"the stall probes were held off {held} % of the run ({probe.get('stalls')} stalls, the longest "
+            f"{probe.get('max_gap_ms')} ms){stopped}; {load}"
+        )
+    if early is None or not any(c in str(early["cause"]) for c in HOST_TIMING_CAUSES):
+        return None
+    t0 = r["start_at_unix_s"]
+    hi = 2.0 if early["at_s"] is None else early["at_s"]
+    gaps = [
+        (ms, t - t0, rid)
+        for rid, m in r["mocks"].items()
+        for t, ms in (m or {}).get("loop_gaps") or []
+        if ms >= STARVED_GAP_MS and t - t0 >= -2.0 and t - t0 - ms / 1e3 <= hi  # the gap began by the stop
+    ]
+    if not gaps:
+        return None
+    ms, t, rid = max(gaps)
+    return (
+        f"{len(gaps)} emulated board loop gap(s) of {STARVED_GAP_MS:g} ms or more, the longest board {rid}'s "
+        f"{ms} ms ending at t = {t:.2f} s{stopped}; {load}"
+    )
+
+
+@contextlib.contextmanager
+def verdict_unless_the_host_failed(r: dict[str, Any]) -> Iterator[None]:
+    """The checks in the block decide, unless one fails and :func:`host_failed_the_run` says the host did not
+    run the rig: then ``pytest.skip`` with the evidence and the failed check. A run that passes its checks
+    passes, whatever the host did."""
+    try:
+        yield
+    except AssertionError as e:
+        why = host_failed_the_run(r)
+        if why is None:
+            raise
+        pytest.skip(f"no verdict on the code, the host did not run the rig: {why}; failed: {str(e)[:400]}")

@@ -1,0 +1,51 @@
+"""tests/hil_verdict.py: a fleet run's failed check is skipped only with the host's failure measured."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import pytest
+from hil_verdict import host_failed_the_run, verdict_unless_the_host_failed
+
+T0 = 1_797_585_600.0
+
+
+def _report(
+    held_off: float, early: dict[str, Any] | None = None, gaps: list[list[float]] | None = None
+) -> dict:
+    probe = {"held_off_percent": held_off, "stalls": 37, "max_gap_ms": 12.1}
+    host = {"busy_cpu_percent": 189.8, "steal_cpu_percent": 2.9, "stall_probe": probe}
+    mocks = {"0": {"loop_gaps": gaps}, "1": None}
+    return {"host": host, "cpu_cores": 2, "stopped_early": early, "start_at_unix_s": T0, "mocks": mocks}
+
+
+LINK = {"robot": 3, "at_s": 37.044, "cause": "link lost: no telemetry for 0.209 s > 0.2 s"}
+
+
+def test_a_host_that_ran_the_rig_is_no_excuse() -> None:
+    assert host_failed_the_run(_report(1.004)) is None
+    assert host_failed_the_run(_report(0.434, LINK, [[T0 + 40.0, 136.0]])) is None  # a gap after the stop
+    assert (
+        host_failed_the_run(_report(0.434, {**LINK, "cause": "funnel breach: ..."}, [[T0 + 37.0, 300.0]]))
+        is None
+    )
+    with pytest.raises(AssertionError), verdict_unless_the_host_failed(_report(1.004)):
+        raise AssertionError("funnel not held")
+
+
+def test_probes_held_off_or_a_starved_board_before_a_timing_stop_are_the_evidence() -> None:
+    why = host_failed_the_run(_report(11.244, LINK))
+    assert why is not None and "held off 11.244 %" in why and "robot 3 stopped early (link lost" in why
+    why = host_failed_the_run(_report(0.434, LINK, [[T0 + 37.2, 300.0]]))  # began at 36.9 s, before the stop
+    assert why is not None and "board 0's 300.0 ms ending at t = 37.20 s" in why
+    never = {"robot": 1, "at_s": None, "cause": "never RUNNING: READY -> READY: start missed: ..."}
+    assert host_failed_the_run(_report(0.5, never, [[T0 - 1.24, 285.4]])) is not None
+    assert host_failed_the_run(_report(0.5, never, [[T0 - 5.1, 1402.1]])) is None  # the boards' boot
+
+
+def test_the_block_skips_with_the_evidence_and_passes_when_its_checks_pass() -> None:
+    with verdict_unless_the_host_failed(_report(11.244)):
+        pass  # a run whose checks pass passes, whatever the host did
+    skipped = pytest.raises(pytest.skip.Exception, match=r"held off 11\.244 %.*failed: funnel not held")
+    with skipped, verdict_unless_the_host_failed(_report(11.244)):
+        raise AssertionError("funnel not held")
