@@ -21,9 +21,10 @@ import pytest
 
 PROBES_HELD_OFF_PERCENT = 2.0
 """The stall probes held off this share of the run or more: the rig was not run (18 December: runs that
-ran to the end 0.32-1.00 %; runs stopped on a timeout 2.02-4.43 % for the four emulated boards, whose
-real-time load meets the kernel's real-time throttling, and 11.2 % for the Python-mock fleet on an impaired
-network while the hypervisor took 49.2 % of the machine). A fleet grown heavier by our own code would also
+ran to the end 0.32-1.00 %; runs stopped on a timeout 2.02-4.43 % in six of seven for the four emulated
+boards, whose real-time load meets the kernel's real-time throttling, 0.43 % in the seventh, after a board's
+loop was not run for 136 ms; 11.2 and 19.2 % for Python-mock fleets while the hypervisor took 49.2 and 79.0 %
+of the machine). A fleet grown heavier by our own code would also
 land here: bench/bench_fleet.py and the fleet tests' overrun warnings are where that shows."""
 STARVED_GAP_MS = 100.0
 """An emulated board's loop this late (its process not run by the host) is as long as the firmware's command

@@ -182,14 +182,19 @@ def test_sigterm_mid_run_stops_every_process_cleanly_with_zero_torque_last(tmp_p
     try:
         assert p.stderr is not None
         running_since = None
+        ran = False  # every robot RUNNING for 3 s: the signal comes mid-run
         deadline = time.monotonic() + 120
         for line in p.stderr:
             if "0:RUNNING 1:RUNNING 2:RUNNING 3:RUNNING" in line:
                 running_since = running_since or time.monotonic()
                 if time.monotonic() - running_since > 3.0:
+                    ran = True
                     break
             assert time.monotonic() < deadline, "the fleet never ran"
-        assert running_since is not None
+        if not ran:  # the run ended by itself, without 3 s of the whole fleet RUNNING: its report says why
+            p.wait(60)
+            with verdict_unless_the_host_failed(json.loads(out.read_text())):
+                assert ran, "the fleet never ran for 3 s"
         t_term = time.time()
         p.send_signal(signal.SIGTERM)
         rest = p.stderr.read()
