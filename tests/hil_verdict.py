@@ -24,8 +24,8 @@ PROBES_HELD_OFF_PERCENT = 2.0
 ran to the end 0.32-1.00 %; runs stopped on a timeout 2.02-4.43 % in six of seven for the four emulated
 boards, whose real-time load meets the kernel's real-time throttling, 0.43 % in the seventh, after a board's
 loop was not run for 136 ms; 11.2 and 19.2 % for Python-mock fleets while the hypervisor took 49.2 and 79.0 %
-of the machine). A fleet grown heavier by our own code would also
-land here: bench/bench_fleet.py and the fleet tests' overrun warnings are where that shows."""
+of the machine). A fleet grown heavier by our own code would also land here: bench/bench_fleet.py and the
+fleet tests' overrun warnings are where that shows."""
 STARVED_GAP_MS = 100.0
 """An emulated board's loop this late (its process not run by the host) is as long as the firmware's command
 watchdog, half the daemon's telemetry timeout."""
@@ -49,7 +49,7 @@ def host_failed_the_run(r: dict[str, Any]) -> str | None:
     """Why the fleet report ``r`` is no verdict on the code, if it is not: the stall probes were held off
     ``PROBES_HELD_OFF_PERCENT`` of the run or more, or the fleet stopped early on a timing cause after an
     emulated board's loop was not run for ``STARVED_GAP_MS`` or more between 2 s before the start and the
-    stop (the boards' boot, 4-7 s before the start, holds every board's loop off for 1.4-1.8 s: not
+    stop (the boards' boot, 4.4-7.4 s before the start, held the boards' loops off for 0.57-1.76 s: not
     counted)."""
     host = r["host"]
     busy, steal = host["busy_cpu_percent"], host["steal_cpu_percent"]
