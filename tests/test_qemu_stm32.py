@@ -38,7 +38,7 @@ pytestmark = [
 EXPERIMENT = load_scenario("paper-experiment")
 SIDE_M = 0.9
 QUIET_OTHER_CPU_PERCENT = 25.0
-PIL_FLEET_CORES = 2
+PIL_FLEET_CORES = 3  # the fleet's own 1.3-1.8 cores leave a 2-core host no headroom (docs/firmware.md)
 four_boards = pytest.mark.skipif(
     (os.cpu_count() or 1) < PIL_FLEET_CORES and os.environ.get("PIL_FLEET") != "1",
     reason=f"four emulated boards beside the fleet need >= {PIL_FLEET_CORES} cores (docs/firmware.md)",
