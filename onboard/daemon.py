@@ -46,7 +46,7 @@ from typing import Any
 from onboard import __version__, wire
 from onboard import logging as olog
 from onboard.bus.commands import parse_command, printable
-from onboard.bus.config import describe_zenoh_error, session_config
+from onboard.bus.config import describe_zenoh_error, session_config, zenoh_runtime_default
 from onboard.bus.keys import HEARTBEAT_HZ, Keys
 from onboard.bus.session import Bus
 from onboard.core.config import FleetConfig, fleet_to_data
@@ -878,7 +878,7 @@ class Daemon:
             self.exit_code = 1
             self.request_shutdown(f"zenoh session failed: {describe_zenoh_error(e)}")
             return
-        self.log.info("zenoh session open")
+        self.log.info("zenoh session open", zenoh_runtime=os.environ.get("ZENOH_RUNTIME"))
 
     async def _link_task(self) -> None:
         await self.board.run()
@@ -991,6 +991,7 @@ def run(opts: DaemonOptions) -> int:
     """Run the daemon until SIGTERM/SIGINT; the process exit code."""
     olog.configure(opts.log_format, opts.log_level)
     sys.setswitchinterval(GIL_SWITCH_INTERVAL_S)
+    zenoh_runtime_default(os.environ)  # before the session opens: Zenoh reads it once
 
     async def main() -> int:
         d = Daemon(opts, notifier=_notifier_from_environment())

@@ -12,7 +12,13 @@ import zenoh
 
 from onboard import wire
 from onboard.bus.commands import command_payload, send_command
-from onboard.bus.config import router_config, session_config
+from onboard.bus.config import (
+    DAEMON_ZENOH_RUNTIME,
+    ZENOH_RUNTIME_ENV,
+    router_config,
+    session_config,
+    zenoh_runtime_default,
+)
 from onboard.bus.keys import Keys
 from onboard.bus.session import Bus
 from onboard.core.config import ZenohConfig
@@ -376,3 +382,14 @@ def test_a_robot_subscribes_to_its_in_neighbours_and_watched_robots_only() -> No
     lone = declared((), (), halts=False)  # the leader of a fleet with no out-neighbours: the commands only
     assert sorted(lone.subscribers) == [f"{p}/cmd/estop", f"{p}/cmd/start", f"{p}/cmd/stop"]
     assert lone.alive_subscribers == []
+
+
+def test_the_daemons_zenoh_runtime_is_a_default_an_operator_can_override() -> None:
+    env: dict[str, str] = {}
+    assert zenoh_runtime_default(env) == DAEMON_ZENOH_RUNTIME and env == {
+        ZENOH_RUNTIME_ENV: DAEMON_ZENOH_RUNTIME
+    }
+    own = {ZENOH_RUNTIME_ENV: "(rx: (worker_threads: 2))"}  # e.g. Zenoh's defaults, from a systemd drop-in
+    assert zenoh_runtime_default(own) == "(rx: (worker_threads: 2))" and own[ZENOH_RUNTIME_ENV].startswith(
+        "(rx"
+    )

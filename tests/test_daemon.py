@@ -9,9 +9,11 @@ import dataclasses
 import json
 import math
 import random
+import re
 import socket
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -22,7 +24,7 @@ from firmware_protocol.mcu import McuStateMachine
 from onboard import logging as olog
 from onboard import wire
 from onboard.bus.commands import command_payload, send_command
-from onboard.bus.config import router_config, session_config
+from onboard.bus.config import DAEMON_ZENOH_RUNTIME, ZENOH_RUNTIME_ENV, router_config, session_config
 from onboard.bus.keys import Keys
 from onboard.core.config import FleetConfig
 from onboard.core.model import RobotState
@@ -479,6 +481,7 @@ def test_onboard_process_against_the_mock_stm32(tmp_path: Any) -> None:
                  "--record", str(tmp_path / "rec.jsonl")],
                 stdout=log,
                 stderr=subprocess.STDOUT,
+                env={k: v for k, v in os.environ.items() if k != ZENOH_RUNTIME_ENV},  # the daemon's default
             )  # fmt: skip
 
         def events() -> list[dict[str, Any]]:
@@ -496,6 +499,13 @@ def test_onboard_process_against_the_mock_stm32(tmp_path: Any) -> None:
 
         wait_for(reached("READY"))
         wait_for(lambda ev: any(e.get("event") == "zenoh session open" for e in ev))
+        opened = next(e for e in events() if e.get("event") == "zenoh session open")
+        assert opened["zenoh_runtime"] == DAEMON_ZENOH_RUNTIME, opened
+        # Zenoh's runtimes all handed to app: no rx-*, tx-*, acc-*, net-* thread (as by default)
+        task = Path(f"/proc/{d.pid}/task")
+        names = {(t / "comm").read_text().strip() for t in task.iterdir()}
+        zenoh_threads = {n.split("-")[0] for n in names if re.fullmatch(r"(app|acc|tx|rx|net)-\d+", n)}
+        assert zenoh_threads == {"app"}, names  # app-1 and on: its blocking pool
         cfg = load_scenario(str(fleet_path))
         op = zenoh.open(session_config(cfg.zenoh))
         keys = Keys.for_fleet("formation", "proc")

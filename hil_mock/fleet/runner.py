@@ -324,7 +324,7 @@ class FleetRun:
         base_env = {
             k: v
             for k, v in os.environ.items()
-            if k in ("PATH", "LANG", "LC_ALL", "HOME", "TZ", "PYTHONPATH", "VIRTUAL_ENV")
+            if k in ("PATH", "LANG", "LC_ALL", "HOME", "TZ", "PYTHONPATH", "VIRTUAL_ENV", "ZENOH_RUNTIME")
         }
         sock = self.run_dir / f"notify{r.id}{suffix}.sock"
         receiver = NotifyReceiver(sock)

@@ -12,12 +12,32 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Sequence
+from collections.abc import MutableMapping, Sequence
 from typing import Any
 
 import zenoh
 
 from onboard.core.config import ZenohConfig
+
+ZENOH_RUNTIME_ENV = "ZENOH_RUNTIME"
+"""Zenoh's environment variable for its Tokio runtimes (read once, when the process's first session opens)."""
+
+DAEMON_ZENOH_RUNTIME = (
+    "(rx: (handover: app), acc: (handover: app), tx: (handover: app), net: (handover: app))"
+)
+"""The robot daemon's Zenoh runtimes: all five (``app``, ``acc``, ``tx``, ``net``, and ``rx`` with two workers
+by default) handed over to ``app``'s one worker thread. A state's arrival and our own put then wake one Zenoh
+thread instead of several: a follower in the HIL fleet used x0.90-0.97 of the CPU in four of five alternated
+pairs (x0.96-1.02 in the fifth), with the arrival age and the age used no worse (docs/daemon.md, "Zenoh's
+runtime on one thread"). Safe with one worker because our callbacks only hand over (they never put or block),
+and zenoh-python releases the GIL while a put or an open waits, so a GIL-holding caller cannot starve the
+transmit path."""
+
+
+def zenoh_runtime_default(environ: MutableMapping[str, str]) -> str:
+    """Set :data:`DAEMON_ZENOH_RUNTIME` in ``environ`` unless ``ZENOH_RUNTIME`` is already there (an
+    operator's own, e.g. from a systemd drop-in, wins); the setting in effect."""
+    return environ.setdefault(ZENOH_RUNTIME_ENV, DAEMON_ZENOH_RUNTIME)
 
 
 def _insert(cfg: Any, key: str, value: object) -> None:
