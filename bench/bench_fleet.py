@@ -19,6 +19,9 @@
    PYTHONPATH), then with this checkout's, in the same run; the ratios per robot (before/after figures of
    docs/daemon.md, "The tick's timing" and "CPU"). ``--baseline-fleet-args A``: the baseline's fleet with
    other arguments (without ``--baseline``: this checkout's, e.g. the router's scheduling).
+   ``--baseline-env KEY=VALUE`` (repeatable): the baseline's fleet with these in its environment (without
+   ``--baseline``: this checkout's), e.g. ``'ZENOH_RUNTIME=(rx: (worker_threads: 2))'``, Zenoh's own runtimes
+   against the daemon's default (docs/daemon.md, "Zenoh's runtime on one thread").
 """
 
 from __future__ import annotations
@@ -124,13 +127,16 @@ def raw_zenoh_one_way_us(seconds: float) -> tuple[list[float], int, int]:
 
 
 def run_fleet(
-    duration_s: float, code: Path | None, extra: list[str] | None = None
+    duration_s: float,
+    code: Path | None,
+    extra: list[str] | None = None,
+    env_extra: dict[str, str] | None = None,
 ) -> tuple[dict[str, Any], list[float]]:
-    """``hil-mock fleet`` for ``duration_s`` with the code at ``code`` (a checkout; None: this one), and a
-    bare asyncio loop process beside it for most of the run; (the fleet's report, the bare loop's
-    lateness)."""
+    """``hil-mock fleet`` for ``duration_s`` with the code at ``code`` (a checkout; None: this one) and
+    ``env_extra`` in its environment, and a bare asyncio loop process beside it for most of the run; (the
+    fleet's report, the bare loop's lateness)."""
     rt = realtime_permitted()
-    env = dict(os.environ)
+    env = dict(os.environ, **(env_extra or {}))
     if code is not None:
         env["PYTHONPATH"] = str(code)  # ahead of the editable install: the daemons run that checkout's code
     with tempfile.TemporaryDirectory(prefix="bench-fleet-") as tmp:
@@ -198,11 +204,14 @@ def print_run(label: str, report: dict[str, Any], bare: list[float], raw_p50: fl
             f"{ms(arr):>14} {ratio(arr):>5} {ms(put):>11} {ratio(rest):>9} {ms(used):>11} {ms(used99):>11} "
             f"{r['overruns']:>8} {r['cpu_percent']:>6.1f} {r['rss_mb']:>6.1f}"
         )
+    edge = report["max_edge_error_rotation_m"]  # None: the fleet never turned (it stopped before the turn)
     print(
         f"[{label}] fleet total {report['cpu_percent_total']} % of one core ({os.cpu_count()} cores); "
         f"funnel held {report['funnel_held']}, min margin {report['min_funnel_margin']:.3f}, largest edge "
-        f"error while turning {report['max_edge_error_rotation_m'] * 1e3:.2f} mm"
+        f"error while turning {'-' if edge is None else f'{edge * 1e3:.2f}'} mm"
     )
+    if report.get("stopped_early"):
+        print(f"[{label}] stopped early, so its figures are not the code's: {report['stopped_early']}")
 
 
 def main() -> None:
@@ -221,6 +230,14 @@ def main() -> None:
         "this checkout twice, e.g. '--router-scheduling nice' against '--router-scheduling fifo')",
     )
     ap.add_argument(
+        "--baseline-env",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="the baseline's fleet with this in its environment (repeatable; without --baseline: this "
+        "checkout twice), e.g. 'ZENOH_RUNTIME=(rx: (worker_threads: 2))'",
+    )
+    ap.add_argument(
         "--fleet-args",
         default="",
         metavar="ARGS",
@@ -228,6 +245,12 @@ def main() -> None:
     )
     args = ap.parse_args()
     extra = args.fleet_args.split()
+    base_env: dict[str, str] = {}
+    for item in args.baseline_env:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            ap.error(f"--baseline-env: expected KEY=VALUE, got {item!r}")
+        base_env[key] = value
 
     raw, sent, got = raw_zenoh_one_way_us(args.raw_seconds)
     raw_p50, raw_p99 = pct(raw, 0.5), pct(raw, 0.99)
@@ -239,16 +262,17 @@ def main() -> None:
     print(f"daemons scheduled {'SCHED_FIFO ' + str(DAEMON_RT_PRIORITY) if rt else 'SCHED_OTHER'}")
     runs: list[tuple[str, dict[str, Any], list[float]]] = []
     base_extra = extra if args.baseline_fleet_args is None else args.baseline_fleet_args.split()
-    if args.baseline_fleet_args is not None and not args.baseline:
-        report, bare = run_fleet(args.duration, None, base_extra)
-        runs.append((f"baseline: fleet args {args.baseline_fleet_args!r}", report, bare))
+    if (args.baseline_fleet_args is not None or base_env) and not args.baseline:
+        report, bare = run_fleet(args.duration, None, base_extra, base_env)
+        what = [f"fleet args {args.baseline_fleet_args!r}"] if args.baseline_fleet_args is not None else []
+        runs.append((f"baseline: {', '.join([*what, *args.baseline_env])}", report, bare))
     if args.baseline:
         repo = Path(__file__).resolve().parent.parent
         wt = Path(tempfile.mkdtemp(prefix="bench-fleet-baseline-"))
         subprocess.run(["git", "-C", str(repo), "worktree", "add", "-q", "--detach", str(wt), args.baseline],
                        check=True)  # fmt: skip
         try:
-            report, bare = run_fleet(args.duration, wt, base_extra)
+            report, bare = run_fleet(args.duration, wt, base_extra, base_env)
             runs.append((f"baseline {args.baseline}", report, bare))
         finally:
             subprocess.run(["git", "-C", str(repo), "worktree", "remove", "--force", str(wt)], check=False)
@@ -276,7 +300,10 @@ def main() -> None:
                     parts.append(f"{name} {a[key] / b[key]:.2f}x")
             print(f"  robot {rid}: " + ", ".join(parts))
         e0, e1 = before["max_edge_error_rotation_m"], after["max_edge_error_rotation_m"]
-        print(f"  largest edge error while turning: {e1 * 1e3:.2f} mm / {e0 * 1e3:.2f} mm = {e1 / e0:.2f}x")
+        if e0 and e1 is not None:
+            print(
+                f"  largest edge error while turning: {e1 * 1e3:.2f} mm / {e0 * 1e3:.2f} mm = {e1 / e0:.2f}x"
+            )
     print(
         "aims (docs/daemon.md, CPU): daemon CPU ≤ 8 % of a core per follower, RSS ≤ 60 MB, neighbour "
         "arrival age p50 ≤ 1.3x raw Zenoh, the age used p99 ≤ 4 ms, lateness p99 ≤ 200 µs"
