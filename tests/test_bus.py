@@ -2,9 +2,13 @@
 
 import asyncio
 import json
+import os
 import socket
+import subprocess
+import sys
 import time
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import pytest
@@ -393,3 +397,28 @@ def test_the_daemons_zenoh_runtime_is_a_default_an_operator_can_override() -> No
     assert zenoh_runtime_default(own) == "(rx: (worker_threads: 2))" and own[ZENOH_RUNTIME_ENV].startswith(
         "(rx"
     )
+
+
+def test_an_unparsable_zenoh_runtime_is_a_clear_error_not_a_dead_open(tmp_path: Path) -> None:
+    """Zenoh panics on a ZENOH_RUNTIME it cannot parse; open() raises ZenohPanicError naming the variable
+    (read once per process: so in a child)."""
+    child = (
+        "import asyncio\n"
+        "from onboard.bus.config import session_config\n"
+        "from onboard.bus.keys import Keys\n"
+        "from onboard.bus.session import Bus, ZenohPanicError\n"
+        "from onboard.core.config import ZenohConfig\n"
+        "z = ZenohConfig(mode='peer', connect=())\n"
+        "bus = Bus(session_config(z), Keys('f/x'), 0, (), on_state=print, on_alive=print, on_command=print)\n"
+        "async def main():\n"
+        "    try:\n"
+        "        await asyncio.wait_for(bus.open(), 10)\n"
+        "    except ZenohPanicError as e:\n"
+        "        print('ERROR', e)\n"
+        "asyncio.run(main())\n"
+    )
+    env = dict(os.environ, ZENOH_RUNTIME="not ron", RUST_BACKTRACE="0")
+    r = subprocess.run([sys.executable, "-c", child], env=env, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr[-2000:]
+    line = next(x for x in r.stdout.splitlines() if x.startswith("ERROR"))
+    assert "zenoh panicked while opening the session" in line and "ZENOH_RUNTIME='not ron'" in line, line

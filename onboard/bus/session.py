@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
 import threading
 import time
 from collections import deque
@@ -33,6 +34,19 @@ OnHalt = Callable[[int, bytes], None]  # (robot id from the key, payload)
 MAX_QUEUED_STATES = 4096
 """States waiting for the loop's next drain beyond this are dropped (oldest first) and counted: at ~300 a
 second, a loop stalled for 13 s (the systemd watchdog ends it long before)."""
+
+
+class ZenohPanicError(RuntimeError):
+    """Zenoh's Rust side panicked while opening the session (pyo3 raises that as a ``BaseException``, which
+    ``except Exception`` does not see). The one panic met in practice: an unparsable ``ZENOH_RUNTIME``."""
+
+
+def _panic_error(e: BaseException) -> ZenohPanicError:
+    text = " ".join(str(e).split())
+    runtime = os.environ.get("ZENOH_RUNTIME")
+    if runtime is not None:
+        text += f" (ZENOH_RUNTIME={runtime!r}: expected Zenoh's RON form, e.g. '(rx: (handover: app))')"
+    return ZenohPanicError(f"zenoh panicked while opening the session: {text}")
 
 
 class Bus:
@@ -198,6 +212,11 @@ class Bus:
             session: Any = zenoh.open(self._config)
         except Exception as e:  # reported to the awaiting task
             self._post_result(fut, e)
+            return
+        except BaseException as e:  # a Rust panic (pyo3's PanicException): reported too, not a dead thread
+            if isinstance(e, (KeyboardInterrupt, SystemExit)):
+                raise
+            self._post_result(fut, _panic_error(e))
             return
         with self._lock:
             if self._closed:  # told to close while opening
