@@ -176,15 +176,18 @@ def test_the_quick_fault_matrix_stops_safely_and_recovers(tmp_path: Path) -> Non
     assert set(rows) == set(QUICK) and "outage-short" in rows
     short = rows.pop("outage-short")  # shorter than the neighbours' timeout allows: the fleet runs through
     for name, row in rows.items():
-        # every robot stopped (the fleet-wide stop policy), fast, and its wheels were unpowered at once
-        assert set(row["stopped"]) == {"0", "1", "2", "3"}, (name, row)
-        assert row["detect_s"] is not None and row["detect_s"] < 1.0, (name, row)
-        assert row["zero_torque_s"] is not None and row["zero_torque_s"] < 1.0, (name, row)
-        assert row["standstill_s"] is not None and row["standstill_s"] < 3.0, (name, row)
-        # the operator's new start ran the whole fleet again, on time, and it formed again
-        assert row["recovered"] == ["0", "1", "2", "3"] and row["recovery_s"] < 0.5, (name, row)
-        # forming again (the faults' plant has friction: it settles slower than the frictionless paper run)
-        assert row["max_abs_eta_tail_m"] < 0.3 and row["max_edge_error_m"] < 0.3, (name, row)
+        # each cell judged with its own fleet's report: a fleet the host stopped before the fault (e.g. a
+        # board's watchdog while the stall probes were held off) is no verdict on the code (hil_verdict.py)
+        with verdict_unless_the_host_failed(json.loads((tmp_path / name / "fleet.json").read_text())):
+            # every robot stopped (the fleet-wide stop policy), fast, and its wheels were unpowered at once
+            assert set(row["stopped"]) == {"0", "1", "2", "3"}, (name, row)
+            assert row["detect_s"] is not None and row["detect_s"] < 1.0, (name, row)
+            assert row["zero_torque_s"] is not None and row["zero_torque_s"] < 1.0, (name, row)
+            assert row["standstill_s"] is not None and row["standstill_s"] < 3.0, (name, row)
+            # the operator's new start ran the whole fleet again, on time, and it formed again
+            assert row["recovered"] == ["0", "1", "2", "3"] and row["recovery_s"] < 0.5, (name, row)
+            # forming again (the faults' plant has friction: it settles slower than the frictionless run)
+            assert row["max_abs_eta_tail_m"] < 0.3 and row["max_edge_error_m"] < 0.3, (name, row)
     assert rows["kill-restart"]["processes"] == {"daemon-2": "-9"}
     assert rows["router-restart"]["processes"] == {}
     # the one cell that must run through: its own report says whether the host let it
