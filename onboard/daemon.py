@@ -46,7 +46,7 @@ from typing import Any
 from onboard import __version__, wire
 from onboard import logging as olog
 from onboard.bus.commands import parse_command, printable
-from onboard.bus.config import describe_zenoh_error, session_config, zenoh_runtime_default
+from onboard.bus.config import ZENOH_RUNTIME_ENV, describe_zenoh_error, session_config, zenoh_runtime_default
 from onboard.bus.keys import HEARTBEAT_HZ, Keys
 from onboard.bus.session import Bus
 from onboard.core.config import FleetConfig, fleet_to_data
@@ -878,7 +878,7 @@ class Daemon:
             self.exit_code = 1
             self.request_shutdown(f"zenoh session failed: {describe_zenoh_error(e)}")
             return
-        self.log.info("zenoh session open", zenoh_runtime=os.environ.get("ZENOH_RUNTIME"))
+        self.log.info("zenoh session open", zenoh_runtime=os.environ.get(ZENOH_RUNTIME_ENV))
 
     async def _link_task(self) -> None:
         await self.board.run()

@@ -8,7 +8,6 @@ import subprocess
 import sys
 import time
 from collections.abc import Iterator
-from pathlib import Path
 from typing import Any
 
 import pytest
@@ -390,16 +389,14 @@ def test_a_robot_subscribes_to_its_in_neighbours_and_watched_robots_only() -> No
 
 def test_the_daemons_zenoh_runtime_is_a_default_an_operator_can_override() -> None:
     env: dict[str, str] = {}
-    assert zenoh_runtime_default(env) == DAEMON_ZENOH_RUNTIME and env == {
-        ZENOH_RUNTIME_ENV: DAEMON_ZENOH_RUNTIME
-    }
+    assert zenoh_runtime_default(env) == DAEMON_ZENOH_RUNTIME
+    assert env == {ZENOH_RUNTIME_ENV: DAEMON_ZENOH_RUNTIME}
     own = {ZENOH_RUNTIME_ENV: "(rx: (worker_threads: 2))"}  # e.g. Zenoh's defaults, from a systemd drop-in
-    assert zenoh_runtime_default(own) == "(rx: (worker_threads: 2))" and own[ZENOH_RUNTIME_ENV].startswith(
-        "(rx"
-    )
+    assert zenoh_runtime_default(own) == "(rx: (worker_threads: 2))"
+    assert own == {ZENOH_RUNTIME_ENV: "(rx: (worker_threads: 2))"}
 
 
-def test_an_unparsable_zenoh_runtime_is_a_clear_error_not_a_dead_open(tmp_path: Path) -> None:
+def test_an_unparsable_zenoh_runtime_is_a_clear_error_not_a_dead_open() -> None:
     """Zenoh panics on a ZENOH_RUNTIME it cannot parse; open() raises ZenohPanicError naming the variable
     (read once per process: so in a child)."""
     child = (

@@ -24,6 +24,7 @@ from typing import Any
 
 import zenoh
 
+from onboard.bus.config import ZENOH_RUNTIME_ENV
 from onboard.bus.keys import COMMANDS, Keys
 
 OnState = Callable[[int, bytes, float, float], None]  # (robot id from the key, payload, arrival wall, mono)
@@ -42,10 +43,11 @@ class ZenohPanicError(RuntimeError):
 
 
 def _panic_error(e: BaseException) -> ZenohPanicError:
+    """The panic as one line, naming ``ZENOH_RUNTIME`` when it is set (the usual cause)."""
     text = " ".join(str(e).split())
-    runtime = os.environ.get("ZENOH_RUNTIME")
+    runtime = os.environ.get(ZENOH_RUNTIME_ENV)
     if runtime is not None:
-        text += f" (ZENOH_RUNTIME={runtime!r}: expected Zenoh's RON form, e.g. '(rx: (handover: app))')"
+        text += f" ({ZENOH_RUNTIME_ENV}={runtime!r}: expected Zenoh's RON form, e.g. '(rx: (handover: app))')"
     return ZenohPanicError(f"zenoh panicked while opening the session: {text}")
 
 
