@@ -110,6 +110,11 @@ async def until(cond: Any, timeout: float = 5.0) -> None:
         await asyncio.sleep(0.01)
 
 
+def newest_seq(bus: Bus) -> int:
+    """The sequence number of the newest state ``bus`` has queued (a peek: nothing is delivered)."""
+    return wire.decode(bus._states[-1][1]).seq
+
+
 def state(rid: int, seq: int) -> bytes:
     return wire.encode(NeighbourState(rid, seq, time.time_ns(), RobotState(1, 2, 0, 0.1, 0, 0, 0), 3))
 
@@ -133,7 +138,9 @@ def test_two_sessions_through_the_router(router: ZenohConfig) -> None:
                 c.publish_state(state(2, seq))  # not an in-neighbour of 1: never delivered
                 b.publish_state(state(1, seq))  # 0 has no in-neighbours: never delivered to 0
                 await asyncio.sleep(0.005)
-            await until(lambda: b.queued_states >= 19)
+            # 19 of the 20 at least (the first may go before the subscription reached the router), and the
+            # newest: the last one can still be on its way when the count is reached
+            await until(lambda: b.queued_states >= 19 and newest_seq(b) == 19)
             assert b_in.states == []  # queued, not delivered until the loop drains them
             t_drain = (time.time(), time.monotonic())
             assert b.deliver_states() >= 19 and a.deliver_states() == 0 and c.deliver_states() == 0
