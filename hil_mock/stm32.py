@@ -85,6 +85,10 @@ LIFTED_WHEEL_RADPS_PER_NM = 50.0
 """A lifted wheel's steady speed per N·m of torque (the gearbox's viscous loss)."""
 
 
+LATE_WAKEUPS_KEPT = 20
+"""How many of the loop's wake-ups more than 20 ms late the board keeps (``late_wakeups``) and logs."""
+
+
 @dataclass
 class BoardCounters:
     bytes_dropped_tx: int = 0
@@ -101,6 +105,9 @@ class BoardCounters:
     loop_wakeups: int = 0
     wakeups_late_over_20ms: int = 0  # woke more than 20 ms after its deadline (the host did not run it)
     max_wakeup_late_ms: float = 0.0
+    # the first LATE_WAKEUPS_KEPT of those: [wall clock at the wake-up (s), how late (ms)], to lay against the
+    # fleet's other journals (the boot's, before the start, are among them)
+    late_wakeups: list[list[float]] = dataclasses.field(default_factory=list)
     first_torque_wall_s: float | None = None  # first time a non-zero torque reached the wheels
 
 
@@ -361,7 +368,8 @@ class MockStm32(BoardShell):
         self._wake_late_ms = max(0.0, (mono - wake_at) * 1e3)
         if self._wake_late_ms > 20.0:
             self.counters.wakeups_late_over_20ms += 1
-            if self.counters.wakeups_late_over_20ms <= 20:  # the first ones, to lay against other journals
+            if self.counters.wakeups_late_over_20ms <= LATE_WAKEUPS_KEPT:  # to lay against other journals
+                self.counters.late_wakeups.append([round(self._wall(mono), 3), round(self._wake_late_ms, 1)])
                 self._log(
                     {
                         "event": "late_wakeup",

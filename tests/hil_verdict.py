@@ -27,8 +27,8 @@ loop was not run for 136 ms; 11.2 and 19.2 % for Python-mock fleets while the hy
 of the machine). A fleet grown heavier by our own code would also land here: bench/bench_fleet.py and the
 fleet tests' overrun warnings are where that shows."""
 STARVED_GAP_MS = 100.0
-"""An emulated board's loop this late (its process not run by the host) is as long as the firmware's command
-watchdog, half the daemon's telemetry timeout."""
+"""A stall probe or an emulated board's loop this late (not run by the host) is as long as the firmware's
+command watchdog, half the daemon's telemetry timeout."""
 HOST_TIMING_CAUSES = (
     "MCU fault watchdog",
     "link lost",
@@ -47,10 +47,10 @@ stop when it is not RUNNING within the start's grace)."""
 
 def host_failed_the_run(r: dict[str, Any]) -> str | None:
     """Why the fleet report ``r`` is no verdict on the code, if it is not: the stall probes were held off
-    ``PROBES_HELD_OFF_PERCENT`` of the run or more, or the fleet stopped early on a timing cause after an
-    emulated board's loop was not run for ``STARVED_GAP_MS`` or more between 2 s before the start and the
-    stop (the boards' boot, 4.4-7.4 s before the start, held the boards' loops off for 0.57-1.76 s: not
-    counted)."""
+    ``PROBES_HELD_OFF_PERCENT`` of the run or more, or the fleet stopped early on a timing cause after a stall
+    probe (which nothing of ours can delay) or an emulated board's loop was not run for ``STARVED_GAP_MS`` or
+    more, between 2 s before the start (the probes: the start) and the stop (the boards' boot, 4.4-7.4 s
+    before the start, held the boards' loops off for 0.57-1.76 s: not counted)."""
     host = r["host"]
     busy, steal = host["busy_cpu_percent"], host["steal_cpu_percent"]
     load = f"the host {busy} % busy of {r['cpu_cores']} cores, steal {steal} %"
@@ -67,6 +67,16 @@ def host_failed_the_run(r: dict[str, Any]) -> str | None:
         return None
     t0 = r["start_at_unix_s"]
     hi = 2.0 if early["at_s"] is None else early["at_s"]
+    frozen = [
+        (ms, t) for t, ms in probe.get("longest") or [] if ms >= STARVED_GAP_MS and t - ms / 1e3 <= hi
+    ]  # the probes' stalls are those of the run (from the start): the gap began by the stop
+    if frozen:
+        ms, t = max(frozen)
+        return (
+            f"{len(frozen)} stall(s) of the stall probes of {STARVED_GAP_MS:g} ms or more (a CPU not run by "
+            f"the host for as long as the firmware's watchdog), the longest {ms} ms ending at t = {t:.2f} s"
+            f"{stopped}; {load}"
+        )
     gaps = [
         (ms, t - t0, rid)
         for rid, m in r["mocks"].items()
@@ -80,6 +90,28 @@ def host_failed_the_run(r: dict[str, Any]) -> str | None:
         f"{len(gaps)} emulated board loop gap(s) of {STARVED_GAP_MS:g} ms or more, the longest board {rid}'s "
         f"{ms} ms ending at t = {t:.2f} s{stopped}; {load}"
     )
+
+
+def timing_evidence(r: dict[str, Any]) -> dict[str, Any]:
+    """What a failure message needs to tell who was not run when a robot stopped on a timeout: each daemon's
+    worst lateness and last overruns; each board's watchdog trips and its late passes from 2 s before the
+    start, as ``[t_s, ms]`` (the Python mock's late wake-ups, an emulated board's loop gaps); the probes'
+    longest stalls."""
+    probe = r["host"].get("stall_probe") or {}
+    t0 = r["start_at_unix_s"]
+
+    def late(m: dict[str, Any]) -> list[list[float]]:
+        marks = (m.get("late_wakeups") or []) + (m.get("loop_gaps") or [])
+        return [[round(t - t0, 2), ms] for t, ms in marks if t - t0 >= -2.0]
+
+    return {
+        "daemons": {
+            rid: (rb.get("lateness_max_us"), rb.get("overruns"), (rb.get("overrun_events") or [])[-3:])
+            for rid, rb in r["robots"].items()
+        },
+        "boards": {rid: (m.get("watchdog_trips"), late(m)) for rid, m in r["mocks"].items() if m},
+        "probes": (probe.get("held_off_percent"), (probe.get("longest") or [])[:3]),
+    }
 
 
 @contextlib.contextmanager

@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hil_verdict import verdict_unless_the_host_failed
+from hil_verdict import timing_evidence, verdict_unless_the_host_failed
 
 from hil_mock.fleet import (
     EMULATOR_RT_PRIORITY,
@@ -78,7 +78,8 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
     assert r["sim_s"] == pytest.approx(EXPERIMENT.duration_s, abs=0.2)
     causes = {rid: (rb["stop_cause"], rb["stopped_at_unix_s"]) for rid, rb in r["robots"].items()}
     with verdict_unless_the_host_failed(r):
-        assert r["stopped_early"] is None, (r["stopped_early"], causes)  # all ran until the runner's stop
+        # all ran until the runner's stop
+        assert r["stopped_early"] is None, (r["stopped_early"], causes, timing_evidence(r))
         # the paper's claims, on the plants' true states
         assert r["funnel_held"], (causes, r["axes"])
         for key, axis in r["axes"].items():

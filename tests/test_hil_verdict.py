@@ -5,15 +5,23 @@ from __future__ import annotations
 from typing import Any
 
 import pytest
-from hil_verdict import host_failed_the_run, verdict_unless_the_host_failed
+from hil_verdict import host_failed_the_run, timing_evidence, verdict_unless_the_host_failed
 
 T0 = 1_797_585_600.0
 
 
 def _report(
-    held_off: float, early: dict[str, Any] | None = None, gaps: list[list[float]] | None = None
+    held_off: float,
+    early: dict[str, Any] | None = None,
+    gaps: list[list[float]] | None = None,
+    longest: list[list[float]] | None = None,
 ) -> dict:
-    probe = {"held_off_percent": held_off, "stalls": 37, "max_gap_ms": 12.1}
+    probe = {
+        "held_off_percent": held_off,
+        "stalls": 37,
+        "max_gap_ms": 12.1,
+        "longest": longest or [[3.2, 12.1]],
+    }
     host = {"busy_cpu_percent": 189.8, "steal_cpu_percent": 2.9, "stall_probe": probe}
     mocks = {"0": {"loop_gaps": gaps}, "1": None}
     return {"host": host, "cpu_cores": 2, "stopped_early": early, "start_at_unix_s": T0, "mocks": mocks}
@@ -43,9 +51,35 @@ def test_probes_held_off_or_a_starved_board_before_a_timing_stop_are_the_evidenc
     assert host_failed_the_run(_report(0.5, never, [[T0 - 5.1, 1402.1]])) is None  # the boards' boot
 
 
+def test_a_stall_probe_frozen_for_the_watchdog_before_a_timing_stop_is_the_evidence() -> None:
+    watchdog = {"robot": 2, "at_s": 64.157, "cause": "MCU fault watchdog (latched: watchdog)"}
+    longest = [[64.1, 131.5], [20.4, 11.0]]
+    why = host_failed_the_run(_report(0.3, watchdog, longest=longest))
+    assert why is not None and "the longest 131.5 ms ending at t = 64.10 s" in why and "robot 2" in why
+    assert (
+        host_failed_the_run(_report(0.3, watchdog, longest=[[64.1, 99.0]])) is None
+    )  # shorter than the watchdog
+    assert (
+        host_failed_the_run(_report(0.3, watchdog, longest=[[66.0, 131.5]])) is None
+    )  # began after the stop
+    breach = {**watchdog, "cause": "funnel breach: axis 1x"}
+    assert host_failed_the_run(_report(0.3, breach, longest=longest)) is None  # not a timeout
+
+
 def test_the_block_skips_with_the_evidence_and_passes_when_its_checks_pass() -> None:
     with verdict_unless_the_host_failed(_report(11.244)):
         pass  # a run whose checks pass passes, whatever the host did
     skipped = pytest.raises(pytest.skip.Exception, match=r"held off 11\.244 %.*failed: funnel not held")
     with skipped, verdict_unless_the_host_failed(_report(11.244)):
         raise AssertionError("funnel not held")
+
+
+def test_the_timing_evidence_names_who_was_late() -> None:
+    r = _report(0.3, longest=[[64.1, 131.5]])
+    event = {"t_s": 64.05, "late_ms": 96.0, "work_ms": 0.4, "host_stall_ms": None}
+    r["robots"] = {"2": {"lateness_max_us": 96000.0, "overruns": 3, "overrun_events": [event]}}
+    r["mocks"]["0"] = {"late_wakeups": [[T0 - 5.1, 475.8], [T0 + 64.0, 120.0]], "watchdog_trips": 1}
+    e = timing_evidence(r)
+    assert e["daemons"]["2"] == (96000.0, 3, [event])
+    assert e["boards"] == {"0": (1, [[64.0, 120.0]])}  # not the boot's; board 1 wrote no summary
+    assert e["probes"] == (0.3, [[64.1, 131.5]])

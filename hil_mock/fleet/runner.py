@@ -59,6 +59,10 @@ from hil_mock.report import Trace, build_report
 from hil_mock.stallprobe import ProbeJournal, Stall, overlapping, read_probe_journal
 from onboard.core.config import FleetConfig, RobotConfig
 
+LONGEST_STALLS_KEPT = 10
+"""How many of the stall probes' longest stalls the report lists (``host.stall_probe.longest``), with when
+they ended: a timeout that stopped the fleet can be laid against them (tests/hil_verdict.py)."""
+
 # ------------------------------------------------------------------------------------------------ the run
 
 
@@ -774,6 +778,11 @@ class FleetRun:
             "stalls": len(in_run),
             "max_gap_ms": round(max((x.gap_s for x in in_run), default=0.0) * 1e3, 1),
             "stalled_ms": round(sum(x.gap_s for x in in_run) * 1e3, 1),
+            # the longest ones, longest first: [when it ended (s after the start), how long (ms)]
+            "longest": [
+                [round(x.end_unix_s - lo, 3), round(x.gap_s * 1e3, 1)]
+                for x in sorted(in_run, key=lambda x: x.gap_s, reverse=True)[:LONGEST_STALLS_KEPT]
+            ],
             # during the run, the worst probe's (None: no probe's intervals cover the run)
             "held_off_percent": max((h for h in held if h is not None), default=None),
             # over each probe's whole life (bring-up included), the worst probe's
@@ -814,6 +823,8 @@ class FleetRun:
             "qemu_cpu_percent": data.get("qemu_cpu_percent"),
             # an emulated board's late loop passes, [wall clock s, ms] (hil_mock/qemu_stm32.py)
             "loop_gaps": data.get("board", {}).get("loop_gaps"),
+            # the Python mock's wake-ups more than 20 ms late, [wall clock s, ms] (hil_mock/stm32.py)
+            "late_wakeups": data.get("board", {}).get("late_wakeups"),
         }
 
     def _robot_metrics(self, rid: int, truth: list[list[Any]]) -> dict[str, Any]:
