@@ -1,6 +1,6 @@
 """The simulator compiled with mypyc: the same source, built into C extension modules, for faster sweeps.
 
-    hil-mock sim --native --scenario paper-experiment     # builds once (50-70 s on 2 cores), then runs
+    hil-mock sim --native --scenario paper-experiment     # builds once (about 60 s on 2 cores), then runs
 
 mypyc (part of mypy) compiles type-annotated Python modules into C extensions with the same behaviour: the
 lockstep loop (``hil_mock.sim``), the plants, the sensors, the simulated network and the trace, and the
@@ -79,6 +79,45 @@ modules that pass values against their annotations on purpose, which the compile
 (mypyc checks declared types at run time): the estimator's calibration and ``onboard/core/imu.py`` (float
 means where the scale declares raw int words) and the frame checks of ``estimator/frames.py`` (their tests
 pass wrong types to see the messages)."""
+
+SETUP_NAME = "_native_setup.py"
+SETUP_SCRIPT = """\
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+import setuptools  # noqa: F401  (first: it provides distutils)
+from distutils.ccompiler import CCompiler
+from mypyc.build import mypycify
+
+_compile = CCompiler.compile
+
+
+def compile_in_parallel(self, sources, *args, **kwargs):
+    if len(sources) < 2:
+        return _compile(self, sources, *args, **kwargs)
+    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
+        runs = pool.map(lambda source: _compile(self, [source], *args, **kwargs), sources)
+        return [obj for objs in runs for obj in objs]
+
+
+CCompiler.compile = compile_in_parallel
+setuptools.setup(
+    name="formation-native",
+    ext_modules=mypycify(
+        {modules!r},
+        opt_level=os.environ.get("MYPYC_OPT_LEVEL", "3"),
+        debug_level=os.environ.get("MYPYC_DEBUG_LEVEL", "1"),
+        multi_file=True,
+    ),
+)
+"""
+"""What the build runs (``python _native_setup.py build_ext --inplace`` in the copy): mypyc's own
+``python -m mypyc`` with two changes. ``multi_file``: a C file per module, not one for all of them (8 MB of C
+that gcc compiled in 123 s on one core of this 2-vCPU VM); and those files compiled in parallel, one gcc per
+CPU (distutils compiles an extension's sources one after the other). The whole build went from 139-143 s to
+60 s here; the compiled loop ran 0.9 % fewer instructions (valgrind's callgrind, 10 simulated seconds of the
+paper experiment; docs/simulator.md, "Compiled"). Should distutils' ``CCompiler`` ever lose ``compile``, the
+build fails with that error in its message."""
 
 NATIVE_ENV = "HIL_NATIVE_BUILD"
 """Set in the re-executed process: the build directory it must run from (checked by :func:`check_loaded`)."""
@@ -162,8 +201,9 @@ def ensure_built(
     try:
         for pkg in PACKAGES:
             shutil.copytree(root / pkg, work / pkg, ignore=_IGNORE)
+        (work / SETUP_NAME).write_text(SETUP_SCRIPT.format(modules=list(NATIVE_MODULES)))
         out = subprocess.run(
-            [sys.executable, "-m", "mypyc", *NATIVE_MODULES],
+            [sys.executable, SETUP_NAME, "build_ext", "--inplace"],
             cwd=work,
             capture_output=True,
             text=True,
@@ -172,6 +212,7 @@ def ensure_built(
         if out.returncode != 0:
             tail = (out.stdout + out.stderr).strip().splitlines()[-15:]
             raise NativeBuildError("mypyc failed to build the simulator:\n  " + "\n  ".join(tail))
+        (work / SETUP_NAME).unlink()
         for scratch in ("build", ".mypy_cache"):
             shutil.rmtree(work / scratch, ignore_errors=True)
         (work / "BUILT").write_text(" ".join(NATIVE_MODULES) + "\n")
