@@ -19,6 +19,7 @@ from typing import Any
 
 import pytest
 from hil_verdict import timing_evidence, verdict_unless_the_host_failed
+from paper_bounds import final_error_bound_m
 
 from hil_mock.fleet import (
     EMULATOR_RT_PRIORITY,
@@ -41,6 +42,7 @@ QUIET_OTHER_CPU_PERCENT = 25.0  # CPU used by processes not of the fleet during 
 QUIET_HELD_OFF_PERCENT = 1.0  # time the stall probes could not run, beyond a period of lateness
 SPIN_CPU_PERCENT = 60.0  # one process's CPU (100 = one core); the busiest, a daemon, measured 14.5-20.8
 EXPERIMENT = load_scenario("paper-experiment")
+EDGES = EXPERIMENT.shape.edges
 
 
 def _fleet_cmd(*args: str) -> list[str]:
@@ -86,7 +88,7 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
             assert axis["min_funnel_margin"] > 0.0, key
             assert axis["max_abs_eta_last10s_m"] < 0.03 * SIDE_M, (key, axis)
         for key, edge in r["edges"].items():
-            assert edge["final_error_m"] < 0.03 * SIDE_M, (key, edge)
+            assert edge["final_error_m"] < final_error_bound_m(EDGES, key, SIDE_M), (key, edge)
             assert (
                 edge["max_error_rotation_m"] is not None and edge["max_error_rotation_m"] < 0.05 * SIDE_M
             ), key
@@ -316,7 +318,7 @@ def test_the_paper_experiment_holds_its_funnel_over_an_impaired_network(tmp_path
         assert r["stopped_early"] is None, r["stopped_early"]
         assert r["funnel_held"], {k: a["min_funnel_margin"] for k, a in r["axes"].items()}
         for key, edge in r["edges"].items():
-            assert edge["final_error_m"] < 0.03 * SIDE_M, (key, edge)
+            assert edge["final_error_m"] < final_error_bound_m(EDGES, key, SIDE_M), (key, edge)
         for rid, robot in r["robots"].items():
             assert robot["stopped_at_unix_s"] >= r["start_at_unix_s"] + EXPERIMENT.duration_s - 0.1, robot
             if rid != str(EXPERIMENT.leader_id):  # two links of 20-40 ms each, and up to a period's wait

@@ -23,6 +23,7 @@ from typing import Any
 
 import pytest
 from hil_verdict import verdict_unless_the_host_failed
+from paper_bounds import final_error_bound_m
 
 import firmware_protocol as fp
 from hil_mock.control_socket import send_control
@@ -112,7 +113,10 @@ def test_paper_experiment_on_firmware(tmp_path: Path, elf: Path) -> None:
         # the paper's claims on the true states, with the Python mock run's bounds (tests/test_fleet.py)
         assert r["funnel_held"], r["axes"]
         for key, edge in r["edges"].items():
-            assert edge["final_error_m"] < 0.03 * SIDE_M, (key, edge)
+            assert edge["final_error_m"] < final_error_bound_m(EXPERIMENT.shape.edges, key, SIDE_M), (
+                key,
+                edge,
+            )
             assert (
                 edge["max_error_rotation_m"] is not None and edge["max_error_rotation_m"] < 0.05 * SIDE_M
             ), key
