@@ -56,12 +56,9 @@ def test_a_stall_probe_frozen_for_the_watchdog_before_a_timing_stop_is_the_evide
     longest = [[64.1, 131.5], [20.4, 11.0]]
     why = host_failed_the_run(_report(0.3, watchdog, longest=longest))
     assert why is not None and "the longest 131.5 ms ending at t = 64.10 s" in why and "robot 2" in why
-    assert (
-        host_failed_the_run(_report(0.3, watchdog, longest=[[64.1, 99.0]])) is None
-    )  # shorter than the watchdog
-    assert (
-        host_failed_the_run(_report(0.3, watchdog, longest=[[66.0, 131.5]])) is None
-    )  # began after the stop
+    shorter, after = [[64.1, 99.0]], [[66.0, 131.5]]  # shorter than the watchdog; begun after the stop
+    assert host_failed_the_run(_report(0.3, watchdog, longest=shorter)) is None
+    assert host_failed_the_run(_report(0.3, watchdog, longest=after)) is None
     breach = {**watchdog, "cause": "funnel breach: axis 1x"}
     assert host_failed_the_run(_report(0.3, breach, longest=longest)) is None  # not a timeout
 

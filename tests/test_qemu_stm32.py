@@ -113,10 +113,8 @@ def test_paper_experiment_on_firmware(tmp_path: Path, elf: Path) -> None:
         # the paper's claims on the true states, with the Python mock run's bounds (tests/test_fleet.py)
         assert r["funnel_held"], r["axes"]
         for key, edge in r["edges"].items():
-            assert edge["final_error_m"] < final_error_bound_m(EXPERIMENT.shape.edges, key, SIDE_M), (
-                key,
-                edge,
-            )
+            bound_m = final_error_bound_m(EXPERIMENT.shape.edges, key, SIDE_M)
+            assert edge["final_error_m"] < bound_m, (key, edge)
             assert (
                 edge["max_error_rotation_m"] is not None and edge["max_error_rotation_m"] < 0.05 * SIDE_M
             ), key
