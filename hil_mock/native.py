@@ -114,8 +114,8 @@ setuptools.setup(
 """What the build runs (``python _native_setup.py build_ext --inplace`` in the copy): mypyc's own
 ``python -m mypyc`` with two changes. ``multi_file``: a C file per module, not one for all of them (8 MB of C
 that gcc compiled in 123 s on one core of this 2-vCPU VM); and those files compiled in parallel, one gcc per
-CPU (distutils compiles an extension's sources one after the other). The whole build went from 139-143 s to
-60 s here; the compiled loop ran 0.9 % fewer instructions (valgrind's callgrind, 10 simulated seconds of the
+CPU (distutils compiles an extension's sources one after the other). The whole build went from 139.5 s to
+60.3 s here; the compiled loop ran 0.9 % fewer instructions (valgrind's callgrind, 10 simulated seconds of the
 paper experiment; docs/simulator.md, "Compiled"). Should distutils' ``CCompiler`` ever lose ``compile``, the
 build fails with that error in its message."""
 
