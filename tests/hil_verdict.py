@@ -118,11 +118,13 @@ def timing_evidence(r: dict[str, Any]) -> dict[str, Any]:
 def verdict_unless_the_host_failed(r: dict[str, Any]) -> Iterator[None]:
     """The checks in the block decide, unless one fails and :func:`host_failed_the_run` says the host did not
     run the rig: then ``pytest.skip`` with the evidence and the failed check. A run that passes its checks
-    passes, whatever the host did."""
+    passes, whatever the host did. A failure of a run that stopped early carries :func:`timing_evidence`."""
     try:
         yield
     except AssertionError as e:
         why = host_failed_the_run(r)
         if why is None:
-            raise
+            if r.get("stopped_early") is None:
+                raise
+            raise AssertionError(f"{e}\nthe timing evidence: {timing_evidence(r)}") from e
         pytest.skip(f"no verdict on the code, the host did not run the rig: {why}; failed: {str(e)[:400]}")

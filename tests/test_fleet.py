@@ -18,7 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-from hil_verdict import timing_evidence, verdict_unless_the_host_failed
+from hil_verdict import verdict_unless_the_host_failed
 from paper_bounds import final_error_bound_m
 
 from hil_mock.fleet import (
@@ -81,7 +81,7 @@ def test_paper_experiment_fleet(tmp_path: Path) -> None:
     causes = {rid: (rb["stop_cause"], rb["stopped_at_unix_s"]) for rid, rb in r["robots"].items()}
     with verdict_unless_the_host_failed(r):
         # all ran until the runner's stop
-        assert r["stopped_early"] is None, (r["stopped_early"], causes, timing_evidence(r))
+        assert r["stopped_early"] is None, (r["stopped_early"], causes)
         # the paper's claims, on the plants' true states
         assert r["funnel_held"], (causes, r["axes"])
         for key, axis in r["axes"].items():

@@ -80,3 +80,15 @@ def test_the_timing_evidence_names_who_was_late() -> None:
     assert e["daemons"]["2"] == (96000.0, 3, [event])
     assert e["boards"] == {"0": (1, [[64.0, 120.0]])}  # not the boot's; board 1 wrote no summary
     assert e["probes"] == (0.3, [[64.1, 131.5]])
+
+
+def test_a_failed_check_of_a_run_that_stopped_early_carries_the_timing_evidence() -> None:
+    watchdog = {"robot": 3, "at_s": 67.733, "cause": "MCU fault watchdog (latched: watchdog)"}
+    r = _report(0.3, watchdog)
+    r["robots"] = {"3": {"lateness_max_us": 1200.0, "overruns": 2, "overrun_events": []}}
+    carries = pytest.raises(AssertionError, match=r"stopped early\nthe timing evidence: .*'3': \(1200\.0, 2")
+    with carries, verdict_unless_the_host_failed(r):
+        raise AssertionError("stopped early")
+    r["stopped_early"] = None  # a run that ran to its end: the check's own message
+    with pytest.raises(AssertionError, match=r"^funnel not held$"), verdict_unless_the_host_failed(r):
+        raise AssertionError("funnel not held")
