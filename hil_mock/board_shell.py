@@ -460,9 +460,7 @@ class BoardShell:
         wake_at = min(deadlines)
         for key, _ in self._sel.select(max(0.0, wake_at - now)):
             if key.data == "pty":
-                if not self.pty.read_ready():  # the daemon closed the device: unplugged
-                    self.pty.unplug()
-                    self._watch_pty()
+                self._read_pty()
             elif key.data == "ctl":
                 if self._ctl is not None:
                     self._ctl.serve(self.control)
@@ -470,9 +468,21 @@ class BoardShell:
                 self._on_ready(key.data)
         return wake_at
 
+    def _read_pty(self) -> None:
+        """Take what the daemon has written to the device by now (a read that does not block)."""
+        if self.pty.plugged and not self.pty.read_ready():  # the descriptor failed: unplugged
+            self.pty.unplug()
+            self._watch_pty()
+
     def _catch_up(self, mono: float) -> None:
         """Bring the shell up to ``mono``: the plant, the scheduled commands due, a timed re-plug, then the
-        UART (the daemon's bytes that have arrived go to :meth:`_on_host`)."""
+        UART (the daemon's bytes that have arrived go to :meth:`_on_host`).
+
+        The device is read again here, after the pass took its time ``mono``: a pass woken by its deadline
+        (the firmware's watchdog's, say) and then not run for a while must not act at ``mono`` without the
+        commands that reached the device meanwhile. A UART receives while its MCU's loop is busy; on one
+        host, the stand-in for that MCU waited up to 91 ms for a CPU behind the real-time daemons
+        (docs/hil.md)."""
         self._catch_up_plant(mono)
         while self._schedule and mono >= self._next_command_mono():
             _, cmd = self._schedule.pop(0)
@@ -480,6 +490,7 @@ class BoardShell:
             self.control(cmd)
         if self._replug_at is not None and mono >= self._replug_at:
             self._plug()
+        self._read_pty()
         data = self.pty.pump(mono)
         if data:
             self._on_host(data, mono)

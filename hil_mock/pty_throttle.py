@@ -183,6 +183,11 @@ class ThrottledPty:
         except OSError as e:  # EIO: no slave open anywhere; cannot happen while we hold ours, but be safe
             return e.errno == errno.EIO
 
+    @property
+    def rx_pending(self) -> int:
+        """The host's bytes read from the device that the line has not delivered yet."""
+        return len(self._rx)
+
     def pump(self, now: float) -> bytes:
         """Send what the line allows now; return the host's bytes that have arrived by now."""
         self._send(now)

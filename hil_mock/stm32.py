@@ -86,7 +86,14 @@ LIFTED_WHEEL_RADPS_PER_NM = 50.0
 
 
 LATE_WAKEUPS_KEPT = 20
-"""How many of the loop's wake-ups more than 20 ms late the board keeps (``late_wakeups``) and logs."""
+"""How many times the loop was not run for more than 20 ms (woken late, or preempted within or between two
+passes) the board keeps (``late_wakeups``) and logs."""
+COMMAND_GAP_NOTED_S = 0.05
+"""A gap between two torque commands longer than this (five periods at 100 Hz) is noted (``command_gaps``)."""
+COMMAND_GAPS_KEPT = 20
+"""How many of those gaps the board keeps and logs."""
+_COMMAND_FRAME_BYTES = len(Encoder().encode(TorqueCommand(torque_mnm=(0, 0, 0, 0), enable=False)))
+"""A torque command's frame on the wire (its length does not depend on its values)."""
 
 
 @dataclass
@@ -103,12 +110,17 @@ class BoardCounters:
     resets: int = 0
     physics_steps: int = 0
     loop_wakeups: int = 0
-    wakeups_late_over_20ms: int = 0  # woke more than 20 ms after its deadline (the host did not run it)
+    wakeups_late_over_20ms: int = 0  # not run for more than 20 ms: woken late or preempted (_note_held_off)
     max_wakeup_late_ms: float = 0.0
-    # the first LATE_WAKEUPS_KEPT of those: [wall clock at the wake-up (s), how late (ms)], to lay against the
+    # the first LATE_WAKEUPS_KEPT of those: [wall clock at its end (s), how long (ms)], to lay against the
     # fleet's other journals (the boot's, before the start, are among them)
     late_wakeups: list[list[float]] = dataclasses.field(default_factory=list)
     first_torque_wall_s: float | None = None  # first time a non-zero torque reached the wheels
+    command_gaps_over_50ms: int = 0
+    # the first COMMAND_GAPS_KEPT of those: [wall clock at the command that ended it (s), the gap (ms), the
+    # commands that arrived with it (the daemon sends one a control period: many means that the daemon sent
+    # them during the gap and they waited on the way), the longest time this loop was not run in it (ms)]
+    command_gaps: list[list[float]] = dataclasses.field(default_factory=list)
 
 
 _FAULT_BITS = {name: bit for bit, name in FAULT_NAMES.items()}
@@ -175,6 +187,9 @@ class MockStm32(BoardShell):
         self._seen_armed = False
         self._seen_faults = 0
         self._wake_late_ms = 0.0  # how late the current loop pass woke after its deadline
+        self._last_cmd_mono: float | None = None  # when the last torque command arrived (since this boot)
+        self._held_off_ms = 0.0  # the longest time the loop was not run since then (_note_held_off)
+        self._pass_end: float | None = None  # when the last pass of the loop ended
         self._spin_lifted(mono)
         self._lift_nm = [0.0, 0.0, 0.0, 0.0]
         self.plant.set_torques(WheelTorques.zero())
@@ -279,14 +294,37 @@ class MockStm32(BoardShell):
         if received is None:
             return
         now_us = self._mcu_us(mono)
-        for msg in self.decoder.feed(received):
+        msgs = self.decoder.feed(received)
+        if self._last_cmd_mono is not None and mono - self._last_cmd_mono > COMMAND_GAP_NOTED_S:
+            self._note_command_gap(msgs, mono)
+        for msg in msgs:
             if isinstance(msg, TorqueCommand):
                 self.counters.commands += 1
                 self.last_cmd, self.last_cmd_wall_s = msg, self._wall(mono)
+                self._last_cmd_mono, self._held_off_ms = mono, 0.0
             self._emit(self.mcu.on_message(msg, now_us))
             if isinstance(msg, TorqueCommand) and self.mcu.enabled:
                 self.counters.commands_applied += 1
         self._apply_torque(mono)
+
+    def _note_command_gap(self, msgs: list[Message], mono: float) -> None:
+        """A gap of more than ``COMMAND_GAP_NOTED_S`` since the last torque command ends, if ``msgs`` has one:
+        counted, and the first ``COMMAND_GAPS_KEPT`` kept with the commands that came with it (those decoded
+        now and those the UART still holds) and the longest time this loop was not run during the gap, to
+        tell who held the commands: the daemon (one command), the pseudo-terminal's kernel path (many, this
+        loop run) or this loop (many, this loop not run)."""
+        if not any(isinstance(m, TorqueCommand) for m in msgs):
+            return
+        assert self._last_cmd_mono is not None
+        c = self.counters
+        c.command_gaps_over_50ms += 1
+        if len(c.command_gaps) >= COMMAND_GAPS_KEPT:
+            return
+        waiting = self.pty.rx_pending // _COMMAND_FRAME_BYTES
+        came = sum(isinstance(m, TorqueCommand) for m in msgs) + waiting
+        gap = [round(self._wall(mono), 3), round((mono - self._last_cmd_mono) * 1e3, 1), came]
+        c.command_gaps.append([*gap, round(self._held_off_ms, 1)])
+        self._log({"event": "command_gap", "gap_ms": gap[1], "commands_at_once": came, "wall_s": gap[0]})
 
     # -- faults and control ----------------------------------------------------------------------------------
     def control(self, cmd: dict[str, Any]) -> dict[str, Any]:
@@ -366,17 +404,8 @@ class MockStm32(BoardShell):
         self.counters.loop_wakeups += 1
         mono = time.monotonic()
         self._wake_late_ms = max(0.0, (mono - wake_at) * 1e3)
-        if self._wake_late_ms > 20.0:
-            self.counters.wakeups_late_over_20ms += 1
-            if self.counters.wakeups_late_over_20ms <= LATE_WAKEUPS_KEPT:  # to lay against other journals
-                self.counters.late_wakeups.append([round(self._wall(mono), 3), round(self._wake_late_ms, 1)])
-                self._log(
-                    {
-                        "event": "late_wakeup",
-                        "late_ms": round(self._wake_late_ms, 1),
-                        "wall_s": self._wall(mono),
-                    }
-                )
+        between_ms = 0.0 if self._pass_end is None else (now - self._pass_end) * 1e3
+        self._note_held_off(max(self._wake_late_ms, between_ms), mono)
         self.counters.max_wakeup_late_ms = max(self.counters.max_wakeup_late_ms, round(self._wake_late_ms, 1))
         self._catch_up(mono)
         now_us = self._mcu_us(mono)
@@ -394,3 +423,16 @@ class MockStm32(BoardShell):
         self._emit(out)
         self._apply_torque(mono)
         self.pty.pump(mono)
+        self._pass_end = time.monotonic()
+        self._note_held_off((self._pass_end - mono) * 1e3, self._pass_end)  # preempted within the pass
+
+    def _note_held_off(self, ms: float, mono: float) -> None:
+        """The loop was not run for ``ms``: woken late, or preempted within or between passes (a pass takes
+        well under a millisecond). Over 20 ms: counted, the first ``LATE_WAKEUPS_KEPT`` kept and logged."""
+        self._held_off_ms = max(self._held_off_ms, ms)
+        if ms <= 20.0:
+            return
+        self.counters.wakeups_late_over_20ms += 1
+        if self.counters.wakeups_late_over_20ms <= LATE_WAKEUPS_KEPT:  # to lay against other journals
+            self.counters.late_wakeups.append([round(self._wall(mono), 3), round(ms, 1)])
+            self._log({"event": "late_wakeup", "late_ms": round(ms, 1), "wall_s": self._wall(mono)})

@@ -77,6 +77,14 @@ def host_failed_the_run(r: dict[str, Any]) -> str | None:
             f"the host for as long as the firmware's watchdog), the longest {ms} ms ending at t = {t:.2f} s"
             f"{stopped}; {load}"
         )
+    held = _commands_held(r, hi)
+    if held is not None:
+        ms, t, n, rid = held
+        return (
+            f"board {rid}'s torque commands stopped for {ms} ms, ending at t = {t:.2f} s with {n} of them at "
+            f"once (the daemon sent them during the gap, the pseudo-terminal's kernel path held them)"
+            f"{stopped}; {load}"
+        )
     gaps = [
         (ms, t - t0, rid)
         for rid, m in r["mocks"].items()
@@ -92,6 +100,29 @@ def host_failed_the_run(r: dict[str, Any]) -> str | None:
     )
 
 
+def _commands_held(r: dict[str, Any], stop_s: float) -> tuple[float, float, int, str] | None:
+    """The longest gap of ``STARVED_GAP_MS`` or more between a Python mock's torque commands that began by
+    ``stop_s`` and ended with the commands of half of it or more at once, while the mock's loop was run:
+    ``(gap ms, t_s at its end, commands at once, robot)``. The daemon sends one a control period; a gap that
+    ends with many at once is one during which the daemon sent and the kernel's pty path (a kworker at normal
+    priority, behind the real-time daemons: docs/hil.md) did not deliver."""
+    if not r.get("control_hz"):
+        return None
+    period_ms = 1e3 / r["control_hz"]
+    t0 = r["start_at_unix_s"]
+    held = [
+        (ms, t - t0, int(n), rid)
+        for rid, m in r["mocks"].items()
+        for t, ms, n, held_off_ms in (m or {}).get("command_gaps") or []
+        if ms >= STARVED_GAP_MS
+        and (n - 1) * period_ms >= ms / 2
+        and held_off_ms < ms / 2
+        and t - t0 >= -2.0
+        and t - t0 - ms / 1e3 <= stop_s
+    ]
+    return max(held) if held else None
+
+
 def timing_evidence(r: dict[str, Any]) -> dict[str, Any]:
     """What a failure message needs to tell who was not run when a robot stopped on a timeout: each daemon's
     worst lateness and last overruns; each board's watchdog trips and its late passes from 2 s before the
@@ -104,12 +135,15 @@ def timing_evidence(r: dict[str, Any]) -> dict[str, Any]:
         marks = (m.get("late_wakeups") or []) + (m.get("loop_gaps") or [])
         return [[round(t - t0, 2), ms] for t, ms in marks if t - t0 >= -2.0]
 
+    def held(m: dict[str, Any]) -> list[list[float]]:
+        return [[round(g[0] - t0, 2), *g[1:]] for g in m.get("command_gaps") or [] if g[0] - t0 >= -2.0]
+
     return {
         "daemons": {
             rid: (rb.get("lateness_max_us"), rb.get("overruns"), (rb.get("overrun_events") or [])[-3:])
             for rid, rb in r["robots"].items()
         },
-        "boards": {rid: (m.get("watchdog_trips"), late(m)) for rid, m in r["mocks"].items() if m},
+        "boards": {rid: (m.get("watchdog_trips"), late(m), held(m)) for rid, m in r["mocks"].items() if m},
         "probes": (probe.get("held_off_percent"), (probe.get("longest") or [])[:3]),
     }
 

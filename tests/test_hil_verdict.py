@@ -24,7 +24,14 @@ def _report(
     }
     host = {"busy_cpu_percent": 189.8, "steal_cpu_percent": 2.9, "stall_probe": probe}
     mocks = {"0": {"loop_gaps": gaps}, "1": None}
-    return {"host": host, "cpu_cores": 2, "stopped_early": early, "start_at_unix_s": T0, "mocks": mocks}
+    return {
+        "host": host,
+        "cpu_cores": 2,
+        "stopped_early": early,
+        "start_at_unix_s": T0,
+        "mocks": mocks,
+        "control_hz": 100.0,
+    }
 
 
 LINK = {"robot": 3, "at_s": 37.044, "cause": "link lost: no telemetry for 0.209 s > 0.2 s"}
@@ -78,7 +85,7 @@ def test_the_timing_evidence_names_who_was_late() -> None:
     r["mocks"]["0"] = {"late_wakeups": [[T0 - 5.1, 475.8], [T0 + 64.0, 120.0]], "watchdog_trips": 1}
     e = timing_evidence(r)
     assert e["daemons"]["2"] == (96000.0, 3, [event])
-    assert e["boards"] == {"0": (1, [[64.0, 120.0]])}  # not the boot's; board 1 wrote no summary
+    assert e["boards"] == {"0": (1, [[64.0, 120.0]], [])}  # not the boot's; board 1 wrote no summary
     assert e["probes"] == (0.3, [[64.1, 131.5]])
 
 
@@ -92,3 +99,23 @@ def test_a_failed_check_of_a_run_that_stopped_early_carries_the_timing_evidence(
     r["stopped_early"] = None  # a run that ran to its end: the check's own message
     with pytest.raises(AssertionError, match=r"^funnel not held$"), verdict_unless_the_host_failed(r):
         raise AssertionError("funnel not held")
+
+
+def test_commands_the_kernel_held_for_the_watchdog_before_its_stop_are_the_evidence() -> None:
+    watchdog = {"robot": 3, "at_s": 67.733, "cause": "MCU fault watchdog (latched: watchdog)"}
+    r = {**_report(0.3, watchdog), "robots": {}}
+    # sent one a period through the gap, they came at once 112 ms after the one before, the loop on time
+    r["mocks"]["3"] = {"command_gaps": [[T0 + 67.8, 112.0, 11, 0.4]]}
+    why = host_failed_the_run(r)
+    assert why is not None and "board 3's torque commands stopped for 112.0 ms" in why and "11 of them" in why
+    assert timing_evidence(r)["boards"]["3"] == (None, [], [[67.8, 112.0, 11, 0.4]])
+    for gap in (
+        [T0 + 67.8, 112.0, 1, 0.4],  # one command after the gap: the daemon did not send
+        [T0 + 67.8, 112.0, 11, 105.0],  # the board's own loop was not run
+        [T0 + 67.8, 98.0, 11, 0.4],  # shorter than the watchdog
+        [T0 + 69.0, 112.0, 11, 0.4],  # began after the stop
+    ):
+        r["mocks"]["3"] = {"command_gaps": [gap]}
+        assert host_failed_the_run(r) is None, gap
+    r["mocks"]["3"] = {"command_gaps": [[T0 + 67.8, 112.0, 11, 0.4]]}
+    assert host_failed_the_run({**r, "stopped_early": {**watchdog, "cause": "funnel breach: 3x"}}) is None

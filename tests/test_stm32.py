@@ -260,6 +260,66 @@ def test_board_drives_its_plant_and_reports_at_the_telemetry_rate(board: MockStm
         host.close()
 
 
+def test_board_notes_the_gaps_between_commands_and_the_commands_that_came_at_once(
+    board: MockStm32, tmp_path: Path
+) -> None:
+    host = Host(str(tmp_path / "tty"))
+    cmd = TorqueCommand.from_nm((0.0, 0.0, 0.0, 0.0), False)
+    try:
+        for _ in range(10):  # on time: one a control period, no gap noted
+            host.send(cmd)
+            host.read(0.01)
+        host.read(0.08)
+        host.send(cmd)  # one after 80 ms: a sender that did not send
+        host.read(0.08)
+        host.send(*[cmd] * 6)  # six at once after 80 ms: sent through the gap, held on the way
+        host.read(0.05)
+        gaps = board.counters.command_gaps
+        assert board.counters.command_gaps_over_50ms == 2 == len(gaps), gaps
+        assert [g[2] for g in gaps] == [1, 6], gaps
+        assert all(75.0 <= g[1] < 200.0 for g in gaps), gaps
+        assert board.counters.commands == 17
+    finally:
+        host.close()
+
+
+def test_commands_that_arrive_while_the_board_is_not_run_feed_its_watchdog(tmp_path: Path) -> None:
+    """A pass woken by its deadline with nothing to read, then not run for 150 ms (a host that gave its CPU
+    to others), must act with the commands that reached the device meanwhile: a UART receives while its MCU
+    is busy. Only then does the watchdog judge."""
+    cfg = load_scenario("paper-experiment")
+    b = MockStm32(cfg, MockOptions(robot_id=1, link=str(tmp_path / "tty")))
+    host = Host(str(tmp_path / "tty"))
+    cmd = TorqueCommand.from_nm((0.0, 0.0, 0.0, 0.0), False)
+
+    def passes(seconds: float) -> None:
+        end = time.monotonic() + seconds
+        while time.monotonic() < end:
+            b.run_once(0.002)
+            host.read(0.0)
+
+    try:
+        host.send(HELLO, Config(watchdog_ms=100, torque_limit_mnm=2000, telemetry_hz=200), Arm(), cmd)
+        passes(0.05)
+        assert b.mcu.armed and b.counters.commands == 1
+        wait = b._wait
+
+        def woken_then_not_run(now: float, deadlines: list[float]) -> float:
+            b._wait = wait  # type: ignore[method-assign]
+            woke = wait(now, deadlines)  # the telemetry's deadline, nothing to read
+            for _ in range(3):  # meanwhile the daemon sends, one a period
+                time.sleep(0.05)
+                host.send(cmd)
+            return woke
+
+        b._wait = woken_then_not_run  # type: ignore[method-assign]
+        b.run_once(0.002)
+        assert b.counters.commands == 4 and b.mcu.watchdog_trips == 0 and b.mcu.armed
+    finally:
+        host.close()
+        b.close()
+
+
 def test_board_trace_and_summary(board: MockStm32, tmp_path: Path) -> None:
     time.sleep(0.3)
     board.stop()

@@ -825,6 +825,9 @@ class FleetRun:
             "loop_gaps": data.get("board", {}).get("loop_gaps"),
             # the Python mock's wake-ups more than 20 ms late, [wall clock s, ms] (hil_mock/stm32.py)
             "late_wakeups": data.get("board", {}).get("late_wakeups"),
+            # the Python mock's gaps of more than 50 ms between torque commands, [wall clock s, ms, commands
+            # that came at once, how late its loop woke (ms)] (hil_mock/stm32.py)
+            "command_gaps": data.get("board", {}).get("command_gaps"),
         }
 
     def _robot_metrics(self, rid: int, truth: list[list[Any]]) -> dict[str, Any]:
