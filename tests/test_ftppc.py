@@ -407,9 +407,14 @@ def test_discrete_closed_loop_stays_in_the_funnel_with_a_disturbance(
 # --- the whole fleet on the exact vehicle dynamics ------------------------------------------------------
 
 
+RK4_HZ = 200.0
+"""The rate of :func:`_fleet_run`'s RK4 steps of the vehicle dynamics. At 500 Hz its four runs took 2.5 times
+the CPU and gave the same figures to 1e-5 (edge ratios, barrier clips, saturations, the leader's margin)."""
+
+
 def _fleet_run(scenario: str, rate_hz: float, frame: str, mode: str) -> dict[str, object]:
     """Followers under the controller at rate_hz (zero-order hold), the vehicle dynamics (eq. 1, 3) by RK4 at
-    500 Hz, the leader following its reference (v_L, ω_L) exactly; neighbour states one tick old."""
+    ``RK4_HZ``, the leader following its reference (v_L, ω_L) exactly; neighbour states one tick old."""
     from test_formation import Body, rk4, state
 
     from onboard.core.formation import formation_frame
@@ -429,7 +434,7 @@ def _fleet_run(scenario: str, rate_hz: float, frame: str, mode: str) -> dict[str
         )
     states = {i: FtppcState.fresh(p) for i in f.followers}
     dt = 1.0 / rate_hz
-    sub = round(500 / rate_hz)
+    sub = round(RK4_HZ / rate_hz)
     breaches = clips = sats = 0
     behind_margin = math.inf  # min over time of how far every follower is behind the leader (its frame)
     for n in range(int(cfg.duration_s * rate_hz)):
