@@ -50,7 +50,8 @@ def host_failed_the_run(r: dict[str, Any]) -> str | None:
     ``PROBES_HELD_OFF_PERCENT`` of the run or more, or the fleet stopped early on a timing cause after a stall
     probe (which nothing of ours can delay) or an emulated board's loop was not run for ``STARVED_GAP_MS`` or
     more, between 2 s before the start (the probes: the start) and the stop (the boards' boot, 4.4-7.4 s
-    before the start, held the boards' loops off for 0.57-1.76 s: not counted)."""
+    before the start, held the boards' loops off for 0.57-1.76 s: not counted), or on its firmware's
+    watchdog after the kernel held a Python mock's commands that long (:func:`_commands_held`)."""
     host = r["host"]
     busy, steal = host["busy_cpu_percent"], host["steal_cpu_percent"]
     load = f"the host {busy} % busy of {r['cpu_cores']} cores, steal {steal} %"
@@ -77,7 +78,7 @@ def host_failed_the_run(r: dict[str, Any]) -> str | None:
             f"the host for as long as the firmware's watchdog), the longest {ms} ms ending at t = {t:.2f} s"
             f"{stopped}; {load}"
         )
-    held = _commands_held(r, hi)
+    held = _commands_held(r, hi) if "MCU fault watchdog" in str(early["cause"]) else None
     if held is not None:
         ms, t, n, rid = held
         return (
@@ -101,11 +102,11 @@ def host_failed_the_run(r: dict[str, Any]) -> str | None:
 
 
 def _commands_held(r: dict[str, Any], stop_s: float) -> tuple[float, float, int, str] | None:
-    """The longest gap of ``STARVED_GAP_MS`` or more between a Python mock's torque commands that began by
-    ``stop_s`` and ended with the commands of half of it or more at once, while the mock's loop was run:
-    ``(gap ms, t_s at its end, commands at once, robot)``. The daemon sends one a control period; a gap that
-    ends with many at once is one during which the daemon sent and the kernel's pty path (a kworker at normal
-    priority, behind the real-time daemons: docs/hil.md) did not deliver."""
+    """For a firmware watchdog's stop: the longest gap of ``STARVED_GAP_MS`` or more between a Python mock's
+    torque commands that began by ``stop_s`` and ended with the commands of half of it or more at once, while
+    the mock's loop was run: ``(gap ms, t_s at its end, commands at once, robot)``. The daemon sends one a
+    control period; a gap that ends with many at once is one during which the daemon sent and the kernel's
+    pty path (a kworker at normal priority, behind the real-time daemons: docs/hil.md) did not deliver."""
     if not r.get("control_hz"):
         return None
     period_ms = 1e3 / r["control_hz"]

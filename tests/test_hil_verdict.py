@@ -119,3 +119,5 @@ def test_commands_the_kernel_held_for_the_watchdog_before_its_stop_are_the_evide
         assert host_failed_the_run(r) is None, gap
     r["mocks"]["3"] = {"command_gaps": [[T0 + 67.8, 112.0, 11, 0.4]]}
     assert host_failed_the_run({**r, "stopped_early": {**watchdog, "cause": "funnel breach: 3x"}}) is None
+    link = {**LINK, "at_s": 67.9}  # after the gap began: only the watchdog is judged on the commands
+    assert host_failed_the_run({**r, "stopped_early": link}) is None

@@ -823,10 +823,10 @@ class FleetRun:
             "qemu_cpu_percent": data.get("qemu_cpu_percent"),
             # an emulated board's late loop passes, [wall clock s, ms] (hil_mock/qemu_stm32.py)
             "loop_gaps": data.get("board", {}).get("loop_gaps"),
-            # the Python mock's wake-ups more than 20 ms late, [wall clock s, ms] (hil_mock/stm32.py)
+            # the times the Python mock's loop was not run for more than 20 ms, [wall clock s, ms]
             "late_wakeups": data.get("board", {}).get("late_wakeups"),
             # the Python mock's gaps of more than 50 ms between torque commands, [wall clock s, ms, commands
-            # that came at once, how late its loop woke (ms)] (hil_mock/stm32.py)
+            # that came at once, the longest time its loop was not run in it (ms)] (hil_mock/stm32.py)
             "command_gaps": data.get("board", {}).get("command_gaps"),
         }
 
