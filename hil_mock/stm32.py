@@ -313,15 +313,15 @@ class MockStm32(BoardShell):
         now and those the UART still holds) and the longest time this loop was not run during the gap, to
         tell who held the commands: the daemon (one command), the pseudo-terminal's kernel path (many, this
         loop run) or this loop (many, this loop not run)."""
-        if not any(isinstance(m, TorqueCommand) for m in msgs):
+        decoded = sum(isinstance(m, TorqueCommand) for m in msgs)
+        if not decoded:
             return
         assert self._last_cmd_mono is not None
         c = self.counters
         c.command_gaps_over_50ms += 1
         if len(c.command_gaps) >= COMMAND_GAPS_KEPT:
             return
-        waiting = self.pty.rx_pending // _COMMAND_FRAME_BYTES
-        came = sum(isinstance(m, TorqueCommand) for m in msgs) + waiting
+        came = decoded + self.pty.rx_pending // _COMMAND_FRAME_BYTES
         gap = [round(self._wall(mono), 3), round((mono - self._last_cmd_mono) * 1e3, 1), came]
         c.command_gaps.append([*gap, round(self._held_off_ms, 1)])
         self._log({"event": "command_gap", "gap_ms": gap[1], "commands_at_once": came, "wall_s": gap[0]})

@@ -68,9 +68,7 @@ def host_failed_the_run(r: dict[str, Any]) -> str | None:
         return None
     t0 = r["start_at_unix_s"]
     hi = 2.0 if early["at_s"] is None else early["at_s"]
-    frozen = [
-        (ms, t) for t, ms in probe.get("longest") or [] if ms >= STARVED_GAP_MS and t - ms / 1e3 <= hi
-    ]  # the probes' stalls are those of the run (from the start): the gap began by the stop
+    frozen = [(ms, t) for t, ms in probe.get("longest") or [] if _starved_by(t, ms, hi)]  # t: from the start
     if frozen:
         ms, t = max(frozen)
         return (
@@ -90,7 +88,7 @@ def host_failed_the_run(r: dict[str, Any]) -> str | None:
         (ms, t - t0, rid)
         for rid, m in r["mocks"].items()
         for t, ms in (m or {}).get("loop_gaps") or []
-        if ms >= STARVED_GAP_MS and t - t0 >= -2.0 and t - t0 - ms / 1e3 <= hi  # the gap began by the stop
+        if _starved_by(t - t0, ms, hi)
     ]
     if not gaps:
         return None
@@ -99,6 +97,12 @@ def host_failed_the_run(r: dict[str, Any]) -> str | None:
         f"{len(gaps)} emulated board loop gap(s) of {STARVED_GAP_MS:g} ms or more, the longest board {rid}'s "
         f"{ms} ms ending at t = {t:.2f} s{stopped}; {load}"
     )
+
+
+def _starved_by(t_s: float, ms: float, stop_s: float) -> bool:
+    """A gap of ``ms`` ending at ``t_s`` (s after the start) is as long as the watchdog, ended from 2 s before
+    the start on (the boards' boot is earlier) and began by the stop at ``stop_s``."""
+    return ms >= STARVED_GAP_MS and t_s >= -2.0 and t_s - ms / 1e3 <= stop_s
 
 
 def _commands_held(r: dict[str, Any], stop_s: float) -> tuple[float, float, int, str] | None:
@@ -115,11 +119,7 @@ def _commands_held(r: dict[str, Any], stop_s: float) -> tuple[float, float, int,
         (ms, t - t0, int(n), rid)
         for rid, m in r["mocks"].items()
         for t, ms, n, held_off_ms in (m or {}).get("command_gaps") or []
-        if ms >= STARVED_GAP_MS
-        and (n - 1) * period_ms >= ms / 2
-        and held_off_ms < ms / 2
-        and t - t0 >= -2.0
-        and t - t0 - ms / 1e3 <= stop_s
+        if _starved_by(t - t0, ms, stop_s) and (n - 1) * period_ms >= ms / 2 and held_off_ms < ms / 2
     ]
     return max(held) if held else None
 
